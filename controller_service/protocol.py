@@ -1,0 +1,179 @@
+"""Wire protocol between a plant driver (the orchestrator, a robot bridge) and the controller service.
+
+Shared by both sides; ``docs/protocol.md`` documents every byte. Two planes:
+
+* **Control plane**: JSON documents over a Zenoh queryable at ``{prefix}/{service}/control``
+  (open, close, list, health), low rate.
+* **Data plane**: fixed-layout little-endian binary records on per-session keys
+  ``{prefix}/{service}/session/{sid}/{meas|cmd|err}``; the session id is random (128 bits)
+  and part of every data key, so a session's keys cannot be guessed.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import NamedTuple
+
+__all__ = [
+    "PROTOCOL_VERSION", "KEY_PREFIX", "MEASUREMENT", "COMMAND", "FLAG_RESET",
+    "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
+    "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
+    "encode_measurement", "decode_measurement", "encode_command", "decode_command",
+    "ERROR_CODES",
+]
+
+PROTOCOL_VERSION = 1
+KEY_PREFIX = "wmr/ctl"
+
+#: Record kinds (byte 1 of every data-plane record).
+MEASUREMENT = 1
+COMMAND = 2
+
+#: Measurement flag: reset the session's law before this step.
+FLAG_RESET = 0x0001
+
+N_DIAGNOSTICS = 10
+
+# version u8, kind u8, flags u16, seq u32, k i64, then doubles. The header is 16 bytes, so
+# every double is 8-byte aligned.
+_HEADER = "<BBHIq"
+_MEASUREMENT = struct.Struct(_HEADER + "4d8d")
+_COMMAND = struct.Struct(_HEADER + "2d%dd" % N_DIAGNOSTICS)
+MEASUREMENT_SIZE = _MEASUREMENT.size   # 112
+COMMAND_SIZE = _COMMAND.size           # 112
+
+#: Error codes carried in error documents on the err key and in control-plane replies.
+ERROR_CODES = {
+    "bad_length": "payload length is not the record size",
+    "bad_version": "unknown protocol version",
+    "bad_kind": "record kind is not a measurement",
+    "not_finite": "a number in the record is NaN or infinite",
+    "unknown_session": "no open session has this id",
+    "bad_request": "the control-plane document is malformed",
+    "bad_field": "a field of the request is missing or out of range",
+    "law_error": "the control law raised while stepping",
+}
+
+
+class ProtocolError(ValueError):
+    """A record or document that does not follow the protocol.
+
+    Attributes
+    ----------
+    code : str
+        One of ``ERROR_CODES``.
+    field : str or None
+        The offending field, where one can be named.
+    """
+
+    def __init__(self, code: str, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.field = field
+
+    def to_dict(self) -> dict:
+        doc = {"code": self.code, "message": str(self)}
+        if self.field is not None:
+            doc["field"] = self.field
+        return doc
+
+
+class Measurement(NamedTuple):
+    """Plant → controller: the measured state at step k and the reference sample at t_k."""
+
+    seq: int
+    k: int
+    q: tuple[float, float, float, float]
+    ref: tuple[float, float, float, float, float, float, float, float]
+    flags: int = 0
+
+
+class Command(NamedTuple):
+    """Controller → plant: the command for [t_k, t_k+1) and the law's diagnostics.
+
+    In lockstep ``seq`` and ``k`` echo the measurement's. In real time ``seq`` counts the
+    service's ticks and ``k`` is the step index of the measurement the tick used (−1: none yet).
+    """
+
+    seq: int
+    k: int
+    v: tuple[float, float]
+    diagnostics: tuple[float, ...]
+    status: int = 0
+
+
+_MEAS_FIELDS = ("x", "y", "theta", "phi", "ref.x", "ref.dx", "ref.ddx", "ref.dddx",
+                "ref.y", "ref.dy", "ref.ddy", "ref.dddy")
+
+
+def encode_measurement(seq: int, k: int, q, ref, flags: int = 0) -> bytes:
+    """Pack a measurement record (``MEASUREMENT_SIZE`` bytes)."""
+    return _MEASUREMENT.pack(PROTOCOL_VERSION, MEASUREMENT, flags, seq & 0xFFFFFFFF, k, *q, *ref)
+
+
+def _check_header(payload: bytes | bytearray | memoryview, size: int, kind: int) -> None:
+    if len(payload) != size:
+        raise ProtocolError("bad_length", f"payload is {len(payload)} bytes, expected {size}")
+    if payload[0] != PROTOCOL_VERSION:
+        raise ProtocolError("bad_version", f"protocol version {payload[0]}, expected {PROTOCOL_VERSION}")
+    if payload[1] != kind:
+        raise ProtocolError("bad_kind", f"record kind {payload[1]}, expected {kind}")
+
+
+def decode_measurement(payload: bytes | bytearray | memoryview) -> Measurement:
+    """Unpack and validate a measurement record.
+
+    Raises
+    ------
+    ProtocolError
+        For a wrong length, version or kind, or a non-finite number (naming the field).
+    """
+    _check_header(payload, MEASUREMENT_SIZE, MEASUREMENT)
+    values = _MEASUREMENT.unpack(payload)
+    numbers = values[5:]
+    for name, value in zip(_MEAS_FIELDS, numbers):
+        if not math.isfinite(value):
+            raise ProtocolError("not_finite", f"{name} = {value!r} is not finite", field=name)
+    return Measurement(seq=values[3], k=values[4], q=numbers[:4], ref=numbers[4:], flags=values[2])
+
+
+def encode_command(seq: int, k: int, v, diagnostics, status: int = 0) -> bytes:
+    """Pack a command record (``COMMAND_SIZE`` bytes)."""
+    return _COMMAND.pack(PROTOCOL_VERSION, COMMAND, status, seq & 0xFFFFFFFF, k, *v, *diagnostics)
+
+
+def decode_command(payload: bytes | bytearray | memoryview) -> Command:
+    """Unpack a command record (diagnostics may be NaN where a law does not define them)."""
+    _check_header(payload, COMMAND_SIZE, COMMAND)
+    values = _COMMAND.unpack(payload)
+    return Command(seq=values[3], k=values[4], v=values[5:7], diagnostics=values[7:], status=values[2])
+
+
+@dataclass(frozen=True)
+class ServiceKeys:
+    """Key expressions of one controller service instance."""
+
+    service_id: str
+    prefix: str = KEY_PREFIX
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/{self.service_id}/control"
+
+    @property
+    def alive(self) -> str:
+        return f"{self.prefix}/{self.service_id}/alive"
+
+    def session(self, sid: str) -> "SessionKeys":
+        base = f"{self.prefix}/{self.service_id}/session/{sid}"
+        return SessionKeys(meas=f"{base}/meas", cmd=f"{base}/cmd", err=f"{base}/err")
+
+
+class SessionKeys(NamedTuple):
+    """Data-plane keys of one session."""
+
+    meas: str
+    cmd: str
+    err: str

@@ -1,0 +1,184 @@
+"""Robot geometry and reference math shared by the control laws and the orchestrator.
+
+Everything here is the single home of a formula of ``WMR-SPEC.md`` §1–§3: the look-ahead
+output ζ, the decoupling matrix A(θ, φ) and its inverse, the disturbance map Γ1, angle
+wrapping, and the flatness map from a reference sample (flat outputs x_d, y_d and their
+derivatives) to the reference state q_d, inputs v_d and v̇_d1.
+
+All functions use scalar ``math`` on floats: they run once or twice per 1 ms tick, where
+building numpy arrays would cost more than the arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+__all__ = [
+    "RobotGeometry",
+    "ReferenceSample",
+    "FlatState",
+    "wrap_angle",
+    "clamp",
+    "zeta",
+    "a_matrix",
+    "solve_a",
+    "gamma1",
+    "flat_state",
+]
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """Geometry of the car-like robot.
+
+    Parameters
+    ----------
+    l : float, default 0.5
+        Wheelbase in m (rear axle to front axle), > 0.
+    delta : float, default 0.3
+        Look-ahead distance δ of the output ζ beyond the front axle in m, ≠ 0.
+    phi_max : float, default 1.45
+        Steering hard stop in rad, in (0, π/2).
+    """
+
+    l: float = 0.5
+    delta: float = 0.3
+    phi_max: float = 1.45
+
+    def __post_init__(self) -> None:
+        for name in ("l", "delta", "phi_max"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                raise ValueError(f"robot.{name}: got {value!r}, expected a finite number")
+        if self.l <= 0.0:
+            raise ValueError(f"robot.l: got {self.l!r}, expected > 0")
+        if self.delta == 0.0:
+            raise ValueError(f"robot.delta: got {self.delta!r}, expected a non-zero look-ahead")
+        if not 0.0 < self.phi_max < math.pi / 2:
+            raise ValueError(f"robot.phi_max: got {self.phi_max!r}, expected in (0, pi/2)")
+
+
+class ReferenceSample(NamedTuple):
+    """Flat outputs of the reference at one instant, with derivatives to third order.
+
+    This is what travels on the wire with each measurement (8 doubles); ``flat_state``
+    turns it into q_d, v_d.
+    """
+
+    x: float
+    dx: float
+    ddx: float
+    dddx: float
+    y: float
+    dy: float
+    ddy: float
+    dddy: float
+
+
+class FlatState(NamedTuple):
+    """Reference state, inputs and v̇_d1 obtained from a reference sample (spec §2)."""
+
+    x: float
+    y: float
+    theta: float
+    phi: float
+    v1: float
+    v2: float
+    dv1: float
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap an angle to (−π, π]."""
+    wrapped = math.fmod(angle + math.pi, TWO_PI)
+    if wrapped <= 0.0:
+        wrapped += TWO_PI
+    return wrapped - math.pi
+
+
+def clamp(value: float, limit: float) -> float:
+    """Clamp ``value`` into [−limit, limit]."""
+    if value > limit:
+        return limit
+    if value < -limit:
+        return -limit
+    return value
+
+
+def zeta(x: float, y: float, theta: float, phi: float, geom: RobotGeometry) -> tuple[float, float]:
+    """Look-ahead output ζ (spec §3): a point δ beyond the front axle along the steered wheel."""
+    tp = theta + phi
+    return (
+        x + geom.l * math.cos(theta) + geom.delta * math.cos(tp),
+        y + geom.l * math.sin(theta) + geom.delta * math.sin(tp),
+    )
+
+
+def a_matrix(theta: float, phi: float, geom: RobotGeometry) -> tuple[float, float, float, float]:
+    """Decoupling matrix A(θ, φ) of ζ̇ = A v + Γ1, row-major (a11, a12, a21, a22)."""
+    ct, st = math.cos(theta), math.sin(theta)
+    ctp, stp = math.cos(theta + phi), math.sin(theta + phi)
+    tphi = math.tan(phi)
+    ratio = geom.delta / geom.l
+    return (
+        ct - tphi * (st + ratio * stp),
+        -geom.delta * stp,
+        st + tphi * (ct + ratio * ctp),
+        geom.delta * ctp,
+    )
+
+
+def solve_a(a: tuple[float, float, float, float], b1: float, b2: float) -> tuple[float, float]:
+    """Solve A · u = b for u (2×2, by Cramer's rule; det A = δ / cos φ never vanishes)."""
+    a11, a12, a21, a22 = a
+    det = a11 * a22 - a12 * a21
+    return ((a22 * b1 - a12 * b2) / det, (a11 * b2 - a21 * b1) / det)
+
+
+def gamma1(theta: float, phi: float, d: tuple[float, float, float, float], geom: RobotGeometry) -> tuple[float, float]:
+    """Disturbance part Γ1(d) of ζ̇ (spec §3)."""
+    d1, d2, d3, d4 = d
+    tp = theta + phi
+    d34 = d3 + d4
+    return (
+        d1 - geom.l * math.sin(theta) * d3 - geom.delta * math.sin(tp) * d34,
+        d2 + geom.l * math.cos(theta) * d3 + geom.delta * math.cos(tp) * d34,
+    )
+
+
+def flat_state(ref: ReferenceSample, l: float) -> FlatState:
+    """Map a reference sample to q_d, v_d and v̇_d1 by differential flatness (spec §2).
+
+    Parameters
+    ----------
+    ref : ReferenceSample
+        Flat outputs and derivatives at one instant; the speed must be non-zero.
+    l : float
+        Wheelbase in m.
+
+    Raises
+    ------
+    ValueError
+        If the reference speed is zero, where heading and steering are undefined.
+    """
+    x, dx, ddx, dddx, y, dy, ddy, dddy = ref
+    speed_sq = dx * dx + dy * dy
+    if speed_sq == 0.0:
+        raise ValueError(f"reference: speed is zero at x={x!r}, y={y!r}; heading is undefined")
+    v1 = math.sqrt(speed_sq)
+    n = dx * ddy - dy * ddx
+    v1_cubed = v1 * speed_sq
+    along = dx * ddx + dy * ddy
+    v2 = l * v1 * ((dx * dddy - dy * dddx) * speed_sq - 3.0 * n * along) / (v1_cubed * v1_cubed + l * l * n * n)
+    return FlatState(
+        x=x,
+        y=y,
+        theta=math.atan2(dy, dx),
+        phi=math.atan(l * n / v1_cubed),
+        v1=v1,
+        v2=v2,
+        dv1=along / v1,
+    )
