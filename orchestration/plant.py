@@ -1,0 +1,420 @@
+"""The robot plant as seen by the orchestrator: ``WMR.fmu`` stepped through fmpy.
+
+:class:`FmuPlant` wraps one FMU instance (FMI 2 or FMI 3 Co-Simulation). It is
+called once per communication step, so the per-step path avoids fmpy's
+list-converting convenience methods: value-reference and value arrays are
+created once and passed to fmpy's wrapped low-level functions
+(``fmi2SetReal`` / ``fmi3SetFloat64`` ...), which still check the status and
+raise on error.
+"""
+
+from __future__ import annotations
+
+import collections
+import ctypes
+import hashlib
+import logging
+import math
+import os
+import pathlib
+import shutil
+import tempfile
+import zipfile
+from typing import Any, Callable
+
+import fmpy
+from fmpy import fmi2, fmi3
+from fmpy.fmi1 import FMICallException
+
+import plant_fmu
+
+STATE_NAMES = ("x", "y", "theta", "phi")
+DISTURBANCE_NAMES = ("d1", "d2", "d3", "d4")
+OUTPUT_NAMES = STATE_NAMES + DISTURBANCE_NAMES
+COMMAND_NAMES = ("v1", "v2")
+EXTERNAL_DISTURBANCE_NAMES = ("d1_ext", "d2_ext", "d3_ext", "d4_ext")
+STATUS_LABELS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
+LOG_LEVELS = (logging.DEBUG, logging.WARNING, logging.WARNING, logging.ERROR, logging.CRITICAL, logging.INFO)
+RECENT_MESSAGE_COUNT = 20
+
+_LOGGER = logging.getLogger(__name__)
+
+
+class PlantError(RuntimeError):
+    """An FMI call of the plant FMU failed.
+
+    Attributes
+    ----------
+    function : str
+        Name of the failing FMI function, e.g. ``"fmi2DoStep"``.
+    status : int
+        FMI status it returned (3 = error, 4 = fatal).
+    messages : tuple of str
+        The FMU's most recent log messages, oldest first.
+    """
+
+    def __init__(self, function: str, status: int, messages: tuple[str, ...]):
+        label = STATUS_LABELS[status] if 0 <= status < len(STATUS_LABELS) else str(status)
+        detail = "; ".join(messages) if messages else "no message logged"
+        super().__init__(f"{function} returned {label}: {detail}")
+        self.function = function
+        self.status = status
+        self.messages = messages
+
+
+def extract_fmu(fmu_file: str | os.PathLike) -> pathlib.Path:
+    """Extract an FMU once into the cache and return the directory.
+
+    The directory is keyed by the SHA-256 of the archive, so a rebuilt FMU gets
+    a fresh directory; extraction goes to a temporary directory that is renamed
+    into place, so concurrent processes never see a partial tree.
+    """
+    data = pathlib.Path(fmu_file).read_bytes()
+    key = hashlib.sha256(data).hexdigest()
+    root = plant_fmu.cache_root() / "extracted"
+    target = root / key
+    if (target / "modelDescription.xml").is_file():
+        return target
+    root.mkdir(parents=True, exist_ok=True)
+    work = pathlib.Path(tempfile.mkdtemp(dir=root, prefix=".extract-"))
+    try:
+        with zipfile.ZipFile(fmu_file) as archive:
+            archive.extractall(work)
+        try:
+            os.rename(work, target)
+        except OSError:
+            # Another process won the race; its copy is identical.
+            if not (target / "modelDescription.xml").is_file():
+                raise
+    finally:
+        if work.exists():
+            shutil.rmtree(work, ignore_errors=True)
+    return target
+
+
+class FmuPlant:
+    """One instance of ``WMR.fmu``, initialized at t = 0 and stepped at a fixed step.
+
+    Parameters
+    ----------
+    fmi : int
+        FMI version of the FMU to build/locate, 2 or 3 (ignored for the build
+        when ``fmu_path`` is given; the version is then read from the FMU).
+    step : float
+        Communication step in seconds; time after ``k`` steps is ``k * step``.
+    parameters : dict of str to float, optional
+        Parameter values by name (e.g. ``{"l": 0.5, "d1_bias": 0.1}``), set
+        before initialization.
+    fmu_path : str or os.PathLike, optional
+        Use this FMU instead of ``plant_fmu.fmu_path(fmi)``.
+    logger : logging.Logger or callable, optional
+        Receives the FMU's log messages: a ``logging.Logger`` gets them at a
+        level mapped from the FMI status, any other callable is called with
+        ``(status: int, message: str)``. Default: this module's logger.
+
+    Raises
+    ------
+    ValueError
+        If a parameter name is unknown or not a parameter, or ``step <= 0``.
+    PlantError
+        If instantiation or initialization fails (e.g. an invalid parameter).
+    """
+
+    def __init__(
+        self,
+        *,
+        fmi: int = 2,
+        step: float = 1e-3,
+        parameters: dict[str, float] | None = None,
+        fmu_path: str | os.PathLike | None = None,
+        logger: logging.Logger | Callable[[int, str], Any] | None = None,
+    ):
+        if not (step > 0.0 and math.isfinite(step)):
+            raise ValueError(f"step must be a positive finite number of seconds, got {step!r}")
+        self.step_size = float(step)
+        self.k = 0
+        self._logger = _LOGGER if logger is None else logger
+        self._recent_messages: collections.deque[str] = collections.deque(maxlen=RECENT_MESSAGE_COUNT)
+        self._fmu = None
+        self._closed = False
+        self._failed = False
+
+        path = pathlib.Path(fmu_path) if fmu_path is not None else plant_fmu.fmu_path(fmi)
+        unzip_dir = extract_fmu(path)
+        description = fmpy.read_model_description(str(unzip_dir), validate=False)
+        self.fmi = 3 if description.fmiVersion.startswith("3") else 2
+        variables = {v.name: v for v in description.modelVariables}
+        self.parameter_names = tuple(v.name for v in description.modelVariables if v.causality == "parameter")
+
+        parameters = dict(parameters or {})
+        for name in parameters:
+            if name not in variables:
+                raise ValueError(f"unknown plant parameter {name!r}; parameters are: {', '.join(self.parameter_names)}")
+            if variables[name].causality != "parameter":
+                raise ValueError(f"{name!r} is a plant {variables[name].causality}, not a parameter")
+
+        def references(names: tuple[str, ...]) -> ctypes.Array:
+            return (ctypes.c_uint * len(names))(*(variables[name].valueReference for name in names))
+
+        self._command_refs = references(COMMAND_NAMES)
+        self._command_values = (ctypes.c_double * 2)()
+        self._d_ext_refs = references(EXTERNAL_DISTURBANCE_NAMES)
+        self._d_ext_values = (ctypes.c_double * 4)()
+        self._d_ext_last: tuple[float, ...] | None = (0.0, 0.0, 0.0, 0.0)
+        self._output_refs = references(OUTPUT_NAMES)
+        self._output_values = (ctypes.c_double * len(OUTPUT_NAMES))()
+        self._state_refs = references(STATE_NAMES)
+        self._state_values = (ctypes.c_double * 4)()
+        self._disturbance_refs = references(DISTURBANCE_NAMES)
+        self._disturbance_values = (ctypes.c_double * 4)()
+
+        common = dict(
+            guid=description.guid,
+            unzipDirectory=str(unzip_dir),
+            modelIdentifier=description.coSimulation.modelIdentifier,
+            instanceName="wmr_plant",
+        )
+        try:
+            if self.fmi == 2:
+                self._fmu = fmi2.FMU2Slave(**common)
+                self._instantiate_fmi2()
+                fmu = self._fmu
+                self._set = fmu.fmi2SetReal
+                self._get = fmu.fmi2GetReal
+                fmu.setupExperiment(startTime=0.0)
+                self._set_parameters(parameters, variables)
+                fmu.enterInitializationMode()
+                fmu.exitInitializationMode()
+            else:
+                self._fmu = fmi3.FMU3Slave(**common)
+                self._fmu.instantiate(logMessage=self._on_fmi3_message)
+                fmu = self._fmu
+                set64, get64 = fmu.fmi3SetFloat64, fmu.fmi3GetFloat64
+                # FMI 3 takes an extra nValues argument; bind it so step() is version-agnostic.
+                self._set = lambda instance, refs, n, values: set64(instance, refs, n, values, n)
+                self._get = lambda instance, refs, n, values: get64(instance, refs, n, values, n)
+                self._set_parameters(parameters, variables)
+                fmu.enterInitializationMode(startTime=0.0)
+                fmu.exitInitializationMode()
+                self._event = fmi3.fmi3Boolean()
+                self._terminate = fmi3.fmi3Boolean()
+                self._early_return = fmi3.fmi3Boolean()
+                self._last_time = fmi3.fmi3Float64()
+        except FMICallException as error:
+            self._failed = True
+            failure = self._plant_error(error)
+            self.close()
+            raise failure from error
+        except BaseException:
+            self._failed = True
+            self.close()
+            raise
+        self._component = self._fmu.component
+        if self.fmi == 2:
+            self._set_real, self._get_real = self._fmu.fmi2SetReal, self._fmu.fmi2GetReal
+            self._do_step, self._advance = self._fmu.fmi2DoStep, self._advance_fmi2
+        else:
+            self._set_real, self._get_real = self._fmu.fmi3SetFloat64, self._fmu.fmi3GetFloat64
+            self._do_step, self._advance = self._fmu.fmi3DoStep, self._advance_fmi3
+
+    # -- logging -------------------------------------------------------------------------
+
+    def _instantiate_fmi2(self) -> None:
+        callbacks = fmi2.fmi2CallbackFunctions()
+        callbacks.logger = fmi2.fmi2CallbackLoggerTYPE(self._on_fmi2_message)
+        callbacks.allocateMemory = fmi2.fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
+        callbacks.freeMemory = fmi2.fmi2CallbackFreeMemoryTYPE(fmpy.free)
+        # The FMI 2 logger is variadic; fmpy's native proxy formats the message for ctypes.
+        from fmpy.logging import addLoggerProxy
+
+        addLoggerProxy(ctypes.byref(callbacks))
+        self._callbacks = callbacks  # keep the callbacks alive as long as the instance
+        self._fmu.instantiate(callbacks=callbacks)
+
+    def _on_fmi2_message(self, environment, instance_name, status, category, message) -> None:
+        self._record_message(status, message)
+
+    def _on_fmi3_message(self, environment, status, category, message) -> None:
+        self._record_message(status, message)
+
+    def _record_message(self, status: int, message: bytes) -> None:
+        text = message.decode("utf-8", errors="replace") if message is not None else ""
+        self._recent_messages.append(text)
+        if isinstance(self._logger, logging.Logger):
+            level = LOG_LEVELS[status] if 0 <= status < len(LOG_LEVELS) else logging.ERROR
+            self._logger.log(level, "WMR.fmu: %s", text)
+        else:
+            self._logger(status, text)
+
+    @property
+    def recent_messages(self) -> tuple[str, ...]:
+        """The FMU's most recent log messages, oldest first."""
+        return tuple(self._recent_messages)
+
+    def _plant_error(self, error: FMICallException) -> PlantError:
+        self._failed = True
+        return PlantError(error.function, error.status, tuple(self._recent_messages))
+
+    def _set_parameters(self, parameters: dict[str, float], variables: dict) -> None:
+        if not parameters:
+            return
+        names = list(parameters)
+        refs = (ctypes.c_uint * len(names))(*(variables[name].valueReference for name in names))
+        values = (ctypes.c_double * len(names))(*(float(parameters[name]) for name in names))
+        self._set(self._fmu.component, refs, len(names), values)
+
+    # -- stepping ------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Current time, ``k * step`` (an integer step count, not a float sum)."""
+        return self.k * self.step_size
+
+    def state(self) -> tuple[float, float, float, float]:
+        """Return ``(x, y, theta, phi)`` now."""
+        self._call(self._get, self._component, self._state_refs, 4, self._state_values)
+        return tuple(self._state_values)
+
+    def disturbance(self) -> tuple[float, float, float, float]:
+        """Return ``(d1, d2, d3, d4)`` in force now (including d_ext)."""
+        self._call(self._get, self._component, self._disturbance_refs, 4, self._disturbance_values)
+        return tuple(self._disturbance_values)
+
+    def outputs(self) -> tuple[float, ...]:
+        """Return the 8 outputs ``(x, y, theta, phi, d1, d2, d3, d4)`` from one get call."""
+        self._call(self._get, self._component, self._output_refs, 8, self._output_values)
+        return tuple(self._output_values)
+
+    def _call(self, function, *args) -> None:
+        try:
+            function(*args)
+        except FMICallException as error:
+            raise self._plant_error(error) from error
+
+    def step(
+        self, v1: float, v2: float, d_ext: tuple[float, float, float, float] | None = None
+    ) -> tuple[float, ...]:
+        """Hold ``(v1, v2)`` (and ``d_ext`` if given) over one step and advance.
+
+        Parameters
+        ----------
+        v1, v2 : float
+            Linear velocity (m/s) and steering rate (rad/s) for ``[k*step, (k+1)*step)``.
+        d_ext : tuple of 4 float, optional
+            External disturbance added to d; sent to the FMU only when it changed.
+
+        Returns
+        -------
+        tuple of float
+            The 8 outputs after the step, as :meth:`outputs`.
+
+        Raises
+        ------
+        PlantError
+            If the FMU refuses an input (e.g. NaN) or the step.
+        """
+        values = self._command_values
+        values[0] = v1
+        values[1] = v2
+        try:
+            if d_ext is not None and d_ext != self._d_ext_last:
+                self._set_d_ext(d_ext)
+            self._advance()
+        except FMICallException as error:
+            raise self._plant_error(error) from error
+        return tuple(self._output_values)
+
+    def _set_d_ext(self, d_ext: tuple[float, float, float, float]) -> None:
+        d_values = self._d_ext_values
+        d_values[0], d_values[1], d_values[2], d_values[3] = d_ext
+        self._set(self._component, self._d_ext_refs, 4, d_values)
+        self._d_ext_last = tuple(d_ext)
+
+    def _advance_fmi2(self) -> None:
+        # Set v, doStep, get outputs: three fmpy-wrapped calls on preallocated arrays.
+        component = self._component
+        self._set_real(component, self._command_refs, 2, self._command_values)
+        self._do_step(component, self.k * self.step_size, self.step_size, 1)
+        self.k += 1
+        self._get_real(component, self._output_refs, 8, self._output_values)
+
+    def _advance_fmi3(self) -> None:
+        component = self._component
+        self._set_real(component, self._command_refs, 2, self._command_values, 2)
+        self._do_step(
+            component,
+            self.k * self.step_size,
+            self.step_size,
+            True,
+            self._event,
+            self._terminate,
+            self._early_return,
+            self._last_time,
+        )
+        self.k += 1
+        self._get_real(component, self._output_refs, 8, self._output_values, 8)
+
+    # -- FMU state ---------------------------------------------------------------------
+
+    def save_state(self) -> bytes:
+        """Return the FMU state serialized to bytes (restore it with :meth:`restore_state`)."""
+        fmu = self._fmu
+        try:
+            state = fmu.getFMUState()
+            try:
+                return fmu.serializeFMUState(state)
+            finally:
+                fmu.freeFMUState(state)
+        except FMICallException as error:
+            raise self._plant_error(error) from error
+
+    def restore_state(self, data: bytes, k: int) -> None:
+        """Restore a state from :meth:`save_state` taken after ``k`` steps."""
+        fmu = self._fmu
+        try:
+            if self.fmi == 2:
+                state = fmu.deSerializeFMUstate(data)
+            else:
+                state = fmu.deserializeFMUState(data)
+            try:
+                fmu.setFMUState(state)
+            finally:
+                fmu.freeFMUState(state)
+        except FMICallException as error:
+            raise self._plant_error(error) from error
+        self.k = int(k)
+        self._failed = False
+        # The restored FMU holds the d_ext of the snapshot; resend the next one given.
+        self._d_ext_last = None
+
+    # -- lifetime ----------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Terminate and free the FMU instance; calling it again does nothing."""
+        if self._closed:
+            return
+        self._closed = True
+        fmu, self._fmu = self._fmu, None
+        if fmu is None or not fmu.component:
+            return
+        if not self._failed:
+            try:
+                fmu.terminate()
+            except FMICallException:
+                # Freeing is still right after a refused terminate.
+                _LOGGER.debug("terminate failed while closing the plant", exc_info=True)
+        fmu.freeInstance()
+
+    def __enter__(self) -> "FmuPlant":
+        return self
+
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        # Best effort only: an explicit close() / with-block is the supported way.
+        if getattr(self, "_closed", True) is False:
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - nothing may escape __del__
+                pass
