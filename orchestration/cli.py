@@ -1,0 +1,200 @@
+"""``wmr-cosim``: run a scenario, reproduce the paper, check an H∞ design.
+
+Exit status: 0 ok; 1 a run that failed (diverged, plant error); 2 bad input (scenario file,
+command-line value), before anything runs; 3 the controller was lost, timed out or went stale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+from .scenario import ScenarioError, apply_overrides, load_scenario
+
+__all__ = ["main"]
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CONTROLLER = 0, 1, 2, 3
+
+
+def _endpoint(text: str) -> str:
+    from controller_service.zenoh_config import parse_endpoint
+
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer >= 0") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"got {value}, expected an integer >= 0")
+    return value
+
+
+def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("controller link")
+    group.add_argument("--link", choices=("zenoh", "inproc"), default="zenoh",
+                       help="zenoh (default): over the controller service; inproc: the same law in this process")
+    group.add_argument("--connect", action="append", default=[], type=_endpoint, metavar="ENDPOINT",
+                       help="a deployed controller service's Zenoh endpoint (repeatable); "
+                            "without it an embedded service is started on a free loopback port")
+    group.add_argument("--service-id", default="default", metavar="ID",
+                       help="the deployed service's --id (default: default)")
+    group.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                       help="Zenoh session mode towards a deployed service (default: peer)")
+    group.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
+                       help="Zenoh JSON5 configuration (TLS, auth); --connect applies on top")
+    group.add_argument("--step-timeout", type=float, default=None, metavar="S",
+                       help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
+
+
+@contextlib.contextmanager
+def _link_factory(args: argparse.Namespace, step_timeout: float) -> Iterator[tuple]:
+    """Yield (factory of unopened links, link name); owns the embedded service and Zenoh session."""
+    from .links import EmbeddedService, InprocLink, ZenohLink, open_zenoh_session
+
+    if args.link == "inproc":
+        yield InprocLink, "inproc"
+        return
+    from controller_service.zenoh_config import make_config
+
+    with contextlib.ExitStack() as stack:
+        if args.connect:
+            service_id, connect = args.service_id, args.connect
+            config = make_config(mode=args.zenoh_mode, connect=connect, config_file=args.zenoh_config)
+        else:
+            service = stack.enter_context(EmbeddedService())
+            service_id = service.service_id
+            config = make_config(mode="peer", connect=[service.endpoint])
+        session = stack.enter_context(open_zenoh_session(config))
+        yield (lambda: ZenohLink(session, service_id, step_timeout=step_timeout)), "zenoh"
+
+
+def _load(args: argparse.Namespace):
+    overrides = apply_overrides(args.set)
+    if getattr(args, "mode", None):
+        overrides["simulation.mode"] = args.mode
+    if getattr(args, "seed", None) is not None:
+        overrides["simulation.seed"] = args.seed
+    return load_scenario(args.scenario, overrides)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .figures import run_figures
+    from .master import run_scenario
+
+    scenario = _load(args)
+    step_timeout = args.step_timeout if args.step_timeout is not None else scenario.data["link"]["step_timeout"]
+    out = Path(args.out)
+    with _link_factory(args, step_timeout) as (factory, link_name):
+        result = run_scenario(scenario, out, factory(), link_name=link_name)
+    if not args.no_figures and result.figure_rows:
+        run_figures(result.figure_rows, out / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
+                    gamma=scenario.data["metrics"]["gamma"])
+    m = result.metrics
+    iae = ", ".join(f"{k} {v:.4g}" for k, v in m["iae_paper"].items())
+    print(f"{scenario.name}: {m['status']} after {m['steps']} steps "
+          f"({m['timing']['steps_per_s'] or 0:.0f} steps/s over {link_name}); IAE {iae}; ISV {m['isv_paper']:.4g}")
+    if m["status"] != "ok":
+        print(f"{scenario.name}: {m['message']}", file=sys.stderr)
+    print(out)
+    return result.exit_code
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import reproduce, scenario_path
+
+    overrides = apply_overrides(args.set)
+    # validate both cases before anything starts
+    for case in ("c1", "c2"):
+        load_scenario(scenario_path(case), overrides)
+    out = Path(args.out)
+    step_timeout = args.step_timeout if args.step_timeout is not None else 0.5
+    with _link_factory(args, step_timeout) as (factory, link_name):
+        results = reproduce(out, factory, link_name=link_name, overrides=overrides, progress=not args.quiet)
+    print((out / "table1.md").read_text(encoding="utf-8"))
+    print((out / "claims.md").read_text(encoding="utf-8"))
+    print(out)
+    return max(r.exit_code for r in results.values())
+
+
+def _cmd_design(argv: Sequence[str]) -> int:
+    from controller_service.design import main as design_main
+
+    return design_main(list(argv))
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    scenario = _load(args)
+    if args.print:
+        print(scenario.to_toml())
+    else:
+        print(f"{scenario.source}: ok ({scenario.controller_kind}, {scenario.n_steps} steps of {scenario.step:g} s, "
+              f"{scenario.mode})")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wmr-cosim", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run one scenario")
+    run.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    run.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    run.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                     help="time algorithm (default: the scenario's simulation.mode)")
+    run.add_argument("--seed", type=_seed, default=None, help="noise seed (default: the scenario's simulation.seed)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a dotted scenario key, e.g. --set controller.kind=fc (repeatable)")
+    run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    _add_link_arguments(run)
+    run.set_defaults(handler=_cmd_run)
+
+    rep = sub.add_parser("reproduce", help="reproduce the paper's Table I, claims and Figs. 3-5")
+    rep.add_argument("--out", default="results/reproduce", metavar="DIR",
+                     help="output directory (default: results/reproduce)")
+    rep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario key in all six runs (e.g. simulation.duration=5)")
+    rep.add_argument("--quiet", action="store_true", help="no progress display")
+    _add_link_arguments(rep)
+    rep.set_defaults(handler=_cmd_reproduce)
+
+    val = sub.add_parser("validate", help="validate a scenario file (and overrides) without running it")
+    val.add_argument("scenario", metavar="SCENARIO")
+    val.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    val.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
+    val.add_argument("--seed", type=_seed, default=None)
+    val.add_argument("--print", action="store_true", help="print the resolved scenario as TOML")
+    val.set_defaults(handler=_cmd_validate)
+
+    sub.add_parser("design", help="H-infinity design check (see `wmr-cosim design --help`)", add_help=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "design":
+        return _cmd_design(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.handler(args)
+    except ScenarioError as exc:
+        print(f"wmr-cosim: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("wmr-cosim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Figures of a run and of the paper reproduction (matplotlib, headless Agg backend).
+
+Figures are drawn from the decimated rows the recorder kept (at most a few thousand per
+run), so drawing costs the same for a 20 s and a 10-minute run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .observers import COLUMNS
+
+__all__ = ["run_figures", "compare_errors_figure", "l2_figure", "paths_figure", "rows_to_columns"]
+
+_ERRORS = (("e_x", "$e_x$ [m]"), ("e_y", "$e_y$ [m]"), ("e_theta", r"$e_\theta$ [rad]"),
+           ("e_phi", r"$e_\phi$ [rad]"))
+_COLORS = {"hc": "tab:blue", "ftc": "tab:orange", "fc": "tab:green"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def rows_to_columns(rows: Sequence[tuple], columns: Sequence[str] = COLUMNS) -> dict[str, np.ndarray]:
+    """Turn recorded rows into named numpy columns (only the first ``len(columns)`` fields)."""
+    data = np.array([row[: len(columns)] for row in rows], dtype=float) if rows else np.empty((0, len(columns)))
+    return {name: data[:, i] for i, name in enumerate(columns)}
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return path
+
+
+def run_figures(rows: Sequence[tuple], out_dir: str | Path, *, title: str, gamma: float) -> list[Path]:
+    """Errors over time, x–y path against the reference, commands, and (HC) L2-gain integrals."""
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    c = rows_to_columns(rows)
+    t = c["time"]
+    written = []
+
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    for ax, (name, label) in zip(axes, _ERRORS):
+        ax.plot(t, c[name], lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(f"Tracking errors — {title}")
+    axes[-1].set_xlabel("t [s]")
+    written.append(_save(fig, out_dir / "errors.png"))
+
+    written.append(paths_figure({title: c}, out_dir / "path.png", title=f"Path — {title}"))
+
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for ax, name, label in ((axes[0], "v1", "$v_1$ [m/s]"), (axes[1], "v2", "$v_2$ [rad/s]")):
+        ax.plot(t, c[name], lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(f"Commands — {title}")
+    axes[-1].set_xlabel("t [s]")
+    written.append(_save(fig, out_dir / "commands.png"))
+
+    if len(t) and np.isfinite(c["l2_zz1"]).any():
+        written.append(l2_figure({title: c}, out_dir / "l2_gain.png", gamma=gamma))
+    return written
+
+
+def compare_errors_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *, title: str) -> Path:
+    """The paper's Fig. 3 / Fig. 4: the four errors of several controllers, overlaid."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for label, c in runs.items():
+        for ax, (name, _) in zip(axes, _ERRORS):
+            ax.plot(c["time"], c[name], lw=0.8, label=label.upper(), color=_COLORS.get(label))
+    for ax, (_, ylabel) in zip(axes, _ERRORS):
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right", ncol=len(runs))
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    return _save(fig, Path(path))
+
+
+def l2_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *, gamma: float) -> Path:
+    """The paper's Fig. 5: ∫ zᵀz against γ² ∫ wᵀw, per channel."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for label, c in runs.items():
+        for ch, ax in enumerate(axes, start=1):
+            line, = ax.plot(c["time"], c[f"l2_zz{ch}"], lw=1.0, label=rf"$\int z_{ch}^T z_{ch}$ {label}")
+            ax.plot(c["time"], gamma ** 2 * c[f"l2_ww{ch}"], lw=1.0, ls="--", color=line.get_color(),
+                    label=rf"$\gamma^2 \int w_{ch}^T w_{ch}$ {label}")
+    for ch, ax in enumerate(axes, start=1):
+        ax.set_yscale("log")
+        ax.set_xlabel("t [s]")
+        ax.set_title(f"L2 gain, channel {ch} (γ = {gamma:g})")
+        ax.grid(True, alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    return _save(fig, Path(path))
+
+
+def paths_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *, title: str) -> Path:
+    """x–y paths of one or more runs against the reference."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    first = next(iter(runs.values()))
+    ax.plot(first["x_d"], first["y_d"], "k--", lw=1.0, label="reference")
+    for label, c in runs.items():
+        ax.plot(c["x"], c["y"], lw=0.9, label=label.upper() if label in _COLORS else label,
+                color=_COLORS.get(label))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.axis("equal")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    return _save(fig, Path(path))

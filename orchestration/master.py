@@ -1,0 +1,304 @@
+"""The co-simulation master: the time algorithms (lockstep, real time) and one run end to end.
+
+The loops read like the data flow of one step k (docs/architecture.md):
+
+    plant outputs q_k, d_k → reference r_k → noise q̂_k → controller link (q̂_k, r_k) → v_k
+    → recorder (everything) → plant.step(v_k) over [t_k, t_k+1)
+
+Everything else is a role the loops call: the plant adapter, the controller link, the
+injectors, and the recorder (metrics, CSV, figure buffer). Time is the integer step k;
+t_k = k·h is computed, never accumulated.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from controller_service.robot import flat_state
+
+from .injectors import DisturbanceStep, make_noise
+from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors
+from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, TimeseriesCsv, write_json_atomic
+from .references import make_reference
+from .scenario import Scenario
+
+__all__ = ["RunResult", "Recorder", "run_scenario", "lockstep_loop", "realtime_loop", "sleep_until_ns",
+           "RunStopped", "STATUS_EXIT_CODES"]
+
+#: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
+STATUS_EXIT_CODES = {"ok": 0, "controller_lost": 3, "controller_timeout": 3, "controller_stale": 3}
+
+
+class RunStopped(RuntimeError):
+    """The run ended before its last step; ``status`` says why (written to metrics.json)."""
+
+    def __init__(self, status: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass
+class RunResult:
+    """What a run produced: its status, its metrics document and where its files are."""
+
+    status: str
+    metrics: dict
+    out_dir: Path
+    figure_rows: list = field(default_factory=list, repr=False)
+
+    @property
+    def exit_code(self) -> int:
+        return STATUS_EXIT_CODES.get(self.status, 1)
+
+
+class Recorder:
+    """Observer of every step: errors and metrics, the CSV stream, the figure buffer."""
+
+    def __init__(self, scenario: Scenario, out_dir: Path, *, realtime: bool) -> None:
+        self.h = scenario.step
+        self.l = scenario.geometry.l
+        self.tracking = TrackingMetrics(self.h)
+        self.l2 = L2GainMetrics(self.h, scenario.geometry, scenario.data["metrics"]["rho"]) \
+            if scenario.controller_kind == "hc" else None
+        self.timing = TimingStats()
+        self.columns = COLUMNS + (REALTIME_COLUMNS if realtime else ())
+        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns)
+        self.figures = FigureBuffer(scenario.n_steps)
+        self.steps = 0
+
+    def record(self, k: int, q, qm, ref, v1: float, v2: float, d, diag, rtt_ns: int,
+               realtime: tuple = ()) -> None:
+        fs = flat_state(ref, self.l)
+        e = tracking_errors(q, fs)
+        self.tracking.update(e, v1, v2)
+        l2 = self.l2
+        if l2 is not None:
+            l2.update(q, fs, (v1, v2), d, diag)
+            l2_cols = (l2.zz[0], l2.ww[0], l2.zz[1], l2.ww[1])
+        else:
+            l2_cols = (math.nan,) * 4
+        rtt_us = rtt_ns * 1e-3
+        self.timing.rtt_us.append(rtt_us)
+        row = (k * self.h, *q, *qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, *d, *diag, *l2_cols, rtt_us,
+               *realtime)
+        self.csv.write(row)
+        self.figures.record(k, row)
+        self.steps = k + 1
+
+    def close(self) -> None:
+        self.csv.close()
+
+
+def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000) -> int:
+    """Sleep until ``deadline_ns`` on ``time.perf_counter_ns``; returns the wake-up time.
+
+    Sleeps coarsely until ``spin_ns`` before the deadline, then spins: the OS sleep alone
+    overshoots by tens of µs, the spin alone would burn a core.
+    """
+    now = time.perf_counter_ns()
+    remaining = deadline_ns - now - spin_ns
+    if remaining > 0:
+        time.sleep(remaining * 1e-9)
+    now = time.perf_counter_ns()
+    while now < deadline_ns:
+        now = time.perf_counter_ns()
+    return now
+
+
+def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder,
+                  progress: Callable[[int], None] | None = None) -> None:
+    """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
+    out = plant.outputs()
+    perf = time.perf_counter_ns
+    sample, apply_noise, link_step, record = reference.sample, noise.apply, link.step, recorder.record
+    d_ext = d_step.d_ext if d_step is not None else (lambda k: None)
+    progress_every = max(1, n_steps // 100)
+    for k in range(n_steps):
+        q, d = out[:4], out[4:8]
+        if not (math.isfinite(q[0]) and math.isfinite(q[1])):
+            raise RunStopped("diverged", f"plant state is not finite at step {k}: {q}")
+        ref = sample(k * h)
+        qm = apply_noise(k, q)
+        t0 = perf()
+        v1, v2, diag = link_step(k, qm, ref)
+        rtt = perf() - t0
+        record(k, q, qm, ref, v1, v2, d, diag, rtt)
+        out = plant.step(v1, v2, d_ext(k))
+        if progress is not None and k % progress_every == 0:
+            progress(k)
+
+
+def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder, *,
+                  watchdog_s: float, on_stale: str, startup_grace_s: float,
+                  progress: Callable[[int], None] | None = None) -> None:
+    """Real time: the plant paced to the wall clock on absolute deadlines t0 + k·h.
+
+    Each step publishes the measurement and applies the freshest command held over the step.
+    A command older than ``watchdog_s`` is stale: with ``on_stale == "stop"`` the plant gets
+    v = 0 (safe stop) and the run ends with status ``controller_stale``; with ``"hold"`` the
+    last command is held and the step is counted. Before the first command the plant holds
+    v = 0 for at most ``startup_grace_s``.
+    """
+    period_ns = int(round(h * 1e9))
+    watchdog_ns = int(watchdog_s * 1e9)
+    grace_ns = int(startup_grace_s * 1e9)
+    timing = recorder.timing
+    d_ext = d_step.d_ext if d_step is not None else (lambda k: None)
+    nan_diag = (math.nan,) * 10
+    progress_every = max(1, n_steps // 100)
+    out = plant.outputs()
+    t_start = time.perf_counter_ns() + 2 * period_ns
+    last_seq = None
+    for k in range(n_steps):
+        deadline = t_start + k * period_ns
+        now = sleep_until_ns(deadline)
+        lateness = now - deadline
+        if lateness > period_ns:
+            timing.deadline_misses += 1
+        q, d = out[:4], out[4:8]
+        ref = reference.sample(k * h)
+        qm = noise.apply(k, q)
+        link.publish(k, qm, ref)
+        latest = link.latest()
+        stale = 0
+        if latest is None:
+            if now - t_start > grace_ns:
+                raise RunStopped("controller_stale", f"no command within {startup_grace_s:g} s of the start")
+            v1 = v2 = 0.0
+            diag, age_ns = nan_diag, 0
+        else:
+            command, received_ns = latest
+            age_ns = now - received_ns
+            if command.seq == last_seq:
+                stale = 1
+            last_seq = command.seq
+            v1, v2 = command.v
+            diag = command.diagnostics
+            if age_ns > watchdog_ns:
+                stale = 1
+                timing.stale_commands += 1
+                if on_stale == "stop":
+                    plant.step(0.0, 0.0, d_ext(k))
+                    raise RunStopped("controller_stale",
+                                     f"command is {age_ns / 1e6:.1f} ms old at step {k} "
+                                     f"(watchdog {watchdog_s * 1e3:g} ms): safe stop, v = 0")
+        timing.lateness_us.append(lateness * 1e-3)
+        timing.cmd_age_us.append(age_ns * 1e-3)
+        recorder.record(k, q, qm, ref, v1, v2, d, diag, 0, (lateness * 1e-3, age_ns * 1e-3, stale))
+        out = plant.step(v1, v2, d_ext(k))
+        if progress is not None and k % progress_every == 0:
+            progress(k)
+
+
+def _plant_for(scenario: Scenario):
+    from .plant import FmuPlant
+
+    return FmuPlant(fmi=scenario.data["simulation"]["fmi"], step=scenario.step,
+                    parameters=scenario.fmu_parameters())
+
+
+def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: str = "inproc",
+                 plant_factory: Callable[[Scenario], Any] | None = None,
+                 progress: Callable[[int], None] | None = None) -> RunResult:
+    """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
+
+    Writes ``scenario.toml`` (the resolved scenario), ``timeseries.csv`` as the run goes, and
+    ``metrics.json`` (first with status ``running``, atomically replaced at the end with the
+    final status). Figures are drawn by the caller from ``RunResult.figure_rows``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A validated scenario.
+    out_dir : path
+        Output directory, created if missing.
+    link : ControllerLink
+        An unopened link; it is opened with the scenario's controller and closed at the end.
+    link_name : str
+        Recorded in metrics.json (``inproc`` or ``zenoh``).
+    plant_factory : callable, optional
+        Builds the plant adapter from the scenario (default: the FMU through fmpy). Tests
+        pass a mock slave here.
+    progress : callable, optional
+        Called with the step index about 100 times per run.
+    """
+    from .links import ControllerLost, ControllerTimeout, LinkError
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
+    realtime = scenario.mode == "realtime"
+    base = {
+        "controller": scenario.controller_kind,
+        "scenario": scenario.name,
+        "scenario_file": scenario.source,
+        "seed": scenario.seed,
+        "mode": scenario.mode,
+        "link": link_name,
+        "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    metrics_path = out_dir / "metrics.json"
+    write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
+
+    recorder = Recorder(scenario, out_dir, realtime=realtime)
+    reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
+                               {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
+                               base_dir=scenario.base_dir)
+    noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
+    step_spec = scenario.disturbance_step()
+    d_step = DisturbanceStep(*step_spec) if step_spec is not None else None
+    status, message = "ok", ""
+    plant = None
+    t_wall = time.perf_counter()
+    try:
+        plant = (plant_factory or _plant_for)(scenario)
+        link.open(kind=scenario.controller_kind, gains=scenario.gains, geometry=scenario.geometry,
+                  h=scenario.step, timing=scenario.mode)
+        t_wall = time.perf_counter()
+        if realtime:
+            rt = scenario.data["realtime"]
+            realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
+                          watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
+                          startup_grace_s=scenario.data["link"]["step_timeout"], progress=progress)
+        else:
+            lockstep_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
+                          progress=progress)
+    except RunStopped as exc:
+        status, message = exc.status, str(exc)
+    except ControllerLost as exc:
+        status, message = "controller_lost", str(exc)
+    except ControllerTimeout as exc:
+        status, message = "controller_timeout", str(exc)
+    except LinkError as exc:
+        status, message = "controller_error", str(exc)
+    except KeyboardInterrupt:
+        status, message = "interrupted", "interrupted by the user (SIGINT)"
+    except Exception as exc:  # a plant or law failure must still leave a readable run behind
+        status, message = "error", f"{type(exc).__name__}: {exc}"
+    finally:
+        wall_s = time.perf_counter() - t_wall
+        recorder.close()
+        try:
+            link.close()
+        finally:
+            if plant is not None:
+                plant.close()
+    document = {
+        **base,
+        "status": status,
+        "message": message,
+        "steps": recorder.steps,
+        "duration_s": recorder.steps * scenario.step,
+        **recorder.tracking.summary(),
+        "l2": recorder.l2.summary(scenario.data["metrics"]["gamma"]) if recorder.l2 is not None else None,
+        "metrics_parameters": dict(scenario.data["metrics"]),
+        "timing": recorder.timing.summary(wall_s, recorder.steps),
+        "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    write_json_atomic(metrics_path, document)
+    return RunResult(status=status, metrics=document, out_dir=out_dir, figure_rows=recorder.figures.rows)

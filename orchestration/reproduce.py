@@ -1,0 +1,281 @@
+"""The paper reproduction: HC, FTC and FC in cases C1 and C2, Table I, the claims, Figs. 3–5.
+
+The six runs go to the controller as parallel sessions (one thread and one link each). The
+scenarios are ``scenarios/paper_c1.toml`` and ``scenarios/paper_c2.toml`` with only
+``controller.kind`` changed, so ``wmr-cosim run scenarios/paper_c2.toml --set controller.kind=fc``
+reproduces any one row alone.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures
+from .master import RunResult, run_scenario
+from .scenario import Scenario, load_scenario
+
+__all__ = ["PAPER_TABLE1", "CONTROLLERS", "CASES", "scenario_path", "reproduce", "table1_rows", "claims"]
+
+CONTROLLERS = ("hc", "ftc", "fc")
+CASES = ("c1", "c2")
+
+#: Table I of the paper in sample sums (spec §8): IAE e_x, e_y, e_θ, e_φ and ISV.
+PAPER_TABLE1: dict[tuple[str, str], dict[str, float]] = {
+    ("hc", "c1"): {"x": 1237.6, "y": 0.3e3, "theta": 0.4e3, "phi": 0.050e4, "isv": 3.8e5},
+    ("hc", "c2"): {"x": 1560.5, "y": 0.5e3, "theta": 0.6e3, "phi": 0.060e4, "isv": 3.9e5},
+    ("ftc", "c1"): {"x": 378.1, "y": 0.7e3, "theta": 0.7e3, "phi": 0.060e4, "isv": 4.2e5},
+    ("ftc", "c2"): {"x": 519.6, "y": 8.1e3, "theta": 13.1e3, "phi": 3280e4, "isv": 9.3e7 * 1e5},
+    ("fc", "c1"): {"x": 1201.0, "y": 0.6e3, "theta": 0.5e3, "phi": 0.051e4, "isv": 3.7e5},
+    ("fc", "c2"): {"x": 1576.4, "y": 5.6e3, "theta": 5.1e3, "phi": 8.3e4, "isv": 7.7e2 * 1e5},
+}
+
+#: Units of Table I's columns: (metric key, header, scale the paper divides by).
+TABLE_COLUMNS = (("x", "IAE e_x", 1.0), ("y", "IAE e_y (1e3)", 1e3), ("theta", "IAE e_theta (1e3)", 1e3),
+                 ("phi", "IAE e_phi (1e4)", 1e4), ("isv", "ISV (1e5)", 1e5))
+
+#: "Degrades strongly" and "stays close" in the paper's C2 claim, as C2/C1 ratios of the IAE
+#: of e_y, e_θ, e_φ (geometric mean). The paper's own table gives 1.4 for HC, 20 for FC and
+#: 600 for FTC.
+STRONG_DEGRADATION = 5.0
+STAYS_CLOSE = 2.0
+
+_SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def scenario_path(case: str) -> Path:
+    """The shipped scenario file of a paper case (``c1`` or ``c2``)."""
+    return _SCENARIO_DIR / f"paper_{case}.toml"
+
+
+@dataclass
+class _Progress:
+    """A one-line progress display across the parallel runs (to stderr)."""
+
+    total: int
+    stream: Any = sys.stderr
+
+    def __post_init__(self) -> None:
+        self.done: dict[str, int] = {}
+        self.lock = threading.Lock()
+        self.start = time.perf_counter()
+        self.last_draw = 0.0
+        # On a terminal one line redrawn in place; in a log, a line every 10 %.
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.last_decile = -1
+
+    def update(self, name: str, k: int) -> None:
+        with self.lock:
+            self.done[name] = k
+            now = time.perf_counter()
+            if self.tty:
+                if now - self.last_draw < 0.25:
+                    return
+                self.last_draw = now
+            else:
+                decile = int(10 * sum(self.done.values()) / self.total) if self.total else 10
+                if decile == self.last_decile:
+                    return
+                self.last_decile = decile
+            self._draw(now)
+
+    def finish(self, name: str, steps: int) -> None:
+        with self.lock:
+            self.done[name] = steps
+            self._draw(time.perf_counter())
+
+    def _draw(self, now: float) -> None:
+        total_done = sum(self.done.values())
+        frac = total_done / self.total if self.total else 1.0
+        elapsed = now - self.start
+        left = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        runs = " ".join(f"{n}:{100 * v // max(1, self.total // 6):3.0f}%" for n, v in sorted(self.done.items()))
+        line = f"reproduce {100 * frac:5.1f}%  {elapsed:5.1f}s elapsed  ~{left:4.0f}s left  {runs}"
+        self.stream.write(f"\r{line}   " if self.tty else line + "\n")
+        self.stream.flush()
+
+
+def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name: str,
+              overrides: Mapping[str, Any] | None = None, workers: int = 6,
+              progress: bool = True) -> dict[tuple[str, str], RunResult]:
+    """Run the six paper runs into ``out_dir`` and write the table, claims and figures.
+
+    Parameters
+    ----------
+    out_dir : path
+        Output directory; each run gets ``runs/<controller>_<case>/``.
+    link_factory : callable
+        Returns a new, unopened ``ControllerLink`` (one per run).
+    link_name : str
+        ``zenoh`` or ``inproc``, recorded in each run's metrics.
+    overrides : mapping, optional
+        Scenario overrides applied to all six (e.g. a shorter ``simulation.duration`` for tests).
+    workers : int
+        Runs in parallel.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenarios: dict[tuple[str, str], Scenario] = {}
+    for case in CASES:
+        for kind in CONTROLLERS:
+            scenarios[(kind, case)] = load_scenario(scenario_path(case),
+                                                    {**(overrides or {}), "controller.kind": kind})
+    meter = _Progress(total=sum(s.n_steps for s in scenarios.values())) if progress else None
+
+    def one(key: tuple[str, str]) -> RunResult:
+        kind, case = key
+        name = f"{kind}_{case}"
+        callback = (lambda k: meter.update(name, k)) if meter is not None else None
+        result = run_scenario(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
+                              progress=callback)
+        if meter is not None:
+            meter.finish(name, result.metrics["steps"])
+        return result
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        results = dict(zip(scenarios, pool.map(one, scenarios)))
+    if meter is not None and meter.tty:
+        meter.stream.write("\n")
+
+    gamma = next(iter(scenarios.values())).data["metrics"]["gamma"]
+    for (kind, case), result in results.items():
+        run_figures(result.figure_rows, result.out_dir / "figures", title=f"{kind.upper()} {case.upper()}",
+                    gamma=gamma)
+    write_table1(results, out_dir)
+    (out_dir / "claims.md").write_text(claims_markdown(results, gamma), encoding="utf-8")
+    _paper_figures(results, out_dir / "figures", gamma)
+    return results
+
+
+def _paper_figures(results: Mapping[tuple[str, str], RunResult], fig_dir: Path, gamma: float) -> None:
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    columns = {key: rows_to_columns(r.figure_rows) for key, r in results.items()}
+    for case, number in (("c1", 3), ("c2", 4)):
+        runs = {kind: columns[(kind, case)] for kind in CONTROLLERS}
+        compare_errors_figure(runs, fig_dir / f"fig{number}_{case}_errors.png",
+                              title=f"Fig. {number}: error signals, case {case.upper()}")
+        paths_figure(runs, fig_dir / f"paths_{case}.png", title=f"x–y paths, case {case.upper()}")
+    l2_figure({case.upper(): columns[("hc", case)] for case in CASES}, fig_dir / "fig5_l2_gain.png", gamma=gamma)
+
+
+def table1_rows(results: Mapping[tuple[str, str], RunResult]) -> list[dict[str, Any]]:
+    """Our numbers beside the paper's, in the paper's units, with ratio = ours / paper."""
+    rows = []
+    for kind in CONTROLLERS:
+        for case in CASES:
+            m = results[(kind, case)].metrics
+            ours = {**m["iae_paper"], "isv": m["isv_paper"]}
+            paper = PAPER_TABLE1[(kind, case)]
+            row: dict[str, Any] = {"run": f"{kind.upper()} {case.upper()}", "status": m["status"]}
+            for key, header, scale in TABLE_COLUMNS:
+                row[f"{header} ours"] = ours[key] / scale
+                row[f"{header} paper"] = paper[key] / scale
+                row[f"{header} ratio"] = ours[key] / paper[key] if paper[key] else math.nan
+            rows.append(row)
+    return rows
+
+
+def _fmt(value: float) -> str:
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    if value != 0 and (abs(value) >= 1e5 or abs(value) < 1e-2):
+        return f"{value:.3g}"
+    return f"{value:.3f}".rstrip("0").rstrip(".") if abs(value) < 10 else f"{value:.1f}"
+
+
+def write_table1(results: Mapping[tuple[str, str], RunResult], out_dir: Path) -> None:
+    rows = table1_rows(results)
+    with open(out_dir / "table1.csv", "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [
+        "# Table I: IAE and ISV, ours beside the paper's",
+        "",
+        "Sample sums over k = 0…N−1 (spec §8), in the paper's units: IAE e_y and e_θ in 10³, "
+        "e_φ in 10⁴, ISV in 10⁵. Each cell: ours / paper (ratio ours÷paper).",
+        "",
+        "| run | status | " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |",
+        "|---|---|" + "---|" * len(TABLE_COLUMNS),
+    ]
+    for row in rows:
+        cells = [f"{_fmt(row[f'{h} ours'])} / {_fmt(row[f'{h} paper'])} ({_fmt(row[f'{h} ratio'])}×)"
+                 for _, h, _ in TABLE_COLUMNS]
+        lines.append(f"| {row['run']} | {row['status']} | " + " | ".join(cells) + " |")
+    durations = {r.metrics["duration_s"] for r in results.values()}
+    lines += ["", f"Simulated duration per run: {', '.join(f'{d:g} s' for d in sorted(durations))}."]
+    (out_dir / "table1.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def claims(results: Mapping[tuple[str, str], RunResult], gamma: float) -> list[tuple[str, bool, str]]:
+    """Each claim of the paper (spec §8): (claim, holds, the numbers behind the verdict)."""
+    def iae(kind, case, c):
+        return results[(kind, case)].metrics["iae_paper"][c]
+
+    def isv(kind, case):
+        return results[(kind, case)].metrics["isv_paper"]
+
+    def lowest(case, c):
+        values = {k: iae(k, case, c) for k in CONTROLLERS}
+        return min(values, key=values.get), values
+
+    def degradation(kind):
+        ratios = [iae(kind, "c2", c) / iae(kind, "c1", c) for c in ("y", "theta", "phi")]
+        return math.exp(sum(math.log(r) for r in ratios) / 3), ratios
+
+    out = []
+    best, values = lowest("c1", "x")
+    out.append(("C1: FTC has the lowest IAE of e_x", best == "ftc", _values(values)))
+    for c in ("y", "theta", "phi"):
+        best, values = lowest("c1", c)
+        out.append((f"C1: HC has the lowest IAE of e_{c}", best == "hc", _values(values)))
+    for kind in ("ftc", "fc"):
+        g, ratios = degradation(kind)
+        out.append((f"C2: {kind.upper()} degrades strongly (C2/C1 IAE of e_y, e_theta, e_phi ≥ {STRONG_DEGRADATION:g}×)",
+                    g >= STRONG_DEGRADATION, f"geometric mean {g:.3g}× (" + ", ".join(f"{r:.3g}×" for r in ratios) + ")"))
+    g, ratios = degradation("hc")
+    out.append((f"C2: HC stays close to C1 (C2/C1 IAE of e_y, e_theta, e_phi ≤ {STAYS_CLOSE:g}×)",
+                g <= STAYS_CLOSE, f"geometric mean {g:.3g}× (" + ", ".join(f"{r:.3g}×" for r in ratios) + ")"))
+    best, values = lowest("c2", "x")
+    out.append(("C2: FTC still has the lowest IAE of e_x", best == "ftc", _values(values)))
+    for c in ("y", "theta", "phi"):
+        best, values = lowest("c2", c)
+        out.append((f"C2: HC has the lowest IAE of e_{c}", best == "hc", _values(values)))
+    values = {k: isv(k, "c2") for k in CONTROLLERS}
+    out.append(("C2: HC has the lowest ISV", min(values, key=values.get) == "hc", _values(values)))
+    for case in CASES:
+        l2 = results[("hc", case)].metrics["l2"]
+        if l2 is None:
+            continue
+        for ch in ("channel1", "channel2"):
+            entry = l2[ch]
+            out.append((f"{case.upper()}: HC's ∫zᵀz ≤ γ²∫wᵀw on {ch} (γ = {gamma:g}, Fig. 5)", bool(entry["holds"]),
+                        f"∫zᵀz = {entry['int_zz']:.4g}, γ²∫wᵀw = {entry['gamma_sq_int_ww']:.4g}, "
+                        f"ratio ∫zᵀz/∫wᵀw = {entry['ratio']:.4g} (γ² = {gamma * gamma:g})"))
+    return out
+
+
+def _values(values: Mapping[str, float]) -> str:
+    return ", ".join(f"{k.upper()} {_fmt(v)}" for k, v in sorted(values.items(), key=lambda kv: kv[1]))
+
+
+def claims_markdown(results: Mapping[tuple[str, str], RunResult], gamma: float) -> str:
+    items = claims(results, gamma)
+    held = sum(1 for _, ok, _ in items if ok)
+    lines = ["# The paper's claims, checked against this reproduction", "",
+             f"{held} of {len(items)} hold. Numbers are sample sums (paper units), smallest first.", "",
+             "| claim | verdict | numbers |", "|---|---|---|"]
+    for text, ok, numbers in items:
+        lines.append(f"| {text} | {'holds' if ok else 'does not hold'} | {numbers} |")
+    statuses = {f"{k}_{c}": r.status for (k, c), r in results.items() if r.status != "ok"}
+    if statuses:
+        lines += ["", "Runs that did not end ok: " + ", ".join(f"{n} ({s})" for n, s in statuses.items())]
+    return "\n".join(lines) + "\n"

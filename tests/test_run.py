@@ -1,0 +1,175 @@
+"""End-to-end runs: every output written, the three links give identical numbers, the master
+works against a mock slave, and ``reproduce`` on shortened runs writes its table, claims and
+figures."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller_service.laws import make_law
+from orchestration.cli import main as cli_main
+from orchestration.links import EmbeddedService, InprocLink
+from orchestration.master import run_scenario
+from orchestration.observers import COLUMNS, read_timeseries
+from orchestration.references import Sinusoid
+from orchestration.scenario import load_scenario
+
+from _plant_rk4 import closed_loop, rk4_step
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+class RK4Plant:
+    """A mock slave with FmuPlant's interface: the plain-Python RK4 of the kinematics."""
+
+    def __init__(self, scenario):
+        self.q = scenario.initial_state()
+        self.h = scenario.step
+        self.geometry = scenario.geometry
+        self.closed = False
+
+    def outputs(self):
+        return (*self.q, 0.0, 0.0, 0.0, 0.0)
+
+    def step(self, v1, v2, d_ext=None):
+        self.q = rk4_step(self.q, (v1, v2), self.h, l=self.geometry.l, phi_max=self.geometry.phi_max)
+        return self.outputs()
+
+    def close(self):
+        self.closed = True
+
+
+def test_master_against_a_mock_slave_matches_the_plain_closed_loop(tmp_path):
+    scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 2.0})
+    plants = []
+    result = run_scenario(scenario, tmp_path, InprocLink(),
+                          plant_factory=lambda s: plants.append(RK4Plant(s)) or plants[-1])
+    assert result.status == "ok" and plants[0].closed
+    reference = Sinusoid(amplitude=1.0, omega=math.pi)
+    expected = [v for _, _, _, v, _ in closed_loop(make_law("hc"), 2000, reference=reference.sample)]
+    ts = read_timeseries(tmp_path / "timeseries.csv")
+    assert list(zip(ts["v1"], ts["v2"])) == expected        # CSV holds the exact numbers
+    assert ts["time"][1] == 1e-3 and ts["time"][-1] == 1999 * 1e-3
+
+
+def test_a_run_that_fails_keeps_its_rows_and_says_why(tmp_path):
+    scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0})
+
+    class BreaksAt500(RK4Plant):
+        def step(self, v1, v2, d_ext=None):
+            if len(self.calls) == 500:
+                raise RuntimeError("actuator fault")
+            self.calls.append(1)
+            return super().step(v1, v2, d_ext)
+
+    def factory(s):
+        p = BreaksAt500(s)
+        p.calls = []
+        return p
+
+    result = run_scenario(scenario, tmp_path, InprocLink(), plant_factory=factory)
+    assert result.status == "error"
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["status"] == "error" and "actuator fault" in metrics["message"]
+    assert metrics["steps"] == 501
+    with open(tmp_path / "timeseries.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == list(COLUMNS) and len(rows) == 1 + 501
+    assert all(len(r) == len(COLUMNS) for r in rows)
+
+
+@pytest.fixture(scope="module")
+def service():
+    with EmbeddedService() as svc:
+        yield svc
+
+
+def _run_cli(scenario: Path, out: Path, *extra: str) -> int:
+    return cli_main(["run", str(scenario), "--out", str(out), *extra])
+
+
+def test_end_to_end_run_over_the_embedded_zenoh_link_writes_every_output(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", str(SCENARIOS / "paper_c2.toml"),
+                           "--out", str(out), "--set", "simulation.duration=1.5", "--seed", "3"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == str(out)
+    for name in ("timeseries.csv", "metrics.json", "scenario.toml", "figures/errors.png", "figures/path.png",
+                 "figures/commands.png", "figures/l2_gain.png"):
+        assert (out / name).is_file(), name
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("controller", "scenario", "seed", "steps", "status", "iae_paper", "isv_paper", "iae", "ise", "isv",
+                "final_position_error", "l2", "timing"):
+        assert key in m, key
+    assert m["status"] == "ok" and m["link"] == "zenoh" and m["seed"] == 3 and m["steps"] == 1500
+    assert set(m["l2"]) == {"channel1", "channel2"}
+    assert set(m["l2"]["channel1"]) >= {"int_zz", "int_ww", "ratio"}
+    assert set(m["timing"]) >= {"wall_s", "steps_per_s", "rtt_us", "deadline_misses", "stale_commands"}
+    assert set(m["timing"]["rtt_us"]) >= {"p50", "p99", "max"}
+    ts = read_timeseries(out / "timeseries.csv")
+    assert len(ts["time"]) == 1500 and list(ts) == list(COLUMNS)
+    assert np.std(ts["x_meas"] - ts["x"]) == pytest.approx(math.sqrt(0.1), rel=0.1)   # C2's noise is in q̂
+    assert load_scenario(out / "scenario.toml").seed == 3
+
+
+@pytest.mark.parametrize("kind", ["hc", "fc", "ftc"])
+def test_the_three_links_give_identical_numbers(tmp_path, service, kind):
+    scenario = SCENARIOS / "paper_c2.toml"
+    common = ["--set", "simulation.duration=1", "--set", f"controller.kind={kind}", "--no-figures"]
+    assert _run_cli(scenario, tmp_path / "inproc", "--link", "inproc", *common) == 0
+    assert _run_cli(scenario, tmp_path / "embedded", *common) == 0
+    assert _run_cli(scenario, tmp_path / "connect", "--connect", service.endpoint,
+                    "--service-id", service.service_id, *common) == 0
+    metrics = {name: json.loads((tmp_path / name / "metrics.json").read_text())
+               for name in ("inproc", "embedded", "connect")}
+    keys = ("iae_paper", "isv_paper", "iae", "ise", "isv", "final_position_error", "l2", "steps", "status")
+    for name in ("embedded", "connect"):
+        assert {k: metrics[name][k] for k in keys} == {k: metrics["inproc"][k] for k in keys}
+    series = {name: read_timeseries(tmp_path / name / "timeseries.csv") for name in metrics}
+    for column in COLUMNS:
+        if column == "rtt_us":
+            continue
+        a, b, c = (series[n][column] for n in ("inproc", "embedded", "connect"))
+        assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True), column
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers(tmp_path):
+    scenario = SCENARIOS / "paper_c2.toml"
+    common = ["--link", "inproc", "--set", "simulation.duration=0.5", "--no-figures"]
+    for name, seed in (("a", "1"), ("b", "1"), ("c", "2")):
+        assert _run_cli(scenario, tmp_path / name, "--seed", seed, *common) == 0
+    m = {n: json.loads((tmp_path / n / "metrics.json").read_text())["iae_paper"] for n in "abc"}
+    assert m["a"] == m["b"] and m["a"] != m["c"]
+
+
+def test_reproduce_on_shortened_runs_writes_table_claims_and_figures(tmp_path):
+    out = tmp_path / "rep"
+    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "reproduce", "--out", str(out),
+                           "--set", "simulation.duration=1"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    table = (out / "table1.md").read_text()
+    for run in ("HC C1", "HC C2", "FTC C1", "FTC C2", "FC C1", "FC C2"):
+        assert f"| {run} | ok |" in table
+    with open(out / "table1.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    hc_c1 = next(r for r in rows if r["run"] == "HC C1")
+    assert float(hc_c1["IAE e_x paper"]) == 1237.6
+    ours = json.loads((out / "runs" / "hc_c1" / "metrics.json").read_text())["iae_paper"]["x"]
+    assert float(hc_c1["IAE e_x ours"]) == pytest.approx(ours)
+    assert float(hc_c1["IAE e_x ratio"]) == pytest.approx(ours / 1237.6)
+    claims = (out / "claims.md").read_text()
+    assert "C1: FTC has the lowest IAE of e_x" in claims and "C2: HC has the lowest ISV" in claims
+    for name in ("fig3_c1_errors.png", "fig4_c2_errors.png", "fig5_l2_gain.png", "paths_c1.png", "paths_c2.png"):
+        assert (out / "figures" / name).stat().st_size > 10_000, name
+    assert "reproduce" in proc.stderr          # the progress display
