@@ -11,6 +11,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -36,38 +39,69 @@ REALTIME_COLUMNS: tuple[str, ...] = ("lateness_us", "cmd_age_us", "stale")
 
 
 class TimeseriesCsv:
-    """Streams rows to a CSV file, flushing whole lines every ``flush_every`` rows.
+    """Streams rows of floats to a CSV file as the run goes.
 
-    Floats are written with ``repr`` (shortest round-trip form), so the file holds exactly
-    the numbers of the run.
+    Floats are written with ``repr`` (shortest round-trip form), so the file holds exactly the
+    numbers of the run. With ``background=True`` (default) rows are packed as doubles and sent
+    in blocks of ``block_rows`` to a writer process (``orchestration._csv_writer``) that formats
+    them on the other core; otherwise they are formatted here. Either way only whole lines reach
+    the file, and a run killed mid-way keeps every row handed over before the kill.
     """
 
-    def __init__(self, path: str | Path, columns: tuple[str, ...], flush_every: int = 200) -> None:
+    def __init__(self, path: str | Path, columns: tuple[str, ...], *, block_rows: int = 200,
+                 background: bool = True) -> None:
         self.path = Path(path)
         self.columns = columns
-        self._flush_every = flush_every
-        self._pending: list[str] = []
-        self._file = open(self.path, "w", encoding="ascii", newline="")
-        self._file.write(",".join(columns) + "\n")
-        self._file.flush()
         self.rows = 0
+        self._block_rows = block_rows
+        with open(self.path, "w", encoding="ascii", newline="") as f:
+            f.write(",".join(columns) + "\n")
+        self._row = struct.Struct(f"<{len(columns)}d")
+        self._block = bytearray(self._row.size * block_rows)
+        self._pending = 0
+        self._proc: subprocess.Popen | None = None
+        self._file = None
+        if background:
+            self._proc = subprocess.Popen([sys.executable, "-m", "orchestration._csv_writer", str(self.path),
+                                           str(len(columns))], stdin=subprocess.PIPE)
+        else:
+            self._file = open(self.path, "a", encoding="ascii", newline="")
+        self._closed = False
 
     def write(self, row) -> None:
-        self._pending.append(",".join(map(repr, row)))
-        if len(self._pending) >= self._flush_every:
+        self._row.pack_into(self._block, self._pending * self._row.size, *row)
+        self._pending += 1
+        if self._pending == self._block_rows:
             self.flush()
 
     def flush(self) -> None:
-        if self._pending and not self._file.closed:
-            # one write of whole lines: a kill between writes never leaves half a row
-            self._file.write("\n".join(self._pending) + "\n")
+        if not self._pending or self._closed:
+            return
+        data = memoryview(self._block)[: self._pending * self._row.size]
+        if self._proc is not None:
+            # one write of whole rows; the writer keeps a partial read until the row completes
+            self._proc.stdin.write(data)
+            self._proc.stdin.flush()
+        else:
+            ncols = len(self.columns)
+            values = data.cast("d").tolist()
+            self._file.write("\n".join(",".join(map(repr, values[i:i + ncols]))
+                                        for i in range(0, len(values), ncols)) + "\n")
             self._file.flush()
-            self.rows += len(self._pending)
-            self._pending.clear()
+        self.rows += self._pending
+        self._pending = 0
 
     def close(self) -> None:
-        if not self._file.closed:
-            self.flush()
+        """Flush and wait until every row is on disk."""
+        if self._closed:
+            return
+        self.flush()
+        self._closed = True
+        if self._proc is not None:
+            self._proc.stdin.close()
+            if self._proc.wait() != 0:
+                raise OSError(f"CSV writer for {self.path} exited with status {self._proc.returncode}")
+        else:
             self._file.close()
 
     def __enter__(self) -> "TimeseriesCsv":
