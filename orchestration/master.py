@@ -67,7 +67,7 @@ class Recorder:
             if scenario.controller_kind == "hc" else None
         self.timing = TimingStats()
         self.columns = COLUMNS + (REALTIME_COLUMNS if realtime else ())
-        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns)
+        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json")
         self.figures = FigureBuffer(scenario.n_steps)
         self.steps = 0
 

@@ -19,6 +19,8 @@ from typing import Any
 
 from controller_service.laws import DIAGNOSTIC_FIELDS
 
+from ._csv_writer import END_MARKER
+
 __all__ = ["COLUMNS", "REALTIME_COLUMNS", "TimeseriesCsv", "FigureBuffer", "write_json_atomic", "read_timeseries"]
 
 #: Columns of ``timeseries.csv``; the first is ``time``.
@@ -49,7 +51,7 @@ class TimeseriesCsv:
     """
 
     def __init__(self, path: str | Path, columns: tuple[str, ...], *, block_rows: int = 200,
-                 background: bool = True) -> None:
+                 background: bool = True, metrics_path: str | Path | None = None) -> None:
         self.path = Path(path)
         self.columns = columns
         self.rows = 0
@@ -62,8 +64,10 @@ class TimeseriesCsv:
         self._proc: subprocess.Popen | None = None
         self._file = None
         if background:
-            self._proc = subprocess.Popen([sys.executable, "-m", "orchestration._csv_writer", str(self.path),
-                                           str(len(columns))], stdin=subprocess.PIPE)
+            command = [sys.executable, "-m", "orchestration._csv_writer", str(self.path), str(len(columns))]
+            if metrics_path is not None:
+                command.append(str(metrics_path))   # the writer marks it if this process dies
+            self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
         else:
             self._file = open(self.path, "a", encoding="ascii", newline="")
         self._closed = False
@@ -98,6 +102,7 @@ class TimeseriesCsv:
         self.flush()
         self._closed = True
         if self._proc is not None:
+            self._proc.stdin.write(END_MARKER)
             self._proc.stdin.close()
             if self._proc.wait() != 0:
                 raise OSError(f"CSV writer for {self.path} exited with status {self._proc.returncode}")
