@@ -10,8 +10,10 @@ import argparse
 import contextlib
 import json
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from .scenario import ScenarioError, apply_overrides, load_scenario
 
@@ -56,26 +58,37 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
 
 
+@dataclass
+class _Links:
+    """How this invocation reaches its controller."""
+
+    factory: Callable[[], Any]          # a new, unopened ControllerLink per call
+    name: str                           # "inproc" or "zenoh"
+    kill_controller: Callable[[], None] | None = None   # for the controller-crash fault
+
+
 @contextlib.contextmanager
-def _link_factory(args: argparse.Namespace, step_timeout: float) -> Iterator[tuple]:
-    """Yield (factory of unopened links, link name); owns the embedded service and Zenoh session."""
+def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
+    """Owns the embedded service and the Zenoh session for the duration of the command."""
     from .links import EmbeddedService, InprocLink, ZenohLink, open_zenoh_session
 
     if args.link == "inproc":
-        yield InprocLink, "inproc"
+        yield _Links(InprocLink, "inproc")
         return
     from controller_service.zenoh_config import make_config
 
     with contextlib.ExitStack() as stack:
+        kill = None
         if args.connect:
-            service_id, connect = args.service_id, args.connect
-            config = make_config(mode=args.zenoh_mode, connect=connect, config_file=args.zenoh_config)
+            service_id = args.service_id
+            config = make_config(mode=args.zenoh_mode, connect=args.connect, config_file=args.zenoh_config)
         else:
             service = stack.enter_context(EmbeddedService())
             service_id = service.service_id
             config = make_config(mode="peer", connect=[service.endpoint])
+            kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
         session = stack.enter_context(open_zenoh_session(config))
-        yield (lambda: ZenohLink(session, service_id, step_timeout=step_timeout)), "zenoh"
+        yield _Links(lambda: ZenohLink(session, service_id, step_timeout=step_timeout), "zenoh", kill)
 
 
 def _load(args: argparse.Namespace):
@@ -94,8 +107,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args)
     step_timeout = args.step_timeout if args.step_timeout is not None else scenario.data["link"]["step_timeout"]
     out = Path(args.out)
-    with _link_factory(args, step_timeout) as (factory, link_name):
-        result = run_scenario(scenario, out, factory(), link_name=link_name)
+    with _links(args, step_timeout) as links:
+        result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
+    link_name = links.name
     if not args.no_figures and result.figure_rows:
         run_figures(result.figure_rows, out / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])
@@ -118,8 +132,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         load_scenario(scenario_path(case), overrides)
     out = Path(args.out)
     step_timeout = args.step_timeout if args.step_timeout is not None else 0.5
-    with _link_factory(args, step_timeout) as (factory, link_name):
-        results = reproduce(out, factory, link_name=link_name, overrides=overrides, progress=not args.quiet)
+    with _links(args, step_timeout) as links:
+        results = reproduce(out, links.factory, link_name=links.name, overrides=overrides, progress=not args.quiet)
     print((out / "table1.md").read_text(encoding="utf-8"))
     print((out / "claims.md").read_text(encoding="utf-8"))
     print(out)

@@ -21,6 +21,7 @@ from typing import Any, Callable
 
 from controller_service.robot import flat_state
 
+from .faults import FaultyLink, faults_active
 from .injectors import DisturbanceStep, make_noise
 from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors
 from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, TimeseriesCsv, write_json_atomic
@@ -204,7 +205,8 @@ def _plant_for(scenario: Scenario):
 
 def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: str = "inproc",
                  plant_factory: Callable[[Scenario], Any] | None = None,
-                 progress: Callable[[int], None] | None = None) -> RunResult:
+                 progress: Callable[[int], None] | None = None,
+                 on_crash: Callable[[], None] | None = None) -> RunResult:
     """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
 
     Writes ``scenario.toml`` (the resolved scenario), ``timeseries.csv`` as the run goes, and
@@ -226,6 +228,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
         pass a mock slave here.
     progress : callable, optional
         Called with the step index about 100 times per run.
+    on_crash : callable, optional
+        Kills the controller for the ``faults.controller_crash_time`` fault (the CLI passes one
+        that kills its embedded service); without it the crash is simulated in the link.
     """
     from .links import ControllerLost, ControllerTimeout, LinkError
 
@@ -252,6 +257,10 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
     noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
     step_spec = scenario.disturbance_step()
     d_step = DisturbanceStep(*step_spec) if step_spec is not None else None
+    faulty = None
+    if faults_active(scenario.data["faults"]):
+        link = faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed, on_crash=on_crash)
+        noise = faulty.measurement_injector(noise)
     status, message = "ok", ""
     plant = None
     t_wall = time.perf_counter()
@@ -298,6 +307,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
         "l2": recorder.l2.summary(scenario.data["metrics"]["gamma"]) if recorder.l2 is not None else None,
         "metrics_parameters": dict(scenario.data["metrics"]),
         "timing": recorder.timing.summary(wall_s, recorder.steps),
+        "faults": faulty.summary() if faulty is not None else None,
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     write_json_atomic(metrics_path, document)

@@ -21,6 +21,8 @@ from controller_service.design import DEFAULT_EPSILON, DEFAULT_GAMMA, DEFAULT_RH
 from controller_service.laws import LAWS, GainError
 from controller_service.robot import RobotGeometry
 
+from .faults import FAULT_DEFAULTS
+
 __all__ = [
     "ScenarioError", "Scenario", "DEFAULTS", "PAPER_DISTURBANCE", "CHANNELS",
     "load_scenario", "scenario_from_dict", "parse_override", "apply_overrides",
@@ -79,6 +81,7 @@ DEFAULTS: dict[str, Any] = {
         "on_stale": "stop",      # "stop" (safe stop, v = 0) | "hold" the last command
     },
     "link": {"step_timeout": 0.5},   # O: lockstep command wait (s)
+    "faults": dict(FAULT_DEFAULTS),  # O: none unless asked (orchestration/faults.py)
 }
 
 _MODES = ("lockstep", "realtime")
@@ -390,8 +393,28 @@ def _validate(data: dict, source: str, base_dir: Path) -> None:
     _choice(data, "realtime", "on_stale", ("stop", "hold"), source)
     _number(data, "link", "step_timeout", source, low=0.0)
 
+    _validate_faults(data, source)
     if ctl["kind"] == "ftc":
         _check_ftc_reference(data, source, base_dir)
+
+
+def _validate_faults(data: dict, source: str) -> None:
+    faults = data["faults"]
+    for key in ("measurement_drop", "command_drop"):
+        _number(data, "faults", key, source, low=0.0, high=1.0, low_open=False, high_open=False)
+    for key in ("measurement_delay", "measurement_jitter", "command_delay", "command_jitter"):
+        _number(data, "faults", key, source, low=0.0, low_open=False)
+    for start, end in (("freeze_start", "freeze_end"), ("burst_start", "burst_end")):
+        a, b = faults[start], faults[end]
+        if (a is None) != (b is None):
+            raise ScenarioError(source, f"faults.{start if a is None else end}", None,
+                                f"a time in s, given together with faults.{end if a is None else start}")
+        if a is not None:
+            _number(data, "faults", start, source, low=0.0, low_open=False)
+            _number(data, "faults", end, source, low=faults[start])
+    faults["burst_std"] = _four(faults["burst_std"], "faults.burst_std", source, low=0.0)
+    if faults["controller_crash_time"] is not None:
+        _number(data, "faults", "controller_crash_time", source, low=0.0, low_open=False)
 
 
 def _validate_reference(data: dict, source: str, base_dir: Path) -> None:
