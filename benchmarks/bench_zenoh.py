@@ -1,0 +1,294 @@
+"""Benchmark of the controller service over Zenoh on this machine (loopback only).
+
+Measured in one run, so the figures are comparable:
+
+* ``pingpong_rtt_us``: a bare Zenoh ping-pong of 112-byte payloads between this process and an
+  echo process (``python -m benchmarks.bench_zenoh --echo ENDPOINT``), with the same QoS as
+  the data plane: the floor any lockstep round trip sits on;
+* ``querier_rtt_us``: the same exchange as a declared querier's ``get`` answered by a
+  queryable (the alternative to publisher/subscriber the data plane did not take);
+* ``lockstep_rtt_us`` / ``lockstep_steps_per_s``: lockstep round trips through
+  :class:`orchestration.links.ZenohLink` and the service (HC law, 112-byte records both ways),
+  and their ratio to the ping-pong;
+* ``realtime_miss_rate`` / ``realtime_p99_period_error_us``: a real-time session at 1 kHz
+  (30 s, 5 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
+  1 kHz absolute-deadline loop in this process (the machine's jitter floor);
+* ``sessions_scaling``: aggregate lockstep steps/s of 1, 2, 4 and 8 concurrent sessions
+  (one thread each, one shared Zenoh session) on one service.
+
+``python benchmarks/bench_zenoh.py [--quick] [--json FILE]`` prints the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from array import array
+
+if __package__ in (None, ""):   # run as a script: make the repository importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import zenoh
+
+from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE
+from controller_service.robot import RobotGeometry
+from controller_service.session import DEFAULT_SPIN_NS
+from controller_service.zenoh_config import make_config
+from orchestration.links import EmbeddedService, ZenohLink, _free_loopback_port, open_zenoh_session
+
+__all__ = ["run", "echo_main", "pingpong", "lockstep", "realtime", "pacing_floor", "sessions_scaling"]
+
+PING_KEY = "wmr/bench/ping"
+PONG_KEY = "wmr/bench/pong"
+QUERY_KEY = "wmr/bench/query"
+_DATA_QOS = dict(express=True, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.BLOCK)
+
+# A representative state and reference sample (the test bench's start: x_d = t, y_d = sin(pi t)).
+_Q = (-2.0, -1.0, math.atan(math.pi), 0.0)
+_REF = (0.0, 1.0, 0.0, 0.0, 0.0, math.pi, 0.0, -math.pi ** 3)
+
+
+def _percentile(values, q: float) -> float:
+    ordered = sorted(values)
+    if not ordered:
+        return math.nan
+    return ordered[max(0, math.ceil(q / 100.0 * len(ordered)) - 1)]
+
+
+def echo_main(endpoint: str) -> int:
+    """Echo process: republish every ping on the pong key until stdin closes."""
+    with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
+        publisher = session.declare_publisher(PONG_KEY, **_DATA_QOS)
+        # Same shape as the service: a plain Python callback that publishes from inside it.
+        subscriber = session.declare_subscriber(PING_KEY, lambda sample: publisher.put(sample.payload))
+        # The querier alternative: a queryable answering each query with its payload.
+        queryable = session.declare_queryable(QUERY_KEY, lambda query: query.reply(QUERY_KEY, query.payload))
+        print("ready", flush=True)
+        sys.stdin.read()
+        queryable.undeclare()
+        subscriber.undeclare()
+        publisher.undeclare()
+    return 0
+
+
+def pingpong(n: int) -> dict[str, float]:
+    """Mean round trips in µs of ``n`` 112-byte exchanges with an echo process.
+
+    Returns ``{"pubsub": ..., "querier": ...}``: publisher → subscriber → publisher →
+    FIFO ``recv()``, and a declared querier's ``get`` answered by a queryable.
+    """
+    endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+    echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_zenoh", "--echo", endpoint],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    try:
+        if echo.stdout.readline().strip() != "ready":
+            raise RuntimeError("the echo process did not start")
+        with zenoh.open(make_config(mode="peer", connect=[endpoint])) as session:
+            publisher = session.declare_publisher(PING_KEY, **_DATA_QOS)
+            # The same waiting primitive as ZenohLink.step: recv() on a FIFO channel.
+            subscriber = session.declare_subscriber(PONG_KEY, zenoh.handlers.FifoChannel(256))
+            payload = bytes(MEASUREMENT_SIZE)
+            recv = subscriber.recv
+            deadline = time.monotonic() + 5.0
+            while subscriber.try_recv() is None:   # wait until the echo's routes are in place
+                publisher.put(payload)
+                time.sleep(0.01)
+                if time.monotonic() > deadline:
+                    raise RuntimeError("no echo from the echo process")
+            while subscriber.try_recv() is not None:
+                pass
+            for _ in range(min(500, n)):
+                publisher.put(payload)
+                recv()
+            started = time.perf_counter_ns()
+            for _ in range(n):
+                publisher.put(payload)
+                recv().payload.to_bytes()
+            pubsub_ns = time.perf_counter_ns() - started
+            subscriber.undeclare()
+            publisher.undeclare()
+            querier = session.declare_querier(QUERY_KEY, timeout=2.0, express=True,
+                                              priority=zenoh.Priority.REAL_TIME,
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+            for _ in range(min(500, n)):
+                for reply in querier.get(payload=payload):
+                    reply.ok.payload.to_bytes()
+            started = time.perf_counter_ns()
+            for _ in range(n):
+                for reply in querier.get(payload=payload):
+                    reply.ok.payload.to_bytes()
+            querier_ns = time.perf_counter_ns() - started
+            querier.undeclare()
+        return {"pubsub": pubsub_ns / n / 1000.0, "querier": querier_ns / n / 1000.0}
+    finally:
+        echo.stdin.close()
+        echo.wait(5.0)
+
+
+def _run_lockstep(session, service_id: str, n: int, kind: str = "hc") -> float:
+    """Steps/s of one lockstep session doing ``n`` steps (after a warm-up)."""
+    with ZenohLink(session, service_id) as link:
+        link.open(kind=kind, gains=None, geometry=RobotGeometry(), h=1e-3)
+        for k in range(min(500, n)):
+            link.step(k, _Q, _REF)
+        started = time.perf_counter_ns()
+        for k in range(n):
+            link.step(k, _Q, _REF)
+        return n / ((time.perf_counter_ns() - started) * 1e-9)
+
+
+def lockstep(session, service_id: str, n: int) -> float:
+    """Mean lockstep round trip in µs through ZenohLink and the service (HC law)."""
+    return 1e6 / _run_lockstep(session, service_id, n)
+
+
+def sessions_scaling(session, service_id: str, n_per_session: int, counts=(1, 2, 4, 8)) -> dict[str, float]:
+    """Aggregate lockstep steps/s for each number of concurrent sessions (one thread each)."""
+    results: dict[str, float] = {}
+    for count in counts:
+        links = [ZenohLink(session, service_id) for _ in range(count)]
+        for link in links:
+            link.open(kind="hc", gains=None, geometry=RobotGeometry(), h=1e-3)
+        barrier = threading.Barrier(count + 1)
+        failures: list[BaseException] = []
+
+        def drive(link: ZenohLink) -> None:
+            try:
+                for k in range(100):
+                    link.step(k, _Q, _REF)
+                barrier.wait()
+                for k in range(n_per_session):
+                    link.step(k, _Q, _REF)
+            except BaseException as exc:   # reported after the join
+                failures.append(exc)
+                barrier.abort()
+
+        threads = [threading.Thread(target=drive, args=(link,)) for link in links]
+        for thread in threads:
+            thread.start()
+        barrier.wait()
+        started = time.perf_counter_ns()
+        for thread in threads:
+            thread.join()
+        elapsed = (time.perf_counter_ns() - started) * 1e-9
+        for link in links:
+            link.close()
+        if failures:
+            raise failures[0]
+        results[str(count)] = count * n_per_session / elapsed
+    return results
+
+
+def pacing_floor(seconds: float, period: float = 1e-3, spin_ns: int = DEFAULT_SPIN_NS) -> dict:
+    """A bare absolute-deadline loop with the service's sleep-then-spin: period error in µs."""
+    period_ns = round(period * 1e9)
+    errors = array("d")
+    t0 = time.perf_counter_ns() + period_ns
+    n = 0
+    overruns = 0
+    ticks = round(seconds / period)
+    while len(errors) < ticks:
+        deadline = t0 + n * period_ns
+        remaining = deadline - time.perf_counter_ns()
+        if remaining > spin_ns:
+            time.sleep((remaining - spin_ns) * 1e-9)
+        while time.perf_counter_ns() < deadline:
+            pass
+        late = time.perf_counter_ns() - deadline
+        if late > period_ns:
+            missed = late // period_ns
+            n += missed
+            overruns += missed
+            late -= missed * period_ns
+        errors.append(late / 1000.0)
+        n += 1
+    return {"p99_us": _percentile(errors, 99.0), "mean_us": sum(errors) / len(errors), "overruns": overruns,
+            "miss_rate": overruns / (overruns + len(errors))}
+
+
+def realtime(session, service_id: str, seconds: float) -> dict:
+    """A 1 kHz real-time session fed at 1 kHz for ``seconds``: the service's health figures."""
+    with ZenohLink(session, service_id) as link:
+        link.open(kind="hc", gains=None, geometry=RobotGeometry(), h=1e-3, timing="realtime")
+        period_ns = 1_000_000
+        t0 = time.perf_counter_ns()
+        k = 0
+        end = t0 + round(seconds * 1e9)
+        while True:
+            now = time.perf_counter_ns()
+            if now >= end:
+                break
+            link.publish(k, _Q, _REF)
+            k += 1
+            # The feeder only needs to be roughly periodic: plain sleeps, no spinning.
+            next_deadline = t0 + k * period_ns
+            remaining = next_deadline - time.perf_counter_ns()
+            if remaining > 0:
+                time.sleep(remaining * 1e-9)
+        report = link.request({"op": "health"})["sessions"][link.sid]
+        received = link.latest()
+    ticks, overruns = report["ticks"], report["overruns"]
+    return {"ticks": ticks, "overruns": overruns, "miss_rate": overruns / max(1, ticks + overruns),
+            "p99_period_error_us": report["period_error_us"]["p99"],
+            "mean_period_error_us": report["period_error_us"]["mean"],
+            "exec_p99_us": report["exec_us"]["p99"], "no_new_measurement": report["no_new_measurement"],
+            "measurements_sent": k, "last_command_seq": received[0].seq if received else None}
+
+
+def run(quick: bool = False) -> dict:
+    """Run every measurement; returns the figures (see the module docstring).
+
+    Parameters
+    ----------
+    quick : bool, default False
+        Fewer round trips and a 5 s real-time run instead of 30 s.
+    """
+    n = 3000 if quick else 20000
+    rt_seconds = 5.0 if quick else 30.0
+    results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
+                     "cpus": os.cpu_count(), "payload_bytes": [MEASUREMENT_SIZE, COMMAND_SIZE]}
+    bare = pingpong(n)
+    results["pingpong_rtt_us"] = bare["pubsub"]
+    results["querier_rtt_us"] = bare["querier"]
+    with EmbeddedService() as service:
+        with open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
+            results["lockstep_rtt_us"] = lockstep(session, service.service_id, n)
+            results["lockstep_steps_per_s"] = 1e6 / results["lockstep_rtt_us"]
+            results["lockstep_vs_pingpong"] = results["lockstep_rtt_us"] / results["pingpong_rtt_us"]
+            results["sessions_scaling"] = sessions_scaling(session, service.service_id, max(1000, n // 4))
+            rt = realtime(session, service.service_id, rt_seconds)
+    floor = pacing_floor(min(rt_seconds, 10.0))
+    results["realtime"] = rt
+    results["realtime_miss_rate"] = rt["miss_rate"]
+    results["realtime_p99_period_error_us"] = rt["p99_period_error_us"]
+    results["pacing_floor_p99_us"] = floor["p99_us"]
+    results["pacing_floor"] = floor
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short run (about 20 s)")
+    parser.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
+    parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo:
+        return echo_main(args.echo)
+    results = run(quick=args.quick)
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as out:
+            out.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m controller_service``: run the controller service (same as ``wmr-controller``)."""
+
+import sys
+
+from .service import main
+
+sys.exit(main())

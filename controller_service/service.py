@@ -1,0 +1,282 @@
+"""The controller service: control laws behind Zenoh, one session per plant driver.
+
+``wmr-controller`` (or ``python -m controller_service``) opens a Zenoh session, declares
+
+* a liveliness token on ``{prefix}/{id}/alive`` (clients watch it to notice a dead service),
+* a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, close, list, health),
+* one wildcard subscriber on ``{prefix}/{id}/session/*/meas`` that routes each measurement
+  to its session by the session id in the key,
+
+and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every document and byte.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import secrets
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import zenoh
+
+from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys
+from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
+                      RealtimeSession, build_law, peek_seq)
+from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+
+__all__ = ["ControllerService", "build_parser", "main", "error_reply"]
+
+log = logging.getLogger("controller_service")
+
+_ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+_ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
+
+
+def error_reply(code: str, message: str, field: str | None = None) -> dict:
+    """A control-plane error reply ``{"ok": false, "error": {...}}``."""
+    error: dict[str, Any] = {"code": code, "message": message}
+    if field is not None:
+        error["field"] = field
+    return {"ok": False, "error": error}
+
+
+class ControllerService:
+    """The service's Zenoh entities and its sessions.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open Zenoh session; the service declares its entities on it and never closes it.
+    service_id : str, default "default"
+        Instance name used in every key.
+    prefix : str
+        Key prefix (``KEY_PREFIX``).
+    """
+
+    def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX) -> None:
+        self._zenoh = session
+        self.service_id = service_id
+        self.keys = ServiceKeys(service_id, prefix)
+        self._sessions: dict[str, ControlSession] = {}
+        self._lock = threading.Lock()
+        self._started = time.monotonic()
+        self._closed = False
+        self._unknown_log = ErrorLogLimiter()
+        self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
+        self._subscriber = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas", self._on_measurement)
+        self._queryable = session.declare_queryable(self.keys.control, self._on_query)
+        self._token = session.liveliness().declare_token(self.keys.alive)
+
+    # -- data plane ---------------------------------------------------------------------------
+
+    def _on_measurement(self, sample: zenoh.Sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            sid = key[self._meas_prefix_len:-5]   # strip ".../session/" and "/meas"
+            payload = sample.payload.to_bytes()
+            control_session = self._sessions.get(sid)
+            if control_session is None:
+                self._unknown_session(sid, payload)
+            else:
+                control_session.on_measurement(payload)
+        except Exception:   # a callback must not die: log and keep serving every other session
+            log.exception("measurement handler failed")
+
+    def _unknown_session(self, sid: str, payload: bytes) -> None:
+        doc: dict[str, Any] = {"code": "unknown_session", "message": f"no open session {sid!r}", "field": "session"}
+        seq = peek_seq(payload)
+        if seq is not None:
+            doc["seq"] = seq
+        if not self._closed:
+            self._zenoh.put(self.keys.session(sid).err, json.dumps(doc), **_ERR_QOS)
+        if self._unknown_log.should_log():
+            log.warning("measurement for unknown session %r (error #%d)", sid, self._unknown_log.count)
+
+    # -- control plane ------------------------------------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            reply = self.handle_control(payload.to_bytes() if payload is not None else b"")
+        except Exception as exc:   # never leave a query unanswered
+            log.exception("control handler failed")
+            reply = error_reply("bad_request", f"internal error: {type(exc).__name__}: {exc}")
+        query.reply(query.key_expr, json.dumps(reply))
+
+    def handle_control(self, payload: bytes) -> dict:
+        """Answer one control-plane document (``payload``: UTF-8 JSON) with a reply document."""
+        try:
+            request = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            return error_reply("bad_request", f"not a JSON document: {exc}")
+        if not isinstance(request, dict):
+            return error_reply("bad_request", f"expected a JSON object, got {type(request).__name__}")
+        op = request.get("op")
+        handler = {"open": self._open, "close": self._close, "list": self._list, "health": self._health}.get(op)
+        if handler is None:
+            return error_reply("bad_request", f"got {op!r}, expected one of open, close, list, health", "op")
+        if self._closed:
+            return error_reply("bad_request", "the service is shutting down")
+        try:
+            return handler(request)
+        except ProtocolError as exc:
+            return error_reply(exc.code, str(exc), exc.field)
+
+    def _open(self, request: dict) -> dict:
+        version = request.get("version")
+        if version != PROTOCOL_VERSION or isinstance(version, bool):
+            raise ProtocolError("bad_version", f"got {version!r}, expected {PROTOCOL_VERSION}", "version")
+        controller = request.get("controller")
+        if not isinstance(controller, dict):
+            raise ProtocolError("bad_field", "expected a table with kind and gains", "controller")
+        for name in controller:
+            if name not in ("kind", "gains"):
+                raise ProtocolError("bad_field", "unknown controller field, expected kind or gains",
+                                    f"controller.{name}")
+        timing = request.get("timing", "lockstep")
+        if timing not in TIMINGS:
+            raise ProtocolError("bad_field", f"got {timing!r}, expected one of {', '.join(TIMINGS)}", "timing")
+        period = request.get("period", DEFAULT_PERIOD)
+        if timing == "realtime" and (isinstance(period, bool) or not isinstance(period, (int, float))
+                                     or not math.isfinite(period) or not 1e-4 <= period <= 1.0):
+            raise ProtocolError("bad_field", f"got {period!r}, expected a period in [0.0001, 1] s", "period")
+        kind = controller.get("kind")
+        law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3))
+        sid = secrets.token_hex(16)
+        keys = self.keys.session(sid)
+        if timing == "realtime":
+            control_session: ControlSession = RealtimeSession(self._zenoh, sid, keys, law, kind, period=float(period))
+        else:
+            control_session = LockstepSession(self._zenoh, sid, keys, law, kind)
+        with self._lock:
+            self._sessions[sid] = control_session
+        log.info("session opened sid=%s kind=%s timing=%s%s open_sessions=%d", sid, kind, timing,
+                 f" period={period}" if timing == "realtime" else "", len(self._sessions))
+        return {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+
+    def _close(self, request: dict) -> dict:
+        sid = request.get("session")
+        with self._lock:
+            control_session = self._sessions.pop(sid, None) if isinstance(sid, str) else None
+        if control_session is None:
+            raise ProtocolError("unknown_session", f"no open session {sid!r}", "session")
+        self._close_session(control_session, "client")
+        return {"ok": True, "session": sid}
+
+    def _close_session(self, control_session: ControlSession, reason: str) -> None:
+        control_session.close()
+        log.info("session closed sid=%s reason=%s steps=%d errors=%d", control_session.sid, reason,
+                 control_session.steps, control_session.errors)
+
+    def _list(self, request: dict) -> dict:
+        sessions = [{"id": sid, "kind": s.kind, "timing": s.timing, "steps": s.steps}
+                    for sid, s in list(self._sessions.items())]
+        return {"ok": True, "sessions": sessions}
+
+    def _health(self, request: dict) -> dict:
+        sessions = {sid: s.report() for sid, s in list(self._sessions.items())}
+        return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
+                "open_sessions": len(sessions), "sessions": sessions}
+
+    # -- lifetime -----------------------------------------------------------------------------
+
+    @property
+    def open_sessions(self) -> int:
+        return len(self._sessions)
+
+    def close(self) -> None:
+        """Close every session, then undeclare the service's entities; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        with self._lock:
+            sessions = list(self._sessions.values())
+            self._sessions.clear()
+        for control_session in sessions:
+            self._close_session(control_session, "shutdown")
+        self._token.undeclare()
+        self._queryable.undeclare()
+        self._subscriber.undeclare()
+
+    def __enter__(self) -> "ControllerService":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
+def _service_id(text: str) -> str:
+    if not text or not set(text) <= _ID_CHARS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a service id (letters, digits, '-', '_', '.')")
+    return text
+
+
+def _listen_endpoints(conf: zenoh.Config) -> str:
+    """The configured listen endpoints, comma-separated, for the ready line."""
+    endpoints = conf.get_json("listen/endpoints")
+    if isinstance(endpoints, str):
+        try:
+            endpoints = json.loads(endpoints)
+        except json.JSONDecodeError:
+            return endpoints
+    if isinstance(endpoints, dict):   # per-mode form: {"peer": [...], "router": [...]}
+        endpoints = [e for values in endpoints.values() for e in values]
+    return ",".join(map(str, endpoints)) if isinstance(endpoints, list) else str(endpoints)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``wmr-controller`` command line."""
+    parser = argparse.ArgumentParser(prog="wmr-controller", description=__doc__.splitlines()[0])
+    parser.add_argument("--id", type=_service_id, default="default", metavar="NAME",
+                        help="service id used in every key (default: default)")
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                        help="Python log level (default: INFO)")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the service until SIGINT or SIGTERM; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(stream=sys.stderr, level=args.log_level,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        conf = config_from_args(args)
+    except ZenohConfigError as exc:
+        parser.error(str(exc))   # exits 2, naming the option
+    zenoh.init_log_from_env_or("error")
+
+    stop = threading.Event()
+
+    def request_stop(signum: int, _frame: Any) -> None:
+        log.info("received %s, shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    try:
+        zenoh_session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        log.error("cannot open the Zenoh session (check --listen/--connect/--config): %s", exc)
+        return 1
+    with zenoh_session:
+        with ControllerService(zenoh_session, args.id) as service:
+            log.info("wmr-controller ready id=%s listen=%s", args.id, _listen_endpoints(conf))
+            # Waiting with a timeout keeps the main thread responsive to signals.
+            while not stop.wait(0.2):
+                pass
+            log.info("closing %d session(s)", service.open_sessions)
+    log.info("wmr-controller stopped id=%s", args.id)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,399 @@
+"""One control session of the controller service: a law, its data-plane publishers, statistics.
+
+Two timings (``docs/protocol.md`` §4):
+
+* :class:`LockstepSession` steps the law once per measurement, in the subscriber's callback,
+  and answers with one command carrying the measurement's ``seq``. It is deterministic:
+  the same measurements give bit-identical commands to the same law run in-process.
+* :class:`RealtimeSession` runs the law on its own thread at a fixed period on absolute
+  deadlines, on the freshest measurement received, and keeps ros2_control-style timing
+  statistics.
+
+Both validate every measurement; a bad one is answered with an error document on the
+session's err key and the session goes on. Nothing here touches another session.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import struct
+import threading
+import time
+from array import array
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import zenoh
+
+from .laws import ControlLaw, GainError, make_law
+from .protocol import (FLAG_RESET, Measurement, ProtocolError, SessionKeys, decode_measurement,
+                       encode_command)
+from .robot import ReferenceSample, RobotGeometry
+
+__all__ = [
+    "TIMINGS", "DEFAULT_PERIOD", "RunningStats", "ErrorLogLimiter", "ControlSession",
+    "LockstepSession", "RealtimeSession", "field_of_error", "build_law", "peek_seq",
+]
+
+log = logging.getLogger("controller_service.session")
+
+TIMINGS = ("lockstep", "realtime")
+#: Default real-time period in s (1 kHz).
+DEFAULT_PERIOD = 1e-3
+#: Sleep until this long before a deadline, then spin: time.sleep overshoots by ~60–80 µs here,
+#: so 150 µs leaves a short spin (cheap on CPU) that absorbs the overshoot.
+DEFAULT_SPIN_NS = 150_000
+
+_SEQ = struct.Struct("<I")
+_ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
+
+
+def peek_seq(payload: bytes) -> int | None:
+    """The ``seq`` of a record that failed validation, if its header is long enough to hold one."""
+    if len(payload) >= 8:
+        return _SEQ.unpack_from(payload, 4)[0]
+    return None
+
+
+def field_of_error(exc: Exception) -> tuple[str | None, str]:
+    """Split a law or geometry error message into (request field path, rest of the message).
+
+    ``make_law`` and ``RobotGeometry`` start their messages with the field they refuse
+    (``"gains.beta2: got -1.0, expected > 0"``, ``"robot.l: ..."``, ``"controller.kind: ..."``,
+    ``"h: ..."``); gains live under ``controller`` in an open request, so ``gains.x`` becomes
+    ``controller.gains.x``.
+    """
+    text = str(exc)
+    head, sep, rest = text.partition(": ")
+    if not sep or " " in head.replace(", ", ","):
+        return None, text
+    fields = []
+    for name in head.split(", "):
+        if name == "gains" or name.startswith("gains."):
+            name = "controller." + name
+        fields.append(name)
+    return ", ".join(fields), rest
+
+
+def build_law(kind: Any, gains: Any, robot: Any, h: Any) -> tuple[ControlLaw, RobotGeometry]:
+    """Validate the law part of an open request and build the law.
+
+    Raises
+    ------
+    ProtocolError
+        ``bad_field``, naming the request field (``controller.gains.beta2``, ``robot.l``, ``h``).
+    """
+    if robot is None:
+        robot = {}
+    if not isinstance(robot, Mapping):
+        raise ProtocolError("bad_field", f"got {type(robot).__name__}, expected a table with l, delta, phi_max",
+                            field="robot")
+    known = ("l", "delta", "phi_max")
+    for name in robot:
+        if name not in known:
+            raise ProtocolError("bad_field", f"unknown robot field, expected one of {', '.join(known)}",
+                                field=f"robot.{name}")
+    try:
+        geometry = RobotGeometry(**robot)
+        law = make_law(kind, gains, geometry, h)
+    except (GainError, ValueError, TypeError) as exc:
+        field, message = field_of_error(exc)
+        raise ProtocolError("bad_field", message, field=field) from None
+    return law, geometry
+
+
+class RunningStats:
+    """Mean over all samples and percentiles over the most recent ``window``, in bounded memory.
+
+    Parameters
+    ----------
+    window : int, default 4096
+        Size of the ring buffer of recent samples the percentiles are taken from.
+    """
+
+    def __init__(self, window: int = 4096) -> None:
+        self.window = window
+        self.count = 0
+        self.total = 0.0
+        self.maximum = -math.inf
+        self._ring = array("d", bytes(8 * window))
+
+    def add(self, value: float) -> None:
+        """Record one sample."""
+        self._ring[self.count % self.window] = value
+        self.count += 1
+        self.total += value
+        if value > self.maximum:
+            self.maximum = value
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else math.nan
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile (0 < q ≤ 100, nearest rank) of the recent samples; NaN if none."""
+        n = min(self.count, self.window)
+        if n == 0:
+            return math.nan
+        recent = sorted(self._ring[:n])
+        return recent[max(0, math.ceil(q / 100.0 * n) - 1)]
+
+    def summary(self) -> dict:
+        """``{"mean", "p99", "max", "n"}``; the numbers are None while there are no samples (JSON has no NaN)."""
+        if not self.count:
+            return {"mean": None, "p99": None, "max": None, "n": 0}
+        return {"mean": self.mean, "p99": self.percentile(99.0), "max": self.maximum, "n": self.count}
+
+
+class ErrorLogLimiter:
+    """Decide which errors to log: the first ``first`` ones, then every ``every``-th.
+
+    So a flood of garbage packets costs a few log lines, not one per packet.
+    """
+
+    def __init__(self, first: int = 10, every: int = 1000) -> None:
+        self.first = first
+        self.every = every
+        self.count = 0
+
+    def should_log(self) -> bool:
+        """Count one error; True when this one is to be logged."""
+        self.count += 1
+        return self.count <= self.first or self.count % self.every == 0
+
+
+class ControlSession:
+    """Base of a session: the law, the cmd and err publishers, error reporting.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The service's Zenoh session; the publishers are declared on it here, once.
+    sid : str
+        Session id (part of every data key).
+    keys : SessionKeys
+        The session's data keys.
+    law : ControlLaw
+        A freshly built law.
+    kind : str
+        The law's kind, for reports.
+    """
+
+    timing: ClassVar[str]
+
+    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str) -> None:
+        self.sid = sid
+        self.keys = keys
+        self.law = law
+        self.kind = kind
+        self.steps = 0
+        self.errors = 0
+        self.exec_us = RunningStats()
+        self.opened_at = time.monotonic()
+        self.closed = False
+        self._log_limiter = ErrorLogLimiter()
+        self._cmd = session.declare_publisher(keys.cmd, **self.command_qos())
+        self._err = session.declare_publisher(keys.err, **_ERR_QOS)
+
+    @classmethod
+    def command_qos(cls) -> dict:
+        """QoS of the command publisher."""
+        return dict(express=True, priority=zenoh.Priority.REAL_TIME,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def on_measurement(self, payload: bytes) -> None:
+        """Handle one measurement record (called from the service's subscriber)."""
+        raise NotImplementedError
+
+    def report_error(self, code: str, message: str, *, field: str | None = None, seq: int | None = None) -> None:
+        """Publish an error document on the err key and log it (rate-limited)."""
+        self.errors += 1
+        doc: dict[str, Any] = {"code": code, "message": message}
+        if field is not None:
+            doc["field"] = field
+        if seq is not None:
+            doc["seq"] = seq
+        if not self.closed:
+            self._err.put(json.dumps(doc))
+        if self._log_limiter.should_log():
+            log.warning("session %s: %s: %s (seq=%s, error #%d)", self.sid, code, message, seq,
+                        self._log_limiter.count)
+
+    def report(self) -> dict:
+        """Health entry of this session."""
+        return {"kind": self.kind, "timing": self.timing, "steps": self.steps, "errors": self.errors,
+                "exec_us": self._stats_doc(self.exec_us),
+                "age_s": time.monotonic() - self.opened_at}
+
+    @staticmethod
+    def _stats_doc(stats: RunningStats) -> dict:
+        summary = stats.summary()
+        return {"mean": summary["mean"], "p99": summary["p99"]}
+
+    def close(self) -> None:
+        """Undeclare the publishers; idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        self._cmd.undeclare()
+        self._err.undeclare()
+
+    def _decode(self, payload: bytes) -> Measurement | None:
+        try:
+            return decode_measurement(payload)
+        except ProtocolError as exc:
+            self.report_error(exc.code, str(exc), field=exc.field, seq=peek_seq(payload))
+            return None
+
+
+class LockstepSession(ControlSession):
+    """One command per measurement, same ``seq``, computed in the subscriber callback."""
+
+    timing = "lockstep"
+
+    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str) -> None:
+        super().__init__(session, sid, keys, law, kind)
+        # Measurements of one session normally arrive one at a time; the lock keeps the law's
+        # state consistent if a misbehaving client sends concurrently.
+        self._lock = threading.Lock()
+
+    def on_measurement(self, payload: bytes) -> None:
+        started = time.perf_counter_ns()
+        measurement = self._decode(payload)
+        if measurement is None:
+            return
+        law = self.law
+        with self._lock:
+            if self.closed:
+                return
+            if measurement.flags & FLAG_RESET:
+                law.reset()
+            try:
+                v = law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref))
+            except (ArithmeticError, ValueError) as exc:
+                self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
+                return
+            self._cmd.put(encode_command(measurement.seq, measurement.k, v, law.diagnostics))
+            self.steps += 1
+        self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
+
+
+class RealtimeSession(ControlSession):
+    """The law on its own thread at a fixed period, on the freshest measurement.
+
+    Parameters
+    ----------
+    period : float, default 1e-3
+        Tick period in s. Deadlines are absolute, ``t0 + n·period``; a tick woken more than a
+        whole period late skips the missed ticks (counted in ``overruns``) instead of catching up.
+    spin_ns : int
+        Sleep until this long before a deadline, then spin.
+
+    Notes
+    -----
+    Commands carry ``seq`` = tick number and ``k`` = the step index of the measurement used.
+    Nothing is published before the first measurement arrives.
+    """
+
+    timing = "realtime"
+
+    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str, *,
+                 period: float = DEFAULT_PERIOD, spin_ns: int = DEFAULT_SPIN_NS) -> None:
+        super().__init__(session, sid, keys, law, kind)
+        self.period = period
+        self._period_ns = max(1, round(period * 1e9))
+        self._spin_ns = spin_ns
+        self.ticks = 0
+        self.overruns = 0
+        self.no_new_measurement = 0
+        self.period_error_us = RunningStats()
+        # (measurement, arrival number), replaced as a whole so the tick thread reads a consistent pair.
+        self._latest: tuple[Measurement, int] | None = None
+        self._arrivals = 0
+        # Reset requests are counted, not flagged, so one arriving while a tick consumes the
+        # previous one is not lost.
+        self._resets_requested = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"realtime-{sid[:8]}", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def command_qos(cls) -> dict:
+        # DROP: a tick must never block on a slow reader; the next tick's command supersedes it.
+        return dict(express=True, priority=zenoh.Priority.REAL_TIME,
+                    congestion_control=zenoh.CongestionControl.DROP)
+
+    def on_measurement(self, payload: bytes) -> None:
+        measurement = self._decode(payload)
+        if measurement is None:
+            return
+        if measurement.flags & FLAG_RESET:
+            self._resets_requested += 1
+        self._arrivals += 1
+        self._latest = (measurement, self._arrivals)
+
+    def _sleep_until(self, deadline_ns: int) -> None:
+        remaining = deadline_ns - time.perf_counter_ns()
+        if remaining > self._spin_ns:
+            time.sleep((remaining - self._spin_ns) * 1e-9)
+        while time.perf_counter_ns() < deadline_ns:
+            pass
+
+    def _run(self) -> None:
+        period = self._period_ns
+        law = self.law
+        cmd = self._cmd
+        stop = self._stop
+        t0 = time.perf_counter_ns() + period
+        n = 0
+        last_arrival = 0
+        resets_applied = 0
+        while not stop.is_set():
+            deadline = t0 + n * period
+            self._sleep_until(deadline)
+            woke = time.perf_counter_ns()
+            late = woke - deadline
+            if late > period:
+                missed = late // period
+                n += missed
+                self.overruns += missed
+                late -= missed * period
+            self.period_error_us.add(late / 1000.0)
+            self.ticks += 1
+            latest = self._latest
+            if latest is not None:
+                measurement, arrival = latest
+                if arrival == last_arrival:
+                    self.no_new_measurement += 1
+                last_arrival = arrival
+                requested = self._resets_requested
+                if requested != resets_applied:
+                    resets_applied = requested
+                    law.reset()
+                try:
+                    v = law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref))
+                except (ArithmeticError, ValueError) as exc:
+                    self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
+                else:
+                    if not self.closed:
+                        cmd.put(encode_command(n, measurement.k, v, law.diagnostics))
+                    self.steps += 1
+            self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
+            n += 1
+
+    def report(self) -> dict:
+        doc = super().report()
+        doc.update(period_s=self.period, ticks=self.ticks, overruns=self.overruns,
+                   no_new_measurement=self.no_new_measurement,
+                   period_error_us=self._stats_doc(self.period_error_us))
+        return doc
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        super().close()

@@ -1,0 +1,173 @@
+"""The one place that turns options into a ``zenoh.Config``, for the service and the orchestrator.
+
+Both command lines take the same options (``--mode``, ``--listen``, ``--connect``, ``--config``,
+``--scouting``) through :func:`add_zenoh_arguments` and :func:`config_from_args`, so a
+deployment is described the same way on either side. A JSON5 configuration file (TLS, access
+control, authentication, anything Zenoh knows) is loaded first and the command-line options
+are applied on top of it.
+
+Multicast scouting and gossip are off unless asked for: the test bench names its endpoints,
+and a controller must not start talking to whatever peer answers on the local network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+__all__ = ["ZenohConfigError", "MODES", "make_config", "add_zenoh_arguments", "config_from_args",
+           "parse_endpoint"]
+
+#: Session modes a controller or orchestrator may run in (a router is zenohd's job).
+MODES = ("peer", "client")
+
+# proto/address, optionally followed by #config or ?metadata (Zenoh locator syntax).
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|unixpipe|serial|vsock)/[^\s/][^\s]*$")
+
+_PORT = re.compile(r"^(?:tcp|udp|tls|quic|ws)/.*:(\d+)(?:[#?].*)?$")
+
+
+class ZenohConfigError(ValueError):
+    """A Zenoh option that cannot be used; ``option`` names it (e.g. ``"--listen"``)."""
+
+    def __init__(self, option: str, message: str) -> None:
+        super().__init__(f"{option}: {message}")
+        self.option = option
+
+
+def parse_endpoint(text: str) -> str:
+    """Check that ``text`` looks like a Zenoh endpoint (``tcp/127.0.0.1:7447``) and return it.
+
+    Raises
+    ------
+    ValueError
+        If it does not; the message shows the expected form.
+    """
+    if not isinstance(text, str) or not _ENDPOINT.match(text):
+        raise ValueError(f"{text!r} is not a Zenoh endpoint, expected e.g. tcp/127.0.0.1:7447")
+    port = _PORT.search(text)
+    if port is not None and not 0 <= int(port.group(1)) <= 65535:
+        raise ValueError(f"{text!r}: port {port.group(1)} is out of range 0..65535")
+    return text
+
+
+def _insert(conf: zenoh.Config, key: str, value: Any, option: str) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except (zenoh.ZError, ValueError, TypeError) as exc:
+        raise ZenohConfigError(option, f"cannot set {key} to {value!r}: {exc}") from None
+
+
+def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), listen: Iterable[str] = (),
+                config_file: str | Path | None = None, scouting: bool = False,
+                extra_json5: Mapping[str, Any] | None = None) -> zenoh.Config:
+    """Build a Zenoh configuration.
+
+    Parameters
+    ----------
+    mode : {"peer", "client"} or None, default "peer"
+        Session mode; None keeps the configuration file's (or Zenoh's default).
+    connect, listen : iterable of str
+        Endpoints to connect to / listen on; empty keeps the file's (or Zenoh's default).
+    config_file : path, optional
+        A Zenoh JSON5 configuration file, loaded first; everything else applies on top.
+    scouting : bool, default False
+        Leave multicast scouting and gossip as configured (Zenoh enables them by default);
+        when False both are switched off.
+    extra_json5 : mapping, optional
+        Further settings as ``{"key/path": python_value}``, applied last.
+
+    Returns
+    -------
+    zenoh.Config
+
+    Raises
+    ------
+    ZenohConfigError
+        For an unreadable file, an unknown mode, a malformed endpoint or a setting Zenoh refuses;
+        ``option`` names the command-line option it came from.
+    """
+    if config_file is not None:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ZenohConfigError("--config", f"{str(path)!r} is not a file")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except (zenoh.ZError, ValueError) as exc:
+            raise ZenohConfigError("--config", f"cannot load {str(path)!r}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    if mode is not None:
+        if mode not in MODES:
+            raise ZenohConfigError("--mode", f"got {mode!r}, expected one of {', '.join(MODES)}")
+        _insert(conf, "mode", mode, "--mode")
+    for option, key, endpoints in (("--connect", "connect/endpoints", connect),
+                                   ("--listen", "listen/endpoints", listen)):
+        endpoints = list(endpoints)
+        for endpoint in endpoints:
+            try:
+                parse_endpoint(endpoint)
+            except ValueError as exc:
+                raise ZenohConfigError(option, str(exc)) from None
+        if endpoints:
+            _insert(conf, key, endpoints, option)
+    if not scouting:
+        _insert(conf, "scouting/multicast/enabled", False, "--scouting")
+        _insert(conf, "scouting/gossip/enabled", False, "--scouting")
+    for key, value in (extra_json5 or {}).items():
+        _insert(conf, key, value, key)
+    return conf
+
+
+def _endpoint_argument(text: str) -> str:
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _config_file_argument(text: str) -> str:
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a file")
+    return text
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add ``--mode``, ``--listen``, ``--connect``, ``--config`` and ``--scouting`` to ``parser``.
+
+    Malformed endpoints and missing files are refused by argparse itself (exit 2, naming the
+    option).
+    """
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--mode", choices=MODES, default=None,
+                       help="Zenoh session mode (default: peer, or the config file's)")
+    group.add_argument("--listen", action="append", default=[], type=_endpoint_argument, metavar="ENDPOINT",
+                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    group.add_argument("--connect", action="append", default=[], type=_endpoint_argument, metavar="ENDPOINT",
+                       help="endpoint to connect to, e.g. tcp/192.0.2.10:7447 (repeatable)")
+    group.add_argument("--config", type=_config_file_argument, default=None, metavar="FILE.json5",
+                       help="Zenoh JSON5 configuration file (TLS, auth, ...); the options above apply on top")
+    group.add_argument("--scouting", action="store_true",
+                       help="enable multicast scouting and gossip (off by default)")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """Build the configuration from options added by :func:`add_zenoh_arguments`.
+
+    Raises
+    ------
+    ZenohConfigError
+        As :func:`make_config`.
+    """
+    mode = args.mode
+    if mode is None and args.config is None:
+        mode = "peer"
+    return make_config(mode=mode, connect=args.connect, listen=args.listen, config_file=args.config,
+                       scouting=args.scouting)

@@ -1,0 +1,592 @@
+"""How the orchestrator talks to a controller: in-process, or over Zenoh to the controller service.
+
+:class:`ControllerLink` is the one interface the master loop drives. :class:`InprocLink` runs
+the law in this process (the reference for bit-identity checks); :class:`ZenohLink` runs one
+session of the controller service (``controller_service.service``) over Zenoh, following
+``docs/protocol.md``. :class:`EmbeddedService` starts the service as a subprocess on a free
+loopback port, for tests, benchmarks and single-machine runs.
+
+A lockstep :meth:`ZenohLink.step` is on the hot path (thousands per second), so it waits for
+its command with a blocking ``recv()`` on a Zenoh channel handler: of the primitives measured
+(``threading.Event``, ``threading.Lock`` or ``queue.SimpleQueue`` fed by a callback, channel
+``recv()`` or a ``try_recv()`` spin) ``recv()`` wakes up fastest, because the Zenoh thread
+hands the sample straight to the waiting thread instead of through a Python callback thread.
+It is a ring channel, which never blocks the Zenoh thread that feeds it. ``recv()`` has no
+timeout, so a watchdog thread wakes the waiter with a session-local empty sample on the
+command key when the step timeout passes; the liveliness and error callbacks do the same.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from controller_service.laws import GainError, make_law
+from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, Command,
+                                         ProtocolError, ServiceKeys, SessionKeys, decode_command,
+                                         encode_measurement)
+from controller_service.robot import ReferenceSample, RobotGeometry
+from controller_service.session import TIMINGS, field_of_error
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = [
+    "LinkError", "ControllerTimeout", "ControllerLost", "ControllerLink", "InprocLink", "ZenohLink",
+    "EmbeddedService", "open_zenoh_session",
+]
+
+
+class LinkError(RuntimeError):
+    """A controller link failed.
+
+    Attributes
+    ----------
+    code : str or None
+        The service's error code (``docs/protocol.md``), where it sent one.
+    field : str or None
+        The request or record field the service named.
+    seq : int or None
+        The measurement ``seq`` an error document referred to.
+    """
+
+    def __init__(self, message: str, *, code: str | None = None, field: str | None = None,
+                 seq: int | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.field = field
+        self.seq = seq
+
+
+class ControllerTimeout(LinkError):
+    """No command (or control-plane reply) arrived within the timeout."""
+
+
+class ControllerLost(LinkError):
+    """The service's liveliness token vanished: the service died or the network parted."""
+
+
+def _error_from_document(error: Any, default_code: str) -> LinkError:
+    if not isinstance(error, dict):
+        return LinkError(f"malformed error document: {error!r}", code=default_code)
+    field = error.get("field")
+    message = error.get("message", "")
+    text = f"{field}: {message}" if field else str(message)
+    return LinkError(text, code=error.get("code", default_code), field=field, seq=error.get("seq"))
+
+
+class ControllerLink(ABC):
+    """One control session. Context manager (close on exit).
+
+    Lockstep use: :meth:`open`, then :meth:`step` per control step. Real-time use:
+    :meth:`open` with ``timing="realtime"``, then :meth:`publish` measurements and read the
+    freshest command with :meth:`latest`.
+    """
+
+    @abstractmethod
+    def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
+             timing: str = "lockstep") -> None:
+        """Open the session.
+
+        Raises
+        ------
+        LinkError
+            If the law, its gains or the geometry are refused; the message starts with the field.
+        """
+
+    @abstractmethod
+    def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
+        """One lockstep round trip: the command (v1, v2) for step k and the law's diagnostics."""
+
+    @abstractmethod
+    def publish(self, k: int, q: tuple, ref: tuple) -> None:
+        """Real time: send a measurement without waiting."""
+
+    @abstractmethod
+    def latest(self) -> tuple[Command, int] | None:
+        """Real time: the freshest command and its receive time (``time.perf_counter_ns()``), or None."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Close the session; idempotent."""
+
+    def __enter__(self) -> "ControllerLink":
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+
+def _check_timing(timing: str) -> None:
+    if timing not in TIMINGS:
+        raise LinkError(f"timing: got {timing!r}, expected one of {', '.join(TIMINGS)}",
+                        code="bad_field", field="timing")
+
+
+class InprocLink(ControllerLink):
+    """The law in this process: :meth:`step` is ``law.step``.
+
+    Inputs are converted to Python floats first, as the wire would convert them to doubles,
+    so results are bit-identical to a :class:`ZenohLink` session of the same law.
+    """
+
+    def __init__(self) -> None:
+        self.law = None
+        self._seq = 0
+        self._latest: tuple[Command, int] | None = None
+
+    def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
+             timing: str = "lockstep") -> None:
+        _check_timing(timing)
+        try:
+            self.law = make_law(kind, gains, geometry, h)
+        except (GainError, ValueError) as exc:
+            field, message = field_of_error(exc)
+            raise LinkError(f"{field}: {message}" if field else message, code="bad_field", field=field) from None
+        self._seq = 0
+        self._latest = None
+
+    def _law(self):
+        if self.law is None:
+            raise LinkError("the link is not open")
+        return self.law
+
+    def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
+        law = self._law()
+        if reset:
+            law.reset()
+        v1, v2 = law.step(int(k), tuple(map(float, q)), ReferenceSample._make(map(float, ref)))
+        return v1, v2, law.diagnostics
+
+    def publish(self, k: int, q: tuple, ref: tuple) -> None:
+        v1, v2, diagnostics = self.step(k, q, ref)
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._latest = (Command(seq=self._seq, k=int(k), v=(v1, v2), diagnostics=diagnostics), time.perf_counter_ns())
+
+    def latest(self) -> tuple[Command, int] | None:
+        return self._latest
+
+    def close(self) -> None:
+        self.law = None
+
+
+class ZenohLink(ControllerLink):
+    """One session of the controller service over Zenoh.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open Zenoh session reaching the service; it may be shared by several links (and
+        threads, one link per thread). The link never closes it.
+    service_id : str, default "default"
+        The service instance (``--id`` of the service).
+    step_timeout : float, default 0.5
+        Seconds :meth:`step` waits for its command before raising :class:`ControllerTimeout`.
+    open_timeout : float, default 5.0
+        Seconds :meth:`open` waits for the control-plane reply.
+    prefix : str
+        Key prefix (``KEY_PREFIX``).
+
+    Notes
+    -----
+    Call :meth:`step` and :meth:`close` from the same thread.
+    """
+
+    def __init__(self, session: "zenoh.Session", service_id: str = "default", *, step_timeout: float = 0.5,
+                 open_timeout: float = 5.0, prefix: str = KEY_PREFIX) -> None:
+        import zenoh   # the in-process link must not need zenoh
+
+        self._z = zenoh
+        self._session = session
+        self.service_keys = ServiceKeys(service_id, prefix)
+        self.step_timeout = float(step_timeout)
+        self.open_timeout = float(open_timeout)
+        self.sid: str | None = None
+        self.keys: SessionKeys | None = None
+        self.timing: str | None = None
+        self._seq = 0
+        self._closed = False
+        self._lost = False
+        self._errors: collections.deque[dict] = collections.deque(maxlen=256)
+        self._latest: tuple[Command, int] | None = None
+        self._meas_pub = None
+        self._cmd_sub = None
+        self._err_sub = None
+        self._alive_sub = None
+        self._recv = None
+        # perf_counter_ns() when step() started waiting, 0 when it is not waiting; read by the watchdog.
+        self._waiting_since = 0
+        self._wake_pending = False
+        self._watchdog: threading.Thread | None = None
+        self._watchdog_stop = threading.Event()
+
+    # -- control plane ------------------------------------------------------------------------
+
+    def _control(self, request: dict, timeout: float) -> dict | None:
+        replies = self._session.get(self.service_keys.control, payload=json.dumps(request), timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    return json.loads(reply.ok.payload.to_bytes())
+                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                    raise LinkError(f"malformed control-plane reply: {exc}", code="bad_request") from None
+        return None
+
+    def request(self, request: dict, timeout: float | None = None) -> dict:
+        """Send a control-plane document to the service and return its reply (``list``, ``health``).
+
+        Raises
+        ------
+        ControllerTimeout
+            If no service answered within ``timeout`` (default ``open_timeout``).
+        """
+        timeout = self.open_timeout if timeout is None else timeout
+        reply = self._control(request, timeout)
+        if reply is None:
+            raise ControllerTimeout(f"no controller service answered on {self.service_keys.control} "
+                                    f"within {timeout:g} s", code="no_service")
+        return reply
+
+    def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
+             timing: str = "lockstep", period: float | None = None) -> None:
+        """Open a session on the service (``period``: real-time tick period in s, default 1 ms)."""
+        if self.sid is not None or self._closed:
+            raise LinkError("this link is already open or closed; use a new ZenohLink")
+        _check_timing(timing)
+        request: dict[str, Any] = {
+            "op": "open", "version": PROTOCOL_VERSION,
+            "controller": {"kind": kind, "gains": gains},
+            "robot": {"l": geometry.l, "delta": geometry.delta, "phi_max": geometry.phi_max},
+            "h": h, "timing": timing,
+        }
+        if period is not None:
+            request["period"] = period
+        reply = self.request(request)
+        if not reply.get("ok"):
+            raise _error_from_document(reply.get("error"), "bad_request")
+        z = self._z
+        self.sid = reply["session"]
+        self.keys = SessionKeys(**reply["keys"])
+        self.timing = timing
+        session = self._session
+        self._alive_sub = session.liveliness().declare_subscriber(self.service_keys.alive, self._on_liveliness,
+                                                                  history=True)
+        self._err_sub = session.declare_subscriber(self.keys.err, self._on_error)
+        if timing == "lockstep":
+            # A ring channel never blocks the Zenoh thread feeding it (a FIFO does when full).
+            self._cmd_sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(256))
+            self._recv = self._cmd_sub.recv
+            self._watchdog = threading.Thread(target=self._watch, name=f"link-watchdog-{self.sid[:8]}",
+                                              daemon=True)
+            self._watchdog.start()
+        else:
+            self._cmd_sub = session.declare_subscriber(self.keys.cmd, self._on_realtime_command)
+        self._meas_pub = session.declare_publisher(self.keys.meas, express=True, priority=z.Priority.REAL_TIME,
+                                                   congestion_control=z.CongestionControl.BLOCK)
+
+    # -- wake-ups -----------------------------------------------------------------------------
+
+    def _wake(self) -> None:
+        """Wake a step() blocked in recv(): an empty sample, delivered to this session only.
+
+        Only while a step waits, and at most once per step, so a flood of error documents
+        cannot fill the channel with wake-ups.
+        """
+        if self._waiting_since and not self._wake_pending and self.timing == "lockstep" and not self._closed:
+            self._wake_pending = True
+            try:
+                self._session.put(self.keys.cmd, b"", allowed_destination=self._z.Locality.SESSION_LOCAL)
+            except self._z.ZError:
+                pass   # the Zenoh session is closing; nobody is left to wake
+
+    def _on_liveliness(self, sample: "zenoh.Sample") -> None:
+        if sample.kind == self._z.SampleKind.DELETE:
+            self._lost = True
+            self._wake()
+
+    def _on_error(self, sample: "zenoh.Sample") -> None:
+        try:
+            doc = json.loads(sample.payload.to_bytes())
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            doc = {"code": "bad_request", "message": "malformed error document from the service"}
+        if not isinstance(doc, dict):
+            doc = {"code": "bad_request", "message": f"malformed error document: {doc!r}"}
+        self._errors.append(doc)
+        self._wake()
+
+    def _on_realtime_command(self, sample: "zenoh.Sample") -> None:
+        try:
+            command = decode_command(sample.payload.to_bytes())
+        except ProtocolError:
+            return   # not a command record; nothing the service sends
+        self._latest = (command, time.perf_counter_ns())
+
+    def _watch(self) -> None:
+        interval = min(0.1, max(0.01, self.step_timeout / 10))
+        timeout_ns = int(self.step_timeout * 1e9)
+        stop = self._watchdog_stop
+        woken_for = 0
+        while not stop.wait(interval):
+            since = self._waiting_since
+            if since and since != woken_for and time.perf_counter_ns() - since >= timeout_ns:
+                woken_for = since
+                self._wake()
+
+    def _raise_pending(self, seq: int | None) -> None:
+        """Raise for a lost service, or for an error document about measurement ``seq``.
+
+        With ``seq`` None (real time) any pending error document raises. In lockstep only the
+        current step's does: others are about earlier, abandoned steps or about records this
+        link did not send, and must not fail a healthy step.
+        """
+        if self._lost:
+            raise ControllerLost(f"controller service {self.service_keys.service_id!r} is gone "
+                                 f"(liveliness token {self.service_keys.alive} vanished)", code="lost")
+        while self._errors:
+            doc = self._errors.popleft()
+            if seq is None or doc.get("seq") == seq:
+                raise _error_from_document(doc, "bad_request")
+
+    # -- data plane ---------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._meas_pub is None or self._closed:
+            raise LinkError("the link is not open")
+
+    def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
+        if self._recv is None or self._closed:
+            raise LinkError("the link is not open for lockstep")
+        if self._lost:
+            self._raise_pending(None)
+        seq = self._seq = (self._seq + 1) & 0xFFFFFFFF
+        started = time.perf_counter_ns()
+        self._wake_pending = False
+        self._waiting_since = started
+        if self._lost:   # lost between the check above and now: no wake-up would come
+            self._waiting_since = 0
+            self._raise_pending(None)
+        self._meas_pub.put(encode_measurement(seq, k, q, ref, FLAG_RESET if reset else 0))
+        recv = self._recv
+        try:
+            while True:
+                payload = recv().payload.to_bytes()
+                if len(payload) == COMMAND_SIZE:
+                    try:
+                        command = decode_command(payload)
+                    except ProtocolError:
+                        continue   # not a command record
+                    if command.seq == seq:
+                        return command.v[0], command.v[1], command.diagnostics
+                    continue   # a stale command of an earlier, timed-out step
+                # An empty sample is a wake-up: find out why.
+                self._wake_pending = False
+                self._raise_pending(seq)
+                if self._closed:
+                    raise LinkError("the link was closed while waiting")
+                if time.perf_counter_ns() - started >= self.step_timeout * 1e9:
+                    raise ControllerTimeout(f"no command for seq {seq} (k={k}) within {self.step_timeout:g} s "
+                                            f"from service {self.service_keys.service_id!r}", code="timeout",
+                                            seq=seq)
+        finally:
+            self._waiting_since = 0
+
+    def publish(self, k: int, q: tuple, ref: tuple) -> None:
+        """Send a measurement without waiting; raises pending errors of earlier ones.
+
+        Raises
+        ------
+        ControllerLost
+            If the service's liveliness token vanished.
+        LinkError
+            For an error document the service sent since the last call.
+        """
+        self._check_open()
+        self._raise_pending(None)
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._meas_pub.put(encode_measurement(self._seq, k, q, ref))
+
+    def latest(self) -> tuple[Command, int] | None:
+        return self._latest
+
+    @property
+    def lost(self) -> bool:
+        """True once the service's liveliness token vanished."""
+        return self._lost
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._wake()   # a step blocked in another thread gets out (and finds the link closed)
+        self._closed = True
+        self._watchdog_stop.set()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=1.0)
+        if self.sid is not None and not self._lost and not self._session.is_closed():
+            try:
+                self._control({"op": "close", "session": self.sid}, timeout=0.5)
+            except (LinkError, self._z.ZError):
+                pass   # best effort: the service forgets sessions on shutdown anyway
+        for entity in (self._meas_pub, self._cmd_sub, self._err_sub, self._alive_sub):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except self._z.ZError:
+                    pass   # the Zenoh session was closed first: already undeclared
+        self._meas_pub = self._cmd_sub = self._err_sub = self._alive_sub = None
+        self._recv = None
+
+
+def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":
+    """Open a Zenoh session (so callers need not import zenoh)."""
+    import zenoh
+
+    return zenoh.open(config)
+
+
+def _free_loopback_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class EmbeddedService:
+    """Start ``python -m controller_service`` as a subprocess on a free loopback TCP port.
+
+    :meth:`start` returns once the service's liveliness token is visible. Its log (stdout and
+    stderr) is kept in :attr:`log_lines`. Connect with ``make_config(mode="peer", connect=[endpoint])``.
+
+    Parameters
+    ----------
+    service_id : str, optional
+        Service id; default a random ``embedded-XXXXXXXX``.
+    python : str
+        Interpreter to run the service with.
+    extra_args : sequence of str
+        More command-line options for the service.
+    ready_timeout : float, default 20.0
+        Seconds to wait for the service to be ready.
+    """
+
+    def __init__(self, *, service_id: str | None = None, python: str = sys.executable,
+                 extra_args: Sequence[str] = (), ready_timeout: float = 20.0) -> None:
+        self.service_id = service_id or f"embedded-{secrets.token_hex(4)}"
+        self.python = python
+        self.extra_args = tuple(extra_args)
+        self.ready_timeout = ready_timeout
+        self.endpoint = ""
+        self.process: subprocess.Popen | None = None
+        self.log_lines: collections.deque[str] = collections.deque(maxlen=20_000)
+        self._ready = threading.Event()
+        self._reader: threading.Thread | None = None
+
+    @property
+    def pid(self) -> int:
+        if self.process is None:
+            raise LinkError("the service is not started")
+        return self.process.pid
+
+    def output(self) -> str:
+        """The service's log so far."""
+        return "\n".join(self.log_lines)
+
+    def _read_output(self, stream) -> None:
+        for line in stream:
+            line = line.rstrip("\n")
+            self.log_lines.append(line)
+            if "wmr-controller ready" in line:
+                self._ready.set()
+        stream.close()
+
+    def _spawn(self) -> bool:
+        self.endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+        command = [self.python, "-m", "controller_service", "--id", self.service_id, "--listen", self.endpoint,
+                   *self.extra_args]
+        self._ready.clear()
+        self.process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self._reader = threading.Thread(target=self._read_output, args=(self.process.stdout,),
+                                        name=f"service-log-{self.service_id}", daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + self.ready_timeout
+        while not self._ready.wait(0.05):
+            if self.process.poll() is not None:
+                self._reader.join(timeout=1.0)
+                return False
+            if time.monotonic() > deadline:
+                self.stop()
+                raise ControllerTimeout(f"the controller service did not get ready within {self.ready_timeout:g} s:\n"
+                                        + self.output(), code="timeout")
+        return True
+
+    def _wait_for_token(self, deadline: float) -> None:
+        import zenoh
+
+        from controller_service.zenoh_config import make_config
+
+        alive = ServiceKeys(self.service_id).alive
+        with zenoh.open(make_config(mode="client", connect=[self.endpoint])) as probe:
+            while time.monotonic() < deadline:
+                if any(reply.ok is not None for reply in probe.liveliness().get(alive, timeout=1.0)):
+                    return
+                time.sleep(0.05)
+        self.stop()
+        raise ControllerTimeout(f"no liveliness token on {alive} within {self.ready_timeout:g} s", code="timeout")
+
+    def start(self) -> "EmbeddedService":
+        """Start the service and wait for its liveliness token.
+
+        Raises
+        ------
+        LinkError
+            If the service exits before it is ready (its log is in the message).
+        ControllerTimeout
+            If it is not ready within ``ready_timeout``.
+        """
+        if self.process is not None and self.process.poll() is None:
+            return self
+        deadline = time.monotonic() + self.ready_timeout
+        for _attempt in range(3):   # the free port may be taken between probing and binding
+            if self._spawn():
+                self._wait_for_token(deadline)
+                return self
+        raise LinkError(f"the controller service exited with {self.process.returncode}:\n{self.output()}",
+                        code="service_failed")
+
+    def stop(self, timeout: float = 5.0) -> int:
+        """SIGTERM, wait up to ``timeout``, SIGKILL if needed; returns the exit code."""
+        process = self.process
+        if process is None:
+            raise LinkError("the service was never started")
+        if process.poll() is None:
+            try:
+                process.send_signal(signal.SIGCONT)   # a stopped process cannot act on SIGTERM
+                process.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        if self._reader is not None:
+            self._reader.join(timeout=2.0)
+        return process.returncode
+
+    def __enter__(self) -> "EmbeddedService":
+        return self.start()
+
+    def __exit__(self, *exc_info: Any) -> None:
+        if self.process is not None:
+            self.stop()

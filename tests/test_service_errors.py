@@ -1,0 +1,265 @@
+"""Malformed input to the controller service: every case answered, nobody else affected.
+
+A healthy lockstep session runs in a background thread through the whole module's abuse and
+must end bit-identical to a solo in-process run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import secrets
+import struct
+import threading
+
+import pytest
+import zenoh
+
+from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, encode_measurement
+from controller_service.robot import RobotGeometry
+from orchestration.links import InprocLink, LinkError, ZenohLink, open_zenoh_session
+
+try:
+    from ._zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, client_config, closed_loop,
+                                 control, plant_step, reference, running_service, wait_until)
+except ImportError:   # tests/ is not a package
+    from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, client_config, closed_loop, control,
+                                plant_step, reference, running_service, wait_until)
+
+Q = (-2.0, -1.0, math.atan(math.pi), 0.0)
+REF = (0.0, 1.0, 0.0, 0.0, 0.0, math.pi, 0.0, -math.pi ** 3)
+
+
+@pytest.fixture(scope="module")
+def service():
+    with running_service() as embedded:
+        yield embedded
+
+
+@pytest.fixture(scope="module")
+def zsession(service):
+    with open_zenoh_session(client_config(service.endpoint)) as session:
+        yield session
+
+
+@pytest.fixture(scope="module")
+def healthy(zsession, service):
+    """A lockstep session stepping in the background until the module's last test stops it."""
+    outcome: dict = {"results": []}
+    started = threading.Event()
+    stop = threading.Event()
+
+    def drive() -> None:
+        results = outcome["results"]
+        try:
+            with ZenohLink(zsession, service.service_id) as link:
+                link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+                started.set()
+                q = START
+                k = 0
+                while not stop.is_set():
+                    v1, v2, diagnostics = link.step(k, q, reference(k * H))
+                    results.append((v1, v2, diagnostics))
+                    q = plant_step(q, v1, v2)
+                    k += 1
+        except BaseException as exc:   # reported by the final test
+            outcome["error"] = exc
+            started.set()
+
+    thread = threading.Thread(target=drive, name="healthy-session")
+    thread.start()
+    assert started.wait(10)
+    yield thread, stop, outcome
+    stop.set()
+    thread.join(timeout=60)
+
+
+@pytest.fixture()
+def victim(zsession, service, healthy):
+    """An open lockstep session whose meas key the test writes garbage to."""
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        collector = ErrorCollector(zsession, link.keys.err)
+        publisher = zsession.declare_publisher(link.keys.meas)
+        yield link, publisher, collector
+        publisher.undeclare()
+        collector.close()
+
+
+def _with_byte(record: bytes, offset: int, value: int) -> bytes:
+    return record[:offset] + bytes([value]) + record[offset + 1:]
+
+
+def _with_double(record: bytes, index: int, value: float) -> bytes:
+    offset = 16 + 8 * index
+    return record[:offset] + struct.pack("<d", value) + record[offset + 8:]
+
+
+GOOD = encode_measurement(77, 5, Q, REF)
+
+BAD_RECORDS = [
+    ("short", GOOD[:50], "bad_length", None, 77),
+    ("tiny", GOOD[:5], "bad_length", None, None),
+    ("long", GOOD + b"\x00", "bad_length", None, 77),
+    ("empty", b"", "bad_length", None, None),
+    ("version", _with_byte(GOOD, 0, PROTOCOL_VERSION + 1), "bad_version", None, 77),
+    ("kind", _with_byte(GOOD, 1, MEASUREMENT + 1), "bad_kind", None, 77),
+    ("nan_x", _with_double(GOOD, 0, math.nan), "not_finite", "x", 77),
+    ("inf_phi", _with_double(GOOD, 3, math.inf), "not_finite", "phi", 77),
+    ("minus_inf_ref", _with_double(GOOD, 9, -math.inf), "not_finite", "ref.dy", 77),
+]
+
+
+@pytest.mark.parametrize("name, payload, code, field, seq", BAD_RECORDS, ids=[case[0] for case in BAD_RECORDS])
+def test_malformed_measurement_is_answered_on_the_err_key(victim, name, payload, code, field, seq):
+    link, publisher, collector = victim
+    publisher.put(payload)
+    documents = collector.wait_for(1)
+    assert len(documents) == 1, documents
+    document = documents[0]
+    assert document["code"] == code
+    assert document.get("field") == field
+    assert document.get("seq") == seq
+    assert document["message"]
+    # The session carries on: its next step is answered as if nothing happened.
+    with InprocLink() as solo:
+        solo.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
+
+
+def test_an_error_for_the_current_step_raises_link_error(zsession, service, healthy):
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        with pytest.raises(LinkError, match="not finite") as caught:
+            link.step(0, (math.nan, 0.0, 0.0, 0.0), REF)
+        assert caught.value.code == "not_finite" and caught.value.field == "x"
+        with InprocLink() as solo:   # and the session still works
+            solo.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+            assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
+
+
+def test_unknown_session_is_answered_on_its_err_key(zsession, service, healthy):
+    sid = secrets.token_hex(16)
+    base = f"wmr/ctl/{service.service_id}/session/{sid}"
+    collector = ErrorCollector(zsession, f"{base}/err")
+    try:
+        zsession.put(f"{base}/meas", encode_measurement(12, 0, Q, REF))
+        documents = collector.wait_for(1)
+    finally:
+        collector.close()
+    assert documents == [{"code": "unknown_session", "message": f"no open session {sid!r}", "field": "session",
+                          "seq": 12}]
+
+
+def test_a_flood_of_garbage_is_answered_but_logged_sparingly(zsession, service, victim):
+    link, _, collector = victim
+    # BLOCK so that every packet reaches the service; its error documents may be dropped
+    # under the flood (the err publisher is DROP), which is the point of that choice.
+    flood = zsession.declare_publisher(link.keys.meas, congestion_control=zenoh.CongestionControl.BLOCK)
+    for i in range(10_000):
+        flood.put(b"garbage %d" % i)
+    flood.undeclare()
+
+    def errors_counted() -> int:
+        return link.request({"op": "health"})["sessions"][link.sid]["errors"]
+
+    assert wait_until(lambda: errors_counted() >= 10_000, timeout=30), errors_counted()
+    assert errors_counted() == 10_000
+    assert collector.documents, "no error document arrived at all"
+    assert {document["code"] for document in collector.documents} == {"bad_length"}
+    flood_lines = [line for line in service.log_lines if link.sid in line and "bad_length" in line]
+    assert 10 <= len(flood_lines) <= 30   # the first 10, then every 1000th
+    # The flooded session itself still works.
+    with InprocLink() as solo:
+        solo.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
+
+
+def test_reset_flag_on_a_bad_record_does_not_reset(victim):
+    link, publisher, collector = victim
+    with InprocLink() as solo:
+        solo.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        expected = closed_loop(solo, 6)
+    first = closed_loop(link, 3)
+    publisher.put(_with_double(encode_measurement(1, 0, Q, REF, FLAG_RESET), 2, math.nan))
+    assert collector.wait_for(1)[0]["code"] == "not_finite"
+    q = START
+    for v1, v2, _ in first:
+        q = plant_step(q, v1, v2)
+    rest = closed_loop(link, 3, k0=3, q0=q)
+    # Same as an uninterrupted run: the rejected record's reset flag was not acted on.
+    assert bits(first + rest) == bits(expected)
+
+
+def _open_request(**overrides) -> dict:
+    request = {"op": "open", "version": 1, "controller": {"kind": "hc", "gains": None},
+               "robot": {"l": 0.5, "delta": 0.3, "phi_max": 1.45}, "h": 0.001, "timing": "lockstep"}
+    request.update(overrides)
+    return request
+
+
+BAD_CONTROL = [
+    ("not_json", b"{not json", "bad_request", None),
+    ("not_utf8", b"\xff\xfe", "bad_request", None),
+    ("array", b"[1, 2]", "bad_request", None),
+    ("no_op", json.dumps({"version": 1}), "bad_request", "op"),
+    ("unknown_op", json.dumps({"op": "explode"}), "bad_request", "op"),
+    ("bad_version", json.dumps(_open_request(version=2)), "bad_version", "version"),
+    ("no_version", json.dumps({k: v for k, v in _open_request().items() if k != "version"}), "bad_version", "version"),
+    ("bad_gain", json.dumps(_open_request(controller={"kind": "hc", "gains": {"beta2": -1.0}})),
+     "bad_field", "controller.gains.beta2"),
+    ("unknown_gain", json.dumps(_open_request(controller={"kind": "hc", "gains": {"nope": 1.0}})),
+     "bad_field", "controller.gains.nope"),
+    ("gain_not_number", json.dumps(_open_request(controller={"kind": "fc", "gains": {"kp1": "x"}})),
+     "bad_field", "controller.gains.kp1"),
+    ("unknown_kind", json.dumps(_open_request(controller={"kind": "pid"})), "bad_field", "controller.kind"),
+    ("no_controller", json.dumps({k: v for k, v in _open_request().items() if k != "controller"}),
+     "bad_field", "controller"),
+    ("bad_robot_l", json.dumps(_open_request(robot={"l": -0.5})), "bad_field", "robot.l"),
+    ("bad_robot_phi_max", json.dumps(_open_request(robot={"phi_max": 2.0})), "bad_field", "robot.phi_max"),
+    ("unknown_robot_field", json.dumps(_open_request(robot={"wheels": 4})), "bad_field", "robot.wheels"),
+    ("bad_h", json.dumps(_open_request(h=0)), "bad_field", "h"),
+    ("bad_timing", json.dumps(_open_request(timing="sometimes")), "bad_field", "timing"),
+    ("bad_period", json.dumps(_open_request(timing="realtime", period=-1)), "bad_field", "period"),
+    ("close_unknown", json.dumps({"op": "close", "session": "0" * 32}), "unknown_session", "session"),
+]
+
+
+@pytest.mark.parametrize("name, payload, code, field", BAD_CONTROL, ids=[case[0] for case in BAD_CONTROL])
+def test_bad_control_request_is_answered_with_an_error_naming_it(zsession, service, healthy, name, payload,
+                                                                  code, field):
+    reply = control(zsession, service.service_id, payload)
+    assert reply["ok"] is False
+    assert reply["error"]["code"] == code
+    assert reply["error"].get("field") == field
+    assert reply["error"]["message"]
+
+
+def test_link_open_raises_link_error_naming_the_field(zsession, service, healthy):
+    with pytest.raises(LinkError, match=r"^controller\.gains\.beta2: got -1\.0, expected > 0$") as caught:
+        with ZenohLink(zsession, service.service_id) as link:
+            link.open(kind="hc", gains={"beta2": -1.0}, geometry=GEOMETRY, h=H)
+    assert caught.value.code == "bad_field" and caught.value.field == "controller.gains.beta2"
+    with pytest.raises(LinkError, match=r"^controller\.kind: got 'pid'"):
+        with ZenohLink(zsession, service.service_id) as link:
+            link.open(kind="pid", gains=None, geometry=GEOMETRY, h=H)
+    with pytest.raises(LinkError, match=r"^h: got -0\.001"):
+        with ZenohLink(zsession, service.service_id) as link:
+            link.open(kind="fc", gains=None, geometry=RobotGeometry(), h=-0.001)
+    # The in-process link reports the same way.
+    with pytest.raises(LinkError, match=r"^controller\.gains\.beta2: got -1\.0, expected > 0$"):
+        InprocLink().open(kind="hc", gains={"beta2": -1.0}, geometry=GEOMETRY, h=H)
+
+
+def test_zz_healthy_session_was_unaffected(healthy):
+    """Runs last in this module: the background session ended bit-identical to a solo run."""
+    thread, stop, outcome = healthy
+    stop.set()
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    assert "error" not in outcome, outcome.get("error")
+    results = outcome["results"]
+    assert len(results) > 100   # it really ran alongside the other tests
+    with InprocLink() as solo:
+        solo.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        assert bits(results) == bits(closed_loop(solo, len(results)))

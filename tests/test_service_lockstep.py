@@ -1,0 +1,159 @@
+"""Lockstep sessions of the controller service over real Zenoh on loopback.
+
+One service subprocess for the module; every test opens its own sessions on it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from orchestration.links import InprocLink, LinkError, ZenohLink, open_zenoh_session
+
+try:
+    from ._zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, running_service
+except ImportError:   # tests/ is not a package
+    from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, running_service
+
+
+@pytest.fixture(scope="module")
+def service():
+    with running_service() as embedded:
+        yield embedded
+
+
+@pytest.fixture(scope="module")
+def zsession(service):
+    with open_zenoh_session(client_config(service.endpoint)) as session:
+        yield session
+
+
+def inproc_run(kind: str, gains: dict | None, steps: int, **kwargs) -> list[tuple]:
+    with InprocLink() as link:
+        link.open(kind=kind, gains=gains, geometry=GEOMETRY, h=H)
+        return closed_loop(link, steps, **kwargs)
+
+
+def zenoh_run(zsession, service, kind: str, gains: dict | None, steps: int, **kwargs) -> list[tuple]:
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind=kind, gains=gains, geometry=GEOMETRY, h=H)
+        return closed_loop(link, steps, **kwargs)
+
+
+def test_hc_20_s_run_is_bit_identical_to_in_process(zsession, service):
+    steps = 20_000   # 20 s at h = 1 ms
+    remote = zenoh_run(zsession, service, "hc", None, steps)
+    local = inproc_run("hc", None, steps)
+    assert len(remote) == len(local) == steps
+    # Bit-identical commands and diagnostics, NaN-aware (compare the IEEE bits).
+    assert bits(remote) == bits(local)
+    # The run really tracked something: commands change and diagnostics are defined for HC.
+    assert remote[0][:2] != remote[-1][:2]
+    assert all(value == value for value in remote[-1][2])   # HC defines all ten diagnostics
+
+
+@pytest.mark.parametrize("kind", ["fc", "ftc"])
+def test_other_laws_are_bit_identical_too(zsession, service, kind):
+    remote = zenoh_run(zsession, service, kind, None, 2000)
+    local = inproc_run(kind, None, 2000)
+    assert bits(remote) == bits(local)
+
+
+CONCURRENT = [
+    ("hc", None), ("fc", None), ("ftc", None), ("hc", {"beta2": 600.0}),
+    ("fc", {"kp1": 100.0}), ("hc", {"ko1": 80.0}), ("ftc", {"k4": 4.0}), ("fc", None),
+]
+
+
+def test_eight_concurrent_sessions_equal_their_solo_runs(zsession, service):
+    steps = 1500
+    results: dict[int, list[tuple]] = {}
+    failures: list[BaseException] = []
+    barrier = threading.Barrier(len(CONCURRENT))
+
+    def drive(index: int, kind: str, gains: dict | None) -> None:
+        try:
+            with ZenohLink(zsession, service.service_id) as link:
+                link.open(kind=kind, gains=gains, geometry=GEOMETRY, h=H)
+                barrier.wait(timeout=10)
+                results[index] = closed_loop(link, steps)
+        except BaseException as exc:   # re-raised in the test thread below
+            failures.append(exc)
+
+    threads = [threading.Thread(target=drive, args=(i, kind, gains)) for i, (kind, gains) in enumerate(CONCURRENT)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    assert not failures, failures
+    assert sorted(results) == list(range(len(CONCURRENT)))
+    for index, (kind, gains) in enumerate(CONCURRENT):
+        assert bits(results[index]) == bits(inproc_run(kind, gains, steps)), (index, kind, gains)
+    # Different gains really give different commands (the sessions did not share a law).
+    assert bits(results[0]) != bits(results[3])
+
+
+def test_reset_flag_makes_the_law_behave_as_fresh(zsession, service):
+    fresh = zenoh_run(zsession, service, "hc", None, 300)
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        before = closed_loop(link, 500)
+        after_reset = closed_loop(link, 300, reset_at=0)
+        again = closed_loop(link, 300)   # no reset: the state carries on from the last run
+    assert bits(after_reset) == bits(fresh)
+    assert bits(before[:300]) == bits(fresh)
+    assert bits(again) != bits(fresh)
+
+
+def test_health_and_list_report_sessions_and_close_forgets_them(zsession, service):
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="ftc", gains=None, geometry=GEOMETRY, h=H)
+        closed_loop(link, 250)
+        listing = link.request({"op": "list"})
+        assert listing["ok"] is True
+        entry = next(item for item in listing["sessions"] if item["id"] == link.sid)
+        assert entry == {"id": link.sid, "kind": "ftc", "timing": "lockstep", "steps": 250}
+        health = link.request({"op": "health"})
+        assert health["ok"] is True and health["uptime_s"] > 0
+        assert health["open_sessions"] >= 1
+        report = health["sessions"][link.sid]
+        assert report["kind"] == "ftc" and report["steps"] == 250 and report["errors"] == 0
+        assert 0 < report["exec_us"]["mean"] <= report["exec_us"]["p99"] * 10
+        sid = link.sid
+    # The link's close() closed the session on the service: it is unknown now.
+    with ZenohLink(zsession, service.service_id) as probe:
+        assert probe.request({"op": "close", "session": sid}) == {
+            "ok": False, "error": {"code": "unknown_session", "message": f"no open session {sid!r}",
+                                   "field": "session"}}
+        assert sid not in probe.request({"op": "health"})["sessions"]
+        assert all(item["id"] != sid for item in probe.request({"op": "list"})["sessions"])
+
+
+def test_open_reply_names_the_session_keys(zsession, service):
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        assert len(link.sid) == 32 and int(link.sid, 16) >= 0
+        prefix = f"wmr/ctl/{service.service_id}/session/{link.sid}/"
+        assert link.keys.meas == prefix + "meas" and link.keys.cmd == prefix + "cmd" and link.keys.err == prefix + "err"
+
+
+def test_step_on_an_unopened_link_is_refused(zsession, service):
+    link = ZenohLink(zsession, service.service_id)
+    with pytest.raises(LinkError, match="not open"):
+        link.step(0, (0.0,) * 4, (0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    link.close()
+    link.close()   # idempotent
+
+
+def test_stale_commands_are_discarded(zsession, service):
+    """A command for an earlier seq arriving late must not be taken for the current one."""
+    from controller_service.protocol import encode_command
+
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        stale = zsession.declare_publisher(link.keys.cmd)
+        stale.put(encode_command(999, 0, (1.0, 2.0), (0.0,) * 10))   # a seq nobody asked for
+        result = closed_loop(link, 5)
+        stale.undeclare()
+    assert bits(result) == bits(inproc_run("hc", None, 5))
