@@ -49,7 +49,7 @@ class RunResult:
 
     status: str
     metrics: dict
-    out_dir: Path
+    out_dir: Path | None
     figure_rows: list = field(default_factory=list, repr=False)
 
     @property
@@ -60,7 +60,7 @@ class RunResult:
 class Recorder:
     """Observer of every step: errors and metrics, the CSV stream, the figure buffer."""
 
-    def __init__(self, scenario: Scenario, out_dir: Path, *, realtime: bool) -> None:
+    def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool) -> None:
         self.h = scenario.step
         self.l = scenario.geometry.l
         self.tracking = TrackingMetrics(self.h)
@@ -68,7 +68,9 @@ class Recorder:
             if scenario.controller_kind == "hc" else None
         self.timing = TimingStats()
         self.columns = COLUMNS + (REALTIME_COLUMNS if realtime else ())
-        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json")
+        # out_dir None: metrics only (campaigns), nothing written
+        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json") \
+            if out_dir is not None else _NoCsv()
         self.figures = FigureBuffer(scenario.n_steps)
         self.steps = 0
 
@@ -93,6 +95,14 @@ class Recorder:
 
     def close(self) -> None:
         self.csv.close()
+
+
+class _NoCsv:
+    def write(self, row) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000) -> int:
@@ -203,7 +213,7 @@ def _plant_for(scenario: Scenario):
                     parameters=scenario.fmu_parameters())
 
 
-def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: str = "inproc",
+def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
                  on_crash: Callable[[], None] | None = None) -> RunResult:
@@ -217,8 +227,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
     ----------
     scenario : Scenario
         A validated scenario.
-    out_dir : path
-        Output directory, created if missing.
+    out_dir : path or None
+        Output directory, created if missing. None: write nothing, return the metrics only
+        (campaigns that keep no per-run files).
     link : ControllerLink
         An unopened link; it is opened with the scenario's controller and closed at the end.
     link_name : str
@@ -234,9 +245,10 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
     """
     from .links import ControllerLost, ControllerTimeout, LinkError
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
     realtime = scenario.mode == "realtime"
     base = {
         "controller": scenario.controller_kind,
@@ -247,8 +259,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
         "link": link_name,
         "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    metrics_path = out_dir / "metrics.json"
-    write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
+    metrics_path = out_dir / "metrics.json" if out_dir is not None else None
+    if metrics_path is not None:
+        write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
 
     recorder = Recorder(scenario, out_dir, realtime=realtime)
     reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
@@ -310,5 +323,6 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, link, *, link_name: st
         "faults": faulty.summary() if faulty is not None else None,
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    write_json_atomic(metrics_path, document)
+    if metrics_path is not None:
+        write_json_atomic(metrics_path, document)
     return RunResult(status=status, metrics=document, out_dir=out_dir, figure_rows=recorder.figures.rows)
