@@ -74,8 +74,9 @@ class Recorder:
         self.figures = FigureBuffer(scenario.n_steps)
         self.steps = 0
 
-    def record(self, k: int, q, qm, ref, v1: float, v2: float, d, diag, rtt_ns: int,
+    def record(self, k: int, q, qm, ref, v1: float, v2: float, d, diag, rtt_ns: int | None,
                realtime: tuple = ()) -> None:
+        """Record step k; ``rtt_ns`` is the lockstep round trip (None in real time)."""
         fs = flat_state(ref, self.l)
         e = tracking_errors(q, fs)
         self.tracking.update(e, v1, v2)
@@ -85,8 +86,11 @@ class Recorder:
             l2_cols = (l2.zz[0], l2.ww[0], l2.zz[1], l2.ww[1])
         else:
             l2_cols = (math.nan,) * 4
-        rtt_us = rtt_ns * 1e-3
-        self.timing.rtt_us.append(rtt_us)
+        if rtt_ns is None:
+            rtt_us = math.nan
+        else:
+            rtt_us = rtt_ns * 1e-3
+            self.timing.rtt_us.append(rtt_us)
         row = (k * self.h, *q, *qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, *d, *diag, *l2_cols, rtt_us,
                *realtime)
         self.csv.write(row)
@@ -184,7 +188,8 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             diag, age_ns = nan_diag, 0
         else:
             command, received_ns = latest
-            age_ns = now - received_ns
+            # measured after latest(): a command can arrive between the wake-up and here
+            age_ns = time.perf_counter_ns() - received_ns
             if command.seq == last_seq:
                 stale = 1
             last_seq = command.seq
@@ -200,7 +205,7 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
                                      f"(watchdog {watchdog_s * 1e3:g} ms): safe stop, v = 0")
         timing.lateness_us.append(lateness * 1e-3)
         timing.cmd_age_us.append(age_ns * 1e-3)
-        recorder.record(k, q, qm, ref, v1, v2, d, diag, 0, (lateness * 1e-3, age_ns * 1e-3, stale))
+        recorder.record(k, q, qm, ref, v1, v2, d, diag, None, (lateness * 1e-3, age_ns * 1e-3, stale))
         out = plant.step(v1, v2, d_ext(k))
         if progress is not None and k % progress_every == 0:
             progress(k)

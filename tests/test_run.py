@@ -173,3 +173,25 @@ def test_reproduce_on_shortened_runs_writes_table_claims_and_figures(tmp_path):
     for name in ("fig3_c1_errors.png", "fig4_c2_errors.png", "fig5_l2_gain.png", "paths_c1.png", "paths_c2.png"):
         assert (out / "figures" / name).stat().st_size > 10_000, name
     assert "reproduce" in proc.stderr          # the progress display
+
+
+def test_realtime_run_is_paced_and_records_its_timing(tmp_path):
+    out = tmp_path / "rt"
+    # a generous watchdog: this test checks the pacing and the records, not the machine's jitter
+    code = _run_cli(SCENARIOS / "paper_c1.toml", out, "--mode", "realtime", "--set", "simulation.duration=2",
+                    "--set", "realtime.watchdog=0.5", "--no-figures")
+    assert code == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "realtime" and m["status"] == "ok" and m["steps"] == 2000
+    timing = m["timing"]
+    assert timing["wall_s"] == pytest.approx(2.0, rel=0.2)          # paced to the wall clock
+    assert timing["rtt_us"] is None                                  # no round trips in real time
+    for key in ("lateness_us", "cmd_age_us"):
+        assert set(timing[key]) == {"p50", "p99", "max", "mean"}
+        assert 0.0 <= timing[key]["p50"] <= timing[key]["p99"] <= timing[key]["max"]
+    assert isinstance(timing["deadline_misses"], int) and isinstance(timing["stale_commands"], int)
+    ts = read_timeseries(out / "timeseries.csv")
+    assert len(ts["time"]) == 2000 and np.isnan(ts["rtt_us"]).all()
+    assert set(np.unique(ts["stale"])) <= {0.0, 1.0}
+    assert (ts["cmd_age_us"] >= 0).all()
+    assert m["final_position_error"] < 0.2                           # and it still tracks
