@@ -1,0 +1,92 @@
+"""``python -m benchmarks [--quick] [--json FILE]``: every speed and memory figure, with baselines.
+
+Each figure is printed beside the baseline it is judged against (measured in this same
+invocation, since the machine is shared and noisy), the ratio, the target and whether it is
+met. ``--quick`` trims repetitions and durations to finish within about a minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from . import bench_cosim, bench_fmu, bench_laws, bench_zenoh
+
+#: (key, baseline key or None, target text, check(value, ratio) -> bool or None)
+TABLE = [
+    ("fmu_step_us", "fmu_bare_step_us", "<= 10 us", lambda v, r: v <= 10.0),
+    ("hc_step_us", None, "<= 15 us", lambda v, r: v <= 15.0),
+    ("inproc_steps_per_s", None, ">= 30000", lambda v, r: v >= 30_000),
+    ("lockstep_steps_per_s", None, ">= 3500", lambda v, r: v >= 3_500),
+    ("cosim_lockstep_steps_per_s", None, "(whole run)", None),
+    ("lockstep_rtt_us", "pingpong_rtt_us", "ratio <= 1.3", lambda v, r: r <= 1.3),
+    ("realtime_miss_rate", None, "<= 0.01", lambda v, r: v <= 0.01),
+    ("realtime_p99_lateness_us", "pacing_floor_p99_us", "<= 300 us", lambda v, r: v <= 300.0),
+    ("reproduce_wall_s", None, "<= 30 s (20 s runs)", lambda v, r: v <= 30.0),
+    ("rss_mb_20s", None, "<= 200 MB", lambda v, r: v <= 200.0),
+    ("rss_growth_mb_long", None, "<= 20 MB", lambda v, r: v <= 20.0),
+    ("sessions_4_vs_1", None, ">= 1.5", lambda v, r: v >= 1.5),
+]
+
+
+def run(quick: bool) -> dict:
+    results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick}
+    for name, module in (("fmu", bench_fmu), ("laws", bench_laws), ("zenoh", bench_zenoh), ("cosim", bench_cosim)):
+        t0 = time.perf_counter()
+        results.update(module.run(quick=quick))
+        results[f"{name}_bench_s"] = time.perf_counter() - t0
+    scaling = results["sessions_scaling"]
+    results["sessions_4_vs_1"] = scaling["4"] / scaling["1"]
+    return results
+
+
+def table(results: dict) -> list[dict]:
+    rows = []
+    for key, base_key, target, check in TABLE:
+        value = results.get(key)
+        base = results.get(base_key) if base_key else None
+        ratio = value / base if (value is not None and base) else None
+        met = check(value, ratio) if (check is not None and value is not None) else None
+        rows.append({"figure": key, "value": value, "baseline": base_key and f"{base_key} = {base:.4g}",
+                     "ratio": ratio, "target": target, "met": met})
+    return rows
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="short runs (about a minute)")
+    parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    args = parser.parse_args(argv)
+    results = run(args.quick)
+    rows = table(results)
+    results["table"] = rows
+    widths = (28, 10, 34, 7, 22, 4)
+    header = ("figure", "value", "baseline", "ratio", "target", "met")
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    for row in rows:
+        cells = (row["figure"], _fmt(row["value"]), row["baseline"] or "-", _fmt(row["ratio"]), row["target"],
+                 _fmt(row["met"]))
+        print("  ".join(str(c).ljust(w) for c, w in zip(cells, widths)))
+    print("sessions_scaling (aggregate lockstep steps/s):",
+          ", ".join(f"{n}: {v:.0f}" for n, v in results["sessions_scaling"].items()))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(results, f, indent=2, default=str)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
