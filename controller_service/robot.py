@@ -21,6 +21,7 @@ __all__ = [
     "FlatState",
     "wrap_angle",
     "clamp",
+    "output_map",
     "zeta",
     "a_matrix",
     "solve_a",
@@ -108,27 +109,37 @@ def clamp(value: float, limit: float) -> float:
     return value
 
 
+def output_map(x: float, y: float, theta: float, phi: float,
+               geom: RobotGeometry) -> tuple[float, float, float, float, float, float]:
+    """The look-ahead output ζ and the decoupling matrix A(θ, φ) of ζ̇ = A v + Γ1 (spec §3).
+
+    Returns (ζ1, ζ2, a11, a12, a21, a22). Both share their sines and cosines, and the laws
+    and metrics need both at once, so they are computed together.
+    """
+    ct, st = math.cos(theta), math.sin(theta)
+    tp = theta + phi
+    ctp, stp = math.cos(tp), math.sin(tp)
+    tphi = math.tan(phi)
+    l, delta = geom.l, geom.delta
+    ratio = delta / l
+    return (
+        x + l * ct + delta * ctp,
+        y + l * st + delta * stp,
+        ct - tphi * (st + ratio * stp),
+        -delta * stp,
+        st + tphi * (ct + ratio * ctp),
+        delta * ctp,
+    )
+
+
 def zeta(x: float, y: float, theta: float, phi: float, geom: RobotGeometry) -> tuple[float, float]:
     """Look-ahead output ζ (spec §3): a point δ beyond the front axle along the steered wheel."""
-    tp = theta + phi
-    return (
-        x + geom.l * math.cos(theta) + geom.delta * math.cos(tp),
-        y + geom.l * math.sin(theta) + geom.delta * math.sin(tp),
-    )
+    return output_map(x, y, theta, phi, geom)[:2]
 
 
 def a_matrix(theta: float, phi: float, geom: RobotGeometry) -> tuple[float, float, float, float]:
     """Decoupling matrix A(θ, φ) of ζ̇ = A v + Γ1, row-major (a11, a12, a21, a22)."""
-    ct, st = math.cos(theta), math.sin(theta)
-    ctp, stp = math.cos(theta + phi), math.sin(theta + phi)
-    tphi = math.tan(phi)
-    ratio = geom.delta / geom.l
-    return (
-        ct - tphi * (st + ratio * stp),
-        -geom.delta * stp,
-        st + tphi * (ct + ratio * ctp),
-        geom.delta * ctp,
-    )
+    return output_map(0.0, 0.0, theta, phi, geom)[2:]
 
 
 def solve_a(a: tuple[float, float, float, float], b1: float, b2: float) -> tuple[float, float]:

@@ -166,7 +166,13 @@ class InprocLink(ControllerLink):
         law = self._law()
         if reset:
             law.reset()
-        v1, v2 = law.step(int(k), tuple(map(float, q)), ReferenceSample._make(map(float, ref)))
+        # the master already hands over floats in these types; anything else is converted as
+        # the wire would convert it
+        if type(ref) is not ReferenceSample:
+            ref = ReferenceSample._make(map(float, ref))
+        if type(q) is not tuple:
+            q = tuple(map(float, q))
+        v1, v2 = law.step(int(k), q, ref)
         return v1, v2, law.diagnostics
 
     def publish(self, k: int, q: tuple, ref: tuple) -> None:

@@ -12,7 +12,7 @@ from array import array
 
 import numpy as np
 
-from controller_service.robot import FlatState, RobotGeometry, a_matrix, gamma1, wrap_angle, zeta
+from controller_service.robot import FlatState, RobotGeometry, gamma1, output_map, wrap_angle
 
 __all__ = ["TrackingMetrics", "L2GainMetrics", "TimingStats", "tracking_errors"]
 
@@ -82,14 +82,12 @@ class L2GainMetrics:
         geom = self.geometry
         theta, phi = q[2], q[3]
         v_held = self._v_held if self._v_held is not None else (fs.v1, fs.v2)
-        a = a_matrix(theta, phi, geom)
-        ad = a_matrix(fs.theta, fs.phi, geom)
-        z1, z2 = zeta(q[0], q[1], theta, phi, geom)
-        zd1, zd2 = zeta(fs.x, fs.y, fs.theta, fs.phi, geom)
+        z1, z2, a11, a12, a21, a22 = output_map(q[0], q[1], theta, phi, geom)
+        zd1, zd2, ad11, ad12, ad21, ad22 = output_map(fs.x, fs.y, fs.theta, fs.phi, geom)
         x1 = z1 - zd1
-        x2 = a[0] * v_held[0] + a[1] * v_held[1] - (ad[0] * fs.v1 + ad[1] * fs.v2)
+        x2 = a11 * v_held[0] + a12 * v_held[1] - (ad11 * fs.v1 + ad12 * fs.v2)
         x3 = z2 - zd2
-        x4 = a[2] * v_held[0] + a[3] * v_held[1] - (ad[2] * fs.v1 + ad[3] * fs.v2)
+        x4 = a21 * v_held[0] + a22 * v_held[1] - (ad21 * fs.v1 + ad22 * fs.v2)
         w_unmatched = gamma1(theta, phi, d, geom)
         current = (x1, x2, x3, x4, w_unmatched, diag)
         prev = self._prev

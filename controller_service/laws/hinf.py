@@ -13,7 +13,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ..robot import ReferenceSample, a_matrix, clamp, flat_state, solve_a, zeta
+from ..robot import ReferenceSample, clamp, flat_state, output_map, solve_a
 from .base import ControlLaw, GainError
 
 __all__ = ["HInfGains", "HInfController"]
@@ -69,17 +69,15 @@ class HInfController(ControlLaw):
         x, y, theta, phi = q
         phi = clamp(phi, geom.phi_max)
         fs = flat_state(ref, geom.l)
-        a = a_matrix(theta, phi, geom)
-        ad = a_matrix(fs.theta, fs.phi, geom)
-        z1, z2 = zeta(x, y, theta, phi, geom)
-        zd1, zd2 = zeta(fs.x, fs.y, fs.theta, fs.phi, geom)
+        z1, z2, a11, a12, a21, a22 = output_map(x, y, theta, phi, geom)
+        zd1, zd2, ad11, ad12, ad21, ad22 = output_map(fs.x, fs.y, fs.theta, fs.phi, geom)
         if not self._started:
             self._v1, self._v2 = fs.v1, fs.v2
         v1, v2 = self._v1, self._v2
         x1 = z1 - zd1
-        x2 = a[0] * v1 + a[1] * v2 - (ad[0] * fs.v1 + ad[1] * fs.v2)
+        x2 = a11 * v1 + a12 * v2 - (ad11 * fs.v1 + ad12 * fs.v2)
         x3 = z2 - zd2
-        x4 = a[2] * v1 + a[3] * v2 - (ad[2] * fs.v1 + ad[3] * fs.v2)
+        x4 = a21 * v1 + a22 * v2 - (ad21 * fs.v1 + ad22 * fs.v2)
         if not self._started:
             self._xc1, self._xc2 = x2, x4
             self._started = True
@@ -100,7 +98,7 @@ class HInfController(ControlLaw):
         self._xc1 += h * u1
         self._xc2 += h * u2
 
-        ub1, ub2 = solve_a(a, u1, u2)
+        ub1, ub2 = solve_a((a11, a12, a21, a22), u1, u2)
         self._v1 = v1 + h * ub1
         self._v2 = v2 + h * ub2
         self.diagnostics = (x1, x2, x3, x4, sig1, sig2, u1, u2, u21, u22)
