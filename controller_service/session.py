@@ -21,6 +21,7 @@ import math
 import struct
 import threading
 import time
+from abc import ABC, abstractmethod
 from array import array
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -164,7 +165,7 @@ class ErrorLogLimiter:
         return self.count <= self.first or self.count % self.every == 0
 
 
-class ControlSession:
+class ControlSession(ABC):
     """Base of a session: the law, the cmd and err publishers, error reporting.
 
     Parameters
@@ -203,9 +204,9 @@ class ControlSession:
         return dict(express=True, priority=zenoh.Priority.REAL_TIME,
                     congestion_control=zenoh.CongestionControl.BLOCK)
 
+    @abstractmethod
     def on_measurement(self, payload: bytes) -> None:
         """Handle one measurement record (called from the service's subscriber)."""
-        raise NotImplementedError
 
     def report_error(self, code: str, message: str, *, field: str | None = None, seq: int | None = None) -> None:
         """Publish an error document on the err key and log it (rate-limited)."""

@@ -475,7 +475,7 @@ class EmbeddedService:
     Parameters
     ----------
     service_id : str, optional
-        Service id; default a random ``embedded-XXXXXXXX``.
+        Service id; default ``embedded-`` and 8 random hex digits.
     python : str
         Interpreter to run the service with.
     extra_args : sequence of str
