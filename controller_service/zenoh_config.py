@@ -22,7 +22,7 @@ from typing import Any
 import zenoh
 
 __all__ = ["ZenohConfigError", "MODES", "make_config", "add_zenoh_arguments", "config_from_args",
-           "parse_endpoint"]
+           "parse_endpoint", "endpoint_argument", "config_file_argument"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -125,14 +125,16 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
     return conf
 
 
-def _endpoint_argument(text: str) -> str:
+def endpoint_argument(text: str) -> str:
+    """argparse ``type=`` for a Zenoh endpoint option (the service's and the orchestrator's)."""
     try:
         return parse_endpoint(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _config_file_argument(text: str) -> str:
+def config_file_argument(text: str) -> str:
+    """argparse ``type=`` for a Zenoh configuration file option."""
     if not Path(text).is_file():
         raise argparse.ArgumentTypeError(f"{text!r} is not a file")
     return text
@@ -147,11 +149,11 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     group = parser.add_argument_group("zenoh")
     group.add_argument("--mode", choices=MODES, default=None,
                        help="Zenoh session mode (default: peer, or the config file's)")
-    group.add_argument("--listen", action="append", default=[], type=_endpoint_argument, metavar="ENDPOINT",
+    group.add_argument("--listen", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    group.add_argument("--connect", action="append", default=[], type=_endpoint_argument, metavar="ENDPOINT",
+    group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="endpoint to connect to, e.g. tcp/192.0.2.10:7447 (repeatable)")
-    group.add_argument("--config", type=_config_file_argument, default=None, metavar="FILE.json5",
+    group.add_argument("--config", type=config_file_argument, default=None, metavar="FILE.json5",
                        help="Zenoh JSON5 configuration file (TLS, auth, ...); the options above apply on top")
     group.add_argument("--scouting", action="store_true",
                        help="enable multicast scouting and gossip (off by default)")
