@@ -307,3 +307,17 @@ def test_rho2_epsilon2_default_to_rho_epsilon():
     _, separate = check_design(gamma=5.0, rho=2.0, epsilon=0.1, rho2=0.5, epsilon2=0.2)
     assert (separate.rho, separate.epsilon) == (0.5, 0.2)
     assert first.rho == 2.0
+
+
+@pytest.mark.parametrize("argv, code", [([], 0), (["--gamma", "1"], 1), (["--beta2", "oops"], 2)])
+def test_wmr_cosim_design_subcommand_exit_status(argv, code):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "design", *argv], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == code, proc.stdout + proc.stderr
+    if code < 2:
+        assert "L2 gain" in proc.stdout
+    else:
+        assert "--beta2" in proc.stderr
