@@ -114,12 +114,15 @@ class ControllerService:
         """Answer one control-plane document (``payload``: UTF-8 JSON) with a reply document."""
         try:
             request = json.loads(payload.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            return error_reply("bad_request", f"not a JSON document: {exc}")
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+            # ValueError covers JSONDecodeError and integers beyond Python's digit limit;
+            # RecursionError, documents nested deeper than the decoder's recursion limit.
+            return error_reply("bad_request", f"not a JSON document: {type(exc).__name__}: {exc}")
         if not isinstance(request, dict):
             return error_reply("bad_request", f"expected a JSON object, got {type(request).__name__}")
         op = request.get("op")
-        handler = {"open": self._open, "close": self._close, "list": self._list, "health": self._health}.get(op)
+        handlers = {"open": self._open, "close": self._close, "list": self._list, "health": self._health}
+        handler = handlers.get(op) if isinstance(op, str) else None   # a list or object op is unhashable
         if handler is None:
             return error_reply("bad_request", f"got {op!r}, expected one of open, close, list, health", "op")
         if self._closed:
@@ -238,8 +241,21 @@ def build_parser() -> argparse.ArgumentParser:
                         help="service id used in every key (default: default)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                         help="Python log level (default: INFO)")
+    parser.add_argument("--exit-on-stdin-eof", action="store_true",
+                        help="shut down when standard input closes: a service embedded by a run dies with it")
     add_zenoh_arguments(parser)
     return parser
+
+
+def _stop_on_stdin_eof(stop: threading.Event) -> None:
+    """Block on stdin until it closes (the parent exited, even by SIGKILL), then stop."""
+    try:
+        while sys.stdin.buffer.read(4096):
+            pass
+    except OSError:
+        pass   # a closed or broken stdin means the same: the parent is gone
+    log.info("standard input closed (the parent process is gone), shutting down")
+    stop.set()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -262,6 +278,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+    if args.exit_on_stdin_eof:
+        threading.Thread(target=_stop_on_stdin_eof, args=(stop,), name="stdin-watch", daemon=True).start()
     try:
         zenoh_session = zenoh.open(conf)
     except zenoh.ZError as exc:

@@ -516,10 +516,12 @@ class EmbeddedService:
 
     def _spawn(self) -> bool:
         self.endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+        # --exit-on-stdin-eof: the pipe closes when this process dies, however it dies, so an
+        # embedded service never outlives the run that started it.
         command = [self.python, "-m", "controller_service", "--id", self.service_id, "--listen", self.endpoint,
-                   *self.extra_args]
+                   "--exit-on-stdin-eof", *self.extra_args]
         self._ready.clear()
-        self.process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         stderr=subprocess.STDOUT, text=True, bufsize=1,
                                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self._reader = threading.Thread(target=self._read_output, args=(self.process.stdout,),
@@ -586,6 +588,8 @@ class EmbeddedService:
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+        if process.stdin is not None:
+            process.stdin.close()
         if self._reader is not None:
             self._reader.join(timeout=2.0)
         return process.returncode

@@ -57,3 +57,27 @@ def test_sigkill_of_the_orchestrator_at_random_moments_leaves_a_readable_run(tmp
         assert list(series["time"][:3]) == [0.0, 0.001, 0.002][:n]
         if n > 1:
             assert (abs(series["time"][1:] - series["time"][:-1] - 1e-3) < 1e-9).all()
+
+
+
+def test_an_embedded_service_does_not_outlive_a_killed_orchestrator(tmp_path):
+    out = tmp_path / "run"
+    proc = _start(out, "--link", "zenoh")
+    _wait_for(out / "timeseries.csv")
+    children = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "controller_service"], capture_output=True,
+                              text=True).stdout.split()
+    assert len(children) == 1
+    service_pid = int(children[0])
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            with open(f"/proc/{service_pid}/status") as f:
+                state = next(line for line in f if line.startswith("State:"))
+            if "Z" in state.split()[1]:
+                break          # exited, waiting to be reaped by init
+        except FileNotFoundError:
+            break              # exited and reaped
+        assert time.monotonic() < deadline, "the embedded service outlived its orchestrator"
+        time.sleep(0.05)
