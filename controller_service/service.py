@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import secrets
 import signal
 import sys
@@ -249,8 +250,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _stop_on_stdin_eof(stop: threading.Event) -> None:
     """Block on stdin until it closes (the parent exited, even by SIGKILL), then stop."""
+    # os.read, not sys.stdin.buffer: a daemon thread blocked inside the buffered reader holds
+    # its lock, and interpreter shutdown after SIGTERM would then abort on it.
+    fd = sys.stdin.fileno()
     try:
-        while sys.stdin.buffer.read(4096):
+        while os.read(fd, 4096):
             pass
     except OSError:
         pass   # a closed or broken stdin means the same: the parent is gone

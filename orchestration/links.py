@@ -224,6 +224,7 @@ class ZenohLink(ControllerLink):
         self._seq = 0
         self._closed = False
         self._lost = False
+        self._unresponsive = False
         self._errors: collections.deque[dict] = collections.deque(maxlen=256)
         self._latest: tuple[Command, int] | None = None
         self._meas_pub = None
@@ -401,6 +402,7 @@ class ZenohLink(ControllerLink):
                 if self._closed:
                     raise LinkError("the link was closed while waiting")
                 if time.perf_counter_ns() - started >= self.step_timeout * 1e9:
+                    self._unresponsive = True
                     raise ControllerTimeout(f"no command for seq {seq} (k={k}) within {self.step_timeout:g} s "
                                             f"from service {self.service_keys.service_id!r}", code="timeout",
                                             seq=seq)
@@ -438,7 +440,8 @@ class ZenohLink(ControllerLink):
         self._watchdog_stop.set()
         if self._watchdog is not None:
             self._watchdog.join(timeout=1.0)
-        if self.sid is not None and not self._lost and not self._session.is_closed():
+        # a service that let a step time out would let the close request time out too
+        if self.sid is not None and not self._lost and not self._unresponsive and not self._session.is_closed():
             try:
                 self._control({"op": "close", "session": self.sid}, timeout=0.5)
             except (LinkError, self._z.ZError):
