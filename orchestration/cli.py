@@ -1,4 +1,4 @@
-"""``wmr-cosim``: run a scenario, reproduce the paper, check an H∞ design.
+"""``wmr-cosim``: run a scenario, reproduce the paper, run a sweep, check an H∞ design.
 
 Exit status: 0 ok; 1 a run that failed (diverged, plant error); 2 bad input (scenario file,
 command-line value), before anything runs; 3 the controller was lost, timed out or went stale.
@@ -10,25 +10,19 @@ import argparse
 import contextlib
 import json
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
 from .scenario import ScenarioError, apply_overrides, load_scenario
 
 __all__ = ["main"]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CONTROLLER = 0, 1, 2, 3
-
-
-def _endpoint(text: str) -> str:
-    from controller_service.zenoh_config import parse_endpoint
-
-    try:
-        return parse_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _seed(text: str) -> int:
@@ -45,14 +39,14 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("controller link")
     group.add_argument("--link", choices=("zenoh", "inproc"), default="zenoh",
                        help="zenoh (default): over the controller service; inproc: the same law in this process")
-    group.add_argument("--connect", action="append", default=[], type=_endpoint, metavar="ENDPOINT",
+    group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="a deployed controller service's Zenoh endpoint (repeatable); "
                             "without it an embedded service is started on a free loopback port")
     group.add_argument("--service-id", default="default", metavar="ID",
                        help="the deployed service's --id (default: default)")
     group.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                        help="Zenoh session mode towards a deployed service (default: peer)")
-    group.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
+    group.add_argument("--zenoh-config", type=config_file_argument, default=None, metavar="FILE.json5",
                        help="Zenoh JSON5 configuration (TLS, auth); --connect applies on top")
     group.add_argument("--step-timeout", type=float, default=None, metavar="S",
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
@@ -87,8 +81,29 @@ def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
             service_id = service.service_id
             config = make_config(mode="peer", connect=[service.endpoint])
             kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
-        session = stack.enter_context(open_zenoh_session(config))
+        session = open_zenoh_session(config)
+        stack.callback(_close_session, session)
         yield _Links(lambda: ZenohLink(session, service_id, step_timeout=step_timeout), "zenoh", kill)
+
+
+def _close_session(session, timeout: float = 1.0) -> None:
+    """Close a Zenoh session without waiting on an unreachable peer.
+
+    With the peer partitioned away and data queued, ``close()`` waits out Zenoh's own 10 s
+    timeout and then raises; the run's results are on disk by then, so close in a daemon
+    thread and move on after ``timeout``.
+    """
+    import zenoh
+
+    def close() -> None:
+        try:
+            session.close()
+        except zenoh.ZError:
+            pass   # the peer is gone; nothing left to flush to it
+
+    closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(timeout)
 
 
 def _load(args: argparse.Namespace):
@@ -140,6 +155,23 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return max(r.exit_code for r in results.values())
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import SweepError, run_sweep
+
+    try:
+        result = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
+                           keep_runs=args.keep_runs, progress=not args.quiet)
+    except SweepError as exc:
+        print(f"wmr-cosim: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    total = len(result.records)
+    print(f"{args.sweep}: {total} runs ({result.ran} run now, {total - result.ran} already in results.jsonl); "
+          f"{result.failed} not ok")
+    print(Path(args.out))
+    # failed runs are results of a campaign; only runs left unfinished make it exit 1
+    return EXIT_OK if result.complete else EXIT_FAILED
+
+
 def _cmd_design(argv: Sequence[str]) -> int:
     from controller_service.design import main as design_main
 
@@ -189,6 +221,18 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--seed", type=_seed, default=None)
     val.add_argument("--print", action="store_true", help="print the resolved scenario as TOML")
     val.set_defaults(handler=_cmd_validate)
+
+    swp = sub.add_parser("sweep", help="run a campaign: a base scenario over axes of scenario keys")
+    swp.add_argument("sweep", metavar="SWEEP", help="sweep TOML file (see docs/campaigns.md)")
+    swp.add_argument("--out", required=True, metavar="DIR",
+                     help="output directory; run again into the same DIR to resume")
+    swp.add_argument("--workers", type=int, default=None, metavar="N",
+                     help="local worker processes (default: the number of CPUs)")
+    swp.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="a Dask distributed scheduler, tcp://HOST:PORT, instead of local processes")
+    swp.add_argument("--keep-runs", action="store_true", help="keep each run's files under DIR/runs/<id>/")
+    swp.add_argument("--quiet", action="store_true", help="no progress display")
+    swp.set_defaults(handler=_cmd_sweep)
 
     sub.add_parser("design", help="H-infinity design check (see `wmr-cosim design --help`)", add_help=False)
     return parser
