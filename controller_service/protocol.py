@@ -21,7 +21,7 @@ __all__ = [
     "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
     "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
-    "ERROR_CODES",
+    "ERROR_CODES", "session_tag",
 ]
 
 PROTOCOL_VERSION = 1
@@ -169,6 +169,15 @@ class ServiceKeys:
     def session(self, sid: str) -> "SessionKeys":
         base = f"{self.prefix}/{self.service_id}/session/{sid}"
         return SessionKeys(meas=f"{base}/meas", cmd=f"{base}/cmd", err=f"{base}/err")
+
+
+def session_tag(sid: str) -> str:
+    """What ``list`` and ``health`` show of a session id: its first 8 hex digits.
+
+    The full id is a capability: whoever has it can drive the session. It is handed only to
+    the client that opened the session; the tag is enough to tell sessions apart.
+    """
+    return sid[:8]
 
 
 class SessionKeys(NamedTuple):

@@ -27,7 +27,7 @@ from typing import Any
 
 import zenoh
 
-from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys
+from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
@@ -180,12 +180,12 @@ class ControllerService:
                  control_session.steps, control_session.errors)
 
     def _list(self, request: dict) -> dict:
-        sessions = [{"id": sid, "kind": s.kind, "timing": s.timing, "steps": s.steps}
+        sessions = [{"tag": session_tag(sid), "kind": s.kind, "timing": s.timing, "steps": s.steps}
                     for sid, s in list(self._sessions.items())]
         return {"ok": True, "sessions": sessions}
 
     def _health(self, request: dict) -> dict:
-        sessions = {sid: s.report() for sid, s in list(self._sessions.items())}
+        sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
         return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
                 "open_sessions": len(sessions), "sessions": sessions}
 

@@ -142,6 +142,8 @@ def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
         t0 = perf()
         v1, v2, diag = link_step(k, qm, ref)
         rtt = perf() - t0
+        if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:     # NaN or ±inf: the law has blown up
+            raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
         record(k, q, qm, ref, v1, v2, d, diag, rtt)
         out = plant.step(v1, v2, d_ext(k))
         if progress is not None and k % progress_every == 0:

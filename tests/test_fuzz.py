@@ -291,7 +291,7 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
         assert c.codes.get("not_finite", 0) > 100 and c.codes.get("bad_length", 0) > 100
         assert c["cmd"] - warm_cmd > 100   # huge-but-finite values are stepped, not refused
         # the service's own counters agree: every payload stepped the law or was counted as an error
-        entry = _health(session, service.service_id)["sessions"][campaign.link.sid]
+        entry = _health(session, service.service_id)["sessions"][campaign.link.sid[:8]]
         assert entry["steps"] + entry["errors"] == campaign.sent_session
         assert entry["steps"] == c["cmd"]
         assert rss_after - rss_before < RSS_LIMIT_KB

@@ -161,7 +161,7 @@ def test_a_flood_of_garbage_is_answered_but_logged_sparingly(zsession, service, 
     flood.undeclare()
 
     def errors_counted() -> int:
-        return link.request({"op": "health"})["sessions"][link.sid]["errors"]
+        return link.request({"op": "health"})["sessions"][link.sid[:8]]["errors"]
 
     assert wait_until(lambda: errors_counted() >= 10_000, timeout=30), errors_counted()
     assert errors_counted() == 10_000

@@ -39,7 +39,7 @@ def test_realtime_session_sustains_1_khz_for_5_s():
                 if latest is not None:
                     seen_seqs.append(latest[0].seq)
                 time.sleep(0.001)
-            report = link.request({"op": "health"})["sessions"][link.sid]
+            report = link.request({"op": "health"})["sessions"][link.sid[:8]]
             command, received_ns = link.latest()
     assert report["timing"] == "realtime" and report["kind"] == "hc"
     assert 3000 <= report["ticks"] <= 5500, report   # ~5000 at 1 kHz (sanity, not a timing bound)

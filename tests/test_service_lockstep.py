@@ -5,6 +5,7 @@ One service subprocess for the module; every test opens its own sessions on it.
 
 from __future__ import annotations
 
+import json
 import threading
 
 import pytest
@@ -112,12 +113,14 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         closed_loop(link, 250)
         listing = link.request({"op": "list"})
         assert listing["ok"] is True
-        entry = next(item for item in listing["sessions"] if item["id"] == link.sid)
-        assert entry == {"id": link.sid, "kind": "ftc", "timing": "lockstep", "steps": 250}
+        entry = next(item for item in listing["sessions"] if item["tag"] == link.sid[:8])
+        assert entry == {"tag": link.sid[:8], "kind": "ftc", "timing": "lockstep", "steps": 250}
         health = link.request({"op": "health"})
+        # the full id drives the session: only its opener has it
+        assert link.sid not in json.dumps(listing) and link.sid not in json.dumps(health)
         assert health["ok"] is True and health["uptime_s"] > 0
         assert health["open_sessions"] >= 1
-        report = health["sessions"][link.sid]
+        report = health["sessions"][link.sid[:8]]
         assert report["kind"] == "ftc" and report["steps"] == 250 and report["errors"] == 0
         assert 0 < report["exec_us"]["mean"] <= report["exec_us"]["p99"] * 10
         sid = link.sid
@@ -126,8 +129,8 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         assert probe.request({"op": "close", "session": sid}) == {
             "ok": False, "error": {"code": "unknown_session", "message": f"no open session {sid!r}",
                                    "field": "session"}}
-        assert sid not in probe.request({"op": "health"})["sessions"]
-        assert all(item["id"] != sid for item in probe.request({"op": "list"})["sessions"])
+        assert sid[:8] not in probe.request({"op": "health"})["sessions"]
+        assert all(item["tag"] != sid[:8] for item in probe.request({"op": "list"})["sessions"])
 
 
 def test_open_reply_names_the_session_keys(zsession, service):
