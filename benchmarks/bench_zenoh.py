@@ -36,7 +36,7 @@ if __package__ in (None, ""):   # run as a script: make the repository importabl
 
 import zenoh
 
-from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE
+from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, session_tag
 from controller_service.robot import RobotGeometry
 from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
@@ -232,7 +232,7 @@ def realtime(session, service_id: str, seconds: float) -> dict:
             remaining = next_deadline - time.perf_counter_ns()
             if remaining > 0:
                 time.sleep(remaining * 1e-9)
-        report = link.request({"op": "health"})["sessions"][link.sid]
+        report = link.request({"op": "health"})["sessions"][session_tag(link.sid)]
         received = link.latest()
     ticks, overruns = report["ticks"], report["overruns"]
     return {"ticks": ticks, "overruns": overruns, "miss_rate": overruns / max(1, ticks + overruns),

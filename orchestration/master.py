@@ -197,6 +197,8 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             last_seq = command.seq
             v1, v2 = command.v
             diag = command.diagnostics
+            if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:
+                raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
             if age_ns > watchdog_ns:
                 stale = 1
                 timing.stale_commands += 1

@@ -195,3 +195,17 @@ def test_realtime_run_is_paced_and_records_its_timing(tmp_path):
     assert set(np.unique(ts["stale"])) <= {0.0, 1.0}
     assert (ts["cmd_age_us"] >= 0).all()
     assert m["final_position_error"] < 0.2                           # and it still tracks
+
+
+def test_a_law_that_blows_up_ends_the_run_diverged(tmp_path):
+    class BlowsUpAt10(InprocLink):
+        def step(self, k, q, ref, *, reset=False):
+            v1, v2, diag = super().step(k, q, ref, reset=reset)
+            return (math.inf if k >= 10 else v1), v2, diag
+
+    scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0})
+    result = run_scenario(scenario, tmp_path, BlowsUpAt10(), plant_factory=RK4Plant)
+    assert result.status == "diverged" and result.exit_code == 1
+    assert "not finite at step 10" in result.metrics["message"]
+    assert result.metrics["steps"] == 10
+    assert len(read_timeseries(tmp_path / "timeseries.csv")["time"]) == 10
