@@ -24,12 +24,14 @@ import numbers
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-from scipy.interpolate import BSpline, PPoly, make_interp_spline
 
 from controller_service.robot import ReferenceSample, RobotGeometry, flat_state
+
+if TYPE_CHECKING:
+    from scipy.interpolate import BSpline
 
 __all__ = [
     "TrajectoryError",
@@ -439,6 +441,9 @@ class Waypoints(Reference):
         self.points.setflags(write=False)
         self.t_start = float(times[0])
         self.t_end = float(times[-1])
+        # scipy.interpolate is imported here: only waypoint references need it (~50 MB)
+        from scipy.interpolate import make_interp_spline
+
         self._x_spline = make_interp_spline(times, table[:, 1], k=self.degree)
         self._y_spline = make_interp_spline(times, table[:, 2], k=self.degree)
         self._compile_pieces()
@@ -446,6 +451,8 @@ class Waypoints(Reference):
 
     def _compile_pieces(self) -> None:
         """Precompute per-interval ascending polynomial coefficients for the scalar ``sample``."""
+        from scipy.interpolate import PPoly
+
         x_pieces = PPoly.from_spline(self._x_spline)
         y_pieces = PPoly.from_spline(self._y_spline)
         breaks = x_pieces.x
