@@ -35,10 +35,15 @@ class TrackingMetrics:
 
     def update(self, e: tuple[float, float, float, float], v1: float, v2: float) -> None:
         a, s = self._abs, self._sq
-        for i in range(4):
-            c = e[i]
-            a[i] += abs(c)
-            s[i] += c * c
+        ex, ey, et, ep = e          # unrolled: this runs every step
+        a[0] += abs(ex)
+        a[1] += abs(ey)
+        a[2] += abs(et)
+        a[3] += abs(ep)
+        s[0] += ex * ex
+        s[1] += ey * ey
+        s[2] += et * et
+        s[3] += ep * ep
         self._v_sq += v1 * v1 + v2 * v2
         self.steps += 1
         self.last_error = e
@@ -100,14 +105,16 @@ class L2GainMetrics:
         x1, x2, x3, x4, w_unmatched, diag = prev
         cx1, cx2, cx3, cx4, sig1, sig2, u1, u2, u21, u22 = diag
         h, rho_sq = self.h, self.rho_sq
-        for ch, (xa, xb, xb_next, ca, cb, sig_hat, u, u2i) in enumerate((
-                (x1, x2, x2_next, cx1, cx2, sig1, u1, u21),
-                (x3, x4, x4_next, cx3, cx4, sig2, u2, u22))):
-            sigma = (xb_next - xb) / h - u
-            e_tilde = sigma - sig_hat
-            wa, wb = ca - xa, cb - xb
-            self.zz[ch] += h * (u2i * u2i + rho_sq * (xa * xa + xb * xb))
-            self.ww[ch] += h * (w_unmatched[ch] ** 2 + e_tilde * e_tilde + wa * wa + wb * wb)
+        self._channel(0, x1, x2, x2_next, cx1, cx2, sig1, u1, u21, w_unmatched[0], h, rho_sq)
+        self._channel(1, x3, x4, x4_next, cx3, cx4, sig2, u2, u22, w_unmatched[1], h, rho_sq)
+
+    def _channel(self, ch: int, xa: float, xb: float, xb_next: float, ca: float, cb: float, sig_hat: float,
+                 u: float, u2i: float, w: float, h: float, rho_sq: float) -> None:
+        sigma = (xb_next - xb) / h - u          # true σ = ẋ_b − u, by a forward difference
+        e_tilde = sigma - sig_hat
+        wa, wb = ca - xa, cb - xb
+        self.zz[ch] += h * (u2i * u2i + rho_sq * (xa * xa + xb * xb))
+        self.ww[ch] += h * (w * w + e_tilde * e_tilde + wa * wa + wb * wb)
 
     def summary(self, gamma: float) -> dict:
         out = {}
