@@ -9,7 +9,7 @@ import pytest
 
 from controller_service.laws import (DIAGNOSTIC_FIELDS, LAWS, FeedbackLinearizationController,
                                      GainError, HInfController, make_law)
-from controller_service.robot import ReferenceSample, RobotGeometry, flat_state
+from controller_service.robot import ReferenceSample, RobotGeometry
 
 from _plant_rk4 import PAPER_Q0, closed_loop, paper_reference
 
@@ -194,7 +194,6 @@ def test_fc_guards_the_singularity_at_zero_speed():
 def test_hc_first_tick_starts_at_reference_velocity():
     law = HInfController()
     ref = paper_reference(0.0)
-    fs = flat_state(ref, 0.5)
     law.step(0, PAPER_Q0, ref)
     x1, x2, x3, x4 = law.diagnostics[:4]
     # x2, x4 are (A v − ζ̇_d) with v = v_d(0): at θ = θ_d, φ = φ_d they vanish
