@@ -36,7 +36,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ..robot import ReferenceSample, clamp
+from ..robot import ReferenceSample, clamp, wrap_angle
 from .base import NAN, ControlLaw, GainError, require_hurwitz_cubic, sig
 
 __all__ = ["FiniteTimeGains", "FiniteTimeController"]
@@ -88,7 +88,8 @@ class FiniteTimeController(ControlLaw):
         l = geom.l
         x, y, theta, phi = q
         phi = clamp(phi, geom.phi_max)
-        theta = clamp(theta, g.theta_max)
+        # wrapped first: the chained form needs θ in (−π/2, π/2) modulo 2π, not the raw angle
+        theta = clamp(wrap_angle(theta), g.theta_max)
         ct, st = math.cos(theta), math.sin(theta)
         tphi = math.tan(phi)
         z2 = tphi / (l * ct * ct * ct)
