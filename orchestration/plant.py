@@ -210,12 +210,17 @@ class FmuPlant:
             self.close()
             raise
         self._component = self._fmu.component
+        # The per-step calls go straight to the ctypes functions fmpy bound (its library and
+        # argtypes), their status checked in _advance as fmpy's wrapper would: the wrapper's
+        # call-logging hook costs ~1 µs a call, a third of the step.
         if self.fmi == 2:
-            self._set_real, self._get_real = self._fmu.fmi2SetReal, self._fmu.fmi2GetReal
-            self._do_step, self._advance = self._fmu.fmi2DoStep, self._advance_fmi2
+            self._names = ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")
+            self._advance = self._advance_fmi2
         else:
-            self._set_real, self._get_real = self._fmu.fmi3SetFloat64, self._fmu.fmi3GetFloat64
-            self._do_step, self._advance = self._fmu.fmi3DoStep, self._advance_fmi3
+            self._names = ("fmi3SetFloat64", "fmi3DoStep", "fmi3GetFloat64")
+            self._advance = self._advance_fmi3
+        functions = self._fmu._functions
+        self._set_real, self._do_step, self._get_real = (functions[name] for name in self._names)
 
     # -- logging -------------------------------------------------------------------------
 
@@ -330,29 +335,38 @@ class FmuPlant:
         self._set(self._component, self._d_ext_refs, 4, d_values)
         self._d_ext_last = tuple(d_ext)
 
+    def _refused(self, index: int, status: int) -> None:
+        # fmiOK = 0, fmiWarning = 1; anything above is an error, as in fmpy's own wrapper
+        if status > 1:
+            raise FMICallException(function=self._names[index], status=status)
+
     def _advance_fmi2(self) -> None:
-        # Set v, doStep, get outputs: three fmpy-wrapped calls on preallocated arrays.
+        # Set v, doStep, get outputs: three calls on preallocated arrays.
         component = self._component
-        self._set_real(component, self._command_refs, 2, self._command_values)
-        self._do_step(component, self.k * self.step_size, self.step_size, 1)
+        status = self._set_real(component, self._command_refs, 2, self._command_values)
+        if status > 1:
+            self._refused(0, status)
+        status = self._do_step(component, self.k * self.step_size, self.step_size, 1)
+        if status > 1:
+            self._refused(1, status)
         self.k += 1
-        self._get_real(component, self._output_refs, 8, self._output_values)
+        status = self._get_real(component, self._output_refs, 8, self._output_values)
+        if status > 1:
+            self._refused(2, status)
 
     def _advance_fmi3(self) -> None:
         component = self._component
-        self._set_real(component, self._command_refs, 2, self._command_values, 2)
-        self._do_step(
-            component,
-            self.k * self.step_size,
-            self.step_size,
-            True,
-            self._event,
-            self._terminate,
-            self._early_return,
-            self._last_time,
-        )
+        status = self._set_real(component, self._command_refs, 2, self._command_values, 2)
+        if status > 1:
+            self._refused(0, status)
+        status = self._do_step(component, self.k * self.step_size, self.step_size, True, self._event,
+                               self._terminate, self._early_return, self._last_time)
+        if status > 1:
+            self._refused(1, status)
         self.k += 1
-        self._get_real(component, self._output_refs, 8, self._output_values, 8)
+        status = self._get_real(component, self._output_refs, 8, self._output_values, 8)
+        if status > 1:
+            self._refused(2, status)
 
     # -- FMU state ---------------------------------------------------------------------
 
