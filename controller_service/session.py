@@ -165,6 +165,14 @@ class ErrorLogLimiter:
         return self.count <= self.first or self.count % self.every == 0
 
 
+def _finite(v: tuple[float, float]) -> tuple[float, float]:
+    """A command, or ArithmeticError: a robot must never be sent NaN or an infinite speed."""
+    if not (math.isfinite(v[0]) and math.isfinite(v[1])):
+        raise ArithmeticError(f"the law's command v = ({v[0]}, {v[1]}) is not finite; "
+                              "its state is lost: reset the session (FLAG_RESET)")
+    return v
+
+
 class ControlSession(ABC):
     """Base of a session: the law, the cmd and err publishers, error reporting.
 
@@ -272,7 +280,7 @@ class LockstepSession(ControlSession):
             if measurement.flags & FLAG_RESET:
                 law.reset()
             try:
-                v = law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref))
+                v = _finite(law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref)))
             except (ArithmeticError, ValueError) as exc:
                 self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
                 return
@@ -374,7 +382,7 @@ class RealtimeSession(ControlSession):
                     resets_applied = requested
                     law.reset()
                 try:
-                    v = law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref))
+                    v = _finite(law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref)))
                 except (ArithmeticError, ValueError) as exc:
                     self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
                 else:

@@ -263,3 +263,21 @@ def test_zz_healthy_session_was_unaffected(healthy):
     with InprocLink() as solo:
         solo.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         assert bits(results) == bits(closed_loop(solo, len(results)))
+
+
+def test_a_non_finite_command_is_never_published_and_reset_recovers(zsession, service, healthy):
+    from _zenoh_helpers import reference
+
+    reference_at = lambda k: reference(k * H)   # noqa: E731
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        link.step(0, START, reference_at(0))
+        huge = (1e308, -1e308, 1e308, 0.0)      # finite, valid on the wire, but the law overflows
+        with pytest.raises(LinkError, match=r"not finite.*reset the session") as caught:
+            link.step(1, huge, reference_at(1))
+        assert caught.value.code == "law_error"
+        # the law's state is lost; a reset brings the session back to a fresh law's numbers
+        v1, v2, _ = link.step(0, START, reference_at(0), reset=True)
+        fresh = InprocLink()
+        fresh.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        assert (v1, v2) == fresh.step(0, START, reference_at(0))[:2]
