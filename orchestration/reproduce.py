@@ -10,17 +10,15 @@ from __future__ import annotations
 
 import csv
 import math
-import sys
 import threading
-import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures
 from .master import RunResult, run_scenario
+from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
 
 __all__ = ["PAPER_TABLE1", "CONTROLLERS", "CASES", "scenario_path", "reproduce", "table1_rows", "claims"]
@@ -56,51 +54,34 @@ def scenario_path(case: str) -> Path:
     return _SCENARIO_DIR / f"paper_{case}.toml"
 
 
-@dataclass
 class _Progress:
-    """A one-line progress display across the parallel runs (to stderr)."""
+    """Progress across the parallel runs: overall %, time left, each run's %."""
 
-    total: int
-    stream: Any = sys.stderr
-
-    def __post_init__(self) -> None:
+    def __init__(self, total: int, runs: int) -> None:
+        self.total, self.runs = total, runs
         self.done: dict[str, int] = {}
         self.lock = threading.Lock()
-        self.start = time.perf_counter()
-        self.last_draw = 0.0
-        # On a terminal one line redrawn in place; in a log, a line every 10 %.
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.last_decile = -1
+        self.line = ProgressLine(total)
 
     def update(self, name: str, k: int) -> None:
         with self.lock:
             self.done[name] = k
-            now = time.perf_counter()
-            if self.tty:
-                if now - self.last_draw < 0.25:
-                    return
-                self.last_draw = now
-            else:
-                decile = int(10 * sum(self.done.values()) / self.total) if self.total else 10
-                if decile == self.last_decile:
-                    return
-                self.last_decile = decile
-            self._draw(now)
+            if self.line.due(sum(self.done.values())):
+                self._draw()
 
     def finish(self, name: str, steps: int) -> None:
         with self.lock:
             self.done[name] = steps
-            self._draw(time.perf_counter())
+            self._draw()
 
-    def _draw(self, now: float) -> None:
+    def _draw(self) -> None:
         total_done = sum(self.done.values())
         frac = total_done / self.total if self.total else 1.0
-        elapsed = now - self.start
+        elapsed = self.line.elapsed
         left = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
-        runs = " ".join(f"{n}:{100 * v // max(1, self.total // 6):3.0f}%" for n, v in sorted(self.done.items()))
-        line = f"reproduce {100 * frac:5.1f}%  {elapsed:5.1f}s elapsed  ~{left:4.0f}s left  {runs}"
-        self.stream.write(f"\r{line}   " if self.tty else line + "\n")
-        self.stream.flush()
+        per_run = max(1, self.total // self.runs)
+        runs = " ".join(f"{n}:{100 * v // per_run:3.0f}%" for n, v in sorted(self.done.items()))
+        self.line.write(f"reproduce {100 * frac:5.1f}%  {elapsed:5.1f}s elapsed  ~{left:4.0f}s left  {runs}")
 
 
 def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name: str,
@@ -128,7 +109,7 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         for kind in CONTROLLERS:
             scenarios[(kind, case)] = load_scenario(scenario_path(case),
                                                     {**(overrides or {}), "controller.kind": kind})
-    meter = _Progress(total=sum(s.n_steps for s in scenarios.values())) if progress else None
+    meter = _Progress(sum(s.n_steps for s in scenarios.values()), len(scenarios)) if progress else None
 
     def one(key: tuple[str, str]) -> RunResult:
         kind, case = key
@@ -142,8 +123,8 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         results = dict(zip(scenarios, pool.map(one, scenarios)))
-    if meter is not None and meter.tty:
-        meter.stream.write("\n")
+    if meter is not None:
+        meter.line.close()
 
     gamma = next(iter(scenarios.values())).data["metrics"]["gamma"]
     for (kind, case), result in results.items():

@@ -25,7 +25,7 @@ from .faults import FAULT_DEFAULTS
 
 __all__ = [
     "ScenarioError", "Scenario", "DEFAULTS", "PAPER_DISTURBANCE", "CHANNELS",
-    "load_scenario", "scenario_from_dict", "parse_override", "apply_overrides",
+    "load_scenario", "scenario_from_dict", "parse_override", "apply_overrides", "is_number",
 ]
 
 CHANNELS = ("x", "y", "theta", "phi")
@@ -114,7 +114,8 @@ def _show(value: Any) -> str:
     return repr(value)
 
 
-def _is_number(value: Any) -> bool:
+def is_number(value: Any) -> bool:
+    """A finite int or float, not a bool (TOML values a scenario may give as numbers)."""
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
@@ -306,7 +307,7 @@ def _number(data: dict, section: str, key: str, source: str, *, low: float | Non
     if integer:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ScenarioError(source, dotted, value, "an integer" + _range_text(low, high, low_open, high_open))
-    elif not _is_number(value):
+    elif not is_number(value):
         raise ScenarioError(source, dotted, value, "a number" + _range_text(low, high, low_open, high_open))
     bad_low = low is not None and (value <= low if low_open else value < low)
     bad_high = high is not None and (value >= high if high_open else value > high)
@@ -334,8 +335,8 @@ def _choice(data: dict, section: str, key: str, choices: tuple[str, ...], source
 
 def _four(value: Any, key: str, source: str, *, low: float | None = None) -> list[float]:
     """A number for all four channels, or a list of four numbers."""
-    values = [value] * 4 if _is_number(value) else value
-    if not isinstance(values, list) or len(values) != 4 or not all(_is_number(v) for v in values):
+    values = [value] * 4 if is_number(value) else value
+    if not isinstance(values, list) or len(values) != 4 or not all(is_number(v) for v in values):
         raise ScenarioError(source, key, value, "a number or a list of 4 numbers (x, y, theta, phi)")
     if low is not None and any(v < low for v in values):
         raise ScenarioError(source, key, value, f"values >= {low:g}")
@@ -456,17 +457,17 @@ def _validate_disturbance(data: dict, source: str) -> None:
         for key, value in profile.items():
             if key not in _PROFILE_KEYS:
                 raise ScenarioError(source, f"disturbance.{channel}.{key}", value, "one of " + ", ".join(_PROFILE_KEYS))
-            if not _is_number(value):
+            if not is_number(value):
                 raise ScenarioError(source, f"disturbance.{channel}.{key}", value, "a number")
     if dist["step_time"] is not None:
         value = dist["step_time"]
-        if not _is_number(value) or value < 0.0:
+        if not is_number(value) or value < 0.0:
             raise ScenarioError(source, "disturbance.step_time", value, "a time >= 0 s")
         k = value / data["simulation"]["step"]
         if abs(k - round(k)) > 1e-9 * max(1.0, k):
             raise ScenarioError(source, "disturbance.step_time", value, "a whole multiple of simulation.step")
     sv = dist["step_value"]
-    if not isinstance(sv, list) or len(sv) != 4 or not all(_is_number(v) for v in sv):
+    if not isinstance(sv, list) or len(sv) != 4 or not all(is_number(v) for v in sv):
         raise ScenarioError(source, "disturbance.step_value", sv, "a list of 4 numbers (d1, d2, d3, d4)")
     dist["step_value"] = [float(v) for v in sv]
 

@@ -71,7 +71,8 @@ from typing import Any
 
 import numpy as np
 
-from .scenario import ScenarioError, load_scenario
+from .progress import ProgressLine
+from .scenario import ScenarioError, is_number, load_scenario
 
 __all__ = [
     "SweepError", "Axis", "SweepSpec", "Run", "SweepResult", "load_sweep", "resolve_runs", "run_sweep",
@@ -104,30 +105,13 @@ _COMBINE = ("grid", "zip")
 _NOT_METRICS = ("started", "finished")
 
 
-class SweepError(ValueError):
+class SweepError(ScenarioError):
     """A sweep that cannot run; the message reads ``FILE: key: got X, expected Y``."""
-
-    def __init__(self, source: str, key: str, got: Any, expected: str) -> None:
-        self.source, self.key = source, key
-        super().__init__(f"{source}: {key}: got {_show(got)}, expected {expected}")
 
     @classmethod
     def for_run(cls, source: str, run: str, error: ScenarioError | str) -> "SweepError":
         """A run whose scenario does not validate: ``FILE: run 3 (k = v): <scenario message>``."""
-        err = cls.__new__(cls)
-        err.source, err.key = source, run
-        ValueError.__init__(err, f"{source}: {run}: {error}")
-        return err
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, dict):
-        return "a table"
-    return repr(value)
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return cls.from_message(source, f"{run}: {error}")
 
 
 def _is_integer(value: Any) -> bool:
@@ -150,7 +134,7 @@ class Axis:
     @property
     def numeric(self) -> bool:
         """Whether every value is a number (then figures plot metrics against it)."""
-        return all(_is_number(v) for v in self.values)
+        return all(is_number(v) for v in self.values)
 
 
 @dataclass(frozen=True)
@@ -230,7 +214,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     if combine not in _COMBINE:
         raise SweepError(source, "combine", combine, "one of " + ", ".join(repr(c) for c in _COMBINE))
     threshold = raw.get("divergence_threshold", DEFAULT_DIVERGENCE_THRESHOLD)
-    if not _is_number(threshold) or threshold <= 0:
+    if not is_number(threshold) or threshold <= 0:
         raise SweepError(source, "divergence_threshold", threshold, "a number > 0 (m)")
 
     fixed_raw = raw.get("set", {})
@@ -293,7 +277,7 @@ def _parse_axis(raw: dict, i: int, source: str) -> Axis:
         values = raw["values"]
         if not isinstance(values, list) or not values:
             raise SweepError(source, f"{where}.values", values, "a non-empty list")
-        if log and not all(_is_number(v) and v > 0 for v in values):
+        if log and not all(is_number(v) and v > 0 for v in values):
             raise SweepError(source, f"{where}.values", values, "numbers > 0 with log = true")
         return Axis(key, tuple(values), log)
     if forms[0] == "range":
@@ -310,7 +294,7 @@ def _range_values(raw: dict, where: str, source: str, log: bool) -> tuple:
             raise SweepError(source, f"{where}.{key}", None, "start, stop and num together")
     start, stop, num = raw["start"], raw["stop"], raw["num"]
     for key, value in (("start", start), ("stop", stop)):
-        if not _is_number(value):
+        if not is_number(value):
             raise SweepError(source, f"{where}.{key}", value, "a number")
         if log and value <= 0:
             raise SweepError(source, f"{where}.{key}", value, "a number > 0 for a log range")
@@ -349,7 +333,7 @@ def _random_values(raw: Any, where: str, source: str) -> tuple[tuple, bool]:
     if not _is_integer(seed) or seed < 0:
         raise SweepError(source, f"{where}.seed", seed, "an integer >= 0")
     for key in _RANDOM_KEYS[distribution]:
-        if not _is_number(raw[key]):
+        if not is_number(raw[key]):
             raise SweepError(source, f"{where}.{key}", raw[key], "a number")
     rng = np.random.default_rng(seed)
     if distribution == "normal":
@@ -490,55 +474,34 @@ def _local_executor(workers: int) -> ProcessPoolExecutor:
 # -- progress --------------------------------------------------------------------------------------
 
 class _SweepProgress:
-    """Runs done / total, runs per second and time left, on stderr.
-
-    On a terminal one line redrawn in place (at most 4 times a second); in a log, a line each
-    time another 10 % of the runs is done.
-    """
+    """Runs done / total, runs per second, time left and failures (``ProgressLine``)."""
 
     def __init__(self, total: int, already_done: int = 0, stream: Any = None) -> None:
-        self.stream = stream if stream is not None else sys.stderr
+        self.line = ProgressLine(total, already_done, stream)
         self.total = total
         self.done = already_done
         self.skipped = already_done
         self.failed = 0
-        self.start = time.perf_counter()
-        self.last_draw = 0.0
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.last_decile = int(10 * already_done / total) if total else 10
         if already_done:
-            self.stream.write(f"sweep: {already_done} of {total} runs already done, resuming\n")
-            self.stream.flush()
+            self.line.stream.write(f"sweep: {already_done} of {total} runs already done, resuming\n")
+            self.line.stream.flush()
 
     def update(self, failed: bool) -> None:
         self.done += 1
         self.failed += int(failed)
-        now = time.perf_counter()
-        if self.tty:
-            if now - self.last_draw < 0.25 and self.done < self.total:
-                return
-            self.last_draw = now
-        else:
-            decile = int(10 * self.done / self.total) if self.total else 10
-            if decile == self.last_decile:
-                return
-            self.last_decile = decile
-        self._draw(now)
+        if self.line.due(self.done):
+            self._draw()
 
-    def _draw(self, now: float) -> None:
-        elapsed = now - self.start
+    def _draw(self) -> None:
+        elapsed = self.line.elapsed
         ran = self.done - self.skipped
         rate = ran / elapsed if elapsed > 0 else 0.0
         left = (self.total - self.done) / rate if rate > 0 else float("nan")
-        line = (f"sweep {self.done}/{self.total} ({100 * self.done / max(1, self.total):5.1f}%)  "
-                f"{rate:5.2f} runs/s  {elapsed:6.1f}s elapsed  ~{left:5.0f}s left  {self.failed} failed")
-        self.stream.write(f"\r{line}   " if self.tty else line + "\n")
-        self.stream.flush()
+        self.line.write(f"sweep {self.done}/{self.total} ({100 * self.done / max(1, self.total):5.1f}%)  "
+                        f"{rate:5.2f} runs/s  {elapsed:6.1f}s elapsed  ~{left:5.0f}s left  {self.failed} failed")
 
     def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        self.line.close()
 
 
 # -- the progress file -----------------------------------------------------------------------------
@@ -789,7 +752,7 @@ def write_figures(fig_dir: Path, spec: SweepSpec, records: Sequence[dict], base_
 
 
 def _tick(value: Any) -> str:
-    return f"{value:g}" if _is_number(value) else str(value)
+    return f"{value:g}" if is_number(value) else str(value)
 
 
 def _save(fig, path: Path, plt) -> Path:
