@@ -25,7 +25,7 @@ from .faults import FAULT_DEFAULTS
 
 __all__ = [
     "ScenarioError", "Scenario", "DEFAULTS", "PAPER_DISTURBANCE", "CHANNELS",
-    "load_scenario", "scenario_from_dict", "parse_override", "apply_overrides", "is_number",
+    "load_scenario", "scenario_from_dict", "parse_override", "apply_overrides", "is_number", "read_toml",
 ]
 
 CHANNELS = ("x", "y", "theta", "phi")
@@ -211,6 +211,19 @@ def _drop_none(value: Any) -> Any:
     return value
 
 
+def read_toml(path: Path, error: type[ScenarioError] = ScenarioError) -> dict:
+    """Read a TOML file; an unreadable file or invalid TOML raises ``error`` naming the file."""
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(source, "file", str(path), f"a readable TOML file ({exc.strerror})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(source, "file", "invalid TOML", f"valid TOML ({exc})") from None
+
+
 def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Scenario:
     """Load, merge with the defaults, apply ``--set`` overrides, and validate a scenario file.
 
@@ -222,14 +235,7 @@ def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     """
     path = Path(path)
     source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(source, "file", str(path), f"a readable TOML file ({exc.strerror})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "file", "invalid TOML", f"valid TOML ({exc})") from None
+    raw = read_toml(path)
     for key, value in (overrides or {}).items():
         _set_dotted(raw, key, value, source=source)
     return scenario_from_dict(raw, source=source, base_dir=path.parent)

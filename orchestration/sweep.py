@@ -60,7 +60,6 @@ import re
 import signal
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -72,7 +71,7 @@ from typing import Any
 import numpy as np
 
 from .progress import ProgressLine
-from .scenario import ScenarioError, is_number, load_scenario
+from .scenario import ScenarioError, is_number, load_scenario, read_toml
 
 __all__ = [
     "SweepError", "Axis", "SweepSpec", "Run", "SweepResult", "load_sweep", "resolve_runs", "run_sweep",
@@ -186,14 +185,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     """
     path = Path(path)
     source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SweepError(source, "file", str(path), f"a readable TOML file ({exc.strerror})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(source, "file", "invalid TOML", f"valid TOML ({exc})") from None
+    raw = read_toml(path, SweepError)
     for key, value in raw.items():
         if key not in _TOP_KEYS:
             raise SweepError(source, key, value, f"a known key (one of: {', '.join(_TOP_KEYS)})")
