@@ -31,10 +31,7 @@ from hypothesis import strategies as st
 from controller_service.protocol import ERROR_CODES, FLAG_RESET, MEASUREMENT_SIZE, encode_measurement
 from orchestration.links import InprocLink, ZenohLink, open_zenoh_session
 
-try:
-    from ._zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, running_service
-except ImportError:
-    from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, running_service
+from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop
 
 N_DATA = 10_000
 N_HYPOTHESIS = 2_000    # of N_DATA
@@ -122,12 +119,6 @@ class HealthySession(threading.Thread):
         assert self.error is None, f"the healthy session failed: {self.error!r}"
         assert len(self.episodes) >= min_episodes
         assert all(episode == self.solo for episode in self.episodes), "a healthy episode differs from solo"
-
-
-@pytest.fixture(scope="module")
-def service():
-    with running_service() as svc:
-        yield svc
 
 
 @pytest.fixture(scope="module")

@@ -14,13 +14,8 @@ FMI_VERSIONS = (2, 3)
 DEFAULT_STATE = (-2.0, -1.0, math.atan(math.pi), 0.0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def plant_cache(tmp_path_factory):
-    """Build and extract into a private cache so the tests never touch ~/.cache."""
-    path = tmp_path_factory.mktemp("wmr-cache")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("WMR_COSIM_CACHE", str(path))
-        yield path
+# the FMU is built into a private cache for this module (conftest.private_fmu_cache)
+pytestmark = pytest.mark.usefixtures("private_fmu_cache")
 
 
 @pytest.mark.parametrize("fmi", FMI_VERSIONS)

@@ -39,19 +39,14 @@ WHEELBASE = 0.5
 INITIAL_STATE = (-2.0, -1.0, math.atan(math.pi), 0.0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def plant_cache(tmp_path_factory):
-    """Build into a private cache so the tests never touch ~/.cache."""
-    path = tmp_path_factory.mktemp("wmr-cache")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("WMR_COSIM_CACHE", str(path))
-        yield path
+# the FMU is built into a private cache for this module (conftest.private_fmu_cache)
+pytestmark = pytest.mark.usefixtures("private_fmu_cache")
 
 
 @pytest.fixture(scope="module")
-def extracted(plant_cache):
+def extracted(private_fmu_cache):
     """Extracted FMU directory per FMI version."""
-    return {fmi: extract(str(plant_fmu.fmu_path(fmi)), str(plant_cache / f"unzipped{fmi}")) for fmi in FMI_VERSIONS}
+    return {fmi: extract(str(plant_fmu.fmu_path(fmi)), str(private_fmu_cache / f"unzipped{fmi}")) for fmi in FMI_VERSIONS}
 
 
 class RawFmu:

@@ -16,7 +16,7 @@ import pytest
 
 from controller_service.laws import make_law
 from orchestration.cli import main as cli_main
-from orchestration.links import EmbeddedService, InprocLink
+from orchestration.links import InprocLink
 from orchestration.master import run_scenario
 from orchestration.observers import COLUMNS, read_timeseries
 from orchestration.references import Sinusoid
@@ -85,12 +85,6 @@ def test_a_run_that_fails_keeps_its_rows_and_says_why(tmp_path):
         rows = list(csv.reader(f))
     assert rows[0] == list(COLUMNS) and len(rows) == 1 + 501
     assert all(len(r) == len(COLUMNS) for r in rows)
-
-
-@pytest.fixture(scope="module")
-def service():
-    with EmbeddedService() as svc:
-        yield svc
 
 
 def _run_cli(scenario: Path, out: Path, *extra: str) -> int:

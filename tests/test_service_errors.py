@@ -17,29 +17,13 @@ import zenoh
 
 from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, encode_measurement
 from controller_service.robot import RobotGeometry
-from orchestration.links import InprocLink, LinkError, ZenohLink, open_zenoh_session
+from orchestration.links import InprocLink, LinkError, ZenohLink
 
-try:
-    from ._zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, client_config, closed_loop,
-                                 control, plant_step, reference, running_service, wait_until)
-except ImportError:   # tests/ is not a package
-    from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, client_config, closed_loop, control,
-                                plant_step, reference, running_service, wait_until)
+from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, closed_loop, control,
+                            plant_step, reference, wait_until)
 
 Q = (-2.0, -1.0, math.atan(math.pi), 0.0)
 REF = (0.0, 1.0, 0.0, 0.0, 0.0, math.pi, 0.0, -math.pi ** 3)
-
-
-@pytest.fixture(scope="module")
-def service():
-    with running_service() as embedded:
-        yield embedded
-
-
-@pytest.fixture(scope="module")
-def zsession(service):
-    with open_zenoh_session(client_config(service.endpoint)) as session:
-        yield session
 
 
 @pytest.fixture(scope="module")
@@ -266,8 +250,6 @@ def test_zz_healthy_session_was_unaffected(healthy):
 
 
 def test_a_non_finite_command_is_never_published_and_reset_recovers(zsession, service, healthy):
-    from _zenoh_helpers import reference
-
     reference_at = lambda k: reference(k * H)   # noqa: E731
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)

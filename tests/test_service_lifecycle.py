@@ -17,10 +17,7 @@ import pytest
 
 from orchestration.links import (ControllerLost, ControllerTimeout, LinkError, ZenohLink, open_zenoh_session)
 
-try:
-    from ._zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
-except ImportError:   # tests/ is not a package
-    from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
+from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
 
 
 def test_realtime_session_sustains_1_khz_for_5_s():

@@ -10,24 +10,9 @@ import threading
 
 import pytest
 
-from orchestration.links import InprocLink, LinkError, ZenohLink, open_zenoh_session
+from orchestration.links import InprocLink, LinkError, ZenohLink
 
-try:
-    from ._zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, running_service
-except ImportError:   # tests/ is not a package
-    from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, running_service
-
-
-@pytest.fixture(scope="module")
-def service():
-    with running_service() as embedded:
-        yield embedded
-
-
-@pytest.fixture(scope="module")
-def zsession(service):
-    with open_zenoh_session(client_config(service.endpoint)) as session:
-        yield session
+from _zenoh_helpers import GEOMETRY, H, bits, closed_loop
 
 
 def inproc_run(kind: str, gains: dict | None, steps: int, **kwargs) -> list[tuple]:
