@@ -187,19 +187,25 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
+    """The scenario file and what may override it (``run``, ``validate``)."""
+    parser.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                        help="time algorithm (default: the scenario's simulation.mode)")
+    parser.add_argument("--seed", type=_seed, default=None,
+                        help="noise seed (default: the scenario's simulation.seed)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a dotted scenario key, e.g. --set controller.kind=fc (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="wmr-cosim", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser("run", help="run one scenario")
-    run.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    run.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
-                     help="time algorithm (default: the scenario's simulation.mode)")
-    run.add_argument("--seed", type=_seed, default=None, help="noise seed (default: the scenario's simulation.seed)")
-    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a dotted scenario key, e.g. --set controller.kind=fc (repeatable)")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
     _add_link_arguments(run)
     run.set_defaults(handler=_cmd_run)
@@ -214,10 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(handler=_cmd_reproduce)
 
     val = sub.add_parser("validate", help="validate a scenario file (and overrides) without running it")
-    val.add_argument("scenario", metavar="SCENARIO")
-    val.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    val.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
-    val.add_argument("--seed", type=_seed, default=None)
+    _add_scenario_arguments(val)
     val.add_argument("--print", action="store_true", help="print the resolved scenario as TOML")
     val.set_defaults(handler=_cmd_validate)
 
