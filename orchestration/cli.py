@@ -85,12 +85,12 @@ def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
         yield _Links(lambda: ZenohLink(session, service_id, step_timeout=step_timeout), "zenoh", kill)
 
 
-def _close_session(session, timeout: float = 1.0) -> None:
+def _close_session(session, timeout: float = 0.5) -> None:
     """Close a Zenoh session without waiting on an unreachable peer.
 
     With the peer partitioned away and data queued, ``close()`` waits out Zenoh's own 10 s
     timeout and then raises; the run's results are on disk by then, so close in a daemon
-    thread and move on after ``timeout``.
+    thread and move on after ``timeout`` (a healthy close takes milliseconds).
     """
     import zenoh
 
