@@ -108,7 +108,11 @@ def memory(duration: float) -> dict:
 def run(quick: bool = False) -> dict:
     long_s = 60.0 if quick else 600.0
     results: dict = {}
-    results["inproc_steps_per_s"] = inproc_steps_per_s(5.0 if quick else 20.0)
+    # the first run in a process is cold (page cache, lazy imports): report it, and take the
+    # figure as the better of it and a second, warm run
+    duration = 5.0 if quick else 20.0
+    results["inproc_steps_per_s_cold"] = inproc_steps_per_s(duration)
+    results["inproc_steps_per_s"] = max(results["inproc_steps_per_s_cold"], inproc_steps_per_s(duration))
     results["inproc_steps_per_s_by_duration"] = {
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
