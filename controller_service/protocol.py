@@ -133,10 +133,14 @@ def decode_measurement(payload: bytes | bytearray | memoryview) -> Measurement:
     _check_header(payload, MEASUREMENT_SIZE, MEASUREMENT)
     values = _MEASUREMENT.unpack(payload)
     numbers = values[5:]
-    for name, value in zip(_MEAS_FIELDS, numbers):
-        if not math.isfinite(value):
-            raise ProtocolError("not_finite", f"{name} = {value!r} is not finite", field=name)
-    return Measurement(seq=values[3], k=values[4], q=numbers[:4], ref=numbers[4:], flags=values[2])
+    total = sum(numbers)
+    # NaN and ±inf propagate through the sum, so one C-level pass clears the common case; only
+    # a non-finite sum (a bad field, or finite values overflowing) looks field by field
+    if total - total != 0.0:
+        for name, value in zip(_MEAS_FIELDS, numbers):
+            if not math.isfinite(value):
+                raise ProtocolError("not_finite", f"{name} = {value!r} is not finite", field=name)
+    return Measurement(values[3], values[4], numbers[:4], numbers[4:], values[2])
 
 
 def encode_command(seq: int, k: int, v, diagnostics, status: int = 0) -> bytes:
@@ -148,7 +152,7 @@ def decode_command(payload: bytes | bytearray | memoryview) -> Command:
     """Unpack a command record (diagnostics may be NaN where a law does not define them)."""
     _check_header(payload, COMMAND_SIZE, COMMAND)
     values = _COMMAND.unpack(payload)
-    return Command(seq=values[3], k=values[4], v=values[5:7], diagnostics=values[7:], status=values[2])
+    return Command(values[3], values[4], values[5:7], values[7:], values[2])
 
 
 @dataclass(frozen=True)
