@@ -17,6 +17,7 @@ __all__ = ["run_figures", "compare_errors_figure", "l2_figure", "paths_figure", 
 
 _ERRORS = (("e_x", "$e_x$ [m]"), ("e_y", "$e_y$ [m]"), ("e_theta", r"$e_\theta$ [rad]"),
            ("e_phi", r"$e_\phi$ [rad]"))
+_COMMANDS = (("v1", "$v_1$ [m/s]"), ("v2", "$v_2$ [rad/s]"))
 _COLORS = {"hc": "tab:blue", "ftc": "tab:orange", "fc": "tab:green"}
 
 
@@ -42,36 +43,30 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _stacked(c: Mapping[str, np.ndarray], signals, title: str, path: Path, *, height: float) -> Path:
+    """One run's signals over time, one panel each, sharing the time axis."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(signals), 1, figsize=(8, height), sharex=True)
+    for ax, (name, label) in zip(axes, signals):
+        ax.plot(c["time"], c[name], lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    return _save(fig, path)
+
+
 def run_figures(rows: Sequence[tuple], out_dir: str | Path, *, title: str, gamma: float) -> list[Path]:
     """Errors over time, x–y path against the reference, commands, and (HC) L2-gain integrals."""
-    plt = _pyplot()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     c = rows_to_columns(rows)
-    t = c["time"]
-    written = []
-
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
-    for ax, (name, label) in zip(axes, _ERRORS):
-        ax.plot(t, c[name], lw=0.8)
-        ax.set_ylabel(label)
-        ax.grid(True, alpha=0.3)
-    axes[0].set_title(f"Tracking errors — {title}")
-    axes[-1].set_xlabel("t [s]")
-    written.append(_save(fig, out_dir / "errors.png"))
-
-    written.append(paths_figure({title: c}, out_dir / "path.png", title=f"Path — {title}"))
-
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    for ax, name, label in ((axes[0], "v1", "$v_1$ [m/s]"), (axes[1], "v2", "$v_2$ [rad/s]")):
-        ax.plot(t, c[name], lw=0.8)
-        ax.set_ylabel(label)
-        ax.grid(True, alpha=0.3)
-    axes[0].set_title(f"Commands — {title}")
-    axes[-1].set_xlabel("t [s]")
-    written.append(_save(fig, out_dir / "commands.png"))
-
-    if len(t) and np.isfinite(c["l2_zz1"]).any():
+    written = [
+        _stacked(c, _ERRORS, f"Tracking errors — {title}", out_dir / "errors.png", height=8),
+        paths_figure({title: c}, out_dir / "path.png", title=f"Path — {title}"),
+        _stacked(c, _COMMANDS, f"Commands — {title}", out_dir / "commands.png", height=5),
+    ]
+    if len(c["time"]) and np.isfinite(c["l2_zz1"]).any():
         written.append(l2_figure({title: c}, out_dir / "l2_gain.png", gamma=gamma))
     return written
 
