@@ -203,6 +203,9 @@ class ControlSession(ABC):
         self.opened_at = time.monotonic()
         self.closed = False
         self._log_limiter = ErrorLogLimiter()
+        # Guards every put against close(): a zenoh publisher used by one thread while another
+        # undeclares it raises "Already borrowed". Reentrant: a law error is reported while held.
+        self._lock = threading.RLock()
         self._cmd = session.declare_publisher(keys.cmd, **self.command_qos())
         self._err = session.declare_publisher(keys.err, **_ERR_QOS)
 
@@ -224,8 +227,9 @@ class ControlSession(ABC):
             doc["field"] = field
         if seq is not None:
             doc["seq"] = seq
-        if not self.closed:
-            self._err.put(json.dumps(doc))
+        with self._lock:
+            if not self.closed:
+                self._err.put(json.dumps(doc))
         if self._log_limiter.should_log():
             log.warning("session %s: %s: %s (seq=%s, error #%d)", self.sid, code, message, seq,
                         self._log_limiter.count)
@@ -242,12 +246,13 @@ class ControlSession(ABC):
         return {"mean": summary["mean"], "p99": summary["p99"]}
 
     def close(self) -> None:
-        """Undeclare the publishers; idempotent."""
-        if self.closed:
-            return
-        self.closed = True
-        self._cmd.undeclare()
-        self._err.undeclare()
+        """Undeclare the publishers; idempotent, and safe while another thread publishes."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            self._cmd.undeclare()
+            self._err.undeclare()
 
     def _decode(self, payload: bytes) -> Measurement | None:
         try:
@@ -262,18 +267,14 @@ class LockstepSession(ControlSession):
 
     timing = "lockstep"
 
-    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str) -> None:
-        super().__init__(session, sid, keys, law, kind)
-        # Measurements of one session normally arrive one at a time; the lock keeps the law's
-        # state consistent if a misbehaving client sends concurrently.
-        self._lock = threading.Lock()
-
     def on_measurement(self, payload: bytes) -> None:
         started = time.perf_counter_ns()
         measurement = self._decode(payload)
         if measurement is None:
             return
         law = self.law
+        # Measurements of one session normally arrive one at a time; the lock keeps the law's
+        # state consistent if a misbehaving client sends concurrently, and close() out.
         with self._lock:
             if self.closed:
                 return
@@ -386,8 +387,9 @@ class RealtimeSession(ControlSession):
                 except (ArithmeticError, ValueError) as exc:
                     self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
                 else:
-                    if not self.closed:
-                        cmd.put(encode_command(n, measurement.k, v, law.diagnostics))
+                    with self._lock:
+                        if not self.closed:
+                            cmd.put(encode_command(n, measurement.k, v, law.diagnostics))
                     self.steps += 1
             self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
             n += 1

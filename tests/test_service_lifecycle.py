@@ -77,7 +77,7 @@ def test_sigterm_during_a_run_closes_sessions_and_exits_0():
         thread.join(timeout=10)
         for link in links:
             link.close()
-    assert exit_code == 0
+    assert exit_code == 0, service.output()
     assert outcome["steps"] > 0
     # The driver noticed: the service's token vanished (or its last step timed out).
     assert isinstance(outcome["error"], (ControllerLost, ControllerTimeout))

@@ -9,10 +9,14 @@ import json
 import threading
 
 import pytest
+import zenoh
 
+from controller_service.protocol import ServiceKeys, encode_measurement
+from controller_service.session import LockstepSession, build_law
+from controller_service.zenoh_config import make_config
 from orchestration.links import InprocLink, LinkError, ZenohLink
 
-from _zenoh_helpers import GEOMETRY, H, bits, closed_loop
+from _zenoh_helpers import GEOMETRY, H, START, bits, closed_loop, reference
 
 
 def inproc_run(kind: str, gains: dict | None, steps: int, **kwargs) -> list[tuple]:
@@ -145,3 +149,35 @@ def test_stale_commands_are_discarded(zsession, service):
         result = closed_loop(link, 5)
         stale.undeclare()
     assert bits(result) == bits(inproc_run("hc", None, 5))
+
+
+@pytest.mark.parametrize("bad_payload", [False, True], ids=["commands", "error-documents"])
+def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
+    # A zenoh publisher undeclared by one thread while another puts on it raises "Already
+    # borrowed"; SIGTERM during a run did exactly that. Close races a tight publishing loop.
+    payload = b"\x00" * 7 if bad_payload else encode_measurement(0, 0, START, reference(0.0))
+    failures: list[BaseException] = []
+    with zenoh.open(make_config(mode="peer")) as zsession:
+        for attempt in range(40):
+            law, _ = build_law("fc", None, None, H)
+            sid = f"{attempt:032x}"
+            control_session = LockstepSession(zsession, sid, ServiceKeys("race").session(sid), law, "fc")
+            started = threading.Event()
+
+            def publish(control_session: LockstepSession = control_session,
+                        started: threading.Event = started) -> None:
+                try:
+                    started.set()
+                    while not control_session.closed:
+                        control_session.on_measurement(payload)
+                except BaseException as exc:   # noqa: BLE001 - the test reports whatever escaped
+                    failures.append(exc)
+
+            thread = threading.Thread(target=publish)
+            thread.start()
+            started.wait()
+            control_session.close()
+            thread.join(timeout=5)
+            assert not thread.is_alive()
+    assert failures == []
+    assert control_session.errors > 0 if bad_payload else control_session.steps > 0
