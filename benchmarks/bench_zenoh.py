@@ -3,13 +3,14 @@
 Measured in one run, so the figures are comparable:
 
 * ``pingpong_rtt_us``: a bare Zenoh ping-pong of 112-byte payloads between this process and an
-  echo process (``python -m benchmarks.bench_zenoh --echo ENDPOINT``), with the same QoS as
-  the data plane: the floor any lockstep round trip sits on;
+  echo process (``python -m benchmarks.bench_zenoh --echo ENDPOINT``), with the same QoS and
+  handler mode as the data plane: the floor any lockstep round trip sits on;
+  ``pingpong_threaded_rtt_us`` the same with zenoh-python's default (threaded) handler;
 * ``querier_rtt_us``: the same exchange as a declared querier's ``get`` answered by a
   queryable (the alternative to publisher/subscriber the data plane did not take);
 * ``lockstep_rtt_us`` / ``lockstep_steps_per_s``: lockstep round trips through
   :class:`orchestration.links.ZenohLink` and the service (HC law, 112-byte records both ways),
-  and their ratio to the ping-pong;
+  and their ratio to the ping-pong, measured in interleaved rounds (:func:`round_trips`);
 * ``realtime_miss_rate`` / ``realtime_p99_period_error_us``: a real-time session at 1 kHz
   (30 s, 5 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
   1 kHz absolute-deadline loop in this process (the machine's jitter floor);
@@ -22,14 +23,17 @@ Measured in one run, so the figures are comparable:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 import threading
 import time
 from array import array
+from collections.abc import Callable, Iterator
 
 if __package__ in (None, ""):   # run as a script: make the repository importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -42,10 +46,12 @@ from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
 from orchestration.links import EmbeddedService, ZenohLink, _free_loopback_port, open_zenoh_session
 
-__all__ = ["run", "echo_main", "pingpong", "lockstep", "realtime", "pacing_floor", "sessions_scaling"]
+__all__ = ["run", "echo_main", "round_trips", "lockstep", "realtime", "pacing_floor", "sessions_scaling"]
 
 PING_KEY = "wmr/bench/ping"
 PONG_KEY = "wmr/bench/pong"
+PING_THREADED_KEY = "wmr/bench/ping-threaded"
+PONG_THREADED_KEY = "wmr/bench/pong-threaded"
 QUERY_KEY = "wmr/bench/query"
 _DATA_QOS = dict(express=True, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.BLOCK)
 
@@ -62,27 +68,29 @@ def _percentile(values, q: float) -> float:
 
 
 def echo_main(endpoint: str) -> int:
-    """Echo process: republish every ping on the pong key until stdin closes."""
+    """Echo process: republish every ping on its pong key until stdin closes."""
     with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
         publisher = session.declare_publisher(PONG_KEY, **_DATA_QOS)
-        # Same shape as the service: a plain Python callback that publishes from inside it.
-        subscriber = session.declare_subscriber(PING_KEY, lambda sample: publisher.put(sample.payload))
+        threaded_publisher = session.declare_publisher(PONG_THREADED_KEY, **_DATA_QOS)
+        # The baseline has the service's shape: a plain Python handler run on the Zenoh thread
+        # that received the sample (indirect=False, as the service declares it), publishing
+        # from inside. The threaded key is zenoh-python's default: the handler on a Python thread.
+        subscriber = session.declare_subscriber(
+            PING_KEY, zenoh.handlers.Callback(lambda sample: publisher.put(sample.payload), indirect=False))
+        threaded = session.declare_subscriber(PING_THREADED_KEY,
+                                              lambda sample: threaded_publisher.put(sample.payload))
         # The querier alternative: a queryable answering each query with its payload.
         queryable = session.declare_queryable(QUERY_KEY, lambda query: query.reply(QUERY_KEY, query.payload))
         print("ready", flush=True)
         sys.stdin.read()
-        queryable.undeclare()
-        subscriber.undeclare()
-        publisher.undeclare()
+        for entity in (queryable, threaded, subscriber, threaded_publisher, publisher):
+            entity.undeclare()
     return 0
 
 
-def pingpong(n: int) -> dict[str, float]:
-    """Mean round trips in µs of ``n`` 112-byte exchanges with an echo process.
-
-    Returns ``{"pubsub": ..., "querier": ...}``: publisher → subscriber → publisher →
-    FIFO ``recv()``, and a declared querier's ``get`` answered by a queryable.
-    """
+@contextlib.contextmanager
+def _echo_process() -> Iterator[str]:
+    """Start the echo process; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
     echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_zenoh", "--echo", endpoint],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
@@ -90,46 +98,92 @@ def pingpong(n: int) -> dict[str, float]:
     try:
         if echo.stdout.readline().strip() != "ready":
             raise RuntimeError("the echo process did not start")
-        with zenoh.open(make_config(mode="peer", connect=[endpoint])) as session:
-            publisher = session.declare_publisher(PING_KEY, **_DATA_QOS)
-            # The same waiting primitive as ZenohLink.step: recv() on a FIFO channel.
-            subscriber = session.declare_subscriber(PONG_KEY, zenoh.handlers.FifoChannel(256))
-            payload = bytes(MEASUREMENT_SIZE)
-            recv = subscriber.recv
-            deadline = time.monotonic() + 5.0
-            while subscriber.try_recv() is None:   # wait until the echo's routes are in place
-                publisher.put(payload)
-                time.sleep(0.01)
-                if time.monotonic() > deadline:
-                    raise RuntimeError("no echo from the echo process")
-            while subscriber.try_recv() is not None:
-                pass
-            for _ in range(min(500, n)):
-                publisher.put(payload)
-                recv()
-            started = time.perf_counter_ns()
-            for _ in range(n):
-                publisher.put(payload)
-                recv().payload.to_bytes()
-            pubsub_ns = time.perf_counter_ns() - started
-            subscriber.undeclare()
-            publisher.undeclare()
-            querier = session.declare_querier(QUERY_KEY, timeout=2.0, express=True,
-                                              priority=zenoh.Priority.REAL_TIME,
-                                              congestion_control=zenoh.CongestionControl.BLOCK)
-            for _ in range(min(500, n)):
-                for reply in querier.get(payload=payload):
-                    reply.ok.payload.to_bytes()
-            started = time.perf_counter_ns()
-            for _ in range(n):
-                for reply in querier.get(payload=payload):
-                    reply.ok.payload.to_bytes()
-            querier_ns = time.perf_counter_ns() - started
-            querier.undeclare()
-        return {"pubsub": pubsub_ns / n / 1000.0, "querier": querier_ns / n / 1000.0}
+        yield endpoint
     finally:
         echo.stdin.close()
         echo.wait(5.0)
+
+
+def _pingpong(session, ping_key: str, pong_key: str) -> Callable[[int], None]:
+    """Prepare a ping-pong on ``ping_key``/``pong_key``; returns ``run(n)`` doing n round trips."""
+    publisher = session.declare_publisher(ping_key, **_DATA_QOS)
+    # The same waiting primitive as ZenohLink.step: recv() on a channel.
+    subscriber = session.declare_subscriber(pong_key, zenoh.handlers.FifoChannel(256))
+    payload = bytes(MEASUREMENT_SIZE)
+    deadline = time.monotonic() + 5.0
+    while subscriber.try_recv() is None:   # wait until the echo's routes are in place
+        publisher.put(payload)
+        time.sleep(0.01)
+        if time.monotonic() > deadline:
+            raise RuntimeError("no echo from the echo process")
+    while subscriber.try_recv() is not None:
+        pass
+    put, recv = publisher.put, subscriber.recv
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            put(payload)
+            recv().payload.to_bytes()
+
+    return run
+
+
+def _querier_rtt_us(session, n: int) -> float:
+    """Mean round trip in µs of a declared querier's ``get`` answered by the echo's queryable."""
+    querier = session.declare_querier(QUERY_KEY, timeout=2.0, express=True, priority=zenoh.Priority.REAL_TIME,
+                                      congestion_control=zenoh.CongestionControl.BLOCK)
+    payload = bytes(MEASUREMENT_SIZE)
+    for repeat in (min(500, n), n):
+        started = time.perf_counter_ns()
+        for _ in range(repeat):
+            for reply in querier.get(payload=payload):
+                reply.ok.payload.to_bytes()
+        elapsed = time.perf_counter_ns() - started
+    querier.undeclare()
+    return elapsed / n / 1000.0
+
+
+def round_trips(echo_session, service_session, service_id: str, n: int, rounds: int = 10,
+                kind: str = "hc") -> dict:
+    """Lockstep round trips beside the bare ping-pong, interleaved.
+
+    ``rounds`` rounds (after a warm-up round) each time n / rounds bare ping-pongs (direct
+    handler), n / rounds threaded-handler ping-pongs and n / rounds lockstep steps through
+    :class:`ZenohLink` and the service, one after the other, so drift of the shared machine
+    hits figure and baseline alike. Returns the median over rounds of each, in µs, and
+    ``ratio``, the median of the per-round ratio lockstep / ping-pong.
+    """
+    per_round = max(1, n // rounds)
+    direct = _pingpong(echo_session, PING_KEY, PONG_KEY)
+    threaded = _pingpong(echo_session, PING_THREADED_KEY, PONG_THREADED_KEY)
+    with ZenohLink(service_session, service_id) as link:
+        link.open(kind=kind, gains=None, geometry=RobotGeometry(), h=1e-3)
+        steps = 0
+
+        def lockstep(count: int) -> None:
+            nonlocal steps
+            step = link.step
+            for k in range(steps, steps + count):
+                step(k, _Q, _REF)
+            steps += count
+
+        samples: dict[str, list[float]] = {"pingpong": [], "pingpong_threaded": [], "lockstep": []}
+        for index in range(rounds + 1):
+            for name, run in (("pingpong", direct), ("pingpong_threaded", threaded), ("lockstep", lockstep)):
+                started = time.perf_counter_ns()
+                run(per_round)
+                if index:   # round 0 warms every path up
+                    samples[name].append((time.perf_counter_ns() - started) / per_round / 1000.0)
+    ratios = [a / b for a, b in zip(samples["lockstep"], samples["pingpong"])]
+    result = {name: statistics.median(values) for name, values in samples.items()}
+    result["ratio"] = statistics.median(ratios)
+    result["ratio_range"] = [min(ratios), max(ratios)]
+    return result
+
+
+def lockstep(session, service_id: str, n: int) -> float:
+    """Mean lockstep round trip in µs through ZenohLink and the service (HC law)."""
+    return 1e6 / _run_lockstep(session, service_id, n)
 
 
 def _run_lockstep(session, service_id: str, n: int, kind: str = "hc") -> float:
@@ -142,11 +196,6 @@ def _run_lockstep(session, service_id: str, n: int, kind: str = "hc") -> float:
         for k in range(n):
             link.step(k, _Q, _REF)
         return n / ((time.perf_counter_ns() - started) * 1e-9)
-
-
-def lockstep(session, service_id: str, n: int) -> float:
-    """Mean lockstep round trip in µs through ZenohLink and the service (HC law)."""
-    return 1e6 / _run_lockstep(session, service_id, n)
 
 
 def sessions_scaling(session, service_id: str, n_per_session: int, counts=(1, 2, 4, 8)) -> dict[str, float]:
@@ -254,14 +303,17 @@ def run(quick: bool = False) -> dict:
     rt_seconds = 5.0 if quick else 30.0
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
                      "cpus": os.cpu_count(), "payload_bytes": [MEASUREMENT_SIZE, COMMAND_SIZE]}
-    bare = pingpong(n)
-    results["pingpong_rtt_us"] = bare["pubsub"]
-    results["querier_rtt_us"] = bare["querier"]
-    with EmbeddedService() as service:
-        with open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
-            results["lockstep_rtt_us"] = lockstep(session, service.service_id, n)
-            results["lockstep_steps_per_s"] = 1e6 / results["lockstep_rtt_us"]
-            results["lockstep_vs_pingpong"] = results["lockstep_rtt_us"] / results["pingpong_rtt_us"]
+    with _echo_process() as echo_endpoint, EmbeddedService() as service:
+        with open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint])) as echo_session, \
+                open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
+            trips = round_trips(echo_session, session, service.service_id, n, rounds=5 if quick else 10)
+            results["pingpong_rtt_us"] = trips["pingpong"]
+            results["pingpong_threaded_rtt_us"] = trips["pingpong_threaded"]
+            results["querier_rtt_us"] = _querier_rtt_us(echo_session, max(1000, n // 4))
+            results["lockstep_rtt_us"] = trips["lockstep"]
+            results["lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
+            results["lockstep_vs_pingpong"] = trips["ratio"]
+            results["lockstep_vs_pingpong_range"] = trips["ratio_range"]
             results["sessions_scaling"] = sessions_scaling(session, service.service_id, max(1000, n // 4))
             rt = realtime(session, service.service_id, rt_seconds)
     floor = pacing_floor(min(rt_seconds, 10.0))

@@ -40,8 +40,12 @@ N_DIAGNOSTICS = 10
 # every double is 8-byte aligned.
 _HEADER = "<BBHIq"
 _MEASUREMENT = struct.Struct(_HEADER + "4d8d")
+_HEADER_STRUCT = struct.Struct(_HEADER)
+_STATE = struct.Struct("<4d")
+_REFERENCE = struct.Struct("<8d")
 _COMMAND = struct.Struct(_HEADER + "2d%dd" % N_DIAGNOSTICS)
 MEASUREMENT_SIZE = _MEASUREMENT.size   # 112
+_new_tuple = tuple.__new__   # builds a named tuple from a tuple without its Python-level __new__
 COMMAND_SIZE = _COMMAND.size           # 112
 
 #: Error codes carried in error documents on the err key and in control-plane replies.
@@ -130,17 +134,21 @@ def decode_measurement(payload: bytes | bytearray | memoryview) -> Measurement:
     ProtocolError
         For a wrong length, version or kind, or a non-finite number (naming the field).
     """
-    _check_header(payload, MEASUREMENT_SIZE, MEASUREMENT)
-    values = _MEASUREMENT.unpack(payload)
-    numbers = values[5:]
-    total = sum(numbers)
+    # This runs once per step on the service's hot path: the header is checked inline (the
+    # helper only runs to raise), and the record is built without the named tuple's __new__.
+    if len(payload) != MEASUREMENT_SIZE or payload[0] != PROTOCOL_VERSION or payload[1] != MEASUREMENT:
+        _check_header(payload, MEASUREMENT_SIZE, MEASUREMENT)
+    _, _, flags, seq, k = _HEADER_STRUCT.unpack_from(payload)
+    q = _STATE.unpack_from(payload, _HEADER_STRUCT.size)
+    ref = _REFERENCE.unpack_from(payload, _HEADER_STRUCT.size + _STATE.size)
+    total = sum(q) + sum(ref)
     # NaN and ±inf propagate through the sum, so one C-level pass clears the common case; only
     # a non-finite sum (a bad field, or finite values overflowing) looks field by field
     if total - total != 0.0:
-        for name, value in zip(_MEAS_FIELDS, numbers):
+        for name, value in zip(_MEAS_FIELDS, q + ref):
             if not math.isfinite(value):
                 raise ProtocolError("not_finite", f"{name} = {value!r} is not finite", field=name)
-    return Measurement(values[3], values[4], numbers[:4], numbers[4:], values[2])
+    return _new_tuple(Measurement, (seq, k, q, ref, flags))
 
 
 def encode_command(seq: int, k: int, v, diagnostics, status: int = 0) -> bytes:
@@ -150,9 +158,10 @@ def encode_command(seq: int, k: int, v, diagnostics, status: int = 0) -> bytes:
 
 def decode_command(payload: bytes | bytearray | memoryview) -> Command:
     """Unpack a command record (diagnostics may be NaN where a law does not define them)."""
-    _check_header(payload, COMMAND_SIZE, COMMAND)
+    if len(payload) != COMMAND_SIZE or payload[0] != PROTOCOL_VERSION or payload[1] != COMMAND:
+        _check_header(payload, COMMAND_SIZE, COMMAND)
     values = _COMMAND.unpack(payload)
-    return Command(values[3], values[4], values[5:7], values[7:], values[2])
+    return _new_tuple(Command, (values[3], values[4], values[5:7], values[7:], values[2]))
 
 
 @dataclass(frozen=True)

@@ -184,12 +184,5 @@ def flat_state(ref: ReferenceSample, l: float) -> FlatState:
     v1_cubed = v1 * speed_sq
     along = dx * ddx + dy * ddy
     v2 = l * v1 * ((dx * dddy - dy * dddx) * speed_sq - 3.0 * n * along) / (v1_cubed * v1_cubed + l * l * n * n)
-    return FlatState(
-        x=x,
-        y=y,
-        theta=math.atan2(dy, dx),
-        phi=math.atan(l * n / v1_cubed),
-        v1=v1,
-        v2=v2,
-        dv1=along / v1,
-    )
+    # positional: keyword construction of a named tuple costs ~0.2 µs more, once per law step
+    return FlatState(x, y, math.atan2(dy, dx), math.atan(l * n / v1_cubed), v1, v2, along / v1)

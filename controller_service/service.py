@@ -71,7 +71,11 @@ class ControllerService:
         self._closed = False
         self._unknown_log = ErrorLogLimiter()
         self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
-        self._subscriber = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas", self._on_measurement)
+        # indirect=False: the handler runs on the Zenoh thread that received the sample instead of
+        # being handed to a Python thread; that hand-off cost ~30 µs of each lockstep round trip
+        # (docs/performance.md). The handler never blocks on anything but the command's put.
+        self._subscriber = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas",
+                                                      zenoh.handlers.Callback(self._on_measurement, indirect=False))
         self._queryable = session.declare_queryable(self.keys.control, self._on_query)
         self._token = session.liveliness().declare_token(self.keys.alive)
 

@@ -68,16 +68,16 @@ class HInfController(ControlLaw):
         geom, h, g = self.geometry, self.h, self.gains
         x, y, theta, phi = q
         phi = clamp(phi, geom.phi_max)
-        fs = flat_state(ref, geom.l)
+        xd, yd, thetad, phid, vd1, vd2, _ = flat_state(ref, geom.l)
         z1, z2, a11, a12, a21, a22 = output_map(x, y, theta, phi, geom)
-        zd1, zd2, ad11, ad12, ad21, ad22 = output_map(fs.x, fs.y, fs.theta, fs.phi, geom)
+        zd1, zd2, ad11, ad12, ad21, ad22 = output_map(xd, yd, thetad, phid, geom)
         if not self._started:
-            self._v1, self._v2 = fs.v1, fs.v2
+            self._v1, self._v2 = vd1, vd2
         v1, v2 = self._v1, self._v2
         x1 = z1 - zd1
-        x2 = a11 * v1 + a12 * v2 - (ad11 * fs.v1 + ad12 * fs.v2)
+        x2 = a11 * v1 + a12 * v2 - (ad11 * vd1 + ad12 * vd2)
         x3 = z2 - zd2
-        x4 = a21 * v1 + a22 * v2 - (ad21 * fs.v1 + ad22 * fs.v2)
+        x4 = a21 * v1 + a22 * v2 - (ad21 * vd1 + ad22 * vd2)
         if not self._started:
             self._xc1, self._xc2 = x2, x4
             self._started = True
