@@ -32,6 +32,10 @@ TABLE = [
 ]
 
 
+#: figures whose ratio is measured directly (interleaved rounds) rather than value / baseline
+RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong"}
+
+
 def run(quick: bool) -> dict:
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick}
     for name, module in (("fmu", bench_fmu), ("laws", bench_laws), ("zenoh", bench_zenoh), ("cosim", bench_cosim)):
@@ -49,6 +53,7 @@ def table(results: dict) -> list[dict]:
         value = results.get(key)
         base = results.get(base_key) if base_key else None
         ratio = value / base if (value is not None and base) else None
+        ratio = results.get(RATIO_KEYS.get(key), ratio)
         met = check(value, ratio) if (check is not None and value is not None) else None
         rows.append({"figure": key, "value": value, "baseline": base_key and f"{base_key} = {base:.4g}",
                      "ratio": ratio, "target": target, "met": met})
