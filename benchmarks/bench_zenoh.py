@@ -42,6 +42,7 @@ import zenoh
 
 from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, session_tag
 from controller_service.robot import RobotGeometry
+from controller_service.service import direct_handler
 from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
 from orchestration.links import EmbeddedService, ZenohLink, _free_loopback_port, open_zenoh_session
@@ -75,8 +76,7 @@ def echo_main(endpoint: str) -> int:
         # The baseline has the service's shape: a plain Python handler run on the Zenoh thread
         # that received the sample (indirect=False, as the service declares it), publishing
         # from inside. The threaded key is zenoh-python's default: the handler on a Python thread.
-        subscriber = session.declare_subscriber(
-            PING_KEY, zenoh.handlers.Callback(lambda sample: publisher.put(sample.payload), indirect=False))
+        subscriber = session.declare_subscriber(PING_KEY, direct_handler(lambda sample: publisher.put(sample.payload)))
         threaded = session.declare_subscriber(PING_THREADED_KEY,
                                               lambda sample: threaded_publisher.put(sample.payload))
         # The querier alternative: a queryable answering each query with its payload.
