@@ -47,7 +47,7 @@ from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
 from orchestration.links import EmbeddedService, ZenohLink, _free_loopback_port, open_zenoh_session
 
-__all__ = ["run", "echo_main", "round_trips", "lockstep", "realtime", "pacing_floor", "sessions_scaling"]
+__all__ = ["run", "echo_main", "round_trips", "realtime", "pacing_floor", "sessions_scaling"]
 
 PING_KEY = "wmr/bench/ping"
 PONG_KEY = "wmr/bench/pong"
@@ -179,23 +179,6 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
     result["ratio"] = statistics.median(ratios)
     result["ratio_range"] = [min(ratios), max(ratios)]
     return result
-
-
-def lockstep(session, service_id: str, n: int) -> float:
-    """Mean lockstep round trip in µs through ZenohLink and the service (HC law)."""
-    return 1e6 / _run_lockstep(session, service_id, n)
-
-
-def _run_lockstep(session, service_id: str, n: int, kind: str = "hc") -> float:
-    """Steps/s of one lockstep session doing ``n`` steps (after a warm-up)."""
-    with ZenohLink(session, service_id) as link:
-        link.open(kind=kind, gains=None, geometry=RobotGeometry(), h=1e-3)
-        for k in range(min(500, n)):
-            link.step(k, _Q, _REF)
-        started = time.perf_counter_ns()
-        for k in range(n):
-            link.step(k, _Q, _REF)
-        return n / ((time.perf_counter_ns() - started) * 1e-9)
 
 
 def sessions_scaling(session, service_id: str, n_per_session: int, counts=(1, 2, 4, 8)) -> dict[str, float]:
