@@ -304,13 +304,15 @@ class ZenohLink(ControllerLink):
 
     # -- wake-ups -----------------------------------------------------------------------------
 
-    def _wake(self) -> None:
+    def _wake(self, *, closing: bool = False) -> None:
         """Wake a step() blocked in recv(): an empty sample, delivered to this session only.
 
         Only while a step waits, and at most once per step, so a flood of error documents
-        cannot fill the channel with wake-ups.
+        cannot fill the channel with wake-ups. ``closing``: close() wakes after marking the
+        link closed, so the woken step cannot miss it.
         """
-        if self._waiting_since and not self._wake_pending and self.timing == "lockstep" and not self._closed:
+        if (self._waiting_since and not self._wake_pending and self.timing == "lockstep"
+                and (closing or not self._closed)):
             self._wake_pending = True
             try:
                 self._session.put(self.keys.cmd, b"", allowed_destination=self._z.Locality.SESSION_LOCAL)
@@ -435,8 +437,8 @@ class ZenohLink(ControllerLink):
     def close(self) -> None:
         if self._closed:
             return
-        self._wake()   # a step blocked in another thread gets out (and finds the link closed)
         self._closed = True
+        self._wake(closing=True)   # a step blocked in another thread gets out and finds the link closed
         self._watchdog_stop.set()
         if self._watchdog is not None:
             self._watchdog.join(timeout=1.0)
@@ -446,6 +448,11 @@ class ZenohLink(ControllerLink):
                 self._control({"op": "close", "session": self.sid}, timeout=0.5)
             except (LinkError, self._z.ZError):
                 pass   # best effort: the service forgets sessions on shutdown anyway
+        # Undeclaring the subscriber while that step is still inside its recv() would raise
+        # "Already borrowed": let it leave first (it was woken above).
+        deadline = time.monotonic() + 1.0
+        while self._waiting_since and time.monotonic() < deadline:
+            time.sleep(0.001)
         for entity in (self._meas_pub, self._cmd_sub, self._err_sub, self._alive_sub):
             if entity is not None:
                 try:

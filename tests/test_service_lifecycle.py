@@ -187,3 +187,34 @@ def test_service_with_id_and_config_file_serves(tmp_path):
                 assert len(closed_loop(link, 10)) == 10
             assert wait_until(lambda: "session closed" in service.output())
         assert "wmr-controller ready id=bench-a listen=" + service.endpoint in service.output()
+
+
+def test_closing_a_link_while_another_thread_waits_in_step_ends_that_step():
+    with running_service() as service, open_zenoh_session(client_config(service.endpoint)) as session:
+        link = ZenohLink(session, service.service_id, step_timeout=30.0)
+        link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        closed_loop(link, 5)
+        outcome: dict = {}
+
+        def wait_in_step() -> None:
+            try:
+                link.step(5, START, reference(0.005))
+                outcome["result"] = "returned"
+            except BaseException as exc:   # noqa: BLE001 - the test checks what escaped
+                outcome["result"] = exc
+
+        os.kill(service.pid, signal.SIGSTOP)   # the step's command never comes
+        try:
+            thread = threading.Thread(target=wait_in_step)
+            thread.start()
+            assert wait_until(lambda: link._waiting_since != 0)
+            time.sleep(0.05)
+            started = time.monotonic()
+            link.close()   # must neither raise nor leave the waiter blocked
+            thread.join(timeout=5)
+            elapsed = time.monotonic() - started
+        finally:
+            os.kill(service.pid, signal.SIGCONT)
+    assert not thread.is_alive()
+    assert isinstance(outcome["result"], LinkError) and "closed" in str(outcome["result"])
+    assert elapsed < 2.0
