@@ -45,8 +45,11 @@ _STATE = struct.Struct("<4d")
 _REFERENCE = struct.Struct("<8d")
 _COMMAND = struct.Struct(_HEADER + "2d%dd" % N_DIAGNOSTICS)
 MEASUREMENT_SIZE = _MEASUREMENT.size   # 112
-_new_tuple = tuple.__new__   # builds a named tuple from a tuple without its Python-level __new__
 COMMAND_SIZE = _COMMAND.size           # 112
+# offsets of q and ref in a measurement record, for decoding without slicing
+_STATE_OFFSET = _HEADER_STRUCT.size
+_REFERENCE_OFFSET = _STATE_OFFSET + _STATE.size
+_new_tuple = tuple.__new__   # builds a named tuple from a tuple without its Python-level __new__
 
 #: Error codes carried in error documents on the err key and in control-plane replies.
 ERROR_CODES = {
@@ -139,8 +142,8 @@ def decode_measurement(payload: bytes | bytearray | memoryview) -> Measurement:
     if len(payload) != MEASUREMENT_SIZE or payload[0] != PROTOCOL_VERSION or payload[1] != MEASUREMENT:
         _check_header(payload, MEASUREMENT_SIZE, MEASUREMENT)
     _, _, flags, seq, k = _HEADER_STRUCT.unpack_from(payload)
-    q = _STATE.unpack_from(payload, _HEADER_STRUCT.size)
-    ref = _REFERENCE.unpack_from(payload, _HEADER_STRUCT.size + _STATE.size)
+    q = _STATE.unpack_from(payload, _STATE_OFFSET)
+    ref = _REFERENCE.unpack_from(payload, _REFERENCE_OFFSET)
     total = sum(q) + sum(ref)
     # NaN and ±inf propagate through the sum, so one C-level pass clears the common case; only
     # a non-finite sum (a bad field, or finite values overflowing) looks field by field
