@@ -5,7 +5,7 @@ Measured in one run, so the figures are comparable:
 * ``pingpong_rtt_us``: a bare Zenoh ping-pong of 112-byte payloads between this process and an
   echo process (``python -m benchmarks.bench_zenoh --echo ENDPOINT``), with the same QoS and
   handler mode as the data plane: the floor any lockstep round trip sits on;
-  ``pingpong_threaded_rtt_us`` the same with zenoh-python's default (threaded) handler;
+  ``pingpong_direct_rtt_us`` the same with the echo's callback on the Zenoh receive thread;
 * ``querier_rtt_us``: the same exchange as a declared querier's ``get`` answered by a
   queryable (the alternative to publisher/subscriber the data plane did not take);
 * ``lockstep_rtt_us`` / ``lockstep_steps_per_s``: lockstep round trips through
@@ -42,7 +42,6 @@ import zenoh
 
 from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, session_tag
 from controller_service.robot import RobotGeometry
-from controller_service.service import direct_handler
 from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
 from orchestration.links import EmbeddedService, ZenohLink, _free_loopback_port, open_zenoh_session
@@ -51,8 +50,8 @@ __all__ = ["run", "echo_main", "round_trips", "realtime", "pacing_floor", "sessi
 
 PING_KEY = "wmr/bench/ping"
 PONG_KEY = "wmr/bench/pong"
-PING_THREADED_KEY = "wmr/bench/ping-threaded"
-PONG_THREADED_KEY = "wmr/bench/pong-threaded"
+PING_DIRECT_KEY = "wmr/bench/ping-direct"
+PONG_DIRECT_KEY = "wmr/bench/pong-direct"
 QUERY_KEY = "wmr/bench/query"
 _DATA_QOS = dict(express=True, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.BLOCK)
 
@@ -72,18 +71,19 @@ def echo_main(endpoint: str) -> int:
     """Echo process: republish every ping on its pong key until stdin closes."""
     with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
         publisher = session.declare_publisher(PONG_KEY, **_DATA_QOS)
-        threaded_publisher = session.declare_publisher(PONG_THREADED_KEY, **_DATA_QOS)
-        # The baseline has the service's shape: a plain Python handler run on the Zenoh thread
-        # that received the sample (indirect=False, as the service declares it), publishing
-        # from inside. The threaded key is zenoh-python's default: the handler on a Python thread.
-        subscriber = session.declare_subscriber(PING_KEY, direct_handler(lambda sample: publisher.put(sample.payload)))
-        threaded = session.declare_subscriber(PING_THREADED_KEY,
-                                              lambda sample: threaded_publisher.put(sample.payload))
+        direct_publisher = session.declare_publisher(PONG_DIRECT_KEY, **_DATA_QOS)
+        # The baseline has the service's shape: a plain Python callback (zenoh-python's default
+        # handler, run on a Python thread) that publishes from inside it. The direct key runs
+        # its callback on the Zenoh receive thread instead (indirect=False), for comparison.
+        subscriber = session.declare_subscriber(PING_KEY, lambda sample: publisher.put(sample.payload))
+        direct = session.declare_subscriber(
+            PING_DIRECT_KEY,
+            zenoh.handlers.Callback(lambda sample: direct_publisher.put(sample.payload), indirect=False))
         # The querier alternative: a queryable answering each query with its payload.
         queryable = session.declare_queryable(QUERY_KEY, lambda query: query.reply(QUERY_KEY, query.payload))
         print("ready", flush=True)
         sys.stdin.read()
-        for entity in (queryable, threaded, subscriber, threaded_publisher, publisher):
+        for entity in (queryable, direct, subscriber, direct_publisher, publisher):
             entity.undeclare()
     return 0
 
@@ -147,15 +147,15 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
                 kind: str = "hc") -> dict:
     """Lockstep round trips beside the bare ping-pong, interleaved.
 
-    ``rounds`` rounds (after a warm-up round) each time n / rounds bare ping-pongs (direct
-    handler), n / rounds threaded-handler ping-pongs and n / rounds lockstep steps through
+    ``rounds`` rounds (after a warm-up round) each time n / rounds bare ping-pongs (the
+    service's handler mode), n / rounds direct-handler ping-pongs and n / rounds lockstep steps through
     :class:`ZenohLink` and the service, one after the other, so drift of the shared machine
     hits figure and baseline alike. Returns the median over rounds of each, in µs, and
     ``ratio``, the median of the per-round ratio lockstep / ping-pong.
     """
     per_round = max(1, n // rounds)
-    direct = _pingpong(echo_session, PING_KEY, PONG_KEY)
-    threaded = _pingpong(echo_session, PING_THREADED_KEY, PONG_THREADED_KEY)
+    bare = _pingpong(echo_session, PING_KEY, PONG_KEY)
+    direct = _pingpong(echo_session, PING_DIRECT_KEY, PONG_DIRECT_KEY)
     with ZenohLink(service_session, service_id) as link:
         link.open(kind=kind, gains=None, geometry=RobotGeometry(), h=1e-3)
         steps = 0
@@ -167,9 +167,9 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
                 step(k, _Q, _REF)
             steps += count
 
-        samples: dict[str, list[float]] = {"pingpong": [], "pingpong_threaded": [], "lockstep": []}
+        samples: dict[str, list[float]] = {"pingpong": [], "pingpong_direct": [], "lockstep": []}
         for index in range(rounds + 1):
-            for name, run in (("pingpong", direct), ("pingpong_threaded", threaded), ("lockstep", lockstep)):
+            for name, run in (("pingpong", bare), ("pingpong_direct", direct), ("lockstep", lockstep)):
                 started = time.perf_counter_ns()
                 run(per_round)
                 if index:   # round 0 warms every path up
@@ -291,7 +291,7 @@ def run(quick: bool = False) -> dict:
                 open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
             trips = round_trips(echo_session, session, service.service_id, n, rounds=5 if quick else 10)
             results["pingpong_rtt_us"] = trips["pingpong"]
-            results["pingpong_threaded_rtt_us"] = trips["pingpong_threaded"]
+            results["pingpong_direct_rtt_us"] = trips["pingpong_direct"]
             results["querier_rtt_us"] = _querier_rtt_us(echo_session, max(1000, n // 4))
             results["lockstep_rtt_us"] = trips["lockstep"]
             results["lockstep_steps_per_s"] = 1e6 / trips["lockstep"]

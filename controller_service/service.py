@@ -22,7 +22,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import zenoh
@@ -32,7 +32,7 @@ from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, 
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
-__all__ = ["ControllerService", "build_parser", "main", "error_reply", "direct_handler"]
+__all__ = ["ControllerService", "build_parser", "main", "error_reply"]
 
 log = logging.getLogger("controller_service")
 
@@ -71,8 +71,11 @@ class ControllerService:
         self._closed = False
         self._unknown_log = ErrorLogLimiter()
         self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
-        self._subscriber = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas",
-                                                      direct_handler(self._on_measurement))
+        # The default (threaded) handler, on purpose: running it on the Zenoh receive thread
+        # (handlers.Callback(..., indirect=False)) was 6-10 % faster per round trip, but under a
+        # flood of garbage on one session another session's commands came late by > 0.5 s in
+        # 6 of 40 runs of tests/test_service_errors.py (0 of 40 threaded); docs/protocol.md §5.
+        self._subscriber = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas", self._on_measurement)
         self._queryable = session.declare_queryable(self.keys.control, self._on_query)
         self._token = session.liveliness().declare_token(self.keys.alive)
 
@@ -215,20 +218,6 @@ class ControllerService:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
-
-
-def direct_handler(callback: Callable[[zenoh.Sample], None]) -> Any:
-    """A handler that runs ``callback`` on the Zenoh thread that received the sample.
-
-    zenoh-python's default hands every sample to a Python thread first; skipping that hand-off
-    takes 6-10 % off a lockstep round trip (docs/performance.md). Only for callbacks that block
-    on nothing but a put. ``indirect`` is marked unstable in zenoh-python 1.x: without it, the
-    default threaded handler.
-    """
-    try:
-        return zenoh.handlers.Callback(callback, indirect=False)
-    except TypeError:
-        return callback
 
 
 def _service_id(text: str) -> str:

@@ -12,12 +12,11 @@ import pytest
 import zenoh
 
 from controller_service.protocol import ServiceKeys, encode_measurement
-from controller_service.service import ControllerService
 from controller_service.session import LockstepSession, build_law
 from controller_service.zenoh_config import make_config
-from orchestration.links import InprocLink, LinkError, ZenohLink, _free_loopback_port
+from orchestration.links import InprocLink, LinkError, ZenohLink
 
-from _zenoh_helpers import GEOMETRY, H, START, bits, closed_loop, reference, wait_until
+from _zenoh_helpers import GEOMETRY, H, START, bits, closed_loop, reference
 
 
 def inproc_run(kind: str, gains: dict | None, steps: int, **kwargs) -> list[tuple]:
@@ -183,29 +182,3 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
     assert failures == []
     assert control_session.errors > 0 if bad_payload else control_session.steps > 0
 
-
-def test_measurements_are_handled_on_the_zenoh_thread_not_a_python_handoff_thread(monkeypatch):
-    # zenoh-python's default runs a Python callback on a "pyo3-closure" Python thread fed by a
-    # channel; the service declares its measurement handler direct (docs/protocol.md §5).
-    threads: list[threading.Thread] = []
-    original = ControllerService._on_measurement
-
-    def recording(self, sample):
-        threads.append(threading.current_thread())
-        original(self, sample)
-
-    monkeypatch.setattr(ControllerService, "_on_measurement", recording)
-    endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
-    with zenoh.open(make_config(mode="peer", listen=[endpoint])) as service_session, \
-            ControllerService(service_session, "thread-check") as service, \
-            zenoh.open(make_config(mode="peer", connect=[endpoint])) as client_session:
-        def service_visible() -> bool:
-            replies = client_session.liveliness().get(service.keys.alive, timeout=1.0)
-            return any(reply.ok is not None for reply in replies)
-
-        assert wait_until(service_visible)
-        with ZenohLink(client_session, "thread-check") as link:
-            link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
-            results = closed_loop(link, 20)
-    assert len(results) == 20 and len(threads) == 20
-    assert all(isinstance(thread, threading._DummyThread) for thread in threads), {t.name for t in threads}
