@@ -27,8 +27,9 @@ __all__ = ["ZenohConfigError", "MODES", "make_config", "add_zenoh_arguments", "c
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
 
-# proto/address, optionally followed by #config or ?metadata (Zenoh locator syntax).
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|unixpipe|serial|vsock)/[^\s/][^\s]*$")
+# proto/address, optionally followed by #config or ?metadata (Zenoh locator syntax). A socket
+# or pipe address is a path, absolute ones included: unixsock-stream//tmp/wmr.sock.
+_ENDPOINT = re.compile(r"^(?:(?:tcp|udp|tls|quic|ws|serial|vsock)/[^\s/]|(?:unixsock-stream|unixpipe)/[^\s])[^\s]*$")
 
 _PORT = re.compile(r"^(?:tcp|udp|tls|quic|ws)/.*:(\d+)(?:[#?].*)?$")
 

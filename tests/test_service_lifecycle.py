@@ -176,6 +176,35 @@ def test_config_file_is_applied_with_cli_options_on_top(tmp_path):
         make_config(listen=["bogus"])
 
 
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/10.0.0.2:7447#iface=eth0",
+                                      "unixsock-stream//tmp/wmr.sock", "unixsock-stream/relative.sock",
+                                      "tls/host.example:7447?prio=1"])
+def test_zenoh_endpoints_are_accepted(endpoint):
+    from controller_service.zenoh_config import parse_endpoint
+
+    assert parse_endpoint(endpoint) == endpoint
+
+
+@pytest.mark.parametrize("endpoint, match", [
+    ("127.0.0.1:7447", "is not a Zenoh endpoint"), ("tcp//127.0.0.1:7447", "is not a Zenoh endpoint"),
+    ("tcp/", "is not a Zenoh endpoint"), ("unixsock-stream/", "is not a Zenoh endpoint"),
+    ("tcp/127.0.0.1:70000", "port 70000 is out of range"), ("http/host:80", "is not a Zenoh endpoint"),
+])
+def test_malformed_zenoh_endpoints_are_refused(endpoint, match):
+    from controller_service.zenoh_config import parse_endpoint
+
+    with pytest.raises(ValueError, match=match):
+        parse_endpoint(endpoint)
+
+
+def test_service_serves_over_a_unix_socket_at_an_absolute_path(tmp_path):
+    endpoint = f"unixsock-stream/{tmp_path / 'wmr.sock'}"
+    with running_service(extra_args=["--listen", endpoint]) as service, \
+            open_zenoh_session(client_config(endpoint)) as session, ZenohLink(session, service.service_id) as link:
+        link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        assert len(closed_loop(link, 10)) == 10
+
+
 def test_service_with_id_and_config_file_serves(tmp_path):
     config = tmp_path / "zenoh.json5"
     config.write_text('{ mode: "peer" }')
