@@ -4,8 +4,9 @@
 
 * a liveliness token on ``{prefix}/{id}/alive`` (clients watch it to notice a dead service),
 * a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, close, list, health),
-* one wildcard subscriber on ``{prefix}/{id}/session/*/meas`` that routes each measurement
-  to its session by the session id in the key,
+* per open session, a subscriber on that session's meas key (:meth:`ControlSession.start`),
+* a catch-all subscriber on ``{prefix}/{id}/session/*/meas`` into a ring buffer, scanned every
+  :data:`UNKNOWN_SCAN_PERIOD` s, that answers measurements for sessions that are not open,
 
 and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every document and byte.
 """
@@ -32,12 +33,22 @@ from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, 
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
-__all__ = ["ControllerService", "build_parser", "main", "error_reply"]
+__all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_SCAN_PERIOD",
+           "CLOSED_GRACE"]
 
 log = logging.getLogger("controller_service")
 
 _ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
+
+#: How often (s) the catch-all ring is scanned for measurements to sessions that are not open.
+UNKNOWN_SCAN_PERIOD = 0.01
+#: A session closed this recently (s) is not "unknown" yet: the ring still holds measurements
+#: it handled before it closed. Measurements sent to it after close() in this window go unanswered.
+CLOSED_GRACE = 0.5
+#: Capacity of the catch-all ring: ~0.5 s of 8 sessions at full lockstep speed. A ring drops the
+#: oldest sample when full (a FIFO would block the Zenoh thread feeding it).
+UNKNOWN_RING = 16384
 
 
 def error_reply(code: str, message: str, field: str | None = None) -> dict:
@@ -71,28 +82,47 @@ class ControllerService:
         self._closed = False
         self._unknown_log = ErrorLogLimiter()
         self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
-        # The default (threaded) handler, on purpose: running it on the Zenoh receive thread
-        # (handlers.Callback(..., indirect=False)) was 6-10 % faster per round trip, but under a
-        # flood of garbage on one session another session's commands came late by > 0.5 s in
-        # 6 of 40 runs of tests/test_service_errors.py (0 of 40 threaded); docs/protocol.md §5.
-        self._subscriber = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas", self._on_measurement)
+        self._recently_closed: dict[str, float] = {}   # sid -> time.monotonic() of its close
+        # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
+        # every UNKNOWN_SCAN_PERIOD. Routing the data plane through this wildcard with a Python
+        # callback (as before) cost 12-15 % of the lockstep round trip; docs/performance.md.
+        self._catch_all = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas",
+                                                     zenoh.handlers.RingChannel(UNKNOWN_RING))
+        self._stop_scan = threading.Event()
+        self._scanner = threading.Thread(target=self._scan_loop, name="unknown-session-scan", daemon=True)
+        self._scanner.start()
         self._queryable = session.declare_queryable(self.keys.control, self._on_query)
         self._token = session.liveliness().declare_token(self.keys.alive)
 
     # -- data plane ---------------------------------------------------------------------------
 
-    def _on_measurement(self, sample: zenoh.Sample) -> None:
-        try:
-            key = str(sample.key_expr)
-            sid = key[self._meas_prefix_len:-5]   # strip ".../session/" and "/meas"
-            payload = sample.payload.to_bytes()
-            control_session = self._sessions.get(sid)
-            if control_session is None:
-                self._unknown_session(sid, payload)
-            else:
-                control_session.on_measurement(payload)
-        except Exception:   # a callback must not die: log and keep serving every other session
-            log.exception("measurement handler failed")
+    def _scan_loop(self) -> None:
+        while not self._stop_scan.wait(UNKNOWN_SCAN_PERIOD):
+            try:
+                self.scan_unknown()
+            except Exception:   # the scanner must not die: log and keep scanning
+                log.exception("unknown-session scan failed")
+
+    def scan_unknown(self) -> int:
+        """Answer every measurement in the catch-all ring whose session is not open; returns how many.
+
+        Called by the scanner thread only (a zenoh channel must not be read by two threads).
+        """
+        sessions = self._sessions
+        recently_closed = self._recently_closed
+        now = time.monotonic()
+        for sid, closed_at in list(recently_closed.items()):
+            if now - closed_at > CLOSED_GRACE:
+                del recently_closed[sid]
+        prefix_len = self._meas_prefix_len
+        try_recv = self._catch_all.try_recv
+        answered = 0
+        while (sample := try_recv()) is not None:
+            sid = str(sample.key_expr)[prefix_len:-5]   # strip ".../session/" and "/meas"
+            if sid not in sessions and sid not in recently_closed:
+                self._unknown_session(sid, sample.payload.to_bytes())
+                answered += 1
+        return answered
 
     def _unknown_session(self, sid: str, payload: bytes) -> None:
         doc: dict[str, Any] = {"code": "unknown_session", "message": f"no open session {sid!r}", "field": "session"}
@@ -165,6 +195,7 @@ class ControllerService:
             control_session = LockstepSession(self._zenoh, sid, keys, law, kind)
         with self._lock:
             self._sessions[sid] = control_session
+        control_session.start()   # before the reply: the client publishes once it has the keys
         log.info("session opened sid=%s kind=%s timing=%s%s open_sessions=%d", sid, kind, timing,
                  f" period={period}" if timing == "realtime" else "", len(self._sessions))
         return {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
@@ -179,6 +210,7 @@ class ControllerService:
         return {"ok": True, "session": sid}
 
     def _close_session(self, control_session: ControlSession, reason: str) -> None:
+        self._recently_closed[control_session.sid] = time.monotonic()
         control_session.close()
         log.info("session closed sid=%s reason=%s steps=%d errors=%d", control_session.sid, reason,
                  control_session.steps, control_session.errors)
@@ -211,7 +243,10 @@ class ControllerService:
             self._close_session(control_session, "shutdown")
         self._token.undeclare()
         self._queryable.undeclare()
-        self._subscriber.undeclare()
+        self._stop_scan.set()
+        if self._scanner is not threading.current_thread():
+            self._scanner.join(timeout=2.0)
+        self._catch_all.undeclare()
 
     def __enter__(self) -> "ControllerService":
         return self

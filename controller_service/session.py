@@ -2,7 +2,7 @@
 
 Two timings (``docs/protocol.md`` §4):
 
-* :class:`LockstepSession` steps the law once per measurement, in the subscriber's callback,
+* :class:`LockstepSession` steps the law once per measurement, in its subscriber's callback,
   and answers with one command carrying the measurement's ``seq``. It is deterministic:
   the same measurements give bit-identical commands to the same law run in-process.
 * :class:`RealtimeSession` runs the law on its own thread at a fixed period on absolute
@@ -10,7 +10,9 @@ Two timings (``docs/protocol.md`` §4):
   statistics.
 
 Both validate every measurement; a bad one is answered with an error document on the
-session's err key and the session goes on. Nothing here touches another session.
+session's err key and the session goes on. Each session subscribes to its own meas key
+(:meth:`ControlSession.start`), so its measurements reach it on its own handler thread and a
+flood on one session queues behind that session only. Nothing here touches another session.
 """
 
 from __future__ import annotations
@@ -208,6 +210,31 @@ class ControlSession(ABC):
         self._lock = threading.RLock()
         self._cmd = session.declare_publisher(keys.cmd, **self.command_qos())
         self._err = session.declare_publisher(keys.err, **_ERR_QOS)
+        self._zenoh = session
+        self._measurements: zenoh.Subscriber | None = None
+        self._started = False
+        self._close_lock = threading.Lock()
+
+    def start(self) -> None:
+        """Subscribe to the session's meas key; measurements are handled from then on.
+
+        Not in ``__init__``: a measurement may arrive as soon as the subscriber exists, and a
+        subclass must be fully built by then. The exact key (not a wildcard routed by a
+        lookup) is also the cheaper path per sample; docs/performance.md.
+        """
+        with self._close_lock:
+            if self._started or self.closed:
+                return
+            self._started = True
+            # zenoh-python's default handler: the callback runs on a Python thread of its own
+            # (one per subscriber), not on the Zenoh receive thread; docs/protocol.md §5.
+            self._measurements = self._zenoh.declare_subscriber(self.keys.meas, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self.on_measurement(sample.payload.to_bytes())
+        except Exception:   # a callback must not die: log and keep serving
+            log.exception("session %s: measurement handler failed", self.sid)
 
     @classmethod
     def command_qos(cls) -> dict:
@@ -217,7 +244,7 @@ class ControlSession(ABC):
 
     @abstractmethod
     def on_measurement(self, payload: bytes) -> None:
-        """Handle one measurement record (called from the service's subscriber)."""
+        """Handle one measurement record (called from the session's subscriber)."""
 
     def report_error(self, code: str, message: str, *, field: str | None = None, seq: int | None = None) -> None:
         """Publish an error document on the err key and log it (rate-limited)."""
@@ -246,7 +273,13 @@ class ControlSession(ABC):
         return {"mean": summary["mean"], "p99": summary["p99"]}
 
     def close(self) -> None:
-        """Undeclare the publishers; idempotent, and safe while another thread publishes."""
+        """Stop listening, then undeclare the publishers; idempotent, safe while another thread publishes."""
+        with self._close_lock:
+            measurements, self._measurements = self._measurements, None
+            self._started = True   # a start() after close() must not subscribe
+        if measurements is not None:
+            # Outside self._lock: a handler running now may need it to finish.
+            measurements.undeclare()
         with self._lock:
             if self.closed:
                 return

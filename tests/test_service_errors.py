@@ -11,12 +11,14 @@ import math
 import secrets
 import struct
 import threading
+import time
 
 import pytest
 import zenoh
 
 from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, encode_measurement
 from controller_service.robot import RobotGeometry
+from controller_service.service import CLOSED_GRACE, UNKNOWN_SCAN_PERIOD
 from orchestration.links import InprocLink, LinkError, ZenohLink
 
 from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, closed_loop, control,
@@ -133,6 +135,40 @@ def test_unknown_session_is_answered_on_its_err_key(zsession, service, healthy):
         collector.close()
     assert documents == [{"code": "unknown_session", "message": f"no open session {sid!r}", "field": "session",
                           "seq": 12}]
+
+
+def test_an_open_sessions_measurements_get_no_unknown_session_answer(zsession, service):
+    # Every measurement also lands in the service's catch-all ring; only the scanner's lookup
+    # keeps it from answering them. A run of steps followed by several scan periods: silence.
+    with ZenohLink(zsession, service.service_id) as link:
+        link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        collector = ErrorCollector(zsession, link.keys.err)
+        try:
+            closed_loop(link, 200)
+            time.sleep(20 * UNKNOWN_SCAN_PERIOD)
+            assert collector.documents == []
+        finally:
+            collector.close()
+
+
+def test_a_closed_session_is_unknown_once_its_grace_period_has_passed(zsession, service):
+    link = ZenohLink(zsession, service.service_id)
+    link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+    keys = link.keys
+    closed_loop(link, 50)
+    collector = ErrorCollector(zsession, keys.err)
+    try:
+        link.close()
+        # The measurements it handled before closing are still in the ring for a moment: they
+        # must not come back as unknown_session.
+        time.sleep(CLOSED_GRACE / 2)
+        assert collector.documents == []
+        time.sleep(CLOSED_GRACE / 2 + 5 * UNKNOWN_SCAN_PERIOD)
+        zsession.put(keys.meas, encode_measurement(77, 0, Q, REF))
+        documents = collector.wait_for(1)
+    finally:
+        collector.close()
+    assert [(d["code"], d.get("seq")) for d in documents] == [("unknown_session", 77)]
 
 
 def test_a_flood_of_garbage_is_answered_but_logged_sparingly(zsession, service, victim):
