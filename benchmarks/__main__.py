@@ -23,6 +23,8 @@ TABLE = [
     ("lockstep_steps_per_s", None, ">= 3500", lambda v, r: v >= 3_500),
     ("cosim_lockstep_steps_per_s", None, "(whole run)", None),
     ("lockstep_rtt_us", "pingpong_rtt_us", "ratio <= 1.3", lambda v, r: r <= 1.3),
+    ("lowlatency_lockstep_steps_per_s", None, "(--low-latency)", None),
+    ("lowlatency_lockstep_rtt_us", "lowlatency_pingpong_rtt_us", "(--low-latency)", None),
     ("realtime_miss_rate", None, "<= 0.01", lambda v, r: v <= 0.01),
     ("realtime_p99_lateness_us", "pacing_floor_p99_us", "<= 300 us", lambda v, r: v <= 300.0),
     ("reproduce_wall_s", None, "<= 30 s (20 s runs)", lambda v, r: v <= 30.0),
@@ -33,7 +35,8 @@ TABLE = [
 
 
 #: figures whose ratio is measured directly (interleaved rounds) rather than value / baseline
-RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong"}
+RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong",
+              "lowlatency_lockstep_rtt_us": "lowlatency_lockstep_vs_pingpong"}
 
 
 def run(quick: bool) -> dict:
@@ -78,7 +81,7 @@ def main(argv=None) -> int:
     results = run(args.quick)
     rows = table(results)
     results["table"] = rows
-    widths = (28, 10, 34, 7, 22, 4)
+    widths = (31, 10, 38, 7, 22, 4)
     header = ("figure", "value", "baseline", "ratio", "target", "met")
     print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
     for row in rows:

@@ -15,7 +15,9 @@ Measured in one run, so the figures are comparable:
   (30 s, 5 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
   1 kHz absolute-deadline loop in this process (the machine's jitter floor);
 * ``sessions_scaling``: aggregate lockstep steps/s of 1, 2, 4 and 8 concurrent sessions
-  (one thread each, one shared Zenoh session) on one service.
+  (one thread each, one shared Zenoh session) on one service;
+* ``lowlatency_*``: the ping-pong and the lockstep step again with both ends on Zenoh's
+  low-latency transport (``--low-latency``), informational.
 
 ``python benchmarks/bench_zenoh.py [--quick] [--json FILE]`` prints the figures.
 """
@@ -67,9 +69,9 @@ def _percentile(values, q: float) -> float:
     return ordered[max(0, math.ceil(q / 100.0 * len(ordered)) - 1)]
 
 
-def echo_main(endpoint: str) -> int:
+def echo_main(endpoint: str, low_latency: bool = False) -> int:
     """Echo process: republish every ping on its pong key until stdin closes."""
-    with zenoh.open(make_config(mode="peer", listen=[endpoint])) as session:
+    with zenoh.open(make_config(mode="peer", listen=[endpoint], low_latency=low_latency)) as session:
         publisher = session.declare_publisher(PONG_KEY, **_DATA_QOS)
         direct_publisher = session.declare_publisher(PONG_DIRECT_KEY, **_DATA_QOS)
         # The baseline has the service's shape: a plain Python callback (zenoh-python's default
@@ -89,10 +91,11 @@ def echo_main(endpoint: str) -> int:
 
 
 @contextlib.contextmanager
-def _echo_process() -> Iterator[str]:
+def _echo_process(low_latency: bool = False) -> Iterator[str]:
     """Start the echo process; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
-    echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_zenoh", "--echo", endpoint],
+    echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_zenoh", "--echo", endpoint,
+                             *(["--low-latency"] if low_latency else [])],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                             cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:
@@ -144,18 +147,20 @@ def _querier_rtt_us(session, n: int) -> float:
 
 
 def round_trips(echo_session, service_session, service_id: str, n: int, rounds: int = 10,
-                kind: str = "hc") -> dict:
+                kind: str = "hc", direct: bool = True) -> dict:
     """Lockstep round trips beside the bare ping-pong, interleaved.
 
     ``rounds`` rounds (after a warm-up round) each time n / rounds bare ping-pongs (the
     service's handler mode), n / rounds direct-handler ping-pongs and n / rounds lockstep steps through
     :class:`ZenohLink` and the service, one after the other, so drift of the shared machine
     hits figure and baseline alike. Returns the median over rounds of each, in µs, and
-    ``ratio``, the median of the per-round ratio lockstep / ping-pong.
+    ``ratio``, the median of the per-round ratio lockstep / ping-pong. ``direct=False`` leaves
+    the direct-handler ping-pong out.
     """
     per_round = max(1, n // rounds)
-    bare = _pingpong(echo_session, PING_KEY, PONG_KEY)
-    direct = _pingpong(echo_session, PING_DIRECT_KEY, PONG_DIRECT_KEY)
+    paths = {"pingpong": _pingpong(echo_session, PING_KEY, PONG_KEY)}
+    if direct:
+        paths["pingpong_direct"] = _pingpong(echo_session, PING_DIRECT_KEY, PONG_DIRECT_KEY)
     with ZenohLink(service_session, service_id) as link:
         link.open(kind=kind, gains=None, geometry=RobotGeometry(), h=1e-3)
         steps = 0
@@ -167,9 +172,10 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
                 step(k, _Q, _REF)
             steps += count
 
-        samples: dict[str, list[float]] = {"pingpong": [], "pingpong_direct": [], "lockstep": []}
+        paths["lockstep"] = lockstep
+        samples: dict[str, list[float]] = {name: [] for name in paths}
         for index in range(rounds + 1):
-            for name, run in (("pingpong", bare), ("pingpong_direct", direct), ("lockstep", lockstep)):
+            for name, run in paths.items():
                 started = time.perf_counter_ns()
                 run(per_round)
                 if index:   # round 0 warms every path up
@@ -299,6 +305,16 @@ def run(quick: bool = False) -> dict:
             results["lockstep_vs_pingpong_range"] = trips["ratio_range"]
             results["sessions_scaling"] = sessions_scaling(session, service.service_id, max(1000, n // 4))
             rt = realtime(session, service.service_id, rt_seconds)
+    # Both ends on Zenoh's low-latency transport (--low-latency): informational, like for like.
+    with _echo_process(low_latency=True) as echo_endpoint, EmbeddedService(extra_args=["--low-latency"]) as service:
+        with open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint], low_latency=True)) as echo_session, \
+                open_zenoh_session(make_config(mode="peer", connect=[service.endpoint], low_latency=True)) as session:
+            trips = round_trips(echo_session, session, service.service_id, n // 2, rounds=5 if quick else 10,
+                                direct=False)
+            results["lowlatency_pingpong_rtt_us"] = trips["pingpong"]
+            results["lowlatency_lockstep_rtt_us"] = trips["lockstep"]
+            results["lowlatency_lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
+            results["lowlatency_lockstep_vs_pingpong"] = trips["ratio"]
     floor = pacing_floor(min(rt_seconds, 10.0))
     results["realtime"] = rt
     results["realtime_miss_rate"] = rt["miss_rate"]
@@ -313,9 +329,10 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="short run (about 20 s)")
     parser.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
     parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--low-latency", action="store_true", help=argparse.SUPPRESS)   # the echo's transport
     args = parser.parse_args(argv)
     if args.echo:
-        return echo_main(args.echo)
+        return echo_main(args.echo, low_latency=args.low_latency)
     results = run(quick=args.quick)
     text = json.dumps(results, indent=2)
     print(text)

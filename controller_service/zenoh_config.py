@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-__all__ = ["ZenohConfigError", "MODES", "make_config", "add_zenoh_arguments", "config_from_args",
+__all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments", "config_from_args",
            "parse_endpoint", "endpoint_argument", "config_file_argument"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
@@ -65,8 +65,16 @@ def _insert(conf: zenoh.Config, key: str, value: Any, option: str) -> None:
         raise ZenohConfigError(option, f"cannot set {key} to {value!r}: {exc}") from None
 
 
+#: What ``low_latency=True`` sets: Zenoh's low-latency unicast transport, which writes each
+#: message to the link from the publishing thread instead of handing it to a transmit task.
+#: Zenoh requires QoS off for it (priorities are then ignored) and it does not fragment, so a
+#: message must fit one batch (64 KiB by default). Both ends must enable it, or the session
+#: falls back to the ordinary transport. docs/protocol.md §5 has the measurements.
+LOW_LATENCY_SETTINGS = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
+
+
 def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), listen: Iterable[str] = (),
-                config_file: str | Path | None = None, scouting: bool = False,
+                config_file: str | Path | None = None, scouting: bool = False, low_latency: bool = False,
                 extra_json5: Mapping[str, Any] | None = None) -> zenoh.Config:
     """Build a Zenoh configuration.
 
@@ -81,6 +89,8 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
     scouting : bool, default False
         Leave multicast scouting and gossip as configured (Zenoh enables them by default);
         when False both are switched off.
+    low_latency : bool, default False
+        Use Zenoh's low-latency transport (:data:`LOW_LATENCY_SETTINGS`); the peer must too.
     extra_json5 : mapping, optional
         Further settings as ``{"key/path": python_value}``, applied last.
 
@@ -121,6 +131,9 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
     if not scouting:
         _insert(conf, "scouting/multicast/enabled", False, "--scouting")
         _insert(conf, "scouting/gossip/enabled", False, "--scouting")
+    if low_latency:
+        for key, value in LOW_LATENCY_SETTINGS.items():
+            _insert(conf, key, value, "--low-latency")
     for key, value in (extra_json5 or {}).items():
         _insert(conf, key, value, key)
     return conf
@@ -142,7 +155,7 @@ def config_file_argument(text: str) -> str:
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add ``--mode``, ``--listen``, ``--connect``, ``--config`` and ``--scouting`` to ``parser``.
+    """Add ``--mode``, ``--listen``, ``--connect``, ``--config``, ``--scouting`` and ``--low-latency``.
 
     Malformed endpoints and missing files are refused by argparse itself (exit 2, naming the
     option).
@@ -158,6 +171,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                        help="Zenoh JSON5 configuration file (TLS, auth, ...); the options above apply on top")
     group.add_argument("--scouting", action="store_true",
                        help="enable multicast scouting and gossip (off by default)")
+    group.add_argument("--low-latency", action="store_true",
+                       help="Zenoh's low-latency transport (QoS off, no fragmentation); clients must use it too")
     return parser
 
 
@@ -173,4 +188,4 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     if mode is None and args.config is None:
         mode = "peer"
     return make_config(mode=mode, connect=args.connect, listen=args.listen, config_file=args.config,
-                       scouting=args.scouting)
+                       scouting=args.scouting, low_latency=args.low_latency)

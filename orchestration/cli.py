@@ -47,6 +47,9 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
                        help="Zenoh session mode towards a deployed service (default: peer)")
     group.add_argument("--zenoh-config", type=config_file_argument, default=None, metavar="FILE.json5",
                        help="Zenoh JSON5 configuration (TLS, auth); --connect applies on top")
+    group.add_argument("--zenoh-low-latency", action="store_true",
+                       help="Zenoh's low-latency transport (the embedded service gets it too; a service "
+                            "reached with --connect must run with --low-latency)")
     group.add_argument("--step-timeout", type=float, default=None, metavar="S",
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
 
@@ -74,11 +77,13 @@ def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
         kill = None
         if args.connect:
             service_id = args.service_id
-            config = make_config(mode=args.zenoh_mode, connect=args.connect, config_file=args.zenoh_config)
+            config = make_config(mode=args.zenoh_mode, connect=args.connect, config_file=args.zenoh_config,
+                                 low_latency=args.zenoh_low_latency)
         else:
-            service = stack.enter_context(EmbeddedService())
+            service = stack.enter_context(
+                EmbeddedService(extra_args=["--low-latency"] if args.zenoh_low_latency else ()))
             service_id = service.service_id
-            config = make_config(mode="peer", connect=[service.endpoint])
+            config = make_config(mode="peer", connect=[service.endpoint], low_latency=args.zenoh_low_latency)
             kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
         session = open_zenoh_session(config)
         stack.callback(_close_session, session)

@@ -124,17 +124,19 @@ def test_the_three_links_give_identical_numbers(tmp_path, service, kind):
     assert _run_cli(scenario, tmp_path / "embedded", *common) == 0
     assert _run_cli(scenario, tmp_path / "connect", "--connect", service.endpoint,
                     "--service-id", service.service_id, *common) == 0
-    metrics = {name: json.loads((tmp_path / name / "metrics.json").read_text())
-               for name in ("inproc", "embedded", "connect")}
+    # The embedded service and this client both on Zenoh's low-latency transport.
+    assert _run_cli(scenario, tmp_path / "lowlatency", "--zenoh-low-latency", *common) == 0
+    remote = ("embedded", "connect", "lowlatency")
+    metrics = {name: json.loads((tmp_path / name / "metrics.json").read_text()) for name in ("inproc", *remote)}
     keys = ("iae_paper", "isv_paper", "iae", "ise", "isv", "final_position_error", "l2", "steps", "status")
-    for name in ("embedded", "connect"):
+    for name in remote:
         assert {k: metrics[name][k] for k in keys} == {k: metrics["inproc"][k] for k in keys}
     series = {name: read_timeseries(tmp_path / name / "timeseries.csv") for name in metrics}
     for column in COLUMNS:
         if column == "rtt_us":
             continue
-        a, b, c = (series[n][column] for n in ("inproc", "embedded", "connect"))
-        assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True), column
+        for name in remote:
+            assert np.array_equal(series["inproc"][column], series[name][column], equal_nan=True), (name, column)
 
 
 def test_same_seed_same_numbers_other_seed_other_numbers(tmp_path):

@@ -15,6 +15,7 @@ import time
 
 import pytest
 
+from controller_service.zenoh_config import make_config
 from orchestration.links import (ControllerLost, ControllerTimeout, LinkError, ZenohLink, open_zenoh_session)
 
 from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
@@ -195,6 +196,25 @@ def test_malformed_zenoh_endpoints_are_refused(endpoint, match):
 
     with pytest.raises(ValueError, match=match):
         parse_endpoint(endpoint)
+
+
+def test_low_latency_sets_zenohs_low_latency_transport_and_turns_qos_off():
+    from controller_service.zenoh_config import make_config
+
+    conf = make_config(low_latency=True)
+    assert conf.get_json("transport/unicast/lowlatency") in (True, "true")
+    assert conf.get_json("transport/unicast/qos/enabled") in (False, "false")
+    plain = make_config()
+    assert plain.get_json("transport/unicast/lowlatency") in (False, "false")
+
+
+def test_service_with_low_latency_serves_a_low_latency_client():
+    with running_service(extra_args=["--low-latency"]) as service, \
+            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint], low_latency=True)) as session, \
+            ZenohLink(session, service.service_id) as link:
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        assert len(closed_loop(link, 10)) == 10
+        assert link.request({"op": "health"})["open_sessions"] == 1
 
 
 def test_service_serves_over_a_unix_socket_at_an_absolute_path(tmp_path):
