@@ -21,8 +21,8 @@ from typing import Any
 
 import zenoh
 
-__all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments", "config_from_args",
-           "parse_endpoint", "endpoint_argument", "config_file_argument"]
+__all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments",
+           "config_from_args", "parse_endpoint", "endpoint_argument", "config_file_argument"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -68,8 +68,9 @@ def _insert(conf: zenoh.Config, key: str, value: Any, option: str) -> None:
 #: What ``low_latency=True`` sets: Zenoh's low-latency unicast transport, which writes each
 #: message to the link from the publishing thread instead of handing it to a transmit task.
 #: Zenoh requires QoS off for it (priorities are then ignored) and it does not fragment, so a
-#: message must fit one batch (64 KiB by default; a larger one is dropped without an error). Both ends must enable it, or the session
-#: falls back to the ordinary transport. docs/protocol.md §5 has the measurements.
+#: message must fit one batch (64 KiB by default; a larger one is dropped without an error).
+#: Both ends must enable it, or the session falls back to the ordinary transport.
+#: docs/protocol.md §5 has the measurements.
 LOW_LATENCY_SETTINGS = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 
 
