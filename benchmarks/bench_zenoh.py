@@ -107,6 +107,20 @@ def _echo_process(low_latency: bool = False) -> Iterator[str]:
         echo.wait(5.0)
 
 
+@contextlib.contextmanager
+def _echo_and_service(low_latency: bool = False) -> Iterator[tuple]:
+    """An echo process and an embedded service, with a client session to each, on one transport.
+
+    Yields ``(echo_session, service_session, service)``.
+    """
+    with _echo_process(low_latency=low_latency) as echo_endpoint, \
+            EmbeddedService(extra_args=["--low-latency"] if low_latency else ()) as service, \
+            open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint], low_latency=low_latency)) as echo, \
+            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint],
+                                           low_latency=low_latency)) as session:
+        yield echo, session, service
+
+
 def _pingpong(session, ping_key: str, pong_key: str) -> Callable[[int], None]:
     """Prepare a ping-pong on ``ping_key``/``pong_key``; returns ``run(n)`` doing n round trips."""
     publisher = session.declare_publisher(ping_key, **_DATA_QOS)
@@ -151,9 +165,9 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
     """Lockstep round trips beside the bare ping-pong, interleaved.
 
     ``rounds`` rounds (after a warm-up round) each time n / rounds bare ping-pongs (the
-    service's handler mode), n / rounds direct-handler ping-pongs and n / rounds lockstep steps through
-    :class:`ZenohLink` and the service, one after the other, so drift of the shared machine
-    hits figure and baseline alike. Returns the median over rounds of each, in µs, and
+    service's handler mode), n / rounds direct-handler ping-pongs and n / rounds lockstep
+    steps through :class:`ZenohLink` and the service, one after the other, so drift of the
+    shared machine hits figure and baseline alike. Returns the median over rounds of each, in µs, and
     ``ratio``, the median of the per-round ratio lockstep / ping-pong. ``direct=False`` leaves
     the direct-handler ping-pong out.
     """
@@ -292,29 +306,25 @@ def run(quick: bool = False) -> dict:
     rt_seconds = 5.0 if quick else 30.0
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
                      "cpus": os.cpu_count(), "payload_bytes": [MEASUREMENT_SIZE, COMMAND_SIZE]}
-    with _echo_process() as echo_endpoint, EmbeddedService() as service:
-        with open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint])) as echo_session, \
-                open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
-            trips = round_trips(echo_session, session, service.service_id, n, rounds=5 if quick else 10)
-            results["pingpong_rtt_us"] = trips["pingpong"]
-            results["pingpong_direct_rtt_us"] = trips["pingpong_direct"]
-            results["querier_rtt_us"] = _querier_rtt_us(echo_session, max(1000, n // 4))
-            results["lockstep_rtt_us"] = trips["lockstep"]
-            results["lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
-            results["lockstep_vs_pingpong"] = trips["ratio"]
-            results["lockstep_vs_pingpong_range"] = trips["ratio_range"]
-            results["sessions_scaling"] = sessions_scaling(session, service.service_id, max(1000, n // 4))
-            rt = realtime(session, service.service_id, rt_seconds)
+    with _echo_and_service() as (echo_session, session, service):
+        trips = round_trips(echo_session, session, service.service_id, n, rounds=5 if quick else 10)
+        results["pingpong_rtt_us"] = trips["pingpong"]
+        results["pingpong_direct_rtt_us"] = trips["pingpong_direct"]
+        results["querier_rtt_us"] = _querier_rtt_us(echo_session, max(1000, n // 4))
+        results["lockstep_rtt_us"] = trips["lockstep"]
+        results["lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
+        results["lockstep_vs_pingpong"] = trips["ratio"]
+        results["lockstep_vs_pingpong_range"] = trips["ratio_range"]
+        results["sessions_scaling"] = sessions_scaling(session, service.service_id, max(1000, n // 4))
+        rt = realtime(session, service.service_id, rt_seconds)
     # Both ends on Zenoh's low-latency transport (--low-latency): informational, like for like.
-    with _echo_process(low_latency=True) as echo_endpoint, EmbeddedService(extra_args=["--low-latency"]) as service:
-        with open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint], low_latency=True)) as echo_session, \
-                open_zenoh_session(make_config(mode="peer", connect=[service.endpoint], low_latency=True)) as session:
-            trips = round_trips(echo_session, session, service.service_id, n // 2, rounds=5 if quick else 10,
-                                direct=False)
-            results["lowlatency_pingpong_rtt_us"] = trips["pingpong"]
-            results["lowlatency_lockstep_rtt_us"] = trips["lockstep"]
-            results["lowlatency_lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
-            results["lowlatency_lockstep_vs_pingpong"] = trips["ratio"]
+    with _echo_and_service(low_latency=True) as (echo_session, session, service):
+        trips = round_trips(echo_session, session, service.service_id, n // 2, rounds=5 if quick else 10,
+                            direct=False)
+        results["lowlatency_pingpong_rtt_us"] = trips["pingpong"]
+        results["lowlatency_lockstep_rtt_us"] = trips["lockstep"]
+        results["lowlatency_lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
+        results["lowlatency_lockstep_vs_pingpong"] = trips["ratio"]
     floor = pacing_floor(min(rt_seconds, 10.0))
     results["realtime"] = rt
     results["realtime_miss_rate"] = rt["miss_rate"]

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from controller_service.zenoh_config import make_config
+from controller_service.zenoh_config import ZenohConfigError, make_config, parse_endpoint
 from orchestration.links import (ControllerLost, ControllerTimeout, LinkError, ZenohLink, open_zenoh_session)
 
 from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
@@ -162,8 +162,6 @@ def test_bad_config_file_exits_2(tmp_path):
 
 
 def test_config_file_is_applied_with_cli_options_on_top(tmp_path):
-    from controller_service.zenoh_config import ZenohConfigError, make_config
-
     config = tmp_path / "zenoh.json5"
     config.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7000"] } }')
     conf = make_config(mode=None, config_file=config, listen=["tcp/127.0.0.1:7001"])
@@ -181,8 +179,6 @@ def test_config_file_is_applied_with_cli_options_on_top(tmp_path):
                                       "unixsock-stream//tmp/wmr.sock", "unixsock-stream/relative.sock",
                                       "tls/host.example:7447?prio=1"])
 def test_zenoh_endpoints_are_accepted(endpoint):
-    from controller_service.zenoh_config import parse_endpoint
-
     assert parse_endpoint(endpoint) == endpoint
 
 
@@ -192,15 +188,11 @@ def test_zenoh_endpoints_are_accepted(endpoint):
     ("tcp/127.0.0.1:70000", "port 70000 is out of range"), ("http/host:80", "is not a Zenoh endpoint"),
 ])
 def test_malformed_zenoh_endpoints_are_refused(endpoint, match):
-    from controller_service.zenoh_config import parse_endpoint
-
     with pytest.raises(ValueError, match=match):
         parse_endpoint(endpoint)
 
 
 def test_low_latency_sets_zenohs_low_latency_transport_and_turns_qos_off():
-    from controller_service.zenoh_config import make_config
-
     conf = make_config(low_latency=True)
     assert conf.get_json("transport/unicast/lowlatency") in (True, "true")
     assert conf.get_json("transport/unicast/qos/enabled") in (False, "false")
