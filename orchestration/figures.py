@@ -91,13 +91,22 @@ def l2_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *,
     """The paper's Fig. 5: ∫ zᵀz against γ² ∫ wᵀw, per channel."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    positive = [False] * len(axes)
     for label, c in runs.items():
         for ch, ax in enumerate(axes, start=1):
-            line, = ax.plot(c["time"], c[f"l2_zz{ch}"], lw=1.0, label=rf"$\int z_{ch}^T z_{ch}$ {label}")
-            ax.plot(c["time"], gamma ** 2 * c[f"l2_ww{ch}"], lw=1.0, ls="--", color=line.get_color(),
+            zz, ww = c[f"l2_zz{ch}"], gamma ** 2 * c[f"l2_ww{ch}"]
+            line, = ax.plot(c["time"], zz, lw=1.0, label=rf"$\int z_{ch}^T z_{ch}$ {label}")
+            ax.plot(c["time"], ww, lw=1.0, ls="--", color=line.get_color(),
                     label=rf"$\gamma^2 \int w_{ch}^T w_{ch}$ {label}")
+            positive[ch - 1] |= bool(np.any(zz > 0) or np.any(ww > 0))   # NaN > 0 is False
     for ch, ax in enumerate(axes, start=1):
-        ax.set_yscale("log")
+        if positive[ch - 1]:
+            ax.set_yscale("log")
+        else:
+            # A log axis of nothing but zeros and NaN (e.g. a real-time run whose commands all
+            # came late) makes matplotlib warn; draw it linear and say so on the figure instead.
+            ax.text(0.5, 0.5, "no positive values: linear scale", transform=ax.transAxes,
+                    ha="center", va="center", fontsize=8, color="0.4")
         ax.set_xlabel("t [s]")
         ax.set_title(f"L2 gain, channel {ch} (γ = {gamma:g})")
         ax.grid(True, alpha=0.3, which="both")
