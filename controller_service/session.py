@@ -231,6 +231,14 @@ class ControlSession(ABC):
             self._measurements = self._zenoh.declare_subscriber(self.keys.meas, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        # A put on a wildcard key (.../session/*/meas) reaches every session's subscriber; only
+        # a measurement sent to this session's exact key, by a client that holds its id, is its
+        # own. docs/deployment.md §6 (session isolation).
+        if str(sample.key_expr) != self.keys.meas:
+            if self._log_limiter.should_log():
+                log.warning("session %s: dropped a measurement sent to %s, not to its own key (#%d)",
+                            self.sid, sample.key_expr, self._log_limiter.count)
+            return
         try:
             self.on_measurement(sample.payload.to_bytes())
         except Exception:   # a callback must not die: log and keep serving

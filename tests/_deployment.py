@@ -1,0 +1,172 @@
+"""A secure deployment as docs/deployment.md describes it, for the tests: certificates made by
+``deploy/make-certs.sh``, the shipped ``deploy/*.json5`` with the test's paths, a service
+subprocess on a ``tls/127.0.0.1`` endpoint.
+
+The shipped files name ``/etc/wmr/`` for certificates and credentials, the host
+``controller.lab.example:7447`` and the password ``CHANGE-ME``; :func:`installed_config` copies one
+with those replaced, which is all an operator edits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+DEPLOY = ROOT / "deploy"
+MAKE_CERTS = DEPLOY / "make-certs.sh"
+SERVICE_ID = "lab"
+CONTROLLER_NAME = "controller.lab.example"
+PASSWORDS = {"lab1-plant": "lab1-secret", "lab2-plant": "lab2-secret"}
+
+
+def make_certs(kind: str, directory: Path, *args: str) -> None:
+    """Run ``deploy/make-certs.sh KIND DIR ARGS`` (the commands of docs/deployment.md §2)."""
+    subprocess.run(["bash", str(MAKE_CERTS), kind, str(directory), *args], check=True, capture_output=True,
+                   text=True, timeout=60)
+
+
+@dataclass(frozen=True)
+class Pki:
+    """``etc``: the lab's /etc/wmr (its CA, the controller's and both plants' certificates,
+    credentials.txt); ``other``: another CA with a certificate of the same common name."""
+
+    etc: Path
+    other: Path
+
+
+def make_pki(root: Path) -> Pki:
+    etc, other = root / "etc-wmr", root / "other-ca"
+    make_certs("ca", etc)
+    make_certs("server", etc, "controller", f"DNS:{CONTROLLER_NAME}", "IP:127.0.0.1")
+    for plant in PASSWORDS:
+        make_certs("client", etc, plant)
+    make_certs("ca", other)
+    make_certs("client", other, "lab1-plant")
+    (etc / "credentials.txt").write_text("".join(f"{u}:{p}\n" for u, p in PASSWORDS.items()), encoding="utf-8")
+    return Pki(etc, other)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def installed_config(shipped: str, dest: Path, *, etc: Path, endpoint: str | None = None,
+                     password: str | None = None, replace: dict[str, str] | None = None) -> Path:
+    """Copy ``deploy/<shipped>`` to ``dest`` with the test's /etc/wmr, endpoint and password.
+
+    Parameters
+    ----------
+    shipped : str
+        File name under ``deploy/``.
+    etc : Path
+        The directory standing for ``/etc/wmr``.
+    endpoint : str, optional
+        Replaces ``tls/controller.lab.example:7447``.
+    password : str, optional
+        Replaces ``CHANGE-ME``.
+    replace : dict, optional
+        Further exact text replacements, applied last (a certificate file name, a user name).
+    """
+    text = (DEPLOY / shipped).read_text(encoding="utf-8")
+    substitutions = {"/etc/wmr/": f"{etc}/"}
+    if endpoint is not None:
+        substitutions[f"tls/{CONTROLLER_NAME}:7447"] = endpoint
+    if password is not None:
+        substitutions['"CHANGE-ME"'] = f'"{password}"'
+    substitutions.update(replace or {})
+    for old, new in substitutions.items():
+        assert old in text, f"deploy/{shipped} no longer contains {old!r}"
+        text = text.replace(old, new)
+    dest.write_text(text, encoding="utf-8")
+    dest.chmod(0o600)
+    return dest
+
+
+def plant_config(pki: Pki, dest: Path, endpoint: str, *, plant: str = "lab1-plant", password: str | None = None,
+                 cert_dir: Path | None = None, certificate: bool = True) -> Path:
+    """deploy/plant.json5 for ``plant`` (its certificate from ``cert_dir``, default the lab's)."""
+    cert_dir = cert_dir or pki.etc
+    replace = {f'"{pki.etc}/lab1-plant.pem"': f'"{cert_dir}/{plant}.pem"',
+               f'"{pki.etc}/lab1-plant.key"': f'"{cert_dir}/{plant}.key"',
+               'user: "lab1-plant"': f'user: "{plant}"'}
+    if not certificate:   # the same file without the client certificate: TLS, no identity
+        replace[f'connect_certificate: "{cert_dir}/{plant}.pem",'] = ""
+        replace[f'connect_private_key: "{cert_dir}/{plant}.key",'] = ""
+        replace["enable_mtls: true,"] = ""
+    path = installed_config("plant.json5", dest, etc=pki.etc, endpoint=endpoint,
+                            password=PASSWORDS.get(plant, "") if password is None else password)
+    text = path.read_text(encoding="utf-8")
+    for old, new in replace.items():
+        assert old in text, f"{dest}: no {old!r}"
+        text = text.replace(old, new)
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+class DeployedService:
+    """``wmr-controller --id lab --config FILE --listen tls/127.0.0.1:PORT`` as a subprocess.
+
+    Ready when it logs ``wmr-controller ready``; stopped with SIGTERM, as systemd stops it.
+    """
+
+    def __init__(self, config: Path, *, service_id: str = SERVICE_ID, ready_timeout: float = 30.0) -> None:
+        self.config = config
+        self.service_id = service_id
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        self.ready_timeout = ready_timeout
+        self.lines: list[str] = []
+        self._ready = threading.Event()
+        self.process: subprocess.Popen | None = None
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            self.lines.append(line.rstrip("\n"))
+            if "wmr-controller ready" in line:
+                self._ready.set()
+
+    def start(self) -> "DeployedService":
+        command = [sys.executable, "-m", "controller_service", "--id", self.service_id,
+                   "--config", str(self.config), "--listen", self.endpoint]
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        threading.Thread(target=self._read, daemon=True).start()
+        deadline = time.monotonic() + self.ready_timeout
+        while not self._ready.wait(0.05):
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise AssertionError("the deployed service did not get ready:\n" + "\n".join(self.lines))
+        return self
+
+    def stop(self) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        return self.process.returncode
+
+    def log(self) -> str:
+        return "\n".join(self.lines)
+
+
+@contextlib.contextmanager
+def deployed_service(config: Path, **kwargs) -> Iterator[DeployedService]:
+    service = DeployedService(config, **kwargs).start()
+    try:
+        yield service
+    finally:
+        service.stop()
