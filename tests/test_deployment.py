@@ -145,3 +145,29 @@ def test_a_client_outside_the_rules_cannot_publish_into_a_lab_session(lab_and_ou
     assert _steps(lab, link.sid) == before + 1
     assert replies == []   # no command, no error document, nothing of the lab's keys reached it
     sub.undeclare()
+
+
+# -- health checks (docs/deployment.md §5) --------------------------------------------------------
+
+def _health_command(config) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "controller_service.health", "--id", SERVICE_ID,
+                           "--config", str(config), "--timeout", "3"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+
+def test_wmr_health_answers_the_labs_plant_machine(pki, secure_service, tmp_path):
+    result = _health_command(plant_config(pki, tmp_path / "plant.json5", secure_service.endpoint))
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    assert document["ok"] is True and document["service"] == SERVICE_ID
+    assert document["uptime_s"] > 0 and isinstance(document["open_sessions"], int)
+
+
+def test_wmr_health_says_who_did_not_answer_and_why(pki, secure_service, tmp_path):
+    config = plant_config(pki, tmp_path / "plant.json5", secure_service.endpoint, password="wrong")
+    result = _health_command(config)
+    assert result.returncode == 1
+    assert result.stdout == ""
+    assert re.search(rf"no controller service '{SERVICE_ID}' answered on wmr/ctl/{SERVICE_ID}/control within 3 s "
+                     rf"\(endpoints tried: {re.escape(secure_service.endpoint)}; likely causes: the service is not "
+                     r"running, a wrong endpoint, or its TLS certificate or credentials were refused\)", result.stderr)

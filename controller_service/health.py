@@ -1,0 +1,97 @@
+"""``wmr-health``: ask a deployed controller service for its ``health`` document.
+
+For monitoring and for checking a deployment by hand: it takes the same Zenoh options as the
+service (:func:`~controller_service.zenoh_config.add_zenoh_arguments`, so a plant machine's
+``--config`` reaches the service as a run would), prints the reply as JSON and exits 0; when no
+service answers it says which service, where it looked and why that may be, and exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+
+import zenoh
+
+from .protocol import ServiceKeys
+from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+
+__all__ = ["HealthError", "health", "build_parser", "main"]
+
+EXIT_OK, EXIT_NO_SERVICE = 0, 1
+
+
+class HealthError(RuntimeError):
+    """No service answered the health request (or it answered with an error)."""
+
+
+def health(session: zenoh.Session, service_id: str, *, timeout: float = 5.0) -> dict:
+    """The service's ``health`` reply (``{"ok": true, "service": ..., "open_sessions": ...}``).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session that reaches the service.
+    service_id : str
+        The service's ``--id``.
+    timeout : float, default 5.0
+        Seconds to wait for the reply.
+
+    Raises
+    ------
+    HealthError
+        If no reply came within ``timeout``, or the reply is not ``ok``.
+    """
+    key = ServiceKeys(service_id).control
+    for reply in session.get(key, payload=json.dumps({"op": "health"}), timeout=timeout):
+        if reply.ok is not None:
+            document = json.loads(reply.ok.payload.to_bytes())
+            if not document.get("ok"):
+                raise HealthError(f"service {service_id!r} answered with an error: {document.get('error')}")
+            return document
+    raise HealthError(f"no controller service {service_id!r} answered on {key} within {timeout:g} s")
+
+
+def _endpoints(conf: zenoh.Config) -> str:
+    endpoints = json.loads(conf.get_json("connect/endpoints") or "[]")
+    if isinstance(endpoints, dict):   # per-mode form
+        endpoints = [e for values in endpoints.values() for e in values]
+    return ", ".join(endpoints) or "none (scouting only)"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wmr-health", description=__doc__.splitlines()[0])
+    parser.add_argument("--id", default="default", metavar="NAME", help="the service's --id (default: default)")
+    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                        help="seconds to wait for the reply (default: 5)")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print the health document; returns 0, or 1 when no service answered."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        conf = config_from_args(args)
+    except ZenohConfigError as exc:
+        parser.error(str(exc))   # exits 2, naming the option
+    # Zenoh logs to stdout, which carries the JSON: only when asked for (RUST_LOG=warn).
+    if os.environ.get("RUST_LOG"):
+        zenoh.init_log_from_env_or("error")
+    try:
+        with zenoh.open(conf) as session:
+            document = health(session, args.id, timeout=args.timeout)
+    except (HealthError, zenoh.ZError) as exc:
+        print(f"wmr-health: {exc} (endpoints tried: {_endpoints(conf)}; likely causes: the service is not "
+              "running, a wrong endpoint, or its TLS certificate or credentials were refused)", file=sys.stderr)
+        return EXIT_NO_SERVICE
+    print(json.dumps(document, indent=2))
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
