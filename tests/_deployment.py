@@ -26,7 +26,6 @@ DEPLOY = ROOT / "deploy"
 MAKE_CERTS = DEPLOY / "make-certs.sh"
 SERVICE_ID = "lab"
 CONTROLLER_NAME = "controller.lab.example"
-PASSWORDS = {"lab1-plant": "lab1-secret", "lab2-plant": "lab2-secret"}
 
 
 def make_certs(kind: str, directory: Path, *args: str) -> None:
@@ -37,22 +36,53 @@ def make_certs(kind: str, directory: Path, *args: str) -> None:
 
 @dataclass(frozen=True)
 class Pki:
-    """``etc``: the lab's /etc/wmr (its CA, the controller's and both plants' certificates,
-    credentials.txt); ``other``: another CA with a certificate of the same common name."""
+    """``etc``: the lab's /etc/wmr as docs/deployment.md §2-3 make it (its CA, the controller's
+    and lab1-plant's certificates, credentials.txt), plus lab2-plant (signed by the lab's CA,
+    in credentials.txt, outside the access rules); ``other``: another CA with a lab1-plant
+    certificate."""
 
     etc: Path
     other: Path
 
+    def password(self, user: str) -> str:
+        """``user``'s password in credentials.txt."""
+        for line in (self.etc / "credentials.txt").read_text(encoding="utf-8").splitlines():
+            name, _, password = line.partition(":")
+            if name == user:
+                return password
+        raise KeyError(user)
+
+
+def doc_commands(section: str) -> list[str]:
+    """The shell lines of the ``sh`` blocks of docs/deployment.md section ``section`` ("2.")."""
+    text = (ROOT / "docs" / "deployment.md").read_text(encoding="utf-8")
+    body = text.split(f"\n## {section} ", 1)[1].split("\n## ", 1)[0]
+    lines: list[str] = []
+    for block in body.split("```sh\n")[1:]:
+        lines += [line for line in block.split("```", 1)[0].splitlines() if line.strip()]
+    assert lines, f"docs/deployment.md §{section}: no sh block"
+    return lines
+
 
 def make_pki(root: Path) -> Pki:
+    """Run docs/deployment.md §2 and §3 (controller side) with ``root/etc-wmr`` for /etc/wmr.
+
+    Only ``chgrp wmr`` is left out (the test has no wmr group), and the controller's certificate
+    also names IP:127.0.0.1, where the test's service listens; the rest runs as written.
+    """
     etc, other = root / "etc-wmr", root / "other-ca"
-    make_certs("ca", etc)
-    make_certs("server", etc, "controller", f"DNS:{CONTROLLER_NAME}", "IP:127.0.0.1")
-    for plant in PASSWORDS:
-        make_certs("client", etc, plant)
+    etc.mkdir()
+    commands = [line.replace("/etc/wmr", str(etc)).replace("/opt/wmr-cosim", str(ROOT))
+                .replace(f"DNS:{CONTROLLER_NAME}", f"DNS:{CONTROLLER_NAME} IP:127.0.0.1")
+                for line in doc_commands("2.") + doc_commands("3.")[:3]]
+    commands = [line for line in commands if not line.startswith("chgrp ")]
+    subprocess.run(["bash", "-euo", "pipefail", "-c", "\n".join(commands)], cwd=etc, check=True,
+                   capture_output=True, text=True, timeout=120)
+    make_certs("client", etc, "lab2-plant")
+    with open(etc / "credentials.txt", "a", encoding="utf-8") as credentials:
+        credentials.write("lab2-plant:lab2-secret\n")
     make_certs("ca", other)
     make_certs("client", other, "lab1-plant")
-    (etc / "credentials.txt").write_text("".join(f"{u}:{p}\n" for u, p in PASSWORDS.items()), encoding="utf-8")
     return Pki(etc, other)
 
 
@@ -106,7 +136,7 @@ def plant_config(pki: Pki, dest: Path, endpoint: str, *, plant: str = "lab1-plan
         replace[f'connect_private_key: "{cert_dir}/{plant}.key",'] = ""
         replace["enable_mtls: true,"] = ""
     path = installed_config("plant.json5", dest, etc=pki.etc, endpoint=endpoint,
-                            password=PASSWORDS.get(plant, "") if password is None else password)
+                            password=pki.password(plant) if password is None else password)
     text = path.read_text(encoding="utf-8")
     for old, new in replace.items():
         assert old in text, f"{dest}: no {old!r}"
