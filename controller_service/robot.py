@@ -6,14 +6,17 @@ wrapping, and the flatness map from a reference sample (flat outputs x_d, y_d an
 derivatives) to the reference state q_d, inputs v_d and v̇_d1.
 
 All functions use scalar ``math`` on floats: they run once or twice per 1 ms tick, where
-building numpy arrays would cost more than the arithmetic.
+building numpy arrays would cost more than the arithmetic. The orchestrator's recorder needs the
+same formulas over blocks of steps; :func:`elementwise` gives it the same function bound to
+element-wise array math instead of writing the formula a second time (see there).
 """
 
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 __all__ = [
     "RobotGeometry",
@@ -27,6 +30,7 @@ __all__ = [
     "solve_a",
     "gamma1",
     "flat_state",
+    "elementwise",
 ]
 
 TWO_PI = 2.0 * math.pi
@@ -95,8 +99,8 @@ class FlatState(NamedTuple):
 def wrap_angle(angle: float) -> float:
     """Wrap an angle to (−π, π]."""
     wrapped = math.fmod(angle + math.pi, TWO_PI)
-    if wrapped <= 0.0:
-        wrapped += TWO_PI
+    # branch-free (adds exactly 0.0 or 2π), so the same line serves arrays (elementwise)
+    wrapped += TWO_PI * (wrapped <= 0.0)
     return wrapped - math.pi
 
 
@@ -177,12 +181,82 @@ def flat_state(ref: ReferenceSample, l: float) -> FlatState:
     """
     x, dx, ddx, dddx, y, dy, ddy, dddy = ref
     speed_sq = dx * dx + dy * dy
-    if speed_sq == 0.0:
-        raise ValueError(f"reference: speed is zero at x={x!r}, y={y!r}; heading is undefined")
     v1 = math.sqrt(speed_sq)
     n = dx * ddy - dy * ddx
     v1_cubed = v1 * speed_sq
     along = dx * ddx + dy * ddy
-    v2 = l * v1 * ((dx * dddy - dy * dddx) * speed_sq - 3.0 * n * along) / (v1_cubed * v1_cubed + l * l * n * n)
+    try:
+        # zero speed makes the denominator 0 (n = 0 too): Python floats raise, which costs
+        # nothing on the way through and keeps the body valid for arrays (elementwise)
+        v2 = l * v1 * ((dx * dddy - dy * dddx) * speed_sq - 3.0 * n * along) / (v1_cubed * v1_cubed + l * l * n * n)
+        dv1 = along / v1
+    except ZeroDivisionError:
+        raise ValueError(f"reference: speed is zero at x={x!r}, y={y!r}; heading is undefined") from None
     # positional: keyword construction of a named tuple costs ~0.2 µs more, once per law step
-    return FlatState(x, y, math.atan2(dy, dx), math.atan(l * n / v1_cubed), v1, v2, along / v1)
+    return FlatState(x, y, math.atan2(dy, dx), math.atan(l * n / v1_cubed), v1, v2, dv1)
+
+
+class _ElementwiseMath:
+    """``math`` for float64 arrays, bit-identical to ``math`` on each element.
+
+    Arithmetic, ``sqrt`` and ``fmod`` are correctly rounded in numpy as in Python, so numpy's
+    own are used. The transcendental functions go through the very libm calls ``math`` makes,
+    one element at a time: numpy's SIMD versions differ from libm in the last bit for some
+    inputs (``arctan2``, ``arctan``, ``tan`` here; ``sin``/``cos`` on AVX-512 machines).
+    """
+
+    pi = math.pi
+
+    @staticmethod
+    def sqrt(a):
+        import numpy as np   # here, not at the top: the service never needs numpy
+
+        return np.sqrt(a)
+
+    @staticmethod
+    def fmod(a, b):
+        import numpy as np
+
+        return np.fmod(a, b)
+
+    @staticmethod
+    def _each(function: Callable[..., float], *arrays: Any):
+        import numpy as np
+
+        columns = [np.asarray(a, dtype=float).tolist() for a in arrays]
+        return np.fromiter(map(function, *columns), dtype=float, count=len(columns[0]))
+
+    @classmethod
+    def sin(cls, a):
+        return cls._each(math.sin, a)
+
+    @classmethod
+    def cos(cls, a):
+        return cls._each(math.cos, a)
+
+    @classmethod
+    def tan(cls, a):
+        return cls._each(math.tan, a)
+
+    @classmethod
+    def atan(cls, a):
+        return cls._each(math.atan, a)
+
+    @classmethod
+    def atan2(cls, a, b):
+        return cls._each(math.atan2, a, b)
+
+
+def elementwise(function: Callable) -> Callable:
+    """The same formula over float64 arrays: ``function`` with its ``math`` bound to arrays.
+
+    One formula lives in one place: the recorder evaluates ζ, A, Γ1, the flatness map and
+    angle wrapping over blocks of steps with the very code the laws run per step, and gets
+    the same bits (see ``_ElementwiseMath``). Only for the branch-free functions of this
+    module (a Python ``if`` on an array is an error, never a silent difference).
+    """
+    namespace = dict(function.__globals__, math=_ElementwiseMath)
+    vectorized = types.FunctionType(function.__code__, namespace, function.__name__, function.__defaults__,
+                                    function.__closure__)
+    vectorized.__doc__ = f"Element-wise over float64 arrays: {function.__name__}. " + (function.__doc__ or "")
+    return vectorized

@@ -1,8 +1,7 @@
 """Child process that turns binary rows into CSV text (``python -m orchestration._csv_writer``).
 
-Formatting a float with ``repr`` costs about 0.7 µs here, so a 38-column row costs ~26 µs:
-as much as all the rest of a step. The run packs each row into 8-byte doubles and this process,
-on the other core, formats and writes them. Rows arrive in whole-row chunks; at end of input
+The run hands over blocks of rows as 8-byte doubles and this process, on the other core,
+formats and writes them (:func:`format_rows`). Rows arrive in whole-row chunks; at end of input
 (the run closed the pipe, or died) every whole row received is written, so a run killed at any
 moment leaves a CSV of whole rows.
 
@@ -21,8 +20,29 @@ import json
 import os
 import sys
 
+import numpy as np
+import orjson
+
 #: Sent by the run before closing the pipe; 8 bytes, so never a whole row.
 END_MARKER = b"WMR-END!"
+
+
+def format_rows(rows: np.ndarray) -> bytes:
+    """CSV lines of a float64 array of shape (n, ncols), each number in its shortest exact form.
+
+    orjson formats a float in its shortest round-trip digits (the digits of ``repr``) about
+    30 times faster than ``repr`` and ``join`` (0.7 against ~20 µs for a 38-column row), which
+    made the CSV writer the slowest part of a run. The text differs from ``repr`` only in
+    how small exponents are written (``0.00001``, ``2.5e-7``); every number reads back to the
+    same double. JSON has no NaN or infinity: orjson writes both as null, so null is written as
+    ``nan``, and a block holding an infinity (a diverging run) is formatted with ``repr``.
+    """
+    if not len(rows):
+        return b""
+    if np.isinf(rows).any():
+        return ("\n".join(",".join(map(repr, row)) for row in rows.tolist()) + "\n").encode("ascii")
+    text = orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY)
+    return text[2:-2].replace(b"],[", b"\n").replace(b"null", b"nan") + b"\n"
 
 
 def _mark_killed(metrics_path: str, rows: int) -> None:
@@ -49,7 +69,7 @@ def main(argv: list[str]) -> int:
     source = sys.stdin.buffer
     pending = b""
     rows = 0
-    with open(path, "a", encoding="ascii", newline="") as out:
+    with open(path, "ab") as out:
         while True:
             chunk = source.read1(1 << 16) if hasattr(source, "read1") else source.read(1 << 16)
             if not chunk:
@@ -59,11 +79,10 @@ def main(argv: list[str]) -> int:
             pending = data[whole:]
             if not whole:
                 continue
-            values = memoryview(data[:whole]).cast("d").tolist()
-            lines = [",".join(map(repr, values[i:i + ncols])) for i in range(0, len(values), ncols)]
-            out.write("\n".join(lines) + "\n")
+            block = np.frombuffer(data, dtype=np.float64, count=whole // 8).reshape(-1, ncols)
+            out.write(format_rows(block))
             out.flush()
-            rows += len(lines)
+            rows += len(block)
     if pending != END_MARKER and metrics_path is not None:
         _mark_killed(metrics_path, rows)
     return 0

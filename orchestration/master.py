@@ -14,22 +14,29 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from controller_service.robot import flat_state
+from controller_service.robot import elementwise, flat_state
 
 from .faults import FaultyLink, faults_active
 from .injectors import DisturbanceStep, make_noise
-from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors
+from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors_block
 from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, TimeseriesCsv, write_json_atomic
 from .references import make_reference
 from .scenario import Scenario
 
 __all__ = ["RunResult", "Recorder", "run_scenario", "lockstep_loop", "realtime_loop", "sleep_until_ns",
            "RunStopped", "STATUS_EXIT_CODES"]
+
+_flat_state_block = elementwise(flat_state)
+
+#: Raw values :meth:`Recorder.record` packs per step: q, q̂, the reference sample, v, d, the
+#: diagnostics and the round trip (the real-time columns follow when recorded).
+_RAW_WIDTH = 4 + 4 + 8 + 2 + 4 + 10 + 1
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
 STATUS_EXIT_CODES = {"ok": 0, "controller_lost": 3, "controller_timeout": 3, "controller_stale": 3}
@@ -45,12 +52,18 @@ class RunStopped(RuntimeError):
 
 @dataclass
 class RunResult:
-    """What a run produced: its status, its metrics document and where its files are."""
+    """What a run produced: its status, its metrics document, where its files are, and its rows.
+
+    ``series`` holds one row per recorded step in the order of ``columns`` (the columns of
+    ``timeseries.csv``), or None for a run made with ``keep_series=False``.
+    """
 
     status: str
     metrics: dict
     out_dir: Path | None
     figure_rows: list = field(default_factory=list, repr=False)
+    columns: tuple[str, ...] = ()
+    series: Any = field(default=None, repr=False)
 
     @property
     def exit_code(self) -> int:
@@ -58,9 +71,33 @@ class RunResult:
 
 
 class Recorder:
-    """Observer of every step: errors and metrics, the CSV stream, the figure buffer."""
+    """Observer of every step: errors and metrics, the CSV stream, the figure buffer, the series.
 
-    def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool) -> None:
+    :meth:`record` only packs the step's raw values (states, reference, command, disturbance,
+    diagnostics) into a preallocated block; every ``block_rows`` steps the block is derived
+    at once with array math (reference state, errors, metric sums, L2 integrals; bit-identical
+    to the per-step formulas, see ``orchestration.metrics``), then streamed to the CSV, the
+    figure buffer and, with ``keep_series``, the run's in-memory series.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's scenario (step, geometry, metric parameters, number of steps).
+    out_dir : path or None
+        Where ``timeseries.csv`` goes; None: nothing is written.
+    realtime : bool
+        Record the real-time columns too (``REALTIME_COLUMNS``).
+    keep_series : bool, default True
+        Keep every row in memory (``series``; 8 bytes per column and step, about 7 MB for a
+        20 s run at 1 kHz); False for long runs that only need the files.
+    block_rows : int, default 250
+        Steps per block: a run killed mid-block loses at most these rows.
+    """
+
+    def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = True,
+                 block_rows: int = 250) -> None:
+        import numpy as np
+
         self.h = scenario.step
         self.l = scenario.geometry.l
         self.tracking = TrackingMetrics(self.h)
@@ -72,37 +109,66 @@ class Recorder:
         self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json") \
             if out_dir is not None else _NoCsv()
         self.figures = FigureBuffer(scenario.n_steps)
-        self.steps = 0
+        self.series = np.empty((scenario.n_steps, len(self.columns))) if keep_series else None
+        self.steps = 0          # steps derived so far; record() adds to the pending block
+        n_raw = _RAW_WIDTH + (len(REALTIME_COLUMNS) if realtime else 0)
+        self._raw = struct.Struct(f"<{n_raw}d")
+        self._raw_size = self._raw.size
+        self._pack = self._raw.pack_into
+        self._block_rows = block_rows
+        self._block = bytearray(self._raw_size * block_rows)
+        self._pending = 0
 
     def record(self, k: int, q, qm, ref, v1: float, v2: float, d, diag, rtt_ns: int | None,
                realtime: tuple = ()) -> None:
-        """Record step k; ``rtt_ns`` is the lockstep round trip (None in real time)."""
-        fs = flat_state(ref, self.l)
-        e = tracking_errors(q, fs)
-        self.tracking.update(e, v1, v2)
-        l2 = self.l2
-        if l2 is not None:
-            l2.update(q, fs, (v1, v2), d, diag)
-            l2_cols = (l2.zz[0], l2.ww[0], l2.zz[1], l2.ww[1])
-        else:
-            l2_cols = (math.nan,) * 4
-        if rtt_ns is None:
-            rtt_us = math.nan
-        else:
-            rtt_us = rtt_ns * 1e-3
-            self.timing.rtt_us.append(rtt_us)
-        row = (k * self.h, *q, *qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, *d, *diag, *l2_cols, rtt_us,
-               *realtime)
-        self.csv.write(row)
-        self.figures.record(k, row)
-        self.steps = k + 1
+        """Record step k (steps come in order from 0); ``rtt_ns``: the lockstep round trip (None in real time)."""
+        i = self._pending
+        self._pack(self._block, i * self._raw_size, *q, *qm, *ref, v1, v2, *d, *diag,
+                   math.nan if rtt_ns is None else rtt_ns * 1e-3, *realtime)
+        self._pending = i + 1
+        if i + 1 == self._block_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        """Derive the pending block and hand it to the CSV, the figures and the series."""
+        import numpy as np
+
+        n = self._pending
+        if n == 0:
+            return
+        raw = np.frombuffer(self._block, count=n * (self._raw_size // 8)).reshape(n, -1).T
+        q, qm, ref = raw[0:4], raw[4:8], raw[8:16]
+        v1, v2, d, diag, rtt = raw[16], raw[17], raw[18:22], raw[22:32], raw[32]
+        with np.errstate(all="ignore"):   # a diverging run's NaN and inf are recorded as they are
+            fs = _flat_state_block(ref, self.l)
+            e = tracking_errors_block(q, fs)
+            self.tracking.update_block(e, v1, v2)
+            l2_cols = self.l2.update_block(q, fs, v1, v2, d, diag) if self.l2 is not None \
+                else (np.full(n, math.nan),) * 4
+        k0 = self.steps
+        rows = np.empty((n, len(self.columns)))
+        rows[:, 0] = np.arange(k0, k0 + n) * self.h     # t_k = k·h, as the loops compute it
+        for j, column in enumerate((*q, *qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, *d, *diag, *l2_cols, rtt,
+                                    *raw[33:]), start=1):
+            rows[:, j] = column
+        if not np.isnan(rtt).all():
+            self.timing.rtt_us.frombytes(np.ascontiguousarray(rtt).tobytes())
+        self._pending = 0
+        self.steps = k0 + n
+        if self.series is not None:
+            self.series[k0:k0 + n] = rows
+        self.figures.record_block(k0, rows)
+        self.csv.write_block(rows)
 
     def close(self) -> None:
-        self.csv.close()
+        try:
+            self.flush()
+        finally:
+            self.csv.close()
 
 
 class _NoCsv:
-    def write(self, row) -> None:
+    def write_block(self, rows) -> None:
         pass
 
     def close(self) -> None:
@@ -225,7 +291,7 @@ def _plant_for(scenario: Scenario):
 def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
-                 on_crash: Callable[[], None] | None = None) -> RunResult:
+                 on_crash: Callable[[], None] | None = None, keep_series: bool = True) -> RunResult:
     """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
 
     Writes ``scenario.toml`` (the resolved scenario), ``timeseries.csv`` as the run goes, and
@@ -251,6 +317,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     on_crash : callable, optional
         Kills the controller for the ``faults.controller_crash_time`` fault (the CLI passes one
         that kills its embedded service); without it the crash is simulated in the link.
+    keep_series : bool, default True
+        Keep every recorded row in memory and return it as ``RunResult.series`` (about 7 MB
+        for a 20 s run at 1 kHz); False for long runs whose rows only need to reach the CSV.
     """
     from .links import ControllerLost, ControllerTimeout, LinkError
 
@@ -272,7 +341,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     if metrics_path is not None:
         write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
 
-    recorder = Recorder(scenario, out_dir, realtime=realtime)
+    recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series)
     reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
                                {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
                                base_dir=scenario.base_dir)
@@ -334,4 +403,6 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     }
     if metrics_path is not None:
         write_json_atomic(metrics_path, document)
-    return RunResult(status=status, metrics=document, out_dir=out_dir, figure_rows=recorder.figures.rows)
+    series = recorder.series[:recorder.steps] if recorder.series is not None else None
+    return RunResult(status=status, metrics=document, out_dir=out_dir, figure_rows=recorder.figures.rows,
+                     columns=recorder.columns, series=series)

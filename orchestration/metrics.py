@@ -3,6 +3,12 @@
 Nothing here keeps the run in memory except the per-step timing samples (one float each),
 so a 10-minute run costs a few MB. Sample k is the true state at t_k = k·h before the step
 and the command applied over [t_k, t_k+1).
+
+The recorder hands over blocks of steps (``update_block``: columns as float64 arrays), so a
+step costs no Python work here. The block forms evaluate the robot formulas through
+:func:`~controller_service.robot.elementwise` and sum strictly in step order (a running
+``cumsum`` seeded with the total so far), so every sum is bit-identical to adding the samples
+one step at a time with the scalar ``update`` (tests/test_metrics_noise.py checks both).
 """
 
 from __future__ import annotations
@@ -12,14 +18,38 @@ from array import array
 
 import numpy as np
 
-from controller_service.robot import FlatState, RobotGeometry, gamma1, output_map, wrap_angle
+from controller_service.robot import FlatState, RobotGeometry, elementwise, gamma1, output_map, wrap_angle
 
-__all__ = ["TrackingMetrics", "L2GainMetrics", "TimingStats", "tracking_errors"]
+__all__ = ["TrackingMetrics", "L2GainMetrics", "TimingStats", "tracking_errors", "tracking_errors_block",
+           "running_sums"]
+
+_output_map_block = elementwise(output_map)
+_gamma1_block = elementwise(gamma1)
 
 
-def tracking_errors(q, fs: FlatState) -> tuple[float, float, float, float]:
-    """e = q − q_d with the angle components wrapped to (−π, π] (spec §8)."""
-    return (q[0] - fs.x, q[1] - fs.y, wrap_angle(q[2] - fs.theta), wrap_angle(q[3] - fs.phi))
+def tracking_errors(q, fs: FlatState, wrap=wrap_angle) -> tuple[float, float, float, float]:
+    """e = q − q_d with the angle components wrapped to (−π, π] (spec §8).
+
+    ``q`` and ``fs`` may hold float64 arrays (a block of steps) with ``wrap`` the element-wise
+    :func:`~controller_service.robot.wrap_angle`, as :func:`tracking_errors_block` passes.
+    """
+    return (q[0] - fs.x, q[1] - fs.y, wrap(q[2] - fs.theta), wrap(q[3] - fs.phi))
+
+
+_wrap_angle_block = elementwise(wrap_angle)
+
+
+def tracking_errors_block(q, fs: FlatState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`tracking_errors` over a block: ``q`` 4 arrays, ``fs`` a FlatState of arrays."""
+    return tracking_errors(q, fs, _wrap_angle_block)
+
+
+def running_sums(total: float, values: np.ndarray) -> np.ndarray:
+    """``total + v0``, ``total + v0 + v1``, …: summed strictly left to right, as ``+=`` per step."""
+    seeded = np.empty(len(values) + 1)
+    seeded[0] = total
+    seeded[1:] = values
+    return np.cumsum(seeded)[1:]
 
 
 class TrackingMetrics:
@@ -47,6 +77,18 @@ class TrackingMetrics:
         self._v_sq += v1 * v1 + v2 * v2
         self.steps += 1
         self.last_error = e
+
+    def update_block(self, e, v1: np.ndarray, v2: np.ndarray) -> None:
+        """:meth:`update` for a block of steps (``e``: 4 arrays, ``v1``, ``v2``: arrays)."""
+        n = len(v1)
+        if n == 0:
+            return
+        for i in range(4):
+            self._abs[i] = float(running_sums(self._abs[i], np.abs(e[i]))[-1])
+            self._sq[i] = float(running_sums(self._sq[i], e[i] * e[i])[-1])
+        self._v_sq = float(running_sums(self._v_sq, v1 * v1 + v2 * v2)[-1])
+        self.steps += n
+        self.last_error = tuple(float(c[-1]) for c in e)
 
     def summary(self) -> dict:
         names = ("x", "y", "theta", "phi")
@@ -100,6 +142,58 @@ class L2GainMetrics:
             self._accumulate(prev, x2, x4)
         self._prev = current
         self._v_held = v
+
+    def update_block(self, q, fs: FlatState, v1: np.ndarray, v2: np.ndarray, d, diag) -> tuple[np.ndarray, ...]:
+        """:meth:`update` for a block of steps; returns the running (zz1, ww1, zz2, ww2) per row.
+
+        ``q``, ``d``: 4 arrays each, ``fs`` a FlatState of arrays, ``diag`` 10 arrays. Row r's
+        totals are those after step r, as the scalar path leaves them: they include sample
+        r − 1, whose true σ needs row r.
+        """
+        geom = self.geometry
+        n = len(v1)
+        theta, phi = q[2], q[3]
+        held1, held2 = np.empty(n), np.empty(n)
+        held1[1:], held2[1:] = v1[:-1], v2[:-1]
+        held1[0], held2[0] = self._v_held if self._v_held is not None else (fs.v1[0], fs.v2[0])
+        z1, z2, a11, a12, a21, a22 = _output_map_block(q[0], q[1], theta, phi, geom)
+        zd1, zd2, ad11, ad12, ad21, ad22 = _output_map_block(fs.x, fs.y, fs.theta, fs.phi, geom)
+        x1 = z1 - zd1
+        x2 = a11 * held1 + a12 * held2 - (ad11 * fs.v1 + ad12 * fs.v2)
+        x3 = z2 - zd2
+        x4 = a21 * held1 + a22 * held2 - (ad21 * fs.v1 + ad22 * fs.v2)
+        w1, w2 = _gamma1_block(theta, phi, d, geom)
+        # sample j is summed with row j + 1: prepend the previous block's last sample, if any
+        current = (x1, x2, x3, x4, w1, w2, *diag)
+        prev = self._prev
+        if prev is not None:
+            flat_prev = (*prev[:4], *prev[4], *prev[5])
+            samples = [np.concatenate(([p], c[:-1])) for p, c in zip(flat_prev, current)]
+            x2_next, x4_next = x2, x4
+        else:
+            samples = [c[:-1] for c in current]
+            x2_next, x4_next = x2[1:], x4[1:]
+        sx1, sx2, sx3, sx4, sw1, sw2, cx1, cx2, cx3, cx4, sig1, sig2, u1, u2, u21, u22 = samples
+        h, rho_sq = self.h, self.rho_sq
+        columns = []
+        for ch, (xa, xb, xb_next, ca, cb, sig_hat, u, u2i, w) in enumerate((
+                (sx1, sx2, x2_next, cx1, cx2, sig1, u1, u21, sw1),
+                (sx3, sx4, x4_next, cx3, cx4, sig2, u2, u22, sw2))):
+            sigma = (xb_next - xb) / h - u
+            e_tilde = sigma - sig_hat
+            wa, wb = ca - xa, cb - xb
+            zz = running_sums(self.zz[ch], h * (u2i * u2i + rho_sq * (xa * xa + xb * xb)))
+            ww = running_sums(self.ww[ch], h * (w * w + e_tilde * e_tilde + wa * wa + wb * wb))
+            if prev is None:   # row 0 of the run has no sample before it
+                zz = np.concatenate(([self.zz[ch]], zz))
+                ww = np.concatenate(([self.ww[ch]], ww))
+            if len(zz):
+                self.zz[ch], self.ww[ch] = float(zz[-1]), float(ww[-1])
+            columns += [zz, ww]
+        last = [float(c[-1]) for c in current]   # kept in the scalar path's form: either may follow
+        self._prev = (*last[:4], (last[4], last[5]), tuple(last[6:]))
+        self._v_held = (float(v1[-1]), float(v2[-1]))
+        return tuple(columns)
 
     def _accumulate(self, prev, x2_next: float, x4_next: float) -> None:
         x1, x2, x3, x4, w_unmatched, diag = prev

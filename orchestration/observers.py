@@ -19,7 +19,7 @@ from typing import Any
 
 from controller_service.laws import DIAGNOSTIC_FIELDS
 
-from ._csv_writer import END_MARKER
+from ._csv_writer import END_MARKER, format_rows
 
 __all__ = ["COLUMNS", "REALTIME_COLUMNS", "TimeseriesCsv", "FigureBuffer", "write_json_atomic", "read_timeseries"]
 
@@ -43,7 +43,7 @@ REALTIME_COLUMNS: tuple[str, ...] = ("lateness_us", "cmd_age_us", "stale")
 class TimeseriesCsv:
     """Streams rows of floats to a CSV file as the run goes.
 
-    Floats are written with ``repr`` (shortest round-trip form), so the file holds exactly the
+    Floats are written in their shortest round-trip form (``format_rows``), so the file holds exactly the
     numbers of the run. With ``background=True`` (default) rows are packed as doubles and sent
     in blocks of ``block_rows`` to a writer process (``orchestration._csv_writer``) that formats
     them on the other core; otherwise they are formatted here. Either way only whole lines reach
@@ -69,7 +69,7 @@ class TimeseriesCsv:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
         else:
-            self._file = open(self.path, "a", encoding="ascii", newline="")
+            self._file = open(self.path, "ab")
         self._closed = False
 
     def write(self, row) -> None:
@@ -77,6 +77,20 @@ class TimeseriesCsv:
         self._pending += 1
         if self._pending == self._block_rows:
             self.flush()
+
+    def write_block(self, rows) -> None:
+        """Write whole rows at once: a C-contiguous float64 array of shape (n, len(columns))."""
+        if self._closed or not len(rows):
+            return
+        self.flush()
+        data = memoryview(rows).cast("B")
+        if self._proc is not None:
+            self._proc.stdin.write(data)
+            self._proc.stdin.flush()
+        else:
+            self._file.write(format_rows(rows))
+            self._file.flush()
+        self.rows += len(rows)
 
     def flush(self) -> None:
         if not self._pending or self._closed:
@@ -87,10 +101,9 @@ class TimeseriesCsv:
             self._proc.stdin.write(data)
             self._proc.stdin.flush()
         else:
-            ncols = len(self.columns)
-            values = data.cast("d").tolist()
-            self._file.write("\n".join(",".join(map(repr, values[i:i + ncols]))
-                                        for i in range(0, len(values), ncols)) + "\n")
+            import numpy as np
+
+            self._file.write(format_rows(np.frombuffer(data, dtype=np.float64).reshape(-1, len(self.columns))))
             self._file.flush()
         self.rows += self._pending
         self._pending = 0
@@ -126,6 +139,11 @@ class FigureBuffer:
     def record(self, k: int, row: tuple) -> None:
         if k % self.stride == 0:
             self.rows.append(row)
+
+    def record_block(self, k0: int, rows) -> None:
+        """Keep the rows of steps k0, k0 + 1, … (an array) whose step is a multiple of the stride."""
+        first = -k0 % self.stride
+        self.rows.extend(map(tuple, rows[first::self.stride].tolist()))
 
 
 def write_json_atomic(path: str | Path, document: Any) -> None:

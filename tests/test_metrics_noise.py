@@ -126,3 +126,88 @@ def test_gaussian_noise_std_and_make_noise():
     assert isinstance(make_noise({"kind": "none"}, H, 0), NoNoise)
     q = (1.0, 2.0, 3.0, 0.1)
     assert make_noise({"kind": "none"}, H, 0).apply(0, q) == q
+
+
+# -- block updates (the recorder's path) against the per-step ones -----------------------------
+
+def _random_run(n: int, seed: int = 3):
+    """Steps of a wobbly run around a sinusoid: true states, reference, commands, d, diagnostics."""
+    rng = np.random.default_rng(seed)
+    geom = RobotGeometry()
+    steps = []
+    for k in range(n):
+        t = k * H
+        s, c = math.sin(math.pi * t), math.cos(math.pi * t)
+        ref = ReferenceSample(t, 1.0, 0.0, 0.0, s, math.pi * c, -math.pi ** 2 * s, -math.pi ** 3 * c)
+        fs = flat_state(ref, geom.l)
+        q = (fs.x + rng.normal(0, 0.1), fs.y + rng.normal(0, 0.1), fs.theta + rng.normal(0, 4.0),
+             fs.phi + rng.normal(0, 0.2))
+        v = (fs.v1 + rng.normal(0, 0.5), fs.v2 + rng.normal(0, 0.5))
+        d = tuple(rng.normal(0, 0.1, 4).tolist())
+        diag = tuple(rng.normal(0, 1.0, 10).tolist())
+        steps.append((q, ref, fs, v, d, diag))
+    return geom, steps
+
+
+@pytest.mark.parametrize("block", [1, 7, 250, 1000])
+def test_block_updates_are_bit_identical_to_per_step_updates(block):
+    from controller_service.robot import elementwise
+    from orchestration.metrics import tracking_errors_block
+
+    geom, steps = _random_run(600)
+    scalar_t, scalar_l2 = TrackingMetrics(H), L2GainMetrics(H, geom, rho=0.7)
+    running = []
+    for q, ref, fs, v, d, diag in steps:
+        scalar_t.update(tracking_errors(q, fs), *v)
+        scalar_l2.update(q, fs, v, d, diag)
+        running.append((scalar_l2.zz[0], scalar_l2.ww[0], scalar_l2.zz[1], scalar_l2.ww[1]))
+
+    block_t, block_l2 = TrackingMetrics(H), L2GainMetrics(H, geom, rho=0.7)
+    flat_block = elementwise(flat_state)
+    columns = []
+    for start in range(0, len(steps), block):
+        part = steps[start:start + block]
+        q = np.array([s[0] for s in part]).T
+        ref = np.array([s[1] for s in part]).T
+        v1, v2 = np.array([s[3] for s in part]).T
+        d = np.array([s[4] for s in part]).T
+        diag = np.array([s[5] for s in part]).T
+        fs = flat_block(ref, geom.l)
+        block_t.update_block(tracking_errors_block(q, fs), v1, v2)
+        columns.append(np.array(block_l2.update_block(q, fs, v1, v2, d, diag)).T)
+    assert block_t.summary() == scalar_t.summary()          # == on floats: bit for bit
+    assert block_l2.zz == scalar_l2.zz and block_l2.ww == scalar_l2.ww
+    assert np.array_equal(np.concatenate(columns), np.array(running))
+
+
+def test_elementwise_robot_formulas_match_the_scalar_ones_bit_for_bit():
+    from controller_service.robot import elementwise, gamma1, output_map, wrap_angle
+
+    rng = np.random.default_rng(11)
+    geom = RobotGeometry(l=0.7, delta=-0.2, phi_max=1.2)
+    a = rng.uniform(-3, 3, (8, 2000))
+    fs = elementwise(flat_state)(a, geom.l)
+    om = elementwise(output_map)(*a[:4], geom)
+    g = elementwise(gamma1)(a[2], a[3], a[4:8], geom)
+    w = elementwise(wrap_angle)(a[0] * 7.0)
+    for i in range(a.shape[1]):
+        assert tuple(c[i] for c in fs) == flat_state(ReferenceSample(*a[:, i]), geom.l)
+        assert tuple(c[i] for c in om) == output_map(*a[:4, i], geom)
+        assert tuple(c[i] for c in g) == gamma1(a[2, i], a[3, i], tuple(a[4:8, i]), geom)
+        assert w[i] == wrap_angle(a[0, i] * 7.0)
+
+
+def test_wrap_angle_branch_free_form_matches_the_branching_one():
+    from controller_service.robot import TWO_PI, wrap_angle
+
+    def branching(angle):
+        wrapped = math.fmod(angle + math.pi, TWO_PI)
+        if wrapped <= 0.0:
+            wrapped += TWO_PI
+        return wrapped - math.pi
+
+    values = [0.0, -0.0, math.pi, -math.pi, TWO_PI, -TWO_PI, 3 * math.pi, 1e-300, -1e-300, 1e9]
+    values += np.random.default_rng(5).uniform(-50, 50, 5000).tolist()
+    for angle in values:
+        assert math.copysign(1.0, wrap_angle(angle)) == math.copysign(1.0, branching(angle))
+        assert wrap_angle(angle) == branching(angle)

@@ -205,3 +205,17 @@ def test_a_law_that_blows_up_ends_the_run_diverged(tmp_path):
     assert "not finite at step 10" in result.metrics["message"]
     assert result.metrics["steps"] == 10
     assert len(read_timeseries(tmp_path / "timeseries.csv")["time"]) == 10
+
+
+def test_the_series_of_a_run_is_its_csv_number_for_number(tmp_path):
+    from orchestration.observers import read_timeseries
+
+    scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 0.8})
+    result = run_scenario(scenario, tmp_path, InprocLink(), link_name="inproc")
+    csv = read_timeseries(tmp_path / "timeseries.csv")
+    assert result.columns == tuple(csv)
+    assert result.series.shape == (800, len(result.columns))
+    for j, name in enumerate(result.columns):
+        assert np.array_equal(result.series[:, j], csv[name], equal_nan=True), name
+    bare = run_scenario(scenario, None, InprocLink(), keep_series=False)
+    assert bare.series is None and bare.metrics["iae"] == result.metrics["iae"]
