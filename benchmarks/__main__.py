@@ -20,6 +20,9 @@ TABLE = [
     ("fmu_step_us", "fmu_bare_step_us", "<= 10 us", lambda v, r: v <= 10.0),
     ("hc_step_us", None, "<= 15 us", lambda v, r: v <= 15.0),
     ("inproc_steps_per_s", None, ">= 30000", lambda v, r: v >= 30_000),
+    ("step_loop_us", "step_parts_us", "ratio <= 2 (moonshot 1.3)", lambda v, r: r <= 2.0),
+    ("cosim_zenoh_steps_per_s", "cosim_lockstep_bare_steps_per_s", "ratio >= 0.75 (moonshot 0.9)",
+     lambda v, r: r >= 0.75),
     ("lockstep_steps_per_s", None, ">= 3500", lambda v, r: v >= 3_500),
     ("cosim_lockstep_steps_per_s", None, "(whole run)", None),
     ("lockstep_rtt_us", "pingpong_rtt_us", "ratio <= 1.3", lambda v, r: r <= 1.3),
@@ -35,7 +38,8 @@ TABLE = [
 
 
 #: figures whose ratio is measured directly (interleaved rounds) rather than value / baseline
-RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong",
+RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong", "step_loop_us": "step_loop_vs_parts",
+              "cosim_zenoh_steps_per_s": "cosim_vs_lockstep",
               "lowlatency_lockstep_rtt_us": "lowlatency_lockstep_vs_pingpong"}
 
 

@@ -8,6 +8,7 @@ Memory and the reproduction run in subprocesses so that each figure is that of a
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -15,6 +16,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
 C1 = ROOT / "scenarios" / "paper_c1.toml"
 C2 = ROOT / "scenarios" / "paper_c2.toml"
 
@@ -40,6 +42,94 @@ def inproc_steps_per_s(duration: float) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         m = _run(C2, InprocLink, {"simulation.duration": duration}, Path(tmp))
     return m["steps"] / m["bench_wall_s"]
+
+
+def _fmu_step_us(n: int) -> float:
+    """FmuPlant.step per step (C2's disturbance, constant commands), the plant part of a step."""
+    from orchestration.plant import FmuPlant
+
+    s = load_scenario_c2()
+    with FmuPlant(fmi=2, step=s.step, parameters=s.fmu_parameters()) as plant:
+        step = plant.step
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            step(1.0, 0.1)
+        return (time.perf_counter_ns() - t0) / n / 1000.0
+
+
+def load_scenario_c2(overrides: dict | None = None):
+    from orchestration.scenario import load_scenario
+
+    return load_scenario(C2, overrides or {})
+
+
+def step_loop_vs_parts(rounds: int, duration: float, n_parts: int) -> dict:
+    """The in-process step loop against its parts (FMU step + HC step), interleaved in rounds.
+
+    Each round measures the FMU step (``FmuPlant.step``), the HC step (``bench_laws``, replaying
+    a closed loop) and a whole in-process C2 run of ``duration`` s with its CSV, whose loop
+    time is ``metrics.json``'s ``timing.wall_s`` (after the FMU is loaded and the link open,
+    until the last step). ``ratio`` is the median of the per-round ratios loop / parts.
+    """
+    from bench_laws import step_us
+    from orchestration.links import InprocLink
+    from orchestration.master import run_scenario
+
+    scenario = load_scenario_c2({"simulation.duration": duration})
+    loops, parts, ratios = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for index in range(rounds + 1):
+            fmu = _fmu_step_us(n_parts)
+            law = step_us("hc", n_parts, 1)
+            m = run_scenario(scenario, Path(tmp) / str(index), InprocLink(), keep_series=False).metrics
+            loop = m["timing"]["wall_s"] / m["steps"] * 1e6
+            if index:   # round 0 warms every path up
+                loops.append(loop)
+                parts.append(fmu + law)
+                ratios.append(loop / (fmu + law))
+    return {"step_loop_us": statistics.median(loops), "step_parts_us": statistics.median(parts),
+            "step_loop_vs_parts": statistics.median(ratios), "step_loop_vs_parts_range": [min(ratios), max(ratios)]}
+
+
+def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
+    """A whole co-simulation over Zenoh against the protocol's own lockstep rate, interleaved.
+
+    One embedded service and one Zenoh session; each round times ``duration`` · 1 kHz bare
+    lockstep steps (``ZenohLink.step`` with fixed inputs, HC on the service, as
+    ``bench_zenoh``) and a whole C2 run of ``duration`` s over the same service (FMU, noise,
+    disturbance, recorder, CSV; loop time as :func:`step_loop_vs_parts`). ``ratio`` is the
+    median of the per-round ratios of the two rates.
+    """
+    from bench_zenoh import _Q, _REF
+    from controller_service.robot import RobotGeometry
+    from controller_service.zenoh_config import make_config
+    from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
+    from orchestration.master import run_scenario
+
+    scenario = load_scenario_c2({"simulation.duration": duration})
+    n = scenario.n_steps
+    lockstep, cosim, ratios = [], [], []
+    with EmbeddedService() as service, \
+            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session, \
+            tempfile.TemporaryDirectory() as tmp:
+        for index in range(rounds + 1):
+            with ZenohLink(session, service.service_id) as link:
+                link.open(kind="hc", gains=None, geometry=RobotGeometry(), h=1e-3)
+                step = link.step
+                t0 = time.perf_counter_ns()
+                for k in range(n):
+                    step(k, _Q, _REF)
+                bare = n / ((time.perf_counter_ns() - t0) * 1e-9)
+            m = run_scenario(scenario, Path(tmp) / str(index), ZenohLink(session, service.service_id),
+                             keep_series=False).metrics
+            whole = m["steps"] / m["timing"]["wall_s"]
+            if index:
+                lockstep.append(bare)
+                cosim.append(whole)
+                ratios.append(whole / bare)
+    return {"cosim_zenoh_steps_per_s": statistics.median(cosim),
+            "cosim_lockstep_bare_steps_per_s": statistics.median(lockstep),
+            "cosim_vs_lockstep": statistics.median(ratios), "cosim_vs_lockstep_range": [min(ratios), max(ratios)]}
 
 
 def zenoh_runs(duration: float, rt_duration: float) -> dict:
@@ -115,6 +205,8 @@ def run(quick: bool = False) -> dict:
     results["inproc_steps_per_s"] = max(results["inproc_steps_per_s_cold"], inproc_steps_per_s(duration))
     results["inproc_steps_per_s_by_duration"] = {
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
+    results.update(step_loop_vs_parts(3 if quick else 7, 2.0 if quick else 5.0, 3000 if quick else 10000))
+    results.update(cosim_vs_lockstep(3 if quick else 7, 1.0 if quick else 3.0))
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
     results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)
     results["reproduce_duration_s"] = 2.0 if quick else 20.0

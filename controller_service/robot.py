@@ -200,12 +200,15 @@ class _ElementwiseMath:
     """``math`` for float64 arrays, bit-identical to ``math`` on each element.
 
     Arithmetic, ``sqrt`` and ``fmod`` are correctly rounded in numpy as in Python, so numpy's
-    own are used. The transcendental functions go through the very libm calls ``math`` makes,
-    one element at a time: numpy's SIMD versions differ from libm in the last bit for some
-    inputs (``arctan2``, ``arctan``, ``tan`` here; ``sin``/``cos`` on AVX-512 machines).
+    own are used. A transcendental function uses numpy's only where numpy gives libm's bits
+    (checked once, on the first use, over a few thousand arguments); otherwise it calls the
+    very libm function ``math`` calls, one element at a time (~45 ns each). numpy's SIMD
+    versions differ from libm in the last bit for some arguments: ``arctan2``, ``arctan`` and
+    ``tan`` on this project's machines, ``sin`` and ``cos`` too on AVX-512 ones.
     """
 
     pi = math.pi
+    _chosen: dict[str, Callable] = {}
 
     @staticmethod
     def sqrt(a):
@@ -219,32 +222,52 @@ class _ElementwiseMath:
 
         return np.fmod(a, b)
 
+    @classmethod
+    def _function(cls, name: str) -> Callable:
+        chosen = cls._chosen.get(name)
+        if chosen is None:
+            chosen = cls._chosen[name] = cls._choose(name)
+        return chosen
+
     @staticmethod
-    def _each(function: Callable[..., float], *arrays: Any):
+    def _choose(name: str) -> Callable:
         import numpy as np
 
-        columns = [np.asarray(a, dtype=float).tolist() for a in arrays]
-        return np.fromiter(map(function, *columns), dtype=float, count=len(columns[0]))
+        scalar = getattr(math, name)
+        vectorized = getattr(np, {"atan": "arctan", "atan2": "arctan2"}.get(name, name))
+        nargs = 2 if name == "atan2" else 1
+        rng = np.random.default_rng(20261216)
+        probes = [np.concatenate([rng.uniform(-4.0, 4.0, 4096), rng.uniform(-1e4, 1e4, 1024),
+                                  rng.standard_normal(1024) * 1e-3]) for _ in range(nargs)]
+        expected = np.fromiter(map(scalar, *(p.tolist() for p in probes)), dtype=float)
+        if np.array_equal(vectorized(*probes), expected):
+            return vectorized
+
+        def each(*arrays):
+            columns = [np.asarray(a, dtype=float).tolist() for a in arrays]
+            return np.fromiter(map(scalar, *columns), dtype=float, count=len(columns[0]))
+
+        return each
 
     @classmethod
     def sin(cls, a):
-        return cls._each(math.sin, a)
+        return cls._function("sin")(a)
 
     @classmethod
     def cos(cls, a):
-        return cls._each(math.cos, a)
+        return cls._function("cos")(a)
 
     @classmethod
     def tan(cls, a):
-        return cls._each(math.tan, a)
+        return cls._function("tan")(a)
 
     @classmethod
     def atan(cls, a):
-        return cls._each(math.atan, a)
+        return cls._function("atan")(a)
 
     @classmethod
     def atan2(cls, a, b):
-        return cls._each(math.atan2, a, b)
+        return cls._function("atan2")(a, b)
 
 
 def elementwise(function: Callable) -> Callable:

@@ -90,12 +90,12 @@ class Recorder:
     keep_series : bool, default True
         Keep every row in memory (``series``; 8 bytes per column and step, about 7 MB for a
         20 s run at 1 kHz); False for long runs that only need the files.
-    block_rows : int, default 250
+    block_rows : int, default 1000
         Steps per block: a run killed mid-block loses at most these rows.
     """
 
     def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = True,
-                 block_rows: int = 250) -> None:
+                 block_rows: int = 1000) -> None:
         import numpy as np
 
         self.h = scenario.step
@@ -146,11 +146,9 @@ class Recorder:
             l2_cols = self.l2.update_block(q, fs, v1, v2, d, diag) if self.l2 is not None \
                 else (np.full(n, math.nan),) * 4
         k0 = self.steps
-        rows = np.empty((n, len(self.columns)))
-        rows[:, 0] = np.arange(k0, k0 + n) * self.h     # t_k = k·h, as the loops compute it
-        for j, column in enumerate((*q, *qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, *d, *diag, *l2_cols, rtt,
-                                    *raw[33:]), start=1):
-            rows[:, j] = column
+        time_column = np.arange(k0, k0 + n) * self.h     # t_k = k·h, as the loops compute it
+        rows = np.vstack((time_column, q, qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, d, diag, *l2_cols, rtt,
+                          raw[33:])).T.copy()
         if not np.isnan(rtt).all():
             self.timing.rtt_us.frombytes(np.ascontiguousarray(rtt).tobytes())
         self._pending = 0

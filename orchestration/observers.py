@@ -68,6 +68,7 @@ class TimeseriesCsv:
             if metrics_path is not None:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
+            _widen_pipe(self._proc.stdin.fileno())
         else:
             self._file = open(self.path, "ab")
         self._closed = False
@@ -127,6 +128,21 @@ class TimeseriesCsv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: Bytes the pipe to the CSV writer holds: several blocks of rows (a 1000-row block is 300 kB),
+#: so handing one over never waits for the writer to catch up unless it really falls behind.
+PIPE_BYTES = 1 << 20
+
+
+def _widen_pipe(fd: int) -> None:
+    """Grow a pipe to ``PIPE_BYTES`` (Linux; 64 kB otherwise, and where the limit is lower)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, AttributeError, OSError):
+        pass   # a narrower pipe only means the run waits on the writer sooner
 
 
 class FigureBuffer:
