@@ -157,13 +157,10 @@ class InprocLink(ControllerLink):
         self._seq = 0
         self._latest = None
 
-    def _law(self):
-        if self.law is None:
-            raise LinkError("the link is not open")
-        return self.law
-
     def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
-        law = self._law()
+        law = self.law
+        if law is None:
+            raise LinkError("the link is not open")
         if reset:
             law.reset()
         # the master already hands over floats in these types; anything else is converted as

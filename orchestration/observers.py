@@ -146,11 +146,25 @@ def _widen_pipe(fd: int) -> None:
 
 
 class FigureBuffer:
-    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures."""
+    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures.
+
+    Blocks keep their kept rows as arrays; ``rows`` turns them into tuples once, when the
+    figures ask for them.
+    """
 
     def __init__(self, n_steps: int, max_points: int = 4000) -> None:
         self.stride = max(1, math.ceil(n_steps / max_points))
-        self.rows: list[tuple] = []
+        self._rows: list[tuple] = []
+        self._blocks: list = []
+
+    @property
+    def rows(self) -> list[tuple]:
+        """The kept rows, in step order."""
+        if self._blocks:
+            for block in self._blocks:
+                self._rows.extend(map(tuple, block.tolist()))
+            self._blocks.clear()
+        return self._rows
 
     def record(self, k: int, row: tuple) -> None:
         if k % self.stride == 0:
@@ -158,8 +172,9 @@ class FigureBuffer:
 
     def record_block(self, k0: int, rows) -> None:
         """Keep the rows of steps k0, k0 + 1, … (an array) whose step is a multiple of the stride."""
-        first = -k0 % self.stride
-        self.rows.extend(map(tuple, rows[first::self.stride].tolist()))
+        kept = rows[-k0 % self.stride::self.stride]
+        if len(kept):
+            self._blocks.append(kept.copy())   # a copy: the block's array is reused
 
 
 def write_json_atomic(path: str | Path, document: Any) -> None:
