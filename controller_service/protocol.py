@@ -60,6 +60,7 @@ ERROR_CODES = {
     "unknown_session": "no open session has this id",
     "bad_request": "the control-plane document is malformed",
     "bad_field": "a field of the request is missing or out of range",
+    "unknown_law": "the law is neither built in nor allowed by the service's operator",
     "law_error": "the control law raised while stepping",
 }
 

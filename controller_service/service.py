@@ -23,11 +23,12 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import zenoh
 
+from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
 from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
@@ -70,10 +71,15 @@ class ControllerService:
         Instance name used in every key.
     prefix : str
         Key prefix (``KEY_PREFIX``).
+    laws : mapping of str to ControlLaw subclass, optional
+        The only kinds an ``open`` may name (``laws.allowed_laws``); default the built-ins. Any
+        other kind is refused with ``unknown_law`` and nothing is imported.
     """
 
-    def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX) -> None:
+    def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX,
+                 laws: Mapping[str, type[ControlLaw]] | None = None) -> None:
         self._zenoh = session
+        self.laws = dict(LAWS if laws is None else laws)
         self.service_id = service_id
         self.keys = ServiceKeys(service_id, prefix)
         self._sessions: dict[str, ControlSession] = {}
@@ -187,7 +193,7 @@ class ControllerService:
                                      or not math.isfinite(period) or not 1e-4 <= period <= 1.0):
             raise ProtocolError("bad_field", f"got {period!r}, expected a period in [0.0001, 1] s", "period")
         kind = controller.get("kind")
-        law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3))
+        law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3), self.laws)
         sid = secrets.token_hex(16)
         keys = self.keys.session(sid)
         if timing == "realtime":
@@ -284,8 +290,20 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Python log level (default: INFO)")
     parser.add_argument("--exit-on-stdin-eof", action="store_true",
                         help="shut down when standard input closes: a service embedded by a run dies with it")
+    laws = parser.add_argument_group("user control laws (docs/laws.md)")
+    laws.add_argument("--allow-law", action="append", default=[], metavar="SPEC",
+                      help="serve this law besides hc, fc, ftc: an import path package.module:ClassName or an "
+                           "entry-point name of wmr_cosim.laws (repeatable); imported at startup")
+    laws.add_argument("--law-path", action="append", default=[], type=_law_folder, metavar="DIR",
+                      help="folder to import --allow-law modules from, before the Python path (repeatable)")
     add_zenoh_arguments(parser)
     return parser
+
+
+def _law_folder(text: str) -> str:
+    if not os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"got {text!r}, expected an existing folder")
+    return text
 
 
 def _stop_on_stdin_eof(stop: threading.Event) -> None:
@@ -312,6 +330,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         conf = config_from_args(args)
     except ZenohConfigError as exc:
         parser.error(str(exc))   # exits 2, naming the option
+    try:
+        laws = allowed_laws(args.allow_law, search_path=args.law_path)
+    except LawSpecError as exc:
+        parser.error(f"--allow-law: {exc}")   # exits 2 before anything is served
     zenoh.init_log_from_env_or("error")
 
     stop = threading.Event()
@@ -330,7 +352,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("cannot open the Zenoh session (check --listen/--connect/--config): %s", exc)
         return 1
     with zenoh_session:
-        with ControllerService(zenoh_session, args.id) as service:
+        with ControllerService(zenoh_session, args.id, laws=laws) as service:
+            if args.allow_law:
+                log.info("user laws allowed: %s", ", ".join(args.allow_law))
             log.info("wmr-controller ready id=%s listen=%s", args.id, _listen_endpoints(conf))
             # Waiting with a timeout keeps the main thread responsive to signals.
             while not stop.wait(0.2):

@@ -30,7 +30,8 @@ from typing import Any, ClassVar
 
 import zenoh
 
-from .laws import ControlLaw, GainError, make_law
+from .laws import LAWS, ControlLaw, GainError, LawNotAllowedError, make_law
+from .laws.registry import check_diagnostics, law_step_error
 from .protocol import (FLAG_RESET, Measurement, ProtocolError, SessionKeys, decode_measurement,
                        encode_command)
 from .robot import ReferenceSample, RobotGeometry
@@ -80,13 +81,17 @@ def field_of_error(exc: Exception) -> tuple[str | None, str]:
     return ", ".join(fields), rest
 
 
-def build_law(kind: Any, gains: Any, robot: Any, h: Any) -> tuple[ControlLaw, RobotGeometry]:
+def build_law(kind: Any, gains: Any, robot: Any, h: Any,
+              laws: Mapping[str, type[ControlLaw]] = LAWS) -> tuple[ControlLaw, RobotGeometry]:
     """Validate the law part of an open request and build the law.
+
+    ``laws`` (default: the built-ins) are the only kinds served; nothing is imported here.
 
     Raises
     ------
     ProtocolError
-        ``bad_field``, naming the request field (``controller.gains.beta2``, ``robot.l``, ``h``).
+        ``unknown_law`` for a kind not in ``laws`` (field ``controller.kind``); ``bad_field``,
+        naming the request field (``controller.gains.beta2``, ``robot.l``, ``h``).
     """
     if robot is None:
         robot = {}
@@ -100,7 +105,9 @@ def build_law(kind: Any, gains: Any, robot: Any, h: Any) -> tuple[ControlLaw, Ro
                                 field=f"robot.{name}")
     try:
         geometry = RobotGeometry(**robot)
-        law = make_law(kind, gains, geometry, h)
+        law = make_law(kind, gains, geometry, h, laws=laws)
+    except LawNotAllowedError as exc:
+        raise ProtocolError("unknown_law", field_of_error(exc)[1], field="controller.kind") from None
     except (GainError, ValueError, TypeError) as exc:
         field, message = field_of_error(exc)
         raise ProtocolError("bad_field", message, field=field) from None
@@ -315,10 +322,11 @@ class LockstepSession(ControlSession):
                 law.reset()
             try:
                 v = _finite(law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref)))
-            except (ArithmeticError, ValueError) as exc:
-                self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
+                command = encode_command(measurement.seq, measurement.k, v, check_diagnostics(law.diagnostics))
+            except Exception as exc:   # a user law may raise anything
+                self.report_error("law_error", law_step_error(self.kind, measurement.k, exc), seq=measurement.seq)
                 return
-            self._cmd.put(encode_command(measurement.seq, measurement.k, v, law.diagnostics))
+            self._cmd.put(command)
             self.steps += 1
         self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
 
@@ -417,12 +425,13 @@ class RealtimeSession(ControlSession):
                     law.reset()
                 try:
                     v = _finite(law.step(measurement.k, measurement.q, ReferenceSample._make(measurement.ref)))
-                except (ArithmeticError, ValueError) as exc:
-                    self.report_error("law_error", f"{type(exc).__name__}: {exc}", seq=measurement.seq)
+                    command = encode_command(n, measurement.k, v, check_diagnostics(law.diagnostics))
+                except Exception as exc:   # as in lockstep: any exception of the law is a law_error
+                    self.report_error("law_error", law_step_error(self.kind, measurement.k, exc), seq=measurement.seq)
                 else:
                     with self._lock:
                         if not self.closed:
-                            cmd.put(encode_command(n, measurement.k, v, law.diagnostics))
+                            cmd.put(command)
                     self.steps += 1
             self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
             n += 1

@@ -64,8 +64,8 @@ class _Links:
 
 
 @contextlib.contextmanager
-def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
-    """Owns the embedded service and the Zenoh session for the duration of the command."""
+def _links(args: argparse.Namespace, step_timeout: float, service_args: Sequence[str] = ()) -> Iterator[_Links]:
+    """Owns the embedded service (started with ``service_args``) and the Zenoh session for the command."""
     from .links import EmbeddedService, InprocLink, ZenohLink, open_zenoh_session
 
     if args.link == "inproc":
@@ -81,7 +81,7 @@ def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
                                  low_latency=args.zenoh_low_latency)
         else:
             service = stack.enter_context(
-                EmbeddedService(extra_args=["--low-latency"] if args.zenoh_low_latency else ()))
+                EmbeddedService(extra_args=[*(["--low-latency"] if args.zenoh_low_latency else []), *service_args]))
             service_id = service.service_id
             config = make_config(mode="peer", connect=[service.endpoint], low_latency=args.zenoh_low_latency)
             kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
@@ -126,7 +126,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args)
     step_timeout = args.step_timeout if args.step_timeout is not None else scenario.data["link"]["step_timeout"]
     out = Path(args.out)
-    with _links(args, step_timeout) as links:
+    from .links import law_service_arguments
+
+    with _links(args, step_timeout, law_service_arguments(scenario.controller_kind, scenario.base_dir)) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name
     if not args.no_figures and result.figure_rows:

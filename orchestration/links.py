@@ -32,7 +32,8 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from controller_service.laws import GainError, make_law
+from controller_service.laws import GainError, is_builtin, make_law
+from controller_service.laws.registry import check_diagnostics, law_step_error
 from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, Command,
                                          ProtocolError, ServiceKeys, SessionKeys, decode_command,
                                          encode_measurement)
@@ -44,7 +45,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LinkError", "ControllerTimeout", "ControllerLost", "ControllerLink", "InprocLink", "ZenohLink",
-    "EmbeddedService", "open_zenoh_session",
+    "EmbeddedService", "open_zenoh_session", "law_service_arguments",
 ]
 
 
@@ -143,6 +144,7 @@ class InprocLink(ControllerLink):
 
     def __init__(self) -> None:
         self.law = None
+        self.kind = ""
         self._seq = 0
         self._latest: tuple[Command, int] | None = None
 
@@ -154,6 +156,7 @@ class InprocLink(ControllerLink):
         except (GainError, ValueError) as exc:
             field, message = field_of_error(exc)
             raise LinkError(f"{field}: {message}" if field else message, code="bad_field", field=field) from None
+        self.kind = kind
         self._seq = 0
         self._latest = None
 
@@ -172,8 +175,12 @@ class InprocLink(ControllerLink):
             ref = ReferenceSample._make(map(float, ref))
         if type(q) is not tuple:
             q = tuple(map(float, q))
-        v1, v2 = law.step(int(k), q, ref)
-        return v1, v2, law.diagnostics
+        try:
+            v1, v2 = law.step(int(k), q, ref)
+            diagnostics = check_diagnostics(law.diagnostics)
+        except Exception as exc:   # as the service does: any exception of the law is a law_error
+            raise LinkError(law_step_error(self.kind, int(k), exc), code="law_error") from exc
+        return v1, v2, diagnostics
 
     def publish(self, k: int, q: tuple, ref: tuple) -> None:
         v1, v2, diagnostics = self.step(k, q, ref)
@@ -461,6 +468,17 @@ class ZenohLink(ControllerLink):
                     pass   # the Zenoh session was closed first: already undeclared
         self._meas_pub = self._cmd_sub = self._err_sub = self._alive_sub = None
         self._recv = None
+
+
+def law_service_arguments(kind: str, folder: str | os.PathLike) -> list[str]:
+    """``wmr-controller`` options that allow a scenario's own law: none for a built-in one.
+
+    A run's embedded service serves the law its scenario names, imported from the scenario's
+    ``folder`` (``--allow-law KIND --law-path FOLDER``), and nothing else.
+    """
+    if is_builtin(kind):
+        return []
+    return ["--allow-law", kind, "--law-path", os.fspath(folder)]
 
 
 def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":

@@ -288,6 +288,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     t_wall = time.perf_counter()
     try:
         plant = (plant_factory or _plant_for)(scenario)
+        scenario.law_class()   # a user law is imported from the scenario's folder in this process too
         link.open(kind=scenario.controller_kind, gains=scenario.gains, geometry=scenario.geometry,
                   h=scenario.step, timing=scenario.mode)
         t_wall = time.perf_counter()
@@ -305,8 +306,8 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         status, message = "controller_lost", str(exc)
     except ControllerTimeout as exc:
         status, message = "controller_timeout", str(exc)
-    except LinkError as exc:
-        status, message = "controller_error", str(exc)
+    except LinkError as exc:   # a law that raised is law_error on every link
+        status, message = "law_error" if exc.code == "law_error" else "controller_error", str(exc)
     except KeyboardInterrupt:
         status, message = "interrupted", "interrupted by the user (SIGINT)"
     except Exception as exc:  # a plant or law failure must still leave a readable run behind

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from controller_service.design import DEFAULT_EPSILON, DEFAULT_GAMMA, DEFAULT_RHO
-from controller_service.laws import LAWS, GainError
+from controller_service.laws import ControlLaw, GainError, is_builtin, resolve_law
 from controller_service.robot import RobotGeometry
 
 from .faults import FAULT_DEFAULTS
@@ -157,6 +157,10 @@ class Scenario:
     @property
     def gains(self) -> dict:
         return dict(self.data["controller"]["gains"])
+
+    def law_class(self) -> type[ControlLaw]:
+        """The class ``controller.kind`` names; a user law is imported from ``base_dir`` or the Python path."""
+        return resolve_law(self.controller_kind, search_path=(self.base_dir,))
 
     @property
     def geometry(self) -> RobotGeometry:
@@ -383,16 +387,7 @@ def _validate(data: dict, source: str, base_dir: Path) -> None:
     _validate_noise(data, source)
 
     ctl = data["controller"]
-    if ctl["kind"] not in LAWS:
-        raise ScenarioError(source, "controller.kind", ctl["kind"], "one of " + ", ".join(repr(k) for k in LAWS))
-    if not isinstance(ctl["gains"], Mapping):
-        raise ScenarioError(source, "controller.gains", ctl["gains"], "a table of gains")
-    try:
-        LAWS[ctl["kind"]].parse_gains(ctl["gains"])
-    except GainError as exc:
-        message = str(exc)
-        raise ScenarioError.from_message(
-            source, message if message.startswith("controller.") else f"controller.{message}") from None
+    _validate_law(ctl, data, source, base_dir)
 
     for key in ("gamma", "rho", "epsilon"):
         _number(data, "metrics", key, source, low=0.0)
@@ -403,6 +398,28 @@ def _validate(data: dict, source: str, base_dir: Path) -> None:
     _validate_faults(data, source)
     if ctl["kind"] == "ftc":
         _check_ftc_reference(data, source, base_dir)
+
+
+def _validate_law(ctl: dict, data: dict, source: str, base_dir: Path) -> None:
+    """Resolve ``controller.kind`` (a user law is imported here), check its gains, build it once."""
+    try:
+        law = resolve_law(ctl["kind"], search_path=(base_dir,))
+    except GainError as exc:   # LawSpecError: already "controller.kind: got X, expected Y"
+        raise ScenarioError.from_message(source, str(exc)) from None
+    if not isinstance(ctl["gains"], Mapping):
+        raise ScenarioError(source, "controller.gains", ctl["gains"], "a table of gains")
+    r = data["robot"]
+    try:
+        law(ctl["gains"], RobotGeometry(l=r["l"], delta=r["delta"], phi_max=r["phi_max"]), data["simulation"]["step"])
+    except GainError as exc:
+        message = str(exc)
+        raise ScenarioError.from_message(
+            source, message if message.startswith("controller.") else f"controller.{message}") from None
+    except Exception as exc:   # a user law's own checks or constructor failing otherwise
+        if is_builtin(ctl["kind"]):
+            raise
+        raise ScenarioError(source, "controller.kind", ctl["kind"],
+                            f"a law that can be built with these gains ({type(exc).__name__}: {exc})") from None
 
 
 def _validate_faults(data: dict, source: str) -> None:

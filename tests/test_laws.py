@@ -151,7 +151,7 @@ def test_laws_are_deterministic_and_reset(kind):
     ("ftc", {"k1": 10.0}, r"gains\.k3, gains\.k2, gains\.k1: .* not Hurwitz"),
     ("ftc", {"alpha": 1.5}, r"gains\.alpha: got 1\.5, expected in \(0, 1\)"),
     ("ftc", {"k4": -5.0}, r"gains\.k4: got -5\.0, expected > 0"),
-    ("mpc", {}, r"controller\.kind: got 'mpc', expected one of hc, fc, ftc"),
+    ("mpc", {}, r"controller\.kind: got 'mpc', expected one of 'hc', 'fc', 'ftc', an import path"),
 ])
 def test_invalid_gains_are_refused_naming_the_gain(kind, gains, match):
     with pytest.raises(GainError, match=match):

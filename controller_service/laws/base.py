@@ -33,7 +33,15 @@ class GainError(ValueError):
 
 
 class ControlLaw(ABC):
-    """Base of every control law.
+    """Base of every control law, built-in or a user's (``docs/laws.md``).
+
+    A subclass sets two class attributes, ``kind`` (a short name used in messages) and
+    ``Gains`` (a frozen dataclass of float gains; a field with a default is optional, one
+    defaulting to None may be left unset), and implements :meth:`reset` and :meth:`step`.
+    After each step ``diagnostics`` holds the 10 floats of ``DIAGNOSTIC_FIELDS`` (NaN where
+    the law has no such quantity; :meth:`make_diagnostics` builds it by name). Gains ≤ 0 are
+    refused unless the subclass overrides :meth:`check_gains`, which raises :class:`GainError`
+    with a message starting ``gains.<name>: ``.
 
     Parameters
     ----------
@@ -83,6 +91,10 @@ class ControlLaw(ABC):
                     continue
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                     raise GainError(f"gains.{name}: got {value!r}, expected a finite number")
+            for name, field in known.items():
+                required = field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING
+                if required and name not in gains:
+                    raise GainError(f"gains.{name}: got nothing, expected a number ({cls.kind} has no default for it)")
             parsed = cls.Gains(**{k: (float(v) if v is not None else None) for k, v in gains.items()})
         cls.check_gains(parsed)
         return parsed
@@ -101,7 +113,36 @@ class ControlLaw(ABC):
 
     @abstractmethod
     def step(self, k: int, q: Sequence[float], ref: ReferenceSample) -> tuple[float, float]:
-        """Compute the command (v1, v2) for [t_k, t_k+1) and update ``diagnostics``."""
+        """Compute the command (v1, v2) for [t_k, t_k+1) and update ``diagnostics``.
+
+        Parameters
+        ----------
+        k : int
+            Step index; t_k = k·h.
+        q : sequence of 4 floats
+            Measured state (x, y, θ, φ), noise included.
+        ref : ReferenceSample
+            Flat outputs of the reference at t_k with derivatives to third order.
+
+        Returns
+        -------
+        (float, float)
+            Drive speed v1 (m/s) and steering rate v2 (rad/s), held over [t_k, t_k+1).
+        """
+
+    @staticmethod
+    def make_diagnostics(**fields: float) -> tuple[float, ...]:
+        """A diagnostics record from named fields of ``DIAGNOSTIC_FIELDS``, NaN for the others.
+
+        Raises
+        ------
+        KeyError
+            For a name that is not one of ``DIAGNOSTIC_FIELDS``.
+        """
+        unknown = set(fields) - set(DIAGNOSTIC_FIELDS)
+        if unknown:
+            raise KeyError(f"diagnostics: got {', '.join(sorted(unknown))}, expected names of {DIAGNOSTIC_FIELDS}")
+        return tuple(float(fields.get(name, NAN)) for name in DIAGNOSTIC_FIELDS)
 
 
 def sig(value: float, exponent: float) -> float:
