@@ -230,7 +230,7 @@ class ControllerService:
     def _health(self, request: dict) -> dict:
         sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
         return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
-                "open_sessions": len(sessions), "sessions": sessions}
+                "open_sessions": len(sessions), "laws": list(self.laws), "sessions": sessions}
 
     # -- lifetime -----------------------------------------------------------------------------
 

@@ -8,7 +8,6 @@ is imported once per process).
 from __future__ import annotations
 
 import json
-import math
 import re
 import subprocess
 import sys
@@ -275,6 +274,8 @@ def test_a_law_not_allowed_is_unknown_law_and_nothing_is_imported(allowed_servic
                                                     f"allowed: 'hc', 'fc', 'ftc', {EXAMPLE_KIND!r}")
         assert f"--allow-law {kind}" in reply["error"]["message"]
     assert not law_dir["marker"].exists()
+    health = control(session, service.service_id, json.dumps({"op": "health"}))
+    assert health["laws"] == ["hc", "fc", "ftc", EXAMPLE_KIND, law_dir["raising"], law_dir["short_diag"]]
     # the side effect is observable: importing the module does leave the mark
     resolve_law(law_dir["side_effect"], search_path=[law_dir["folder"]])
     assert law_dir["marker"].read_text() == "imported"
