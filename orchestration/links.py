@@ -478,7 +478,7 @@ def law_service_arguments(kind: str, folder: str | os.PathLike) -> list[str]:
     """
     if is_builtin(kind):
         return []
-    return ["--allow-law", kind, "--law-path", os.fspath(folder)]
+    return ["--allow-law", kind, "--law-path", os.path.abspath(folder)]
 
 
 def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":

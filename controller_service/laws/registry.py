@@ -90,7 +90,6 @@ def _entry_points() -> dict[str, metadata.EntryPoint]:
 def _import_module(kind: str, module: str, search_path: Sequence[Path]) -> Any:
     with _import_lock:
         folders = [str(Path(p).resolve()) for p in search_path]
-        saved = list(sys.path)
         sys.path[:0] = folders
         try:
             return importlib.import_module(module)
@@ -106,7 +105,8 @@ def _import_module(kind: str, module: str, search_path: Sequence[Path]) -> Any:
             raise LawSpecError(kind, f"a law whose module imports cleanly: importing {module!r} raised "
                                      f"{type(exc).__name__}: {exc}") from exc
         finally:
-            sys.path[:] = saved
+            for folder in folders:   # the copies inserted above come first; others' entries stay
+                sys.path.remove(folder)
 
 
 def _load_entry_point(kind: str, entry_point: metadata.EntryPoint) -> Any:
