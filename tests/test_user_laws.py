@@ -174,6 +174,17 @@ def test_a_failed_resolution_is_not_remembered(tmp_path):
     assert resolve_law(f"{name}:Law", search_path=[tmp_path]).kind == "tmp"
 
 
+def test_a_law_on_the_python_path_is_found_from_a_scenario_elsewhere(tmp_path, monkeypatch):
+    (tmp_path / "lib").mkdir()
+    (tmp_path / "scenarios").mkdir()
+    module = write_law(tmp_path / "lib", short="from_path")
+    path = write_scenario(tmp_path / "scenarios", f"{module}:Law")
+    with pytest.raises(ScenarioError, match=f"no module '{module}' in"):
+        load_scenario(path)
+    monkeypatch.syspath_prepend(str(tmp_path / "lib"))
+    assert load_scenario(path).law_class().kind == "from_path"
+
+
 def test_the_scenario_folder_is_on_the_path_only_while_importing(tmp_path):
     before = list(sys.path)
     module = write_law(tmp_path)
