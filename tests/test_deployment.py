@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import shutil
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ import time
 import pytest
 import zenoh
 
-from _deployment import (DEPLOY, ROOT, SERVICE_ID, deployed_service, installed_config, make_pki,
+from _deployment import (ROOT, SERVICE_ID, deployed_service, installed_config, make_pki,
                          plant_config)
 from _zenoh_helpers import reference, wait_until
 from controller_service.protocol import encode_measurement, session_tag
