@@ -1,9 +1,13 @@
-"""Build ``WMR.fmu`` (FMI 2.0 or 3.0 Co-Simulation) from the C sources in ``c/``.
+"""Build the plant FMUs (FMI 2.0 or 3.0 Co-Simulation) from their C sources.
 
-The variables are declared once, in ``c/config.h``; this module parses that
-table to write ``modelDescription.xml`` so that the C code and the XML cannot
-disagree. The shared library is compiled with the system C compiler against
-the FMI headers that ship inside fmpy.
+Per-model layout, as the Reference FMUs: ``models/<model>/config.h`` (the
+variable table) and ``models/<model>/model.c`` (the equations and three
+hooks) compiled with the FMI glue shared by every model in ``c/``
+(``model.h``, ``instance.{h,c}``, ``fmi2.c``, ``fmi3.c``). The variables are
+declared once, in ``config.h``; this module parses that table to write
+``modelDescription.xml`` so that the C code and the XML cannot disagree. The
+shared library is compiled with the system C compiler against the FMI headers
+that ship inside fmpy.
 """
 
 from __future__ import annotations
@@ -22,7 +26,12 @@ import zipfile
 from xml.sax.saxutils import escape, quoteattr
 
 MODEL_IDENTIFIER = "WMR"
+#: The FMI glue shared by every model.
 SOURCE_DIR = pathlib.Path(__file__).resolve().parent / "c"
+#: One directory per model, holding its ``config.h`` and ``model.c``.
+MODELS_DIR = pathlib.Path(__file__).resolve().parent / "models"
+#: Files of a build that come from the model's directory; the rest from ``SOURCE_DIR``.
+MODEL_FILES = ("config.h", "model.c")
 COMPILER_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
 LINKER_FLAGS = ("-lm",)
 HEADERS = ("config.h", "model.h", "instance.h")
@@ -39,6 +48,36 @@ BASE_UNITS = {
     "m/s": {"m": 1, "s": -1},
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
+    "s2/m": {"s": 2, "m": -1},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelInfo:
+    """A built-in plant model: its directory under ``MODELS_DIR`` and its FMU's names.
+
+    Attributes
+    ----------
+    name : str
+        Model name (the directory, and ``plant.model`` of a scenario).
+    identifier : str
+        FMI model identifier: the FMU is ``<identifier>.fmu``, its library ``<identifier>.so``.
+    description : str
+        ``description`` attribute of the model description.
+    """
+
+    name: str
+    identifier: str
+    description: str
+
+
+#: The built-in models, by ``plant.model`` name.
+MODELS = {
+    "wmr": ModelInfo("wmr", MODEL_IDENTIFIER, "Car-like wheeled mobile robot kinematics with disturbances, "
+                     "classical RK4 with a fixed internal step"),
+    "dynamic_car": ModelInfo("dynamic_car", "DynamicCar", "Car-like robot with first-order actuator lags on "
+                             "drive speed and steering rate and lateral tyre slip, classical RK4 with a fixed "
+                             "internal step"),
 }
 
 
@@ -85,13 +124,27 @@ _VARIABLE_ROW = re.compile(
 _TOKEN = re.compile(r'#define\s+INSTANTIATION_TOKEN\s+"([^"]+)"')
 
 
-def read_variables(config_header: pathlib.Path | None = None) -> list[Variable]:
+def model_info(model: str) -> ModelInfo:
+    """The built-in model named ``model``; a ``ValueError`` names the known ones otherwise."""
+    if model not in MODELS:
+        raise ValueError(f"unknown plant model {model!r}; built-in models are: {', '.join(MODELS)}")
+    return MODELS[model]
+
+
+def source_path(name: str, model: str = "wmr") -> pathlib.Path:
+    """Path of source file ``name`` of a build of ``model`` (its own directory or the shared glue)."""
+    return MODELS_DIR / model_info(model).name / name if name in MODEL_FILES else SOURCE_DIR / name
+
+
+def read_variables(config_header: pathlib.Path | None = None, *, model: str = "wmr") -> list[Variable]:
     """Parse the variable table of ``config.h``.
 
     Parameters
     ----------
     config_header : pathlib.Path, optional
-        Path to ``config.h``; default: the one in ``SOURCE_DIR``.
+        Path to ``config.h``; default: the one of ``model``.
+    model : str
+        Built-in model whose ``config.h`` to read (default ``"wmr"``).
 
     Returns
     -------
@@ -103,7 +156,7 @@ def read_variables(config_header: pathlib.Path | None = None) -> list[Variable]:
     PlantBuildError
         If the value references are not contiguous from 0 or a name repeats.
     """
-    config_header = SOURCE_DIR / "config.h" if config_header is None else config_header
+    config_header = source_path("config.h", model) if config_header is None else config_header
     text = config_header.read_text(encoding="utf-8")
     variables = [
         Variable(int(vr), name, causality.lower(), unit, float(start), description)
@@ -121,9 +174,9 @@ def read_variables(config_header: pathlib.Path | None = None) -> list[Variable]:
     return variables
 
 
-def read_instantiation_token(config_header: pathlib.Path | None = None) -> str:
-    """Return the GUID / instantiationToken declared in ``config.h`` (default: ``SOURCE_DIR``'s)."""
-    config_header = SOURCE_DIR / "config.h" if config_header is None else config_header
+def read_instantiation_token(config_header: pathlib.Path | None = None, *, model: str = "wmr") -> str:
+    """Return the GUID / instantiationToken declared in ``config.h`` (default: ``model``'s)."""
+    config_header = source_path("config.h", model) if config_header is None else config_header
     match = _TOKEN.search(config_header.read_text(encoding="utf-8"))
     if match is None:
         raise PlantBuildError(f"{config_header}: no INSTANTIATION_TOKEN definition")
@@ -184,8 +237,9 @@ def _variability(variable: Variable) -> str:
     return "fixed" if variable.causality == "parameter" else "continuous"
 
 
-def model_description_fmi2(variables: list[Variable], guid: str) -> str:
-    """Return the FMI 2.0 ``modelDescription.xml`` text."""
+def model_description_fmi2(variables: list[Variable], guid: str, model: str = "wmr") -> str:
+    """Return the FMI 2.0 ``modelDescription.xml`` text of ``model``."""
+    info = model_info(model)
     source_list = "\n".join(f'        <File name="{name}"/>' for name in [*COMMON_SOURCES, GLUE_SOURCE[2]])
     scalar_variables = []
     for variable in variables:
@@ -210,14 +264,14 @@ def model_description_fmi2(variables: list[Variable], guid: str) -> str:
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription
   fmiVersion="2.0"
-  modelName="WMR"
-  description="Car-like wheeled mobile robot kinematics with disturbances, classical RK4 with a fixed internal step"
+  modelName="{info.identifier}"
+  description={quoteattr(info.description)}
   guid="{guid}"
   generationTool="wmr-cosim plant_fmu.build"
   variableNamingConvention="structured"
   numberOfEventIndicators="0">
   <CoSimulation
-    modelIdentifier="{MODEL_IDENTIFIER}"
+    modelIdentifier="{info.identifier}"
     canHandleVariableCommunicationStepSize="true"
     canNotUseMemoryManagementFunctions="true"
     canGetAndSetFMUstate="true"
@@ -243,8 +297,9 @@ def model_description_fmi2(variables: list[Variable], guid: str) -> str:
 """
 
 
-def model_description_fmi3(variables: list[Variable], instantiation_token: str) -> str:
-    """Return the FMI 3.0 ``modelDescription.xml`` text."""
+def model_description_fmi3(variables: list[Variable], instantiation_token: str, model: str = "wmr") -> str:
+    """Return the FMI 3.0 ``modelDescription.xml`` text of ``model``."""
+    info = model_info(model)
     float_variables = []
     for variable in variables:
         attributes = (
@@ -264,13 +319,13 @@ def model_description_fmi3(variables: list[Variable], instantiation_token: str) 
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription
   fmiVersion="3.0"
-  modelName="WMR"
-  description="Car-like wheeled mobile robot kinematics with disturbances, classical RK4 with a fixed internal step"
+  modelName="{info.identifier}"
+  description={quoteattr(info.description)}
   instantiationToken="{instantiation_token}"
   generationTool="wmr-cosim plant_fmu.build"
   variableNamingConvention="structured">
   <CoSimulation
-    modelIdentifier="{MODEL_IDENTIFIER}"
+    modelIdentifier="{info.identifier}"
     canHandleVariableCommunicationStepSize="true"
     canGetAndSetFMUState="true"
     canSerializeFMUState="true"
@@ -288,12 +343,13 @@ def model_description_fmi3(variables: list[Variable], instantiation_token: str) 
 """
 
 
-def build_description_fmi3() -> str:
-    """Return ``sources/buildDescription.xml`` for the FMI 3 archive."""
+def build_description_fmi3(model: str = "wmr") -> str:
+    """Return ``sources/buildDescription.xml`` for the FMI 3 archive of ``model``."""
+    info = model_info(model)
     files = "\n".join(f'      <SourceFile name="{name}"/>' for name in [*COMMON_SOURCES, GLUE_SOURCE[3]])
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiBuildDescription fmiVersion="3.0">
-  <BuildConfiguration modelIdentifier="{MODEL_IDENTIFIER}">
+  <BuildConfiguration modelIdentifier="{info.identifier}">
     <SourceFileSet language="C99">
 {files}
     </SourceFileSet>
@@ -324,19 +380,19 @@ def find_compiler() -> list[str]:
         if shutil.which(command[0]) is not None:
             return command
         raise CompilerNotFoundError(
-            f"no C compiler found to build WMR.fmu: $CC = {requested!r} is not an executable "
+            f"no C compiler found to build the plant FMU: $CC = {requested!r} is not an executable "
             f"on PATH; {INSTALL_HINT}, or point $CC at a C compiler"
         )
     for candidate in ("cc", "gcc"):
         if shutil.which(candidate) is not None:
             return [candidate]
     raise CompilerNotFoundError(
-        f"no C compiler found to build WMR.fmu (neither $CC nor cc/gcc on PATH); {INSTALL_HINT}"
+        f"no C compiler found to build the plant FMU (neither $CC nor cc/gcc on PATH); {INSTALL_HINT}"
     )
 
 
-def compile_library(fmi: int, output: pathlib.Path) -> None:
-    """Compile the FMU's shared library for FMI version ``fmi`` to ``output``.
+def compile_library(fmi: int, output: pathlib.Path, *, model: str = "wmr") -> None:
+    """Compile the shared library of ``model`` for FMI version ``fmi`` to ``output``.
 
     Raises
     ------
@@ -345,12 +401,14 @@ def compile_library(fmi: int, output: pathlib.Path) -> None:
     PlantBuildError
         If compilation fails; the message carries the compiler's stderr.
     """
+    info = model_info(model)
     compiler = find_compiler()
-    sources = [str(SOURCE_DIR / name) for name in [*COMMON_SOURCES, GLUE_SOURCE[fmi]]]
+    sources = [str(source_path(name, model)) for name in [*COMMON_SOURCES, GLUE_SOURCE[fmi]]]
     command = [
         *compiler,
         *COMPILER_FLAGS,
         f"-I{fmi_include_directory()}",
+        f"-I{source_path('config.h', model).parent}",
         f"-I{SOURCE_DIR}",
         *sources,
         "-o",
@@ -363,13 +421,13 @@ def compile_library(fmi: int, output: pathlib.Path) -> None:
         raise CompilerNotFoundError(f"cannot run the C compiler {compiler[0]!r} ({error}); {INSTALL_HINT}") from error
     if result.returncode != 0:
         raise PlantBuildError(
-            f"compiling WMR.fmu (FMI {fmi}) failed with exit code {result.returncode}:\n"
+            f"compiling {info.identifier}.fmu (FMI {fmi}) failed with exit code {result.returncode}:\n"
             f"$ {shlex.join(command)}\n{result.stderr}"
         )
 
 
-def build_fmu(out_dir: str | os.PathLike, fmi: int = 2) -> pathlib.Path:
-    """Build ``WMR.fmu`` into ``out_dir`` and return its path.
+def build_fmu(out_dir: str | os.PathLike, fmi: int = 2, *, model: str = "wmr") -> pathlib.Path:
+    """Build the FMU of ``model`` (``WMR.fmu`` by default) into ``out_dir`` and return its path.
 
     The archive is assembled in a temporary file in ``out_dir`` and moved into
     place with ``os.replace``, so readers never see a half-written FMU.
@@ -380,49 +438,52 @@ def build_fmu(out_dir: str | os.PathLike, fmi: int = 2) -> pathlib.Path:
         Destination directory (created if missing).
     fmi : int
         FMI version, 2 or 3.
+    model : str
+        Built-in model, a key of ``MODELS`` (default ``"wmr"``).
 
     Returns
     -------
     pathlib.Path
-        Path of the written ``WMR.fmu``.
+        Path of the written ``<identifier>.fmu``.
     """
     _check_fmi_version(fmi)
+    info = model_info(model)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    variables = read_variables()
-    token = read_instantiation_token()
+    variables = read_variables(model=model)
+    token = read_instantiation_token(model=model)
     if fmi == 2:
-        model_description = model_description_fmi2(variables, token)
+        model_description = model_description_fmi2(variables, token, model)
     else:
-        model_description = model_description_fmi3(variables, token)
+        model_description = model_description_fmi3(variables, token, model)
     binary_dir = binary_directory(fmi)
 
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".wmr-build-") as work:
         work_dir = pathlib.Path(work)
-        library = work_dir / f"{MODEL_IDENTIFIER}.so"
-        compile_library(fmi, library)
-        archive = work_dir / f"{MODEL_IDENTIFIER}.fmu"
+        library = work_dir / f"{info.identifier}.so"
+        compile_library(fmi, library, model=model)
+        archive = work_dir / f"{info.identifier}.fmu"
         with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", model_description)
-            zf.write(library, f"binaries/{binary_dir}/{MODEL_IDENTIFIER}.so")
+            zf.write(library, f"binaries/{binary_dir}/{info.identifier}.so")
             for name in source_files(fmi):
-                zf.write(SOURCE_DIR / name, f"sources/{name}")
+                zf.write(source_path(name, model), f"sources/{name}")
             if fmi == 3:
-                zf.writestr("sources/buildDescription.xml", build_description_fmi3())
-        target = out_dir / f"{MODEL_IDENTIFIER}.fmu"
+                zf.writestr("sources/buildDescription.xml", build_description_fmi3(model))
+        target = out_dir / f"{info.identifier}.fmu"
         os.replace(archive, target)
     return target
 
 
-def source_hash(fmi: int) -> str:
-    """SHA-256 over the C sources, this build script and the FMI version.
+def source_hash(fmi: int, *, model: str = "wmr") -> str:
+    """SHA-256 over the C sources of ``model``, this build script and the FMI version.
 
     Any change to what would be compiled or how gives a new cache key.
     """
     _check_fmi_version(fmi)
     digest = hashlib.sha256()
-    digest.update(f"fmi={fmi}\n".encode())
-    for path in [*(SOURCE_DIR / name for name in sorted(source_files(fmi))), pathlib.Path(__file__)]:
+    digest.update(f"fmi={fmi}\nmodel={model_info(model).name}\n".encode())
+    for path in [*(source_path(name, model) for name in sorted(source_files(fmi))), pathlib.Path(__file__)]:
         digest.update(path.name.encode() + b"\0")
         digest.update(path.read_bytes())
         digest.update(b"\0")
@@ -437,16 +498,18 @@ def cache_root() -> pathlib.Path:
     return pathlib.Path.home() / ".cache" / "wmr-cosim" / "fmu"
 
 
-def fmu_path(fmi: int = 2) -> pathlib.Path:
-    """Path of a built ``WMR.fmu`` for FMI version ``fmi``, building it on demand.
+def fmu_path(fmi: int = 2, *, model: str = "wmr") -> pathlib.Path:
+    """Path of a built FMU of ``model`` for FMI version ``fmi``, building it on demand.
 
-    The FMU lives in ``cache_root()/<source_hash(fmi)>/WMR.fmu``: it is reused
-    while the sources are unchanged and rebuilt when they change.
+    The FMU lives in ``cache_root()/<source_hash(fmi, model=model)>/<identifier>.fmu``:
+    it is reused while the sources are unchanged and rebuilt when they change.
 
     Parameters
     ----------
     fmi : int
         FMI version, 2 or 3.
+    model : str
+        Built-in model, a key of ``MODELS`` (default ``"wmr"``: ``WMR.fmu``).
 
     Returns
     -------
@@ -455,13 +518,16 @@ def fmu_path(fmi: int = 2) -> pathlib.Path:
 
     Raises
     ------
+    ValueError
+        If ``model`` is not a built-in model.
     CompilerNotFoundError
         If the FMU must be built and no C compiler is available.
     PlantBuildError
         If the build fails.
     """
-    target_dir = cache_root() / source_hash(fmi)
-    target = target_dir / f"{MODEL_IDENTIFIER}.fmu"
+    info = model_info(model)
+    target_dir = cache_root() / source_hash(fmi, model=model)
+    target = target_dir / f"{info.identifier}.fmu"
     if target.is_file():
         return target
-    return build_fmu(target_dir, fmi)
+    return build_fmu(target_dir, fmi, model=model)

@@ -470,11 +470,11 @@ def test_fmu_path_reuses_the_cache_and_rebuilds_when_a_source_changes(tmp_path, 
     assert plant_fmu.fmu_path(2) == first
     assert first.stat().st_mtime_ns == mtime, "a cached FMU must not be rebuilt"
 
-    changed_sources = tmp_path / "c"
-    shutil.copytree(plant_build.SOURCE_DIR, changed_sources)
-    with open(changed_sources / "model.c", "a", encoding="utf-8") as model:
+    changed_sources = tmp_path / "models"
+    shutil.copytree(plant_build.MODELS_DIR, changed_sources)
+    with open(changed_sources / "wmr" / "model.c", "a", encoding="utf-8") as model:
         model.write("\n/* a change that alters the source hash */\n")
-    monkeypatch.setattr(plant_build, "SOURCE_DIR", changed_sources)
+    monkeypatch.setattr(plant_build, "MODELS_DIR", changed_sources)
     rebuilt = plant_fmu.fmu_path(2)
     assert rebuilt != first and rebuilt.is_file()
     assert zipfile.ZipFile(rebuilt).read("sources/model.c").endswith(b"alters the source hash */\n")
@@ -482,11 +482,11 @@ def test_fmu_path_reuses_the_cache_and_rebuilds_when_a_source_changes(tmp_path, 
 
 
 def test_compile_errors_carry_the_compiler_stderr(tmp_path, monkeypatch):
-    broken = tmp_path / "c"
-    shutil.copytree(plant_build.SOURCE_DIR, broken)
-    with open(broken / "model.c", "a", encoding="utf-8") as model:
+    broken = tmp_path / "models"
+    shutil.copytree(plant_build.MODELS_DIR, broken)
+    with open(broken / "wmr" / "model.c", "a", encoding="utf-8") as model:
         model.write("\nint wmr_unused_and_broken(void) { return undeclared_name; }\n")
-    monkeypatch.setattr(plant_build, "SOURCE_DIR", broken)
+    monkeypatch.setattr(plant_build, "MODELS_DIR", broken)
     with pytest.raises(plant_fmu.PlantBuildError, match="undeclared_name"):
         plant_build.build_fmu(tmp_path / "out", 2)
 

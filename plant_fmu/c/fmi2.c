@@ -101,6 +101,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
     }
     instance->time = startTime;
     instance->values[VR_time] = startTime;
+    instance->dirty = 1;
     return fmi2OK;
 }
 

@@ -10,23 +10,20 @@
 #include "model.h"
 
 #define WMR_NAME_ENTRY(vr, name, causality, unit, start, description) #name,
-static const char *const VARIABLE_NAMES[WMR_N_VARIABLES] = {WMR_VARIABLES(WMR_NAME_ENTRY)};
+static const char *const VARIABLE_NAMES[N_VARIABLES] = {MODEL_VARIABLES(WMR_NAME_ENTRY)};
 #undef WMR_NAME_ENTRY
 
 #define WMR_CAUSALITY_ENTRY(vr, name, causality, unit, start, description) \
-    WMR_CAUSALITY_##causality,
-static const int VARIABLE_CAUSALITIES[WMR_N_VARIABLES] = {WMR_VARIABLES(WMR_CAUSALITY_ENTRY)};
+    CAUSALITY_##causality,
+static const int VARIABLE_CAUSALITIES[N_VARIABLES] = {MODEL_VARIABLES(WMR_CAUSALITY_ENTRY)};
 #undef WMR_CAUSALITY_ENTRY
 
 #define WMR_START_ENTRY(vr, name, causality, unit, start, description) start,
-static const double VARIABLE_STARTS[WMR_N_VARIABLES] = {WMR_VARIABLES(WMR_START_ENTRY)};
+static const double VARIABLE_STARTS[N_VARIABLES] = {MODEL_VARIABLES(WMR_START_ENTRY)};
 #undef WMR_START_ENTRY
 
-/* Tolerance for "the same time" and "a whole multiple of h_int", relative. */
-#define WMR_RELATIVE_TOLERANCE 1e-9
-
 #define WMR_STATE_MAGIC 0x574d5253u /* "WMRS" */
-#define WMR_STATE_VERSION 1u
+#define WMR_STATE_VERSION 2u
 
 /* An FMU state: everything needed to continue the run bit for bit. */
 typedef struct {
@@ -34,8 +31,9 @@ typedef struct {
     uint32_t version;
     uint32_t n_variables;
     int32_t mode;
+    int32_t initialized;
     double time;
-    double values[WMR_N_VARIABLES];
+    double values[N_VARIABLES];
 } WmrSnapshot;
 
 static const char *mode_name(WmrMode mode) {
@@ -51,11 +49,39 @@ static const char *mode_name(WmrMode mode) {
 
 static void load_start_values(WmrInstance *instance) {
     memcpy(instance->values, VARIABLE_STARTS, sizeof(instance->values));
-    instance->values[VR_x] = instance->values[VR_x0];
-    instance->values[VR_y] = instance->values[VR_y0];
-    instance->values[VR_theta] = instance->values[VR_theta0];
-    instance->values[VR_phi] = instance->values[VR_phi0];
     instance->time = 0.0;
+    instance->initialized = 0;
+    instance->dirty = 1;
+}
+
+/* Derived values are computed when read, once per change (Reference-FMUs' isDirtyValues). */
+static void update_values(WmrInstance *instance) {
+    if (instance->dirty) {
+        model_calculate_values(instance->values, instance->time, !instance->initialized);
+        instance->dirty = 0;
+    }
+}
+
+const char *wmr_format_real(double value, char buffer[WMR_REAL_TEXT_SIZE]) {
+    int precision;
+    for (precision = 15; precision < 17; precision++) {
+        snprintf(buffer, WMR_REAL_TEXT_SIZE, "%.*g", precision, value);
+        if (strtod(buffer, NULL) == value) {
+            return buffer;
+        }
+    }
+    /* 17 significant digits always round-trip; NaN never compares equal and lands here too. */
+    snprintf(buffer, WMR_REAL_TEXT_SIZE, "%.17g", value);
+    return buffer;
+}
+
+long wmr_internal_steps(double step, double h_int) {
+    const double n_real = floor(step / h_int + 0.5);
+    if (!(n_real >= 1.0 && n_real <= 1e9)
+        || fabs(n_real * h_int - step) > WMR_RELATIVE_TOLERANCE * step) {
+        return 0;
+    }
+    return (long)n_real;
 }
 
 void wmr_instance_init(WmrInstance *instance, const char *instance_name, int logging_on,
@@ -101,29 +127,6 @@ int wmr_check_mode(WmrInstance *instance, const char *function, unsigned allowed
     return 0;
 }
 
-static void model_from_values(const double values[WMR_N_VARIABLES], WmrModel *model) {
-    int i;
-    model->wheelbase = values[VR_l];
-    model->phi_max = values[VR_phi_max];
-    for (i = 0; i < WMR_N_CHANNELS; i++) {
-        /* The four parameters of channel i are consecutive, channel after channel. */
-        const int first = VR_d1_bias + 4 * i;
-        model->bias[i] = values[first];
-        model->amp[i] = values[first + 1];
-        model->omega[i] = values[first + 2];
-        model->phase[i] = values[first + 3];
-    }
-}
-
-static void input_from_values(const double values[WMR_N_VARIABLES], WmrInput *input) {
-    int i;
-    input->v1 = values[VR_v1];
-    input->v2 = values[VR_v2];
-    for (i = 0; i < WMR_N_CHANNELS; i++) {
-        input->d_ext[i] = values[VR_d1_ext + i];
-    }
-}
-
 WmrStatus wmr_reset(WmrInstance *instance, const char *function) {
     (void)function;
     instance->mode = WMR_MODE_INSTANTIATED;
@@ -141,34 +144,24 @@ WmrStatus wmr_enter_initialization(WmrInstance *instance, const char *function,
     }
     instance->time = start_time;
     instance->values[VR_time] = start_time;
+    instance->dirty = 1;
     instance->mode = WMR_MODE_INITIALIZATION;
     return WMR_OK;
 }
 
 WmrStatus wmr_exit_initialization(WmrInstance *instance, const char *function) {
-    WmrModel model;
     char message[256];
-    double *values = instance->values;
 
     if (!wmr_check_mode(instance, function, WMR_MODE_INITIALIZATION)) {
         return WMR_ERROR;
     }
-    model_from_values(values, &model);
-    if (wmr_check_parameters(&model, values[VR_h_int], message, sizeof(message)) != 0) {
+    if (model_check_parameters(instance->values, message, sizeof(message)) != 0) {
         return wmr_fail(instance, function, "%s", message);
     }
-    if (fabs(values[VR_phi0]) > model.phi_max) {
-        char phi0_text[WMR_REAL_TEXT_SIZE], low_text[WMR_REAL_TEXT_SIZE], high_text[WMR_REAL_TEXT_SIZE];
-        return wmr_fail(instance, function,
-                        "phi0 = %s is invalid: must lie in [-phi_max, phi_max] = [%s, %s]",
-                        wmr_format_real(values[VR_phi0], phi0_text),
-                        wmr_format_real(-model.phi_max, low_text),
-                        wmr_format_real(model.phi_max, high_text));
-    }
-    values[VR_x] = values[VR_x0];
-    values[VR_y] = values[VR_y0];
-    values[VR_theta] = values[VR_theta0];
-    values[VR_phi] = values[VR_phi0];
+    /* The states start from the values the parameters give. */
+    model_calculate_values(instance->values, instance->time, 1);
+    instance->initialized = 1;
+    instance->dirty = 1;
     instance->mode = WMR_MODE_STEP;
     return WMR_OK;
 }
@@ -196,15 +189,15 @@ WmrStatus wmr_set_real(WmrInstance *instance, const char *function,
     for (i = 0; i < n_value_references; i++) {
         const unsigned int vr = value_references[i];
         int causality;
-        if (vr >= WMR_N_VARIABLES) {
+        if (vr >= N_VARIABLES) {
             return wmr_fail(instance, function, "unknown value reference %u", vr);
         }
         causality = VARIABLE_CAUSALITIES[vr];
-        if (causality == WMR_CAUSALITY_OUTPUT || causality == WMR_CAUSALITY_INDEPENDENT) {
+        if (causality == CAUSALITY_OUTPUT || causality == CAUSALITY_INDEPENDENT) {
             return wmr_fail(instance, function, "variable %s (value reference %u) cannot be set",
                             VARIABLE_NAMES[vr], vr);
         }
-        if (causality == WMR_CAUSALITY_PARAMETER && instance->mode == WMR_MODE_STEP) {
+        if (causality == CAUSALITY_PARAMETER && instance->mode == WMR_MODE_STEP) {
             return wmr_fail(instance, function,
                             "parameter %s has variability fixed and cannot be set after "
                             "initialization",
@@ -218,11 +211,8 @@ WmrStatus wmr_set_real(WmrInstance *instance, const char *function,
     for (i = 0; i < n_value_references; i++) {
         const unsigned int vr = value_references[i];
         instance->values[vr] = values[i];
-        /* Before step mode the state outputs show the initial values. */
-        if (instance->mode != WMR_MODE_STEP && vr >= VR_x0 && vr <= VR_phi0) {
-            instance->values[VR_x + (vr - VR_x0)] = values[i];
-        }
     }
+    instance->dirty = 1;
     return WMR_OK;
 }
 
@@ -230,8 +220,6 @@ WmrStatus wmr_get_real(WmrInstance *instance, const char *function,
                        const unsigned int value_references[], size_t n_value_references,
                        double values[]) {
     size_t i;
-    int disturbance_ready = 0;
-    double d[WMR_N_CHANNELS];
 
     if (!wmr_check_mode(instance, function,
                         WMR_MODE_INITIALIZATION | WMR_MODE_STEP | WMR_MODE_TERMINATED
@@ -241,21 +229,13 @@ WmrStatus wmr_get_real(WmrInstance *instance, const char *function,
     if (n_value_references > 0 && (value_references == NULL || values == NULL)) {
         return wmr_fail(instance, function, "valueReferences or values is NULL");
     }
+    update_values(instance);
     for (i = 0; i < n_value_references; i++) {
         const unsigned int vr = value_references[i];
-        if (vr >= WMR_N_VARIABLES) {
+        if (vr >= N_VARIABLES) {
             return wmr_fail(instance, function, "unknown value reference %u", vr);
         }
-        if (vr >= VR_d1 && vr <= VR_d4) {
-            if (!disturbance_ready) {
-                /* d depends on time and d_ext: evaluate it when asked. */
-                WmrModel model;
-                model_from_values(instance->values, &model);
-                wmr_disturbance(&model, &instance->values[VR_d1_ext], instance->time, d);
-                disturbance_ready = 1;
-            }
-            values[i] = d[vr - VR_d1];
-        } else if (vr == VR_time) {
+        if (vr == VR_time) {
             values[i] = instance->time;
         } else {
             values[i] = instance->values[vr];
@@ -279,14 +259,8 @@ WmrStatus wmr_no_variables_of_type(WmrInstance *instance, const char *function,
 
 WmrStatus wmr_do_step(WmrInstance *instance, const char *function,
                       double current_communication_point, double communication_step_size) {
-    WmrModel model;
-    WmrInput input;
-    double q[WMR_N_STATES];
-    double *values = instance->values;
-    const double h_int = values[VR_h_int];
-    double n_real;
-    long n_steps;
-    int i;
+    char message[256];
+    int vr;
 
     if (!wmr_check_mode(instance, function, WMR_MODE_STEP)) {
         return WMR_ERROR;
@@ -305,43 +279,20 @@ WmrStatus wmr_do_step(WmrInstance *instance, const char *function,
         return wmr_fail(instance, function, "communicationStepSize = %.17g must be > 0",
                         communication_step_size);
     }
-    n_real = floor(communication_step_size / h_int + 0.5);
-    if (n_real < 1.0 || n_real > 1e9
-        || fabs(n_real * h_int - communication_step_size)
-               > WMR_RELATIVE_TOLERANCE * communication_step_size) {
-        char step_text[WMR_REAL_TEXT_SIZE], h_text[WMR_REAL_TEXT_SIZE];
-        return wmr_fail(instance, function,
-                        "communicationStepSize = %s is not a whole multiple of h_int = %s",
-                        wmr_format_real(communication_step_size, step_text),
-                        wmr_format_real(h_int, h_text));
-    }
-    n_steps = (long)n_real;
-
-    for (i = VR_v1; i <= VR_d4_ext; i++) {
-        if (!isfinite(values[i])) {
-            return wmr_fail(instance, function, "%s = %g is not finite", VARIABLE_NAMES[i],
-                            values[i]);
+    for (vr = 0; vr < N_VARIABLES; vr++) {
+        if (VARIABLE_CAUSALITIES[vr] == CAUSALITY_INPUT && !isfinite(instance->values[vr])) {
+            return wmr_fail(instance, function, "%s = %g is not finite", VARIABLE_NAMES[vr],
+                            instance->values[vr]);
         }
-    }
-    model_from_values(values, &model);
-    input_from_values(values, &input);
-    for (i = 0; i < WMR_N_STATES; i++) {
-        q[i] = values[VR_x + i];
     }
     /* Internal times come from the importer's communication point, not a running sum. */
-    wmr_advance(&model, &input, current_communication_point, h_int, n_steps, q);
-    for (i = 0; i < WMR_N_STATES; i++) {
-        if (!isfinite(q[i])) {
-            return wmr_fail(instance, function,
-                            "state %s = %g became non-finite during the step from t = %.17g",
-                            VARIABLE_NAMES[VR_x + i], q[i], current_communication_point);
-        }
-    }
-    for (i = 0; i < WMR_N_STATES; i++) {
-        values[VR_x + i] = q[i];
+    if (model_do_step(instance->values, current_communication_point, communication_step_size,
+                      message, sizeof(message)) != 0) {
+        return wmr_fail(instance, function, "%s", message);
     }
     instance->time = current_communication_point + communication_step_size;
-    values[VR_time] = instance->time;
+    instance->values[VR_time] = instance->time;
+    instance->dirty = 1;
     return WMR_OK;
 }
 
@@ -356,8 +307,9 @@ static WmrSnapshot *snapshot_alloc(void) {
 static void snapshot_fill(const WmrInstance *instance, WmrSnapshot *snapshot) {
     snapshot->magic = WMR_STATE_MAGIC;
     snapshot->version = WMR_STATE_VERSION;
-    snapshot->n_variables = WMR_N_VARIABLES;
+    snapshot->n_variables = N_VARIABLES;
     snapshot->mode = (int32_t)instance->mode;
+    snapshot->initialized = instance->initialized;
     snapshot->time = instance->time;
     memcpy(snapshot->values, instance->values, sizeof(snapshot->values));
 }
@@ -367,7 +319,7 @@ static int snapshot_is_valid(const WmrSnapshot *snapshot) {
                                 | WMR_MODE_TERMINATED;
     int m = snapshot->mode;
     return snapshot->magic == WMR_STATE_MAGIC && snapshot->version == WMR_STATE_VERSION
-           && snapshot->n_variables == WMR_N_VARIABLES && m != 0 && (m & valid_modes) == m
+           && snapshot->n_variables == N_VARIABLES && m != 0 && (m & valid_modes) == m
            && (m & (m - 1)) == 0;
 }
 
@@ -400,8 +352,10 @@ WmrStatus wmr_set_state(WmrInstance *instance, const char *function, const void 
         return wmr_fail(instance, function, "FMUstate is NULL or not a state of this FMU");
     }
     instance->mode = (WmrMode)snapshot->mode;
+    instance->initialized = snapshot->initialized != 0;
     instance->time = snapshot->time;
     memcpy(instance->values, snapshot->values, sizeof(instance->values));
+    instance->dirty = 1;
     return WMR_OK;
 }
 

@@ -2,7 +2,8 @@
  * instance.h - FMI-version-independent instance: variable store, state
  * machine, argument checks and FMU-state snapshots. fmi2.c and fmi3.c are
  * thin adapters from the FMI API onto these functions, in the manner of
- * modelica/Reference-FMUs.
+ * modelica/Reference-FMUs. The model itself comes in through config.h (its
+ * variable table) and the hooks of model.h.
  */
 #ifndef WMR_INSTANCE_H
 #define WMR_INSTANCE_H
@@ -43,7 +44,9 @@ struct WmrInstance {
     WmrMode mode;
     int logging_on;
     double time;                       /* current communication point */
-    double values[WMR_N_VARIABLES];    /* every variable, indexed by value reference */
+    double values[N_VARIABLES];        /* every variable, indexed by value reference */
+    int initialized;                   /* ExitInitializationMode has completed */
+    int dirty;                         /* derived values need model_calculate_values */
     WmrLogFunction log;
 };
 

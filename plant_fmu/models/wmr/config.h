@@ -1,5 +1,5 @@
 /*
- * config.h - declaration of the WMR FMU's variables.
+ * config.h - the variables of the WMR model (kinematic car-like robot).
  *
  * This table is the single source of truth for the variables: the C code
  * derives its value-reference enum and start values from it, and the Python
@@ -8,14 +8,14 @@
  *
  * X(valueReference, name, causality, unit, start, description)
  */
-#ifndef WMR_CONFIG_H
-#define WMR_CONFIG_H
+#ifndef MODEL_CONFIG_H
+#define MODEL_CONFIG_H
 
 #define MODEL_NAME "WMR"
 /* Bump when the variable table or the model equations change meaning. */
 #define INSTANTIATION_TOKEN "{5e0f6a1c-3b7d-4f2a-9c85-2d64b1e7a903}"
 
-#define WMR_VARIABLES(X) \
+#define MODEL_VARIABLES(X) \
     X( 0, time,     INDEPENDENT, "s",     0.0, "Simulation time") \
     X( 1, v1,       INPUT,       "m/s",   0.0, "Linear velocity of the rear axle (held over the step)") \
     X( 2, v2,       INPUT,       "rad/s", 0.0, "Steering rate (held over the step)") \
@@ -56,13 +56,13 @@
     X(37, d4_phase, PARAMETER,   "rad",   0.0, "Phase of the sinusoid in d4")
 
 /* Causality codes used in the table above. */
-#define WMR_CAUSALITY_INDEPENDENT 0
-#define WMR_CAUSALITY_PARAMETER   1
-#define WMR_CAUSALITY_INPUT       2
-#define WMR_CAUSALITY_OUTPUT      3
+#define CAUSALITY_INDEPENDENT 0
+#define CAUSALITY_PARAMETER   1
+#define CAUSALITY_INPUT       2
+#define CAUSALITY_OUTPUT      3
 
-#define WMR_VR_ENUM_ENTRY(vr, name, causality, unit, start, description) VR_##name = vr,
-enum WmrValueReference { WMR_VARIABLES(WMR_VR_ENUM_ENTRY) WMR_N_VARIABLES };
-#undef WMR_VR_ENUM_ENTRY
+#define VR_ENUM_ENTRY(vr, name, causality, unit, start, description) VR_##name = vr,
+enum ValueReference { MODEL_VARIABLES(VR_ENUM_ENTRY) N_VARIABLES };
+#undef VR_ENUM_ENTRY
 
-#endif /* WMR_CONFIG_H */
+#endif /* MODEL_CONFIG_H */
