@@ -99,3 +99,26 @@ class DisturbanceStep:
         if k == self.k_on:
             return self.value
         return None
+
+
+class SampledDisturbance:
+    """The disturbance profile (plus any step) fed through a plant's ``d_ext`` inputs.
+
+    For a plant that does not evaluate the profile itself (every plant but the built-in
+    ``wmr``, which integrates it at each RK4 stage): d_i(t_k) = bias + amp sin(ω t_k + phase),
+    the profile of ``Scenario.disturbance_profiles``, sampled at t_k = k·h and held over the
+    step, plus the step value from ``k_on`` on.
+    """
+
+    def __init__(self, profiles: dict[str, dict[str, float]], h: float,
+                 step: tuple[int, tuple[float, float, float, float]] | None = None) -> None:
+        self.h = h
+        self.profiles = [profiles[f"d{i}"] for i in range(1, 5)]
+        self.k_on, self.step_value = step if step is not None else (None, (0.0, 0.0, 0.0, 0.0))
+
+    def d_ext(self, k: int) -> tuple[float, float, float, float]:
+        """The external disturbance held over step k (the plant sends it only when it changed)."""
+        t = k * self.h
+        on = self.k_on is not None and k >= self.k_on
+        return tuple(p["bias"] + p["amp"] * math.sin(p["omega"] * t + p["phase"]) + (s if on else 0.0)
+                     for p, s in zip(self.profiles, self.step_value))

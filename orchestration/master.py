@@ -22,7 +22,7 @@ from typing import Any, Callable
 from controller_service.robot import flat_state
 
 from .faults import FaultyLink, faults_active
-from .injectors import DisturbanceStep, make_noise
+from .injectors import DisturbanceStep, SampledDisturbance, make_noise
 from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors
 from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, TimeseriesCsv, write_json_atomic
 from .references import make_reference
@@ -218,8 +218,27 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
 def _plant_for(scenario: Scenario):
     from .plant import FmuPlant
 
-    return FmuPlant(fmi=scenario.data["simulation"]["fmi"], step=scenario.step,
-                    parameters=scenario.fmu_parameters())
+    setup = scenario.plant()
+    fmi = scenario.data["simulation"]["fmi"]
+    return FmuPlant(fmi=fmi, step=scenario.step, fmu_path=setup.fmu_path(fmi), variables=setup.variables,
+                    parameters=setup.parameters)
+
+
+def _disturbance_input(scenario: Scenario):
+    """What the loops send to the plant's d_ext inputs: the step, plus the profile for a plant
+    that does not evaluate it itself (plant_spec.PlantSetup.profile_in_fmu)."""
+    step_spec = scenario.disturbance_step()
+    profiles = scenario.disturbance_profiles()
+    if not scenario.plant().profile_in_fmu and any(p["bias"] or p["amp"] for p in profiles.values()):
+        return SampledDisturbance(profiles, scenario.step, step_spec)
+    return DisturbanceStep(*step_spec) if step_spec is not None else None
+
+
+def model_document(scenario: Scenario) -> dict:
+    """metrics.json's ``model`` block: the values each side used (they may differ on purpose)."""
+    geometry = scenario.geometry
+    return {"controller": {"l": geometry.l, "delta": geometry.delta, "phi_max": geometry.phi_max},
+            "plant": scenario.plant().describe(scenario.data["simulation"]["fmi"])}
 
 
 def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
@@ -277,8 +296,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
                                {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
                                base_dir=scenario.base_dir)
     noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
-    step_spec = scenario.disturbance_step()
-    d_step = DisturbanceStep(*step_spec) if step_spec is not None else None
+    d_step = _disturbance_input(scenario)
     faulty = None
     if faults_active(scenario.data["faults"]):
         link = faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed, on_crash=on_crash)
@@ -330,6 +348,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         "metrics_parameters": dict(scenario.data["metrics"]),
         "timing": recorder.timing.summary(wall_s, recorder.steps),
         "faults": faulty.summary() if faulty is not None else None,
+        "model": model_document(scenario),
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     if metrics_path is not None:

@@ -1,6 +1,7 @@
-"""The robot plant as seen by the orchestrator: ``WMR.fmu`` stepped through fmpy.
+"""The robot plant as seen by the orchestrator: an FMU (``WMR.fmu`` by default) stepped through fmpy.
 
-:class:`FmuPlant` wraps one FMU instance (FMI 2 or FMI 3 Co-Simulation). It is
+:class:`FmuPlant` wraps one FMU instance (FMI 2 or FMI 3 Co-Simulation), any FMU whose
+variables are mapped onto the bench's roles (``variables``: role -> FMU name). It is
 called once per communication step, so the per-step path avoids fmpy's
 list-converting convenience methods: value-reference and value arrays are
 created once and passed to fmpy's wrapped low-level functions
@@ -93,7 +94,11 @@ def extract_fmu(fmu_file: str | os.PathLike) -> pathlib.Path:
 
 
 class FmuPlant:
-    """One instance of ``WMR.fmu``, initialized at t = 0 and stepped at a fixed step.
+    """One instance of a plant FMU, initialized at t = 0 and stepped at a fixed step.
+
+    Whatever the FMU calls them, :meth:`outputs` and :meth:`step` return the bench's 8-tuple
+    ``(x, y, theta, phi, d1, d2, d3, d4)``; a ``d`` output the FMU does not map is the
+    external disturbance last sent to it (zero when it takes none).
 
     Parameters
     ----------
@@ -103,10 +108,17 @@ class FmuPlant:
     step : float
         Communication step in seconds; time after ``k`` steps is ``k * step``.
     parameters : dict of str to float, optional
-        Parameter values by name (e.g. ``{"l": 0.5, "d1_bias": 0.1}``), set
-        before initialization.
+        Parameter values by FMU variable name (e.g. ``{"l": 0.5, "d1_bias": 0.1}``),
+        set before initialization.
     fmu_path : str or os.PathLike, optional
         Use this FMU instead of ``plant_fmu.fmu_path(fmi)``.
+    variables : dict of str to str, optional
+        Bench role -> FMU variable name (roles: ``v1 v2`` inputs, ``x y theta phi``
+        outputs, both required; optional ``d1_ext..d4_ext`` inputs and ``d1..d4``
+        outputs). Default: every role the FMU has a variable of that name for.
+    start : dict of str to float, optional
+        Start values of parameters or inputs by FMU variable name, set before
+        initialization after ``parameters``.
     logger : logging.Logger or callable, optional
         Receives the FMU's log messages: a ``logging.Logger`` gets them at a
         level mapped from the FMI status, any other callable is called with
@@ -115,7 +127,8 @@ class FmuPlant:
     Raises
     ------
     ValueError
-        If a parameter name is unknown or not a parameter, or ``step <= 0``.
+        If a parameter name is unknown or not a parameter, a required role is not
+        mapped, a mapped name is missing or of the wrong causality, or ``step <= 0``.
     PlantError
         If instantiation or initialization fails (e.g. an invalid parameter).
     """
@@ -127,6 +140,8 @@ class FmuPlant:
         step: float = 1e-3,
         parameters: dict[str, float] | None = None,
         fmu_path: str | os.PathLike | None = None,
+        variables: dict[str, str] | None = None,
+        start: dict[str, float] | None = None,
         logger: logging.Logger | Callable[[int, str], Any] | None = None,
     ):
         if not (step > 0.0 and math.isfinite(step)):
@@ -143,30 +158,65 @@ class FmuPlant:
         unzip_dir = extract_fmu(path)
         description = fmpy.read_model_description(str(unzip_dir), validate=False)
         self.fmi = 3 if description.fmiVersion.startswith("3") else 2
-        variables = {v.name: v for v in description.modelVariables}
+        variables_by_name = {v.name: v for v in description.modelVariables}
         self.parameter_names = tuple(v.name for v in description.modelVariables if v.causality == "parameter")
 
         parameters = dict(parameters or {})
         for name in parameters:
-            if name not in variables:
+            if name not in variables_by_name:
                 raise ValueError(f"unknown plant parameter {name!r}; parameters are: {', '.join(self.parameter_names)}")
-            if variables[name].causality != "parameter":
-                raise ValueError(f"{name!r} is a plant {variables[name].causality}, not a parameter")
+            if variables_by_name[name].causality != "parameter":
+                raise ValueError(f"{name!r} is a plant {variables_by_name[name].causality}, not a parameter")
 
-        def references(names: tuple[str, ...]) -> ctypes.Array:
-            return (ctypes.c_uint * len(names))(*(variables[name].valueReference for name in names))
+        if variables is None:
+            mapping = {role: role for role in (*COMMAND_NAMES, *EXTERNAL_DISTURBANCE_NAMES, *OUTPUT_NAMES)
+                       if role in variables_by_name}
+        else:
+            mapping = dict(variables)
+        expected = {**{r: "input" for r in COMMAND_NAMES + EXTERNAL_DISTURBANCE_NAMES},
+                    **{r: "output" for r in OUTPUT_NAMES}}
+        for role, name in mapping.items():
+            if role not in expected:
+                continue   # robot parameters are mapped through `parameters` by the caller
+            if name not in variables_by_name:
+                raise ValueError(f"role {role!r} is mapped to {name!r}, which the FMU does not have")
+            if variables_by_name[name].causality != expected[role]:
+                raise ValueError(f"role {role!r} is mapped to {name!r}, a plant "
+                                 f"{variables_by_name[name].causality}, not an {expected[role]}")
+        missing = [role for role in COMMAND_NAMES + STATE_NAMES if role not in mapping]
+        if missing:
+            raise ValueError(f"the plant FMU maps no variable to the required role(s) {', '.join(missing)}")
+        self.variables = {role: mapping[role] for role in expected if role in mapping}
+        start = dict(start or {})
+        for name in start:
+            if name not in variables_by_name or variables_by_name[name].causality not in ("parameter", "input"):
+                raise ValueError(f"start value for {name!r}: the FMU has no parameter or input of that name")
+
+        def references(roles: tuple[str, ...]) -> ctypes.Array:
+            return (ctypes.c_uint * len(roles))(*(variables_by_name[mapping[r]].valueReference for r in roles))
 
         self._command_refs = references(COMMAND_NAMES)
         self._command_values = (ctypes.c_double * 2)()
-        self._d_ext_refs = references(EXTERNAL_DISTURBANCE_NAMES)
-        self._d_ext_values = (ctypes.c_double * 4)()
+        # Only the mapped d_ext channels are sent; d outputs the FMU lacks are what was sent.
+        self._d_ext_channels = tuple(i for i, r in enumerate(EXTERNAL_DISTURBANCE_NAMES) if r in mapping)
+        self._d_ext_refs = references(tuple(EXTERNAL_DISTURBANCE_NAMES[i] for i in self._d_ext_channels))
+        self._d_ext_values = (ctypes.c_double * len(self._d_ext_channels))()
         self._d_ext_last: tuple[float, ...] | None = (0.0, 0.0, 0.0, 0.0)
-        self._output_refs = references(OUTPUT_NAMES)
-        self._output_values = (ctypes.c_double * len(OUTPUT_NAMES))()
+        self._d_sent = [0.0, 0.0, 0.0, 0.0]
+        output_roles = tuple(r for r in OUTPUT_NAMES if r in mapping)
+        self._complete_outputs = len(output_roles) == len(OUTPUT_NAMES)
+        self._n_outputs = len(output_roles)
+        self._output_refs = references(output_roles)
+        self._output_values = (ctypes.c_double * self._n_outputs)()
+        # Slot i of the 8-tuple: index into the FMU's outputs, or -(1 + channel) for a sent d_ext.
+        self._output_slots = tuple(output_roles.index(r) if r in mapping else -1 - (i - 4)
+                                   for i, r in enumerate(OUTPUT_NAMES))
         self._state_refs = references(STATE_NAMES)
         self._state_values = (ctypes.c_double * 4)()
-        self._disturbance_refs = references(DISTURBANCE_NAMES)
-        self._disturbance_values = (ctypes.c_double * 4)()
+        self._disturbance_roles = tuple(r for r in DISTURBANCE_NAMES if r in mapping)
+        self._disturbance_refs = references(self._disturbance_roles)
+        self._disturbance_values = (ctypes.c_double * len(self._disturbance_roles))()
+        self._label = f"{description.coSimulation.modelIdentifier}.fmu"
 
         common = dict(
             guid=description.guid,
@@ -182,7 +232,7 @@ class FmuPlant:
                 self._set = fmu.fmi2SetReal
                 self._get = fmu.fmi2GetReal
                 fmu.setupExperiment(startTime=0.0)
-                self._set_parameters(parameters, variables)
+                self._set_parameters({**parameters, **start}, variables_by_name)
                 fmu.enterInitializationMode()
                 fmu.exitInitializationMode()
             else:
@@ -193,7 +243,7 @@ class FmuPlant:
                 # FMI 3 takes an extra nValues argument; bind it so step() is version-agnostic.
                 self._set = lambda instance, refs, n, values: set64(instance, refs, n, values, n)
                 self._get = lambda instance, refs, n, values: get64(instance, refs, n, values, n)
-                self._set_parameters(parameters, variables)
+                self._set_parameters({**parameters, **start}, variables_by_name)
                 fmu.enterInitializationMode(startTime=0.0)
                 fmu.exitInitializationMode()
                 self._event = fmi3.fmi3Boolean()
@@ -247,7 +297,7 @@ class FmuPlant:
         self._recent_messages.append(text)
         if isinstance(self._logger, logging.Logger):
             level = LOG_LEVELS[status] if 0 <= status < len(LOG_LEVELS) else logging.ERROR
-            self._logger.log(level, "WMR.fmu: %s", text)
+            self._logger.log(level, "%s: %s", self._label, text)
         else:
             self._logger(status, text)
 
@@ -281,14 +331,23 @@ class FmuPlant:
         return tuple(self._state_values[:])
 
     def disturbance(self) -> tuple[float, float, float, float]:
-        """Return ``(d1, d2, d3, d4)`` in force now (including d_ext)."""
-        self._call(self._get, self._component, self._disturbance_refs, 4, self._disturbance_values)
-        return tuple(self._disturbance_values[:])
+        """Return ``(d1, d2, d3, d4)`` in force now (including d_ext; a d the FMU lacks: the d_ext sent)."""
+        n = len(self._disturbance_roles)
+        if n:
+            self._call(self._get, self._component, self._disturbance_refs, n, self._disturbance_values)
+        got = dict(zip(self._disturbance_roles, self._disturbance_values[:]))
+        return tuple(got.get(role, self._d_sent[i]) for i, role in enumerate(DISTURBANCE_NAMES))
 
     def outputs(self) -> tuple[float, ...]:
         """Return the 8 outputs ``(x, y, theta, phi, d1, d2, d3, d4)`` from one get call."""
-        self._call(self._get, self._component, self._output_refs, 8, self._output_values)
-        return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
+        self._call(self._get, self._component, self._output_refs, self._n_outputs, self._output_values)
+        if self._complete_outputs:
+            return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
+        return self._assemble()
+
+    def _assemble(self) -> tuple[float, ...]:
+        values, sent = self._output_values[:], self._d_sent
+        return tuple(values[slot] if slot >= 0 else sent[-1 - slot] for slot in self._output_slots)
 
     def _call(self, function, *args) -> None:
         try:
@@ -327,13 +386,24 @@ class FmuPlant:
             self._advance()
         except FMICallException as error:
             raise self._plant_error(error) from error
-        return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
+        if self._complete_outputs:
+            return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
+        return self._assemble()
 
     def _set_d_ext(self, d_ext: tuple[float, float, float, float]) -> None:
-        d_values = self._d_ext_values
-        d_values[0], d_values[1], d_values[2], d_values[3] = d_ext
-        self._set(self._component, self._d_ext_refs, 4, d_values)
+        d_values, channels = self._d_ext_values, self._d_ext_channels
+        if len(channels) == 4:
+            d_values[0], d_values[1], d_values[2], d_values[3] = d_ext
+        else:
+            for i in range(4):
+                if i not in channels and d_ext[i] != 0.0:
+                    raise ValueError(f"d{i + 1}_ext = {d_ext[i]!r}: the plant FMU maps no input to d{i + 1}_ext")
+            for j, i in enumerate(channels):
+                d_values[j] = d_ext[i]
+        if channels:
+            self._set(self._component, self._d_ext_refs, len(channels), d_values)
         self._d_ext_last = tuple(d_ext)
+        self._d_sent = [float(v) for v in d_ext]
 
     def _refused(self, index: int, status: int) -> None:
         # fmiOK = 0, fmiWarning = 1; anything above is an error, as in fmpy's own wrapper
@@ -350,7 +420,7 @@ class FmuPlant:
         if status > 1:
             self._refused(1, status)
         self.k += 1
-        status = self._get_real(component, self._output_refs, 8, self._output_values)
+        status = self._get_real(component, self._output_refs, self._n_outputs, self._output_values)
         if status > 1:
             self._refused(2, status)
 
@@ -364,7 +434,8 @@ class FmuPlant:
         if status > 1:
             self._refused(1, status)
         self.k += 1
-        status = self._get_real(component, self._output_refs, 8, self._output_values, 8)
+        n = self._n_outputs
+        status = self._get_real(component, self._output_refs, n, self._output_values, n)
         if status > 1:
             self._refused(2, status)
 

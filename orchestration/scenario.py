@@ -82,6 +82,8 @@ DEFAULTS: dict[str, Any] = {
     },
     "link": {"step_timeout": 0.5},   # O: lockstep command wait (s)
     "faults": dict(FAULT_DEFAULTS),  # O: none unless asked (orchestration/faults.py)
+    # O: the plant; model None and fmu None: the built-in "wmr" (orchestration/plant_spec.py)
+    "plant": {"model": None, "fmu": None, "variables": {}, "start": {}},
 }
 
 _MODES = ("lockstep", "realtime")
@@ -183,14 +185,15 @@ class Scenario:
             return None
         return int(round(dist["step_time"] / self.step)), tuple(dist["step_value"])
 
+    def plant(self):
+        """The plant to run: FMU, role mapping and start values (:class:`orchestration.plant_spec.PlantSetup`)."""
+        from .plant_spec import plant_setup
+
+        return plant_setup(self.data)
+
     def fmu_parameters(self) -> dict[str, float]:
-        """Parameters of the plant FMU for this scenario (names of plant_fmu's model)."""
-        r = self.data["robot"]
-        params = {name: float(r[name]) for name in ("l", "phi_max", "x0", "y0", "theta0", "phi0")}
-        for channel, profile in self.disturbance_profiles().items():
-            for key, value in profile.items():
-                params[f"{channel}_{key}"] = float(value)
-        return params
+        """Values set in the plant FMU before initialization, by FMU variable name."""
+        return self.plant().parameters
 
     def to_toml(self) -> str:
         """The resolved scenario as TOML (keys whose value is None are left out)."""
@@ -287,7 +290,7 @@ def _set_dotted(data: dict, key: str, value: Any, source: str = "--set") -> None
 # -- schema ----------------------------------------------------------------------------------------
 
 # Tables whose keys are free-form here and validated by their owner (law, reference, profiles).
-_OPEN_TABLES = {"controller.gains", "reference", "disturbance"}
+_OPEN_TABLES = {"controller.gains", "reference", "disturbance", "plant.variables", "plant.start"}
 
 
 def _merge(defaults: Mapping, raw: Any, source: str, prefix: str) -> dict:
@@ -401,8 +404,17 @@ def _validate(data: dict, source: str, base_dir: Path) -> None:
     _number(data, "link", "step_timeout", source, low=0.0)
 
     _validate_faults(data, source)
+    _validate_plant(data, source, base_dir)
     if ctl["kind"] == "ftc":
         _check_ftc_reference(data, source, base_dir)
+
+
+def _validate_plant(data: dict, source: str, base_dir: Path) -> None:
+    from .plant_spec import validate_plant
+
+    if not isinstance(data["plant"], Mapping):
+        raise ScenarioError(source, "plant", data["plant"], "a table")
+    validate_plant(data, source, base_dir)
 
 
 def _validate_faults(data: dict, source: str) -> None:
