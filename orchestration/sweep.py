@@ -781,8 +781,10 @@ def _prebuild_plants(runs: Sequence[Run]) -> None:
 
     from .plant import extract_fmu
 
-    for fmi in sorted({r.data["simulation"]["fmi"] for r in runs}):
-        extract_fmu(plant_fmu.fmu_path(fmi))
+    # A user FMU (plant.fmu, an absolute path) is only extracted; a built-in model is built too.
+    plants = {(r.data["simulation"]["fmi"], r.data["plant"]["model"] or "wmr", r.data["plant"]["fmu"]) for r in runs}
+    for fmi, model, fmu in sorted(plants, key=str):
+        extract_fmu(fmu if fmu is not None else plant_fmu.fmu_path(fmi, model=model))
 
 
 def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int | None = None,
