@@ -187,6 +187,8 @@ class FmuPlant:
         if missing:
             raise ValueError(f"the plant FMU maps no variable to the required role(s) {', '.join(missing)}")
         self.variables = {role: mapping[role] for role in expected if role in mapping}
+        self._real_references = {name: v.valueReference for name, v in variables_by_name.items()
+                                 if v.type in ("Real", "Float64")}
         start = dict(start or {})
         for name in start:
             if name not in variables_by_name or variables_by_name[name].causality not in ("parameter", "input"):
@@ -348,6 +350,22 @@ class FmuPlant:
     def _assemble(self) -> tuple[float, ...]:
         values, sent = self._output_values[:], self._d_sent
         return tuple(values[slot] if slot >= 0 else sent[-1 - slot] for slot in self._output_slots)
+
+    def read(self, *names: str) -> tuple[float, ...]:
+        """Current values of any Real / Float64 variables, by FMU variable name (not per-step fast).
+
+        Raises
+        ------
+        ValueError
+            If the FMU has no Real / Float64 variable of one of the names.
+        """
+        unknown = [name for name in names if name not in self._real_references]
+        if unknown:
+            raise ValueError(f"the plant FMU has no Real/Float64 variable {', '.join(map(repr, unknown))}")
+        refs = (ctypes.c_uint * len(names))(*(self._real_references[name] for name in names))
+        values = (ctypes.c_double * len(names))()
+        self._call(self._get, self._component, refs, len(names), values)
+        return tuple(values[:])
 
     def _call(self, function, *args) -> None:
         try:
