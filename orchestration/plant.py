@@ -219,6 +219,10 @@ class FmuPlant:
         self._disturbance_refs = references(self._disturbance_roles)
         self._disturbance_values = (ctypes.c_double * len(self._disturbance_roles))()
         self._label = f"{description.coSimulation.modelIdentifier}.fmu"
+        if not self._complete_outputs:
+            # Bound per instance, so that step() of a complete FMU (the built-in wmr) stays the
+            # plain per-step path it always was.
+            self.step = self._step_assembled
 
         common = dict(
             guid=description.guid,
@@ -347,6 +351,12 @@ class FmuPlant:
             return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
         return self._assemble()
 
+    def _step_assembled(self, v1: float, v2: float,
+                        d_ext: tuple[float, float, float, float] | None = None) -> tuple[float, ...]:
+        # step() of an FMU without all 8 outputs: fill in the d it lacks (see __init__).
+        FmuPlant.step(self, v1, v2, d_ext)
+        return self._assemble()
+
     def _assemble(self) -> tuple[float, ...]:
         values, sent = self._output_values[:], self._d_sent
         return tuple(values[slot] if slot >= 0 else sent[-1 - slot] for slot in self._output_slots)
@@ -404,9 +414,7 @@ class FmuPlant:
             self._advance()
         except FMICallException as error:
             raise self._plant_error(error) from error
-        if self._complete_outputs:
-            return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
-        return self._assemble()
+        return tuple(self._output_values[:])   # slicing first: 5x faster than tuple() of a ctypes array
 
     def _set_d_ext(self, d_ext: tuple[float, float, float, float]) -> None:
         d_values, channels = self._d_ext_values, self._d_ext_channels
