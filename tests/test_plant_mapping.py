@@ -286,3 +286,21 @@ def test_model_mismatch_is_recorded_for_each_side(lab, tmp_path):
     assert model["plant"]["parameters"]["wheelbase"] == 0.6
     matched = _run(lab / "c1_car.toml", tmp_path / "matched", "--link", "inproc", "--set", "simulation.duration=2")
     assert metrics["iae"]["theta"] != matched["iae"]["theta"]   # the mismatch changes the run
+
+
+def test_an_fmi3_fmu_named_by_path_runs_like_the_built_in_build(lab, tmp_path):
+    # The built-in FMI 3 WMR.fmu, given as a user FMU: identity mapping, d outputs and d_ext mapped.
+    roles = ("v1", "v2", "x", "y", "theta", "phi", "l", "x0", "y0", "theta0", "phi0",
+             "d1_ext", "d2_ext", "d3_ext", "d4_ext", "d1", "d2", "d3", "d4")
+    fmu = plant_fmu.fmu_path(3)
+    path = _write(lab, _scenario_text(_plant_with("\n".join(f'{r} = "{r}"' for r in roles), fmu=str(fmu))),
+                  "fmi3_user.toml")
+    common = ("--link", "inproc", "--set", "simulation.duration=2", "--set", "disturbance.step_time=1",
+              "--set", "disturbance.step_value=[0.1,0,0,0]")
+    user = _run(path, tmp_path / "user", *common)
+    builtin = _run(C1, tmp_path / "builtin", *common, "--set", "simulation.fmi=3")
+    assert user["model"]["plant"]["fmu"] == str(fmu) and builtin["model"]["plant"]["model"] == "wmr"
+    assert _flat(user) == _flat(builtin)
+    a = read_timeseries(tmp_path / "user" / "timeseries.csv")
+    b = read_timeseries(tmp_path / "builtin" / "timeseries.csv")
+    assert np.array_equal(a["d1"], b["d1"]) and a["d1"][-1] == 0.1
