@@ -138,3 +138,15 @@ def test_a_disturbance_profile_reaches_it_through_d_ext_sampled_each_step(tmp_pa
     assert np.allclose(ts["d2"][1:], -0.1 - 0.1 * np.cos(2 * t_prev), atol=1e-12)
     assert np.all(ts["d3"][1:] == 0.1) and np.all(ts["d4"][1:] == -0.1)
     assert ts["d1"][0] == 0.0
+
+
+def test_the_shipped_actuator_lag_sweep_pairs_each_tau_with_the_three_laws():
+    from orchestration.sweep import load_sweep, resolve_runs
+
+    runs = resolve_runs(load_sweep(SCENARIOS / "sweeps" / "actuator_lag.toml"))
+    assert len(runs) == 18
+    pairs = {(r.data["plant"]["start"]["tau_v"], r.data["plant"]["start"]["tau_w"], r.data["controller"]["kind"])
+             for r in runs}
+    taus = (0.001, 0.01, 0.02, 0.05, 0.1, 0.2)
+    assert pairs == {(tau, tau, kind) for tau in taus for kind in ("hc", "fc", "ftc")}
+    assert {r.data["plant"]["model"] for r in runs} == {"dynamic_car"}
