@@ -87,8 +87,7 @@ class PlantSetup:
 class _Variable:
     name: str
     causality: str
-    type: str
-    variability: str | None
+    type: str                         # "Real" (FMI 2), "Float64" (FMI 3), "Integer", ...
 
 
 @dataclass(frozen=True)
@@ -109,7 +108,7 @@ def _builtin_description(model: str) -> _Description:
 
     info = model_info(model)
     rows = read_variables(model=model)
-    variables = {v.name: _Variable(v.name, v.causality, "Real", "fixed" if v.causality == "parameter" else None)
+    variables = {v.name: _Variable(v.name, v.causality, "Real")
                  for v in rows}
     return _Description(f"the built-in {model} model ({info.identifier}.fmu)", "2.0", variables, True, None, None,
                         {v.name: v.start for v in rows})
@@ -159,7 +158,7 @@ def read_description(path: Path, source: str) -> _Description:
     binary = _platform_binary(version, cs.modelIdentifier)
     if binary not in names:
         raise ScenarioError(source, "plant.fmu", shown, f"an FMU with a binary for this platform ({binary} is missing)")
-    variables = {v.name: _Variable(v.name, v.causality, v.type, v.variability) for v in description.modelVariables}
+    variables = {v.name: _Variable(v.name, v.causality, v.type) for v in description.modelVariables}
     experiment = description.defaultExperiment
     default_step = float(experiment.stepSize) if experiment is not None and experiment.stepSize else None
     fixed = getattr(cs, "fixedInternalStepSize", None)
@@ -183,7 +182,6 @@ def _names_with(description: _Description, causality: str) -> str:
 
 def _check_variable(description: _Description, name: Any, causalities: tuple[str, ...], key: str,
                     source: str, what: str) -> None:
-
     if not isinstance(name, str) or not name:
         raise ScenarioError(source, key, name, f"the name of {what} of {description.label}")
     variable = description.variables.get(name)
@@ -199,8 +197,13 @@ def _check_variable(description: _Description, name: Any, causalities: tuple[str
                             f"{name!r} is {variable.type}")
 
 
-def _mapping(plant: dict, description: _Description, builtin: bool, source: str) -> dict[str, str]:
+def _role_mapping(given: Mapping[str, str], description: _Description, builtin: bool) -> dict[str, str]:
+    """A built-in model maps every role it has to the variable of that name; a user FMU maps
+    only what the scenario names. ``given`` (``[plant.variables]``) overrides either."""
+    return {role: role for role in ROLES if builtin and role in description.variables} | dict(given)
 
+
+def _mapping(plant: dict, description: _Description, builtin: bool, source: str) -> dict[str, str]:
     given = plant["variables"]
     if not isinstance(given, Mapping):
         raise ScenarioError(source, "plant.variables", given, "a table of bench role = FMU variable name")
@@ -208,9 +211,7 @@ def _mapping(plant: dict, description: _Description, builtin: bool, source: str)
         if role not in ROLES:
             raise ScenarioError(source, f"plant.variables.{role}", given[role],
                                 "a bench role (one of: " + ", ".join(ROLES) + ")")
-    # A built-in model maps every role it has to the variable of that name; a user FMU maps
-    # only what the scenario names.
-    mapping = {role: role for role in ROLES if builtin and role in description.variables} | dict(given)
+    mapping = _role_mapping(given, description, builtin)
     for role, name in mapping.items():
         _check_variable(description, name, (ROLES[role],), f"plant.variables.{role}", source,
                         f"the {ROLES[role]} that is {role}")
@@ -230,7 +231,6 @@ def _mapping(plant: dict, description: _Description, builtin: bool, source: str)
 
 
 def _check_start(plant: dict, description: _Description, source: str) -> None:
-
     start = plant["start"]
     if not isinstance(start, Mapping):
         raise ScenarioError(source, "plant.start", start, "a table of FMU variable name = start value")
@@ -244,7 +244,6 @@ def _check_start(plant: dict, description: _Description, source: str) -> None:
 
 def _check_step(data: dict, description: _Description, start: Mapping[str, float], builtin: bool,
                 source: str) -> None:
-
     step = data["simulation"]["step"]
 
     def multiple(of: float) -> bool:
@@ -253,6 +252,8 @@ def _check_step(data: dict, description: _Description, start: Mapping[str, float
 
     if builtin:
         h_int = start.get("h_int", description.starts["h_int"])
+        if not h_int > 0.0:
+            raise ScenarioError(source, "plant.start.h_int", h_int, "an internal step > 0 s")
         if not multiple(h_int):
             raise ScenarioError(source, "simulation.step", step,
                                 f"a whole multiple of the internal step h_int = {h_int:g} of {description.label}")
@@ -333,11 +334,8 @@ def plant_setup(data: Mapping[str, Any]) -> PlantSetup:
     plant = data["plant"]
     builtin = plant["fmu"] is None
     model = (plant["model"] or "wmr") if builtin else None
-    if builtin:
-        description = _builtin_description(model)
-        mapping = {role: role for role in ROLES if role in description.variables} | dict(plant["variables"])
-    else:
-        mapping = dict(plant["variables"])
+    description = _builtin_description(model) if builtin else None
+    mapping = _role_mapping(plant["variables"], description, builtin)
     robot = data["robot"]
     parameters = {mapping[role]: float(robot[role]) for role in ROBOT_ROLES if role in mapping}
     profile_in_fmu = model in BUILTIN_PROFILE_MODELS

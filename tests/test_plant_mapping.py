@@ -167,6 +167,8 @@ REFUSALS = {
     "builtin-h_int": (lambda lab: '\n[plant.start]\nh_int = 0.002\n',
                       r"simulation\.step: got 0\.001, expected a whole multiple of the internal step h_int = 0\.002 "
                       r"of the built-in wmr model"),
+    "builtin-h_int-zero": (lambda lab: '\n[plant.start]\nh_int = 0.0\n',
+                           r"plant\.start\.h_int: got 0\.0, expected an internal step > 0 s"),
     "profile-without-d_ext": (lambda lab: _plant_with(_variables_without()),
                               r"disturbance\.kind: got 'paper', expected a plant that takes d1: FMU KinematicCar\.fmu "
                               r"has no built-in disturbance profile, so the bench feeds d1 through an input; map "
