@@ -37,6 +37,7 @@ _flat_state_block = elementwise(flat_state)
 #: Raw values :meth:`Recorder.record` packs per step: q, q̂, the reference sample, v, d, the
 #: diagnostics and the round trip (the real-time columns follow when recorded).
 _RAW_WIDTH = 4 + 4 + 8 + 2 + 4 + 10 + 1
+LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
 STATUS_EXIT_CODES = {"ok": 0, "controller_lost": 3, "controller_timeout": 3, "controller_stale": 3}
@@ -90,12 +91,14 @@ class Recorder:
     keep_series : bool, default True
         Keep every row in memory (``series``; 8 bytes per column and step, about 7 MB for a
         20 s run at 1 kHz); False for long runs that only need the files.
-    block_rows : int, default 1000
-        Steps per block: a run killed mid-block loses at most these rows.
+    block_rows : int, optional
+        Steps per block (a run killed mid-block loses at most these rows): 1,000 in lockstep,
+        where fewer, larger blocks cost least; 100 in real time, where deriving a block
+        (~0.2 ms here) must fit in the slack of one period without making the next step late.
     """
 
     def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = True,
-                 block_rows: int = 1000) -> None:
+                 block_rows: int | None = None) -> None:
         import numpy as np
 
         self.h = scenario.step
@@ -115,7 +118,7 @@ class Recorder:
         self._raw = struct.Struct(f"<{n_raw}d")
         self._raw_size = self._raw.size
         self._pack = self._raw.pack_into
-        self._block_rows = block_rows
+        self._block_rows = block_rows = block_rows or (REALTIME_BLOCK_ROWS if realtime else LOCKSTEP_BLOCK_ROWS)
         self._block = bytearray(self._raw_size * block_rows)
         self._pending = 0
 
