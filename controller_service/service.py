@@ -284,6 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Python log level (default: INFO)")
     parser.add_argument("--exit-on-stdin-eof", action="store_true",
                         help="shut down when standard input closes: a service embedded by a run dies with it")
+    parser.add_argument("--ros2", action="store_true",
+                        help="run a law as a ROS 2 node instead (see `wmr-controller --ros2 --help`)")
     add_zenoh_arguments(parser)
     return parser
 
@@ -304,6 +306,11 @@ def _stop_on_stdin_eof(stop: threading.Event) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the service until SIGINT or SIGTERM; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--ros2" in argv:   # a law as a ROS 2 node instead: controller_service/ros2/controller.py
+        from .ros2.controller import main as ros2_main
+
+        return ros2_main([a for a in argv if a != "--ros2"])
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(stream=sys.stderr, level=args.log_level,

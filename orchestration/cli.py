@@ -36,8 +36,11 @@ def _seed(text: str) -> int:
 
 def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("controller link")
-    group.add_argument("--link", choices=("zenoh", "inproc"), default="zenoh",
-                       help="zenoh (default): over the controller service; inproc: the same law in this process")
+    group.add_argument("--link", choices=("zenoh", "inproc", "ros2"), default="zenoh",
+                       help="zenoh (default): over the controller service; inproc: the same law in this process; "
+                            "ros2: the plant as a ROS 2 robot for any ROS 2 controller (real time, docs/ros2.md)")
+    group.add_argument("--ros2-namespace", default="/", metavar="NS", help="--link ros2: the robot's namespace")
+    group.add_argument("--ros2-domain", type=int, default=0, metavar="ID", help="--link ros2: ROS domain id")
     group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="a deployed controller service's Zenoh endpoint (repeatable); "
                             "without it an embedded service is started on a free loopback port")
@@ -72,6 +75,18 @@ def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
         yield _Links(InprocLink, "inproc")
         return
     from controller_service.zenoh_config import make_config
+
+    if args.link == "ros2":
+        from .ros2_link import Ros2RobotLink
+
+        # without --connect: rmw_zenoh_cpp's router on localhost (docs/ros2.md)
+        config = make_config(mode=args.zenoh_mode, connect=args.connect or ["tcp/localhost:7447"],
+                             config_file=args.zenoh_config)
+        with contextlib.ExitStack() as stack:
+            session = open_zenoh_session(config)
+            stack.callback(_close_session, session)
+            yield _Links(lambda: Ros2RobotLink(session, namespace=args.ros2_namespace, domain=args.ros2_domain), "ros2")
+        return
 
     with contextlib.ExitStack() as stack:
         kill = None
@@ -112,6 +127,10 @@ def _close_session(session, timeout: float = 0.5) -> None:
 
 def _load(args: argparse.Namespace):
     overrides = apply_overrides(args.set)
+    if getattr(args, "link", None) == "ros2":   # a ROS 2 robot runs in real time
+        if args.mode == "lockstep":
+            raise ScenarioError("--mode: got 'lockstep', expected 'realtime' with --link ros2")
+        args.mode = "realtime"
     if getattr(args, "mode", None):
         overrides["simulation.mode"] = args.mode
     if getattr(args, "seed", None) is not None:

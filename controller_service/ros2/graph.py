@@ -19,10 +19,10 @@ from typing import Any
 import zenoh
 
 from ..session import ErrorLogLimiter
-from .wire import (Attachment, Qos, WireError, decode_attachment, deserialize, encode_attachment,
+from .wire import (ADMIN_SPACE, Attachment, Qos, Token, WireError, parse_token, prepare, decode_attachment, deserialize, encode_attachment,
                    endpoint_token, fully_qualified_name, make_gid, node_token, serialize, topic_key)
 
-__all__ = ["Ros2Node", "Ros2Publisher", "Ros2Subscription"]
+__all__ = ["Ros2Node", "Ros2Publisher", "Ros2Subscription", "graph_tokens"]
 
 log = logging.getLogger("controller_service.ros2")
 
@@ -38,6 +38,7 @@ class Ros2Publisher:
         self.topic = topic
         self.ros_type = ros_type
         self.key = topic_key(node.domain, topic, ros_type)
+        prepare(ros_type)
         self.token_key = node._endpoint_token("MP", topic, ros_type, qos)
         self.gid = make_gid(self.token_key)
         self.sequence_number = 0
@@ -87,6 +88,7 @@ class Ros2Subscription:
         self.topic = topic
         self.ros_type = ros_type
         self.key = topic_key(node.domain, topic, ros_type)
+        prepare(ros_type)
         self.token_key = node._endpoint_token("MS", topic, ros_type, qos)
         self.callback = callback
         self.received = 0
@@ -197,3 +199,19 @@ class Ros2Node:
 
     def __exit__(self, *exc_info: Any) -> None:
         self.close()
+
+
+def graph_tokens(session: zenoh.Session, domain: int = 0, *, timeout: float = 1.0) -> list[Token]:
+    """The ROS 2 graph of a domain as its liveliness tokens (what ``ros2 node list`` reads).
+
+    Keys under ``@ros2_lv/<domain>`` that are not valid tokens are skipped.
+    """
+    tokens = []
+    for reply in session.liveliness().get(f"{ADMIN_SPACE}/{int(domain)}/**", timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            tokens.append(parse_token(str(reply.ok.key_expr)))
+        except WireError:
+            pass
+    return tokens

@@ -27,10 +27,10 @@ from functools import lru_cache
 from typing import Any, NamedTuple
 
 __all__ = [
-    "WireError", "ADMIN_SPACE", "MESSAGE_TYPES", "typestore", "dds_type_name", "type_hash",
+    "WireError", "ADMIN_SPACE", "MESSAGE_TYPES", "DEFAULT_TOPICS", "typestore", "dds_type_name", "type_hash",
     "topic_key", "fully_qualified_name", "mangle", "Attachment", "encode_attachment",
-    "decode_attachment", "Qos", "qos_field", "node_token", "endpoint_token", "make_gid",
-    "serialize", "deserialize",
+    "decode_attachment", "Qos", "Token", "parse_token", "qos_field", "node_token", "endpoint_token", "make_gid",
+    "prepare", "serialize", "deserialize",
 ]
 
 #: The hermetic prefix of every ROS 2 liveliness token.
@@ -47,6 +47,14 @@ MESSAGE_TYPES = (
     "geometry_msgs/msg/Vector3Stamped",
     "std_msgs/msg/String",
 )
+
+#: Topic names (relative: they resolve in the robot's namespace) the robot and the controller use.
+DEFAULT_TOPICS = {
+    "odom": "odom",                  # nav_msgs/msg/Odometry, robot → controller
+    "joint_states": "joint_states",  # sensor_msgs/msg/JointState (φ), robot → controller
+    "ackermann": "ackermann_cmd",    # ackermann_msgs/msg/AckermannDriveStamped, controller → robot
+    "twist": "cmd_vel",              # geometry_msgs/msg/TwistStamped, controller → robot
+}
 
 # ackermann_msgs (ros-drivers/ackermann_msgs, ros2 branch), comments dropped: they are not
 # part of the type description the hash is taken over.
@@ -241,11 +249,54 @@ def endpoint_token(domain: int, zid: str, node_id: int, entity_id: int, kind: st
             + f"/{mangle(topic)}/{dds_type_name(ros_type)}/{type_hash(ros_type)}/{qos_field(qos)}")
 
 
+class Token(NamedTuple):
+    """A liveliness token read back (names demangled; topic fields empty for a node)."""
+
+    domain: int
+    zid: str
+    node_id: str
+    entity_id: str
+    kind: str
+    enclave: str
+    namespace: str
+    node_name: str
+    topic: str = ""
+    dds_type: str = ""
+    type_hash: str = ""
+    qos: str = ""
+
+
+def parse_token(key: str) -> Token:
+    """Read a ``@ros2_lv/...`` key back into its fields; :class:`WireError` if it is not one."""
+    parts = str(key).split("/")
+    if len(parts) not in (9, 13) or parts[0] != ADMIN_SPACE or not all(parts):
+        raise WireError(f"token: {key!r} is not an rmw_zenoh liveliness token (9 or 13 non-empty chunks)")
+    if parts[5] not in ("NN", "MP", "MS", "SS", "SC"):
+        raise WireError(f"token: entity kind {parts[5]!r} in {key!r}, expected NN, MP, MS, SS or SC")
+    if (parts[5] == "NN") != (len(parts) == 9):
+        raise WireError(f"token: {key!r}: a node token has 9 chunks, an endpoint token 13")
+    try:
+        domain = int(parts[1])
+    except ValueError:
+        raise WireError(f"token: domain {parts[1]!r} in {key!r} is not an integer") from None
+    fields = [p.replace("%", "/") for p in parts[6:9]]
+    rest = parts[9:]
+    if rest:
+        rest = [rest[0].replace("%", "/"), *rest[1:]]
+    return Token(domain, parts[2], parts[3], parts[4], parts[5], *fields, *rest)
+
+
 # -- CDR --------------------------------------------------------------------------------------
+
+def prepare(ros_type: str) -> None:
+    """Build the (de)serializers of a type now: ``rosbags`` generates them on first use, which
+    takes tens of ms — too long for the first step of a 1 kHz loop."""
+    typestore().get_msgdef(ros_type)
+
 
 def serialize(message: Any, ros_type: str) -> bytes:
     """CDR bytes (little endian, with the encapsulation header) of a message."""
-    return bytes(typestore().serialize_cdr(message, ros_type))
+    return bytes(typestore().serialize_cdr(message, ros_type, little_endian=True))
 
 
 def deserialize(payload: bytes | bytearray | memoryview, ros_type: str) -> Any:
