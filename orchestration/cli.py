@@ -129,7 +129,7 @@ def _load(args: argparse.Namespace):
     overrides = apply_overrides(args.set)
     if getattr(args, "link", None) == "ros2":   # a ROS 2 robot runs in real time
         if args.mode == "lockstep":
-            raise ScenarioError("--mode: got 'lockstep', expected 'realtime' with --link ros2")
+            raise ScenarioError(args.scenario, "simulation.mode (--mode)", "lockstep", "'realtime' with --link ros2")
         args.mode = "realtime"
     if getattr(args, "mode", None):
         overrides["simulation.mode"] = args.mode

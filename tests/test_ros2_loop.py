@@ -1,0 +1,123 @@
+"""Both directions together, in real time over loopback: ``wmr-controller --ros2`` drives
+``wmr-cosim run --link ros2``, the plant FMU playing a ROS 2 robot.
+
+Real-time numbers vary with the machine's load, so the closed loop is compared with the
+in-process lockstep run of the same scenario within a tolerance (docs/ros2.md has measured
+values), never with wall-clock limits.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from orchestration.cli import main as cosim
+from orchestration.links import _free_loopback_port
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
+DURATION = "2.0"
+# 200 ms: a loaded test machine may stall a step for tens of ms; the default 20 ms would stop the run
+COMMON = ["--set", f"simulation.duration={DURATION}", "--set", "realtime.watchdog=0.2", "--no-figures"]
+
+
+class ControllerProcess:
+    """``wmr-controller --ros2`` as a subprocess listening on a free loopback port."""
+
+    def __init__(self, *extra: str) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+        self.lines: list[str] = []
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "controller_service", "--ros2", "--scenario", SCENARIO, "--start", "stamp",
+             "--listen", self.endpoint, "--exit-on-stdin-eof", *extra],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + 30
+        while not any("wmr-controller ros2 ready" in line for line in self.lines):
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise AssertionError("the ROS 2 controller did not start:\n" + self.output())
+            time.sleep(0.05)
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def stop(self) -> int:
+        if self.process.poll() is None:
+            self.process.stdin.close()   # --exit-on-stdin-eof: a clean shutdown
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self._reader.join(timeout=2)
+        return self.process.returncode
+
+
+def _metrics(out: Path) -> dict:
+    return json.loads((out / "metrics.json").read_text())
+
+
+def test_ros2_controller_drives_the_bench_robot_like_the_native_link(tmp_path):
+    controller = ControllerProcess()
+    try:
+        code = cosim(["run", SCENARIO, "--link", "ros2", "--connect", controller.endpoint, "--out",
+                      str(tmp_path / "ros2"), *COMMON])
+        time.sleep(0.5)   # the robot is silent now: the controller's watchdog must notice
+    finally:
+        controller.stop()
+    ros2 = _metrics(tmp_path / "ros2")
+    assert code == 0, ros2["message"]
+    assert ros2["status"] == "ok" and ros2["link"] == "ros2" and ros2["mode"] == "realtime"
+    assert ros2["steps"] == 2000
+    assert cosim(["run", SCENARIO, "--link", "inproc", "--out", str(tmp_path / "inproc"), *COMMON]) == 0
+    native = _metrics(tmp_path / "inproc")
+    for axis in ("x", "y", "theta", "phi"):
+        ratio = ros2["iae_paper"][axis] / native["iae_paper"][axis]
+        assert 0.75 < ratio < 1.33, f"IAE {axis}: ros2 {ros2['iae_paper'][axis]:.4g} vs native " \
+                                    f"{native['iae_paper'][axis]:.4g}"
+    # the same CSV as any run: the header and one row per step
+    rows = (tmp_path / "ros2" / "timeseries.csv").read_text().splitlines()
+    assert len(rows) == 2001 and rows[0].startswith("time,x,y,theta,phi")
+    log = controller.output()
+    assert "robot state is" in log and "commanding v = 0" in log, log
+    assert "'odom_malformed': 0" in log
+
+
+def test_bench_stops_safely_when_the_ros2_controller_dies(tmp_path):
+    controller = ControllerProcess()
+    killer = threading.Timer(2.0, controller.process.kill)   # SIGKILL: the node's tokens die with its session
+    killer.start()
+    try:
+        code = cosim(["run", SCENARIO, "--link", "ros2", "--connect", controller.endpoint, "--out",
+                      str(tmp_path / "run"), "--set", "simulation.duration=6.0", "--set", "realtime.watchdog=0.2",
+                      "--no-figures"])
+    finally:
+        killer.cancel()
+        controller.stop()
+    metrics = _metrics(tmp_path / "run")
+    assert code == 3 and metrics["status"] == "controller_stale", metrics["message"]
+    assert 0 < metrics["steps"] < 6000
+    assert "(watchdog 200 ms): safe stop, v = 0" in metrics["message"]
+
+
+@pytest.mark.parametrize(("argv", "match"), [
+    (["--mode", "lockstep"], "paper_c1.toml: simulation.mode (--mode): got 'lockstep', expected 'realtime' with --link ros2"),
+])
+def test_ros2_link_refuses_lockstep(tmp_path, capsys, argv, match):
+    code = cosim(["run", SCENARIO, "--link", "ros2", "--out", str(tmp_path), *argv])
+    assert code == 2
+    assert match in capsys.readouterr().err
