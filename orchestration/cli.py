@@ -148,6 +148,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with _links(args, step_timeout) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name
+    if args.record == "mcap":   # from the CSV on disk: what the run wrote, even if it stopped early
+        from .recorders.mcap import write_run_mcap
+
+        write_run_mcap(out)
     if not args.no_figures and result.figure_rows:
         run_figures(result.figure_rows, out / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])
@@ -181,9 +185,14 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import SweepError, run_sweep
 
+    if args.record and not args.keep_runs:
+        print("wmr-cosim: --record: got mcap without --keep-runs, expected --keep-runs (the bag is a run's file)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+
     try:
         result = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                           keep_runs=args.keep_runs, progress=not args.quiet)
+                           keep_runs=args.keep_runs, progress=not args.quiet, record=args.record)
     except SweepError as exc:
         print(f"wmr-cosim: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -231,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    run.add_argument("--record", choices=("mcap",), default=None,
+                     help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_link_arguments(run)
     run.set_defaults(handler=_cmd_run)
 
@@ -257,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="a Dask distributed scheduler, tcp://HOST:PORT, instead of local processes")
     swp.add_argument("--keep-runs", action="store_true", help="keep each run's files under DIR/runs/<id>/")
+    swp.add_argument("--record", choices=("mcap",), default=None,
+                     help="with --keep-runs: also write each run's run.mcap (rosbag2 MCAP)")
     swp.add_argument("--quiet", action="store_true", help="no progress display")
     swp.set_defaults(handler=_cmd_sweep)
 

@@ -442,6 +442,10 @@ def run_task(task: Mapping[str, Any]) -> dict:
         scenario = Scenario(data=copy.deepcopy(task["data"]), source=task["source"], base_dir=Path(task["base_dir"]))
         result = run_scenario(scenario, task["out_dir"], InprocLink(), link_name="inproc")
         metrics = result.metrics
+        if task.get("record") == "mcap" and task["out_dir"] is not None:
+            from .recorders.mcap import write_run_mcap
+
+            write_run_mcap(task["out_dir"])
     except Exception as exc:  # a worker must report a failure, not lose the run
         metrics = {"status": "error", "message": f"{type(exc).__name__}: {exc}"}
     return {**record, "status": metrics["status"], "metrics": metrics}
@@ -787,7 +791,7 @@ def _prebuild_plants(runs: Sequence[Run]) -> None:
 
 def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int | None = None,
               scheduler: str | None = None, keep_runs: bool = False, progress: bool = True,
-              stream: Any = None, max_runs: int | None = None) -> SweepResult:
+              stream: Any = None, max_runs: int | None = None, record: str | None = None) -> SweepResult:
     """Run a sweep into ``out_dir`` (resuming from its ``results.jsonl``) and write the results.
 
     Parameters
@@ -808,6 +812,8 @@ def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int
     max_runs : int, optional
         Execute at most this many of the pending runs, then write the results of those done so
         far (a partial sweep; the next call finishes it).
+    record : {"mcap"}, optional
+        With ``keep_runs``, also write each run's ``run.mcap`` (``orchestration.recorders.mcap``).
 
     Raises
     ------
@@ -843,7 +849,8 @@ def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int
         meter = _SweepProgress(len(runs), len(records), stream) if progress else None
         source, base_dir = str(spec.base), str(spec.base.parent)
         tasks = [{"index": r.index, "run_id": r.run_id, "values": r.values, "data": r.data, "source": source,
-                  "base_dir": base_dir, "out_dir": str(out_dir / "runs" / r.run_id) if keep_runs else None}
+                  "base_dir": base_dir, "out_dir": str(out_dir / "runs" / r.run_id) if keep_runs else None,
+                  "record": record}
                  for r in pending]
         with open(progress_path, "a", encoding="utf-8") as log:
             def finished(record: dict) -> None:

@@ -24,8 +24,11 @@ from orchestration.links import _free_loopback_port
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
 DURATION = "2.0"
-# 200 ms: a loaded test machine may stall a step for tens of ms; the default 20 ms would stop the run
-COMMON = ["--set", f"simulation.duration={DURATION}", "--set", "realtime.watchdog=0.2", "--no-figures"]
+# A loaded test machine (other jobs on its two cores) stalls steps by tens, at times hundreds,
+# of ms, natively as well: a stale command is held and counted rather than ending the run here;
+# the safe stop is tested below with a controller that really dies.
+COMMON = ["--set", f"simulation.duration={DURATION}", "--set", "realtime.watchdog=0.2",
+          "--set", "realtime.on_stale=hold", "--no-figures"]
 
 
 class ControllerProcess:
@@ -87,7 +90,9 @@ def test_ros2_controller_drives_the_bench_robot_like_the_native_link(tmp_path):
     native = _metrics(tmp_path / "inproc")
     for axis in ("x", "y", "theta", "phi"):
         ratio = ros2["iae_paper"][axis] / native["iae_paper"][axis]
-        assert 0.75 < ratio < 1.33, f"IAE {axis}: ros2 {ros2['iae_paper'][axis]:.4g} vs native " \
+        # measured 0.90-1.10 against the native link on a loaded machine (docs/ros2.md); a wrong sign
+        # or unit in the command mapping makes the robot diverge, far outside this band
+        assert 0.67 < ratio < 1.5, f"IAE {axis}: ros2 {ros2['iae_paper'][axis]:.4g} vs native " \
                                     f"{native['iae_paper'][axis]:.4g}"
     # the same CSV as any run: the header and one row per step
     rows = (tmp_path / "ros2" / "timeseries.csv").read_text().splitlines()

@@ -31,6 +31,8 @@ PUBLISHED_HASHES = [
     ("geometry_msgs/msg/TwistStamped", "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"),
     ("nav_msgs/msg/Path", "RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b"),
     ("geometry_msgs/msg/PoseStamped", "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"),
+    # a list of Jazzy type hashes in another rmw_zenoh client (found with the code search tool)
+    ("std_msgs/msg/Float64MultiArray", "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f"),
     # a C++ CDR type table generated for rmw_zenoh (CdrTopicInfo<msg::AckermannDriveStamped>)
     ("ackermann_msgs/msg/AckermannDriveStamped",
      "RIHS01_48ca7612a08d3bb72744fd98b71b7cf2ea24c6ad50fa4e1aa0bbad963c90d8cf"),
@@ -42,11 +44,9 @@ def test_type_hash_matches_the_published_value(ros_type, expected):
     assert type_hash(ros_type) == expected
 
 
-def test_every_message_type_used_has_a_hash_in_the_published_list_or_is_cross_checked():
-    published = {t for t, _ in PUBLISHED_HASHES}
-    # Vector3Stamped (bags only) is cross-checked by an independent implementation in
-    # test_ros2_interop.py; every other type used is checked against a published value here.
-    assert set(MESSAGE_TYPES) - published == {"geometry_msgs/msg/Vector3Stamped"}
+def test_every_message_type_used_has_a_published_hash_here():
+    # and test_ros2_interop.py cross-checks each with an independent implementation
+    assert set(MESSAGE_TYPES) <= {t for t, _ in PUBLISHED_HASHES}
 
 
 @pytest.mark.parametrize(("ros_type", "match"), [

@@ -173,11 +173,10 @@ class Ros2Controller:
         return (now - self._t0_ns) * 1e-9
 
     def _publish(self, stamp: int, v1: float, v2: float, phi: float) -> None:
-        h = self.period
         if self.command == "ackermann":
-            msg = messages.ackermann(stamp, speed=v1, steering_angle=phi + v2 * h, steering_angle_velocity=v2)
+            msg = messages.ackermann_command(stamp, v1, v2, phi, self.period)
         else:
-            msg = messages.twist_stamped(stamp, linear_x=v1, angular_z=v1 * math.tan(phi + v2 * h) / self.geometry.l)
+            msg = messages.twist_command(stamp, v1, v2, phi, self.period, self.geometry.l)
         self.publisher.publish(msg)
         self.stats.commands += 1
 

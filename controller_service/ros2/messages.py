@@ -15,8 +15,8 @@ import numpy as np
 from .wire import WireError, typestore
 
 __all__ = ["stamp", "stamp_ns", "header", "yaw_of", "odometry", "read_odometry", "joint_state",
-           "read_joint_position", "ackermann", "twist_stamped", "pose_stamped", "path",
-           "vector3_stamped", "string"]
+           "read_joint_position", "ackermann", "ackermann_command", "twist_command", "twist_stamped", "pose_stamped", "path",
+           "float64_array", "string"]
 
 _ZERO_COVARIANCE = np.zeros(36, dtype=np.float64)
 
@@ -106,6 +106,18 @@ def ackermann(t_ns: int, *, speed: float, steering_angle: float, steering_angle_
     return _t("ackermann_msgs/msg/AckermannDriveStamped")(header=header(t_ns, frame_id), drive=drive)
 
 
+def ackermann_command(t_ns: int, v1: float, v2: float, phi: float, h: float) -> Any:
+    """The command (v1, v2) of a law as AckermannDriveStamped: speed = v1,
+    steering_angle_velocity = v2, steering_angle = φ + v2·h (where φ will be after one period)."""
+    return ackermann(t_ns, speed=v1, steering_angle=phi + v2 * h, steering_angle_velocity=v2)
+
+
+def twist_command(t_ns: int, v1: float, v2: float, phi: float, h: float, l: float) -> Any:
+    """The command (v1, v2) as TwistStamped, the form ros2_controllers' steering controllers take:
+    linear.x = v1, angular.z = v1·tan(φ + v2·h)/l (the yaw rate at the steering angle reached)."""
+    return twist_stamped(t_ns, linear_x=v1, angular_z=v1 * math.tan(phi + v2 * h) / l)
+
+
 def twist_stamped(t_ns: int, *, linear_x: float, angular_z: float, frame_id: str = "base_link") -> Any:
     """``geometry_msgs/msg/TwistStamped`` with only linear.x and angular.z set."""
     twist = _t("geometry_msgs/msg/Twist")(linear=_vector3(linear_x), angular=_vector3(0.0, 0.0, angular_z))
@@ -124,9 +136,13 @@ def path(t_ns: int, poses: Sequence[Any], *, frame_id: str = "odom") -> Any:
     return _t("nav_msgs/msg/Path")(header=header(t_ns, frame_id), poses=list(poses))
 
 
-def vector3_stamped(t_ns: int, x: float, y: float, z: float, *, frame_id: str = "") -> Any:
-    """``geometry_msgs/msg/Vector3Stamped``: three numbers with a stamp (errors, disturbances)."""
-    return _t("geometry_msgs/msg/Vector3Stamped")(header=header(t_ns, frame_id), vector=_vector3(x, y, z))
+def float64_array(values: Sequence[float], labels: str) -> Any:
+    """``std_msgs/msg/Float64MultiArray`` of a few numbers; ``labels`` (comma-separated names)
+    goes in the one dimension's label, so a viewer shows what each index is."""
+    layout = _t("std_msgs/msg/MultiArrayLayout")(
+        dim=[_t("std_msgs/msg/MultiArrayDimension")(label=labels, size=len(values), stride=len(values))],
+        data_offset=0)
+    return _t("std_msgs/msg/Float64MultiArray")(layout=layout, data=np.asarray(values, dtype=np.float64))
 
 
 def string(text: str) -> Any:

@@ -44,7 +44,7 @@ MESSAGE_TYPES = (
     "geometry_msgs/msg/TwistStamped",
     "nav_msgs/msg/Path",
     "geometry_msgs/msg/PoseStamped",
-    "geometry_msgs/msg/Vector3Stamped",
+    "std_msgs/msg/Float64MultiArray",
     "std_msgs/msg/String",
 )
 
