@@ -126,3 +126,21 @@ def test_ros2_link_refuses_lockstep(tmp_path, capsys, argv, match):
     code = cosim(["run", SCENARIO, "--link", "ros2", "--out", str(tmp_path), *argv])
     assert code == 2
     assert match in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "match"), [
+    ([], "--scenario or --path-topic: one is needed for the reference"),
+    (["--scenario", str(ROOT / "scenarios" / "paper_c1.toml"), "--rate", "0"], "--rate: got '0', expected a number > 0"),
+    (["--scenario", str(ROOT / "scenarios" / "paper_c1.toml"), "--ros2-domain", "300"],
+     "--ros2-domain: got 300, expected an integer 0..232"),
+    (["--scenario", str(ROOT / "scenarios" / "paper_c1.toml"), "--ros2-namespace", "robot1"],
+     "namespace: got 'robot1', expected an absolute namespace like /robot1"),
+    (["--scenario", str(ROOT / "tests" / "no_such.toml")], "no_such.toml"),
+])
+def test_ros2_controller_command_line_errors(capsys, argv, match):
+    from controller_service.service import main as controller_main
+
+    with pytest.raises(SystemExit) as exc:
+        controller_main(["--ros2", "--listen", f"tcp/127.0.0.1:{_free_loopback_port()}", *argv])
+    assert exc.value.code == 2
+    assert match in capsys.readouterr().err

@@ -347,12 +347,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--scenario or --path-topic: one is needed for the reference")
     h = 1.0 / args.rate
     law, geometry, reference = _law_setup(args, parser, h)
-    # rmw_zenoh_cpp's default: a router on localhost:7447; a client session reaches it reliably
+    # A client session through the router (rmw_zenohd) reaches every node; a peer only when it
+    # listens itself (docs/ros2.md, "Client or peer"). No endpoint: rmw_zenoh's router on localhost.
     mode, connect = args.mode, args.connect
+    if mode is None and args.config is None:
+        mode = "peer" if args.listen else "client"
     if not args.connect and not args.listen and args.config is None:
-        mode, connect = mode or "client", ["tcp/localhost:7447"]
+        connect = ["tcp/localhost:7447"]
     try:
-        conf = make_config(mode=mode or ("peer" if args.config is None else None), connect=connect,
+        conf = make_config(mode=mode, connect=connect,
                            listen=args.listen, config_file=args.config, scouting=args.scouting,
                            low_latency=args.low_latency)
     except ZenohConfigError as exc:
