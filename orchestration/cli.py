@@ -148,10 +148,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with _links(args, step_timeout) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name
-    if args.record == "mcap":   # from the CSV on disk: what the run wrote, even if it stopped early
+    if args.record == "mcap":   # every step recorded, even of a run that stopped early
         from .recorders.mcap import write_run_mcap
 
-        write_run_mcap(out)
+        write_run_mcap(out, **({"columns": result.columns, "rows": result.series} if result.series is not None else {}))
     if not args.no_figures and result.figure_rows:
         run_figures(result.figure_rows, out / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])

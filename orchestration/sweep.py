@@ -445,7 +445,8 @@ def run_task(task: Mapping[str, Any]) -> dict:
         if task.get("record") == "mcap" and task["out_dir"] is not None:
             from .recorders.mcap import write_run_mcap
 
-            write_run_mcap(task["out_dir"])
+            write_run_mcap(task["out_dir"], **({"columns": result.columns, "rows": result.series}
+                                               if result.series is not None else {}))
     except Exception as exc:  # a worker must report a failure, not lose the run
         metrics = {"status": "error", "message": f"{type(exc).__name__}: {exc}"}
     return {**record, "status": metrics["status"], "metrics": metrics}

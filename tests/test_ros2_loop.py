@@ -75,11 +75,13 @@ def _metrics(out: Path) -> dict:
 
 
 def test_ros2_controller_drives_the_bench_robot_like_the_native_link(tmp_path):
-    controller = ControllerProcess()
+    # A stall of the loaded machine longer than the controller's watchdog makes it command
+    # v = 0 (as it must); 0.5 s keeps such stalls from deciding this comparison.
+    controller = ControllerProcess("--watchdog", "0.5")
     try:
         code = cosim(["run", SCENARIO, "--link", "ros2", "--connect", controller.endpoint, "--out",
                       str(tmp_path / "ros2"), *COMMON])
-        time.sleep(0.5)   # the robot is silent now: the controller's watchdog must notice
+        time.sleep(1.0)   # the robot is silent now: the controller's watchdog must notice
     finally:
         controller.stop()
     ros2 = _metrics(tmp_path / "ros2")

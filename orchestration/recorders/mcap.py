@@ -71,8 +71,8 @@ def write_run_mcap(out_dir: str | Path, *, columns: Sequence[str] | None = None,
         The run's directory (its ``timeseries.csv``, ``scenario.toml`` and ``metrics.json``
         are read for whatever is not given).
     columns, rows : optional
-        The run's column names and rows (a sequence of rows, or a 2-D array: steps × columns);
-        default: read ``timeseries.csv``.
+        The run's column names and rows (``RunResult.columns`` and ``RunResult.series``, or
+        any sequence of rows); default: read ``timeseries.csv``.
     step : float, optional
         The step h in s; default: ``simulation.step`` of ``scenario.toml``.
     metadata : dict, optional
