@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
 from .scenario import ScenarioError, apply_overrides, load_scenario
@@ -40,7 +41,8 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
                        help="zenoh (default): over the controller service; inproc: the same law in this process; "
                             "ros2: the plant as a ROS 2 robot for any ROS 2 controller (real time, docs/ros2.md)")
     group.add_argument("--ros2-namespace", default="/", metavar="NS", help="--link ros2: the robot's namespace")
-    group.add_argument("--ros2-domain", type=int, default=0, metavar="ID", help="--link ros2: ROS domain id")
+    group.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID",
+                       help="--link ros2: ROS domain id (default: 0)")
     group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="a deployed controller service's Zenoh endpoint (repeatable); "
                             "without it an embedded service is started on a free loopback port")

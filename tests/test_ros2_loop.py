@@ -146,3 +146,10 @@ def test_ros2_controller_command_line_errors(capsys, argv, match):
         controller_main(["--ros2", "--listen", f"tcp/127.0.0.1:{_free_loopback_port()}", *argv])
     assert exc.value.code == 2
     assert match in capsys.readouterr().err
+
+
+def test_bench_refuses_a_bad_ros2_domain(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cosim(["run", SCENARIO, "--link", "ros2", "--ros2-domain", "-1", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "--ros2-domain: got -1, expected an integer 0..232" in capsys.readouterr().err

@@ -204,8 +204,17 @@ def _expected_path() -> bytes:
     return c.bytes()
 
 
+def _expected_float64_array() -> bytes:
+    c = _Cdr().u32(1).string("e_x,e_y").u32(2).u32(2).u32(0)
+    return c.u32(2).f64(0.5, -1.25).bytes()
+
+
 T = 3_250_000_000
 CDR_CASES = [
+    ("std_msgs/msg/String", lambda: m.string("hi"), lambda: b"\x00\x01\x00\x00\x03\x00\x00\x00hi\x00"),
+    ("geometry_msgs/msg/PoseStamped", lambda: m.pose_stamped(T, 1.0, 0.5, 0.0),
+     lambda: _Cdr().header(3, 250_000_000, "odom").f64(1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 1.0).bytes()),
+    ("std_msgs/msg/Float64MultiArray", lambda: m.float64_array([0.5, -1.25], "e_x,e_y"), _expected_float64_array),
     ("nav_msgs/msg/Odometry", lambda: m.odometry(T, 1.25, -2.5, 0.5, v=0.75, omega=0.125), _expected_odometry),
     ("sensor_msgs/msg/JointState", lambda: m.joint_state(T, ["steering", "rear_wheel"], [0.1, 2.0]),
      _expected_joint_state),

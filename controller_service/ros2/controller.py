@@ -34,7 +34,7 @@ from ..session import DEFAULT_SPIN_NS
 from ..zenoh_config import ZenohConfigError, add_zenoh_arguments, make_config
 from . import messages
 from .graph import Ros2Node
-from .wire import DEFAULT_TOPICS, Qos, WireError
+from .wire import DEFAULT_TOPICS, Qos, WireError, domain_argument
 
 __all__ = ["Ros2Controller", "build_parser", "main", "COMMAND_KINDS", "START_MODES", "ControllerStats"]
 
@@ -271,21 +271,11 @@ def _positive(text: str) -> float:
     return value
 
 
-def _domain(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer 0..232") from None
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f"got {value}, expected an integer 0..232")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``wmr-controller --ros2`` command line."""
     parser = argparse.ArgumentParser(prog="wmr-controller --ros2", description=__doc__.splitlines()[0])
     parser.add_argument("--ros2-namespace", default="/", metavar="NS", help="the robot's namespace (default: /)")
-    parser.add_argument("--ros2-domain", type=_domain, default=0, metavar="ID", help="ROS domain id (default: 0)")
+    parser.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID", help="ROS domain id (default: 0)")
     parser.add_argument("--node-name", default="wmr_controller", help="node name (default: wmr_controller)")
     parser.add_argument("--law", default=None, choices=sorted(LAWS),
                         help="control law (default: the scenario's controller.kind, else hc)")

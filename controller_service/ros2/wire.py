@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 
 __all__ = [
     "WireError", "ADMIN_SPACE", "MESSAGE_TYPES", "DEFAULT_TOPICS", "typestore", "dds_type_name", "type_hash",
-    "topic_key", "fully_qualified_name", "mangle", "Attachment", "encode_attachment",
+    "topic_key", "domain_argument", "fully_qualified_name", "mangle", "Attachment", "encode_attachment",
     "decode_attachment", "Qos", "Token", "parse_token", "qos_field", "node_token", "endpoint_token", "make_gid",
     "prepare", "serialize", "deserialize",
 ]
@@ -129,6 +129,23 @@ def fully_qualified_name(name: str, namespace: str = "/") -> str:
     if "//" in fq or fq.endswith("/") or any(c.isspace() for c in fq):
         raise WireError(f"topic: {fq!r} is not a valid ROS 2 name")
     return fq
+
+
+#: ROS domain ids (ROS_DOMAIN_ID): 0..232 are the ones ROS 2 documents as safe on any platform.
+MAX_DOMAIN = 232
+
+
+def domain_argument(text: str) -> int:
+    """argparse ``type=`` for a ROS domain id (``--ros2-domain``)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer 0..{MAX_DOMAIN}") from None
+    if not 0 <= value <= MAX_DOMAIN:
+        raise argparse.ArgumentTypeError(f"got {value}, expected an integer 0..{MAX_DOMAIN}")
+    return value
 
 
 def topic_key(domain: int, topic: str, ros_type: str) -> str:
