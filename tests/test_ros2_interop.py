@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -25,6 +26,8 @@ from controller_service.ros2.wire import (MESSAGE_TYPES, dds_type_name, decode_a
                                           endpoint_token, node_token, Qos, topic_key, type_hash)
 from controller_service.zenoh_config import make_config
 from orchestration.links import _free_loopback_port
+
+ROOT_SCENARIO = str(Path(__file__).resolve().parents[1] / "scenarios" / "paper_c1.toml")
 
 import zenoh_ros2_sdk as sdk  # noqa: E402  (in the test extras: pip install -e '.[test]')
 from zenoh_ros2_sdk import attachment as sdk_attachment  # noqa: E402
@@ -201,3 +204,42 @@ def test_sdk_graph_query_lists_our_controller_topics(router, sdk_session, our_se
         assert publisher.type_hash == type_hash("ackermann_msgs/msg/AckermannDriveStamped")
     finally:
         node.close()
+
+
+def test_bench_plays_the_robot_for_an_sdk_controller(router, sdk_session, our_session, tmp_path):
+    """An external ROS 2 controller written with the SDK drives the plant FMU through the router."""
+    from orchestration.master import run_scenario
+    from orchestration.ros2_link import Ros2RobotLink
+    from orchestration.scenario import load_scenario
+
+    port, _ = router
+    Header = sdk.get_message_class("std_msgs/msg/Header")
+    Drive = sdk.get_message_class("ackermann_msgs/msg/AckermannDrive")
+    pub = sdk.ROS2Publisher(topic="/lab/ackermann_cmd", msg_type="ackermann_msgs/msg/AckermannDriveStamped",
+                            router_ip="127.0.0.1", router_port=port)
+
+    def on_odom(msg):   # a trivial controller: straight ahead at 1 m/s, answered to every state
+        pub.publish(header=Header(stamp=msg.header.stamp, frame_id="base_link"),
+                    drive=Drive(steering_angle=0.0, steering_angle_velocity=0.0, speed=1.0, acceleration=0.0,
+                                jerk=0.0))
+
+    sub = sdk.ROS2Subscriber(topic="/lab/odom", msg_type="nav_msgs/msg/Odometry", callback=on_odom,
+                             router_ip="127.0.0.1", router_port=port)
+    try:
+        scenario = load_scenario(ROOT_SCENARIO, {"simulation.mode": "realtime", "simulation.duration": 1.0,
+                                                 "realtime.watchdog": 0.2, "realtime.on_stale": "hold",
+                                                 "link.step_timeout": 5.0})
+        result = run_scenario(scenario, tmp_path, Ros2RobotLink(our_session, namespace="/lab"), link_name="ros2")
+    finally:
+        sub.close()
+        pub.close()
+    assert result.status == "ok", result.metrics["message"]
+    col = {c: i for i, c in enumerate(result.columns)}
+    commanded = result.series[result.series[:, col["v1"]] != 0.0]
+    assert len(commanded) > 900                      # every step but the first few
+    assert set(commanded[:, col["v1"]]) == {1.0} and set(commanded[:, col["v2"]]) == {0.0}
+    # straight ahead at 1 m/s: the plant moved along its initial heading
+    first, last = result.series[0], result.series[-1]
+    travelled = math.hypot(last[col["x"]] - first[col["x"]], last[col["y"]] - first[col["y"]])
+    assert travelled == pytest.approx(len(commanded) * scenario.step, rel=0.02)
+    assert result.metrics["iae_paper"]["x"] > 0

@@ -299,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _law_setup(args: argparse.Namespace, parser: argparse.ArgumentParser, h: float):
     """(law, geometry, reference) from the options and the scenario file."""
-    kind, gains, robot, reference = args.law or "hc", None, {}, None
+    kind, gains, reference = args.law or "hc", None, None
     if args.scenario is not None:
         # The reference math lives in orchestration.references; it is not copied here.
         from orchestration.references import make_reference
@@ -316,8 +316,8 @@ def _law_setup(args: argparse.Namespace, parser: argparse.ArgumentParser, h: flo
         kind = args.law or scenario.controller_kind
         gains = scenario.gains if args.law in (None, scenario.controller_kind) else None
         geometry = scenario.geometry
-    else:
-        geometry = RobotGeometry(**robot)
+    else:   # --path-topic alone: the default robot and gains
+        geometry = RobotGeometry()
     try:
         law = make_law(kind, gains, geometry, h)
     except (GainError, ValueError) as exc:
