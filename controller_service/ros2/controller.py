@@ -273,7 +273,10 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``wmr-controller --ros2`` command line."""
-    parser = argparse.ArgumentParser(prog="wmr-controller --ros2", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-controller --ros2", description=__doc__.splitlines()[0],
+        epilog="Zenoh: the session is a client unless --listen (or --mode peer) is given; without any "
+               "endpoint it connects to tcp/localhost:7447, rmw_zenohd's default. See docs/ros2.md.")
     parser.add_argument("--ros2-namespace", default="/", metavar="NS", help="the robot's namespace (default: /)")
     parser.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID", help="ROS domain id (default: 0)")
     parser.add_argument("--node-name", default="wmr_controller", help="node name (default: wmr_controller)")
