@@ -306,3 +306,16 @@ def test_robot_link_refuses_lockstep_and_times_out_without_controller(robot_sess
 def test_parse_token_refuses(key, match):
     with pytest.raises(WireError, match=match):
         parse_token(key)
+
+
+def test_wrong_joint_name_is_logged_and_nothing_is_commanded(controller, robot_session, caplog):
+    robot = FakeRobot(robot_session, joint="front_steer")
+    try:
+        with caplog.at_level(logging.WARNING, logger="controller_service.ros2.controller"):
+            ctl = controller()
+            wait_until(lambda: ctl.joint_sub.received > 3 or robot.send(0, (0.0, 0.0, 0.0, 0.1)), what="joint states")
+            time.sleep(0.05)
+        assert ctl.stats.commands == 0 and robot.commands == []
+        assert any("has no joint 'steering' (it has ['rear', 'front_steer'])" in r.getMessage() for r in caplog.records)
+    finally:
+        robot.close()

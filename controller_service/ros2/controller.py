@@ -122,6 +122,7 @@ class Ros2Controller:
         self._t0_ns = time.perf_counter_ns()
         self._stop = threading.Event()
         self._fresh = True   # False while the state is stale (one log line per episode)
+        self._warned_joint = False
         sensor_qos = Qos(depth=1)
         self.odom_sub = self.node.create_subscription(topics["odom"], "nav_msgs/msg/Odometry", self._on_odom,
                                                       qos=sensor_qos)
@@ -145,6 +146,10 @@ class Ros2Controller:
         phi = messages.read_joint_position(msg, self.joint_name)
         if phi is not None:
             self._phi = (phi, arrival)
+        elif not self._warned_joint:
+            self._warned_joint = True
+            log.warning("JointState on %s has no joint %r (it has %s): no steering angle, no command; "
+                        "set --joint-name", self.joint_sub.topic, self.joint_name, list(msg.name))
 
     def _on_path(self, msg: Any, _attachment: Any, _arrival: int) -> None:
         from orchestration.references import TrajectoryError, Waypoints
