@@ -68,6 +68,7 @@ class TimeseriesCsv:
             if metrics_path is not None:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
+            _widen_pipe(self._proc.stdin.fileno())
         else:
             self._file = open(self.path, "ab")
         self._closed = False
@@ -129,12 +130,41 @@ class TimeseriesCsv:
         self.close()
 
 
+#: Bytes the pipe to the CSV writer holds: several blocks of rows (a 1000-row block is 300 kB),
+#: so handing one over never waits for the writer to catch up unless it really falls behind.
+PIPE_BYTES = 1 << 20
+
+
+def _widen_pipe(fd: int) -> None:
+    """Grow a pipe to ``PIPE_BYTES`` (Linux; 64 kB otherwise, and where the limit is lower)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, AttributeError, OSError):
+        pass   # a narrower pipe only means the run waits on the writer sooner
+
+
 class FigureBuffer:
-    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures."""
+    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures.
+
+    Blocks keep their kept rows as arrays; ``rows`` turns them into tuples once, when the
+    figures ask for them.
+    """
 
     def __init__(self, n_steps: int, max_points: int = 4000) -> None:
         self.stride = max(1, math.ceil(n_steps / max_points))
-        self.rows: list[tuple] = []
+        self._rows: list[tuple] = []
+        self._blocks: list = []
+
+    @property
+    def rows(self) -> list[tuple]:
+        """The kept rows, in step order."""
+        if self._blocks:
+            for block in self._blocks:
+                self._rows.extend(map(tuple, block.tolist()))
+            self._blocks.clear()
+        return self._rows
 
     def record(self, k: int, row: tuple) -> None:
         if k % self.stride == 0:
@@ -142,8 +172,9 @@ class FigureBuffer:
 
     def record_block(self, k0: int, rows) -> None:
         """Keep the rows of steps k0, k0 + 1, … (an array) whose step is a multiple of the stride."""
-        first = -k0 % self.stride
-        self.rows.extend(map(tuple, rows[first::self.stride].tolist()))
+        kept = rows[-k0 % self.stride::self.stride]
+        if len(kept):
+            self._blocks.append(kept.copy())   # a copy: the block's array is reused
 
 
 def write_json_atomic(path: str | Path, document: Any) -> None:
