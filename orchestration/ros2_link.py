@@ -6,7 +6,9 @@
 k·h, and :meth:`latest` hands back the freshest command received, on either topic:
 
 * ``ackermann_msgs/msg/AckermannDriveStamped``: v1 = speed, v2 = steering_angle_velocity
-  (a controller that commands a steering rate, as ``wmr-controller --ros2`` does);
+  (a controller that commands a steering rate, as ``wmr-controller --ros2`` does); a zero
+  rate means, as ackermann_msgs defines it, "as fast as possible": the steering_angle is
+  reached in one step from the φ last published, v2 = (steering_angle − φ)/h;
 * ``geometry_msgs/msg/TwistStamped``: v1 = linear.x and the steering angle
   φ_c = atan(angular.z·l / v1) the twist implies, reached in one step from the φ last
   published: v2 = (φ_c − φ)/h (φ held when v1 = 0).
@@ -137,7 +139,11 @@ class Ros2RobotLink(ControllerLink):
 
     def _on_ackermann(self, msg: Any, _attachment: Any, _arrival: int) -> None:
         drive = msg.drive
-        self._store(float(drive.speed), float(drive.steering_angle_velocity))
+        rate = float(drive.steering_angle_velocity)
+        if rate == 0.0:
+            # ackermann_msgs: zero means "reach steering_angle as fast as possible": in one step
+            rate = (float(drive.steering_angle) - self._phi) / self._h
+        self._store(float(drive.speed), rate)
 
     def _on_twist(self, msg: Any, _attachment: Any, _arrival: int) -> None:
         v1 = float(msg.twist.linear.x)

@@ -12,6 +12,7 @@ import math
 import threading
 import time
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -262,9 +263,9 @@ class FakeController:
         self.node.close()
 
 
-@pytest.mark.parametrize("command", ["ackermann", "twist"])
+@pytest.mark.parametrize("command", ["ackermann", "ackermann_angle", "twist"])
 def test_robot_link_publishes_state_and_applies_commands(controller_session, robot_session, command):
-    fake = FakeController(controller_session, command)
+    fake = FakeController(controller_session, command.partition("_")[0])
     link = Ros2RobotLink(robot_session, wait_for_controller=5.0)
     try:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=1e-3, timing="realtime")
@@ -275,6 +276,9 @@ def test_robot_link_publishes_state_and_applies_commands(controller_session, rob
         if command == "ackermann":
             msg = m.ackermann(0, speed=1.5, steering_angle=0.2 + 0.25e-3, steering_angle_velocity=0.25)
             expected = (1.5, 0.25)
+        elif command == "ackermann_angle":   # rate 0: "as fast as possible", in one step
+            msg = m.ackermann(0, speed=1.5, steering_angle=0.25, steering_angle_velocity=0.0)
+            expected = (1.5, (float(np.float32(0.25)) - 0.2) / 1e-3)
         else:
             phi_c = 0.3
             msg = m.twist_stamped(0, linear_x=2.0, angular_z=2.0 * math.tan(phi_c) / GEOMETRY.l)
