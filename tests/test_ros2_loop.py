@@ -153,3 +153,25 @@ def test_bench_refuses_a_bad_ros2_domain(tmp_path, capsys):
         cosim(["run", SCENARIO, "--link", "ros2", "--ros2-domain", "-1", "--out", str(tmp_path)])
     assert exc.value.code == 2
     assert "--ros2-domain: got -1, expected an integer 0..232" in capsys.readouterr().err
+
+
+def test_ros2_controller_runs_a_user_law_its_operator_names():
+    from controller_service.ros2.controller import _law_setup, build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["--scenario", SCENARIO, "--law", "wmr_example_laws.lookahead:LookAheadTracker",
+                              "--law-path", str(ROOT / "examples" / "laws")])
+    law, geometry, reference = _law_setup(args, parser, 1e-3)
+    assert type(law).__name__ == "LookAheadTracker" and reference is not None
+    v1, v2 = law.step(0, (-2.0, -1.0, 1.0, 0.0), reference.sample(0.0))
+    assert all(map(lambda v: v == v, (v1, v2)))   # numbers, not NaN
+
+
+def test_ros2_controller_refuses_a_law_that_does_not_resolve(capsys):
+    from controller_service.service import main as controller_main
+
+    with pytest.raises(SystemExit) as exc:
+        controller_main(["--ros2", "--scenario", SCENARIO, "--law", "no_such_module:Law",
+                         "--listen", f"tcp/127.0.0.1:{_free_loopback_port()}"])
+    assert exc.value.code == 2
+    assert "--law: controller.kind: got 'no_such_module:Law'" in capsys.readouterr().err

@@ -28,7 +28,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from ..laws import LAWS, GainError, make_law
+from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
 from ..robot import ReferenceSample, RobotGeometry
 from ..session import DEFAULT_SPIN_NS
 from ..zenoh_config import ZenohConfigError, add_zenoh_arguments, make_config
@@ -285,8 +285,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ros2-namespace", default="/", metavar="NS", help="the robot's namespace (default: /)")
     parser.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID", help="ROS domain id (default: 0)")
     parser.add_argument("--node-name", default="wmr_controller", help="node name (default: wmr_controller)")
-    parser.add_argument("--law", default=None, choices=sorted(LAWS),
-                        help="control law (default: the scenario's controller.kind, else hc)")
+    parser.add_argument("--law", default=None, metavar="KIND",
+                        help=f"control law: {', '.join(sorted(LAWS))} or a user law (package.module:ClassName "
+                             "or an entry-point name, docs/laws.md); default: the scenario's controller.kind, else hc")
+    parser.add_argument("--law-path", action="append", default=[], metavar="DIR",
+                        help="folder to import a user law's module from, before the Python path (repeatable)")
     parser.add_argument("--scenario", default=None, metavar="FILE",
                         help="scenario TOML: its [reference], [robot] and [controller] gains")
     parser.add_argument("--path-topic", default=None, metavar="TOPIC",
@@ -327,7 +330,9 @@ def _law_setup(args: argparse.Namespace, parser: argparse.ArgumentParser, h: flo
     else:   # --path-topic alone: the default robot and gains
         geometry = RobotGeometry()
     try:
-        law = make_law(kind, gains, geometry, h)
+        # the operator names the law on this command line; nothing from the network does
+        laws = allowed_laws([] if is_builtin(kind) else [kind], search_path=args.law_path)
+        law = make_law(kind, gains, geometry, h, laws=laws)
     except (GainError, ValueError) as exc:
         parser.error(f"--law: {exc}")
     return law, geometry, reference
