@@ -9,6 +9,7 @@ values), never with wall-clock limits.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -164,7 +165,7 @@ def test_ros2_controller_runs_a_user_law_its_operator_names():
     law, geometry, reference = _law_setup(args, parser, 1e-3)
     assert type(law).__name__ == "LookAheadTracker" and reference is not None
     v1, v2 = law.step(0, (-2.0, -1.0, 1.0, 0.0), reference.sample(0.0))
-    assert all(map(lambda v: v == v, (v1, v2)))   # numbers, not NaN
+    assert math.isfinite(v1) and math.isfinite(v2)
 
 
 def test_ros2_controller_refuses_a_law_that_does_not_resolve(capsys):
