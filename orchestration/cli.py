@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
 from .scenario import ScenarioError, apply_overrides, load_scenario
@@ -36,8 +37,12 @@ def _seed(text: str) -> int:
 
 def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("controller link")
-    group.add_argument("--link", choices=("zenoh", "inproc"), default="zenoh",
-                       help="zenoh (default): over the controller service; inproc: the same law in this process")
+    group.add_argument("--link", choices=("zenoh", "inproc", "ros2"), default="zenoh",
+                       help="zenoh (default): over the controller service; inproc: the same law in this process; "
+                            "ros2: the plant as a ROS 2 robot for any ROS 2 controller (real time, docs/ros2.md)")
+    group.add_argument("--ros2-namespace", default="/", metavar="NS", help="--link ros2: the robot's namespace")
+    group.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID",
+                       help="--link ros2: ROS domain id (default: 0)")
     group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="a deployed controller service's Zenoh endpoint (repeatable); "
                             "without it an embedded service is started on a free loopback port")
@@ -72,6 +77,18 @@ def _links(args: argparse.Namespace, step_timeout: float, service_args: Sequence
         yield _Links(InprocLink, "inproc")
         return
     from controller_service.zenoh_config import make_config
+
+    if args.link == "ros2":
+        from .ros2_link import Ros2RobotLink
+
+        # without --connect: rmw_zenoh_cpp's router on localhost (docs/ros2.md)
+        config = make_config(mode=args.zenoh_mode, connect=args.connect or ["tcp/localhost:7447"],
+                             config_file=args.zenoh_config)
+        with contextlib.ExitStack() as stack:
+            session = open_zenoh_session(config)
+            stack.callback(_close_session, session)
+            yield _Links(lambda: Ros2RobotLink(session, namespace=args.ros2_namespace, domain=args.ros2_domain), "ros2")
+        return
 
     with contextlib.ExitStack() as stack:
         kill = None
@@ -112,6 +129,10 @@ def _close_session(session, timeout: float = 0.5) -> None:
 
 def _load(args: argparse.Namespace):
     overrides = apply_overrides(args.set)
+    if getattr(args, "link", None) == "ros2":   # a ROS 2 robot runs in real time
+        if args.mode == "lockstep":
+            raise ScenarioError(args.scenario, "simulation.mode (--mode)", "lockstep", "'realtime' with --link ros2")
+        args.mode = "realtime"
     if getattr(args, "mode", None):
         overrides["simulation.mode"] = args.mode
     if getattr(args, "seed", None) is not None:
@@ -131,6 +152,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with _links(args, step_timeout, law_service_arguments(scenario.controller_kind, scenario.base_dir)) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name
+    if args.record == "mcap":   # every step recorded, even of a run that stopped early
+        from .recorders.mcap import write_run_mcap
+
+        write_run_mcap(out, **({"columns": result.columns, "rows": result.series} if result.series is not None else {}))
     if not args.no_figures and result.figure_rows:
         run_figures(result.figure_rows, out / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])
@@ -164,9 +189,14 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import SweepError, run_sweep
 
+    if args.record and not args.keep_runs:
+        print("wmr-cosim: --record: got mcap without --keep-runs, expected --keep-runs (the bag is a run's file)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+
     try:
         result = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                           keep_runs=args.keep_runs, progress=not args.quiet)
+                           keep_runs=args.keep_runs, progress=not args.quiet, record=args.record)
     except SweepError as exc:
         print(f"wmr-cosim: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -214,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    run.add_argument("--record", choices=("mcap",), default=None,
+                     help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_link_arguments(run)
     run.set_defaults(handler=_cmd_run)
 
@@ -240,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="a Dask distributed scheduler, tcp://HOST:PORT, instead of local processes")
     swp.add_argument("--keep-runs", action="store_true", help="keep each run's files under DIR/runs/<id>/")
+    swp.add_argument("--record", choices=("mcap",), default=None,
+                     help="with --keep-runs: also write each run's run.mcap (rosbag2 MCAP)")
     swp.add_argument("--quiet", action="store_true", help="no progress display")
     swp.set_defaults(handler=_cmd_sweep)
 
