@@ -23,7 +23,7 @@ from typing import Any, Callable
 from controller_service.robot import elementwise, flat_state
 
 from .faults import FaultyLink, faults_active
-from .injectors import DisturbanceStep, make_noise
+from .injectors import DisturbanceStep, SampledDisturbance, make_noise
 from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors_block
 from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, TimeseriesCsv, write_json_atomic
 from .references import make_reference
@@ -37,6 +37,7 @@ _flat_state_block = elementwise(flat_state)
 #: Raw values :meth:`Recorder.record` packs per step: q, q̂, the reference sample, v, d, the
 #: diagnostics and the round trip (the real-time columns follow when recorded).
 _RAW_WIDTH = 4 + 4 + 8 + 2 + 4 + 10 + 1
+LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
 STATUS_EXIT_CODES = {"ok": 0, "controller_lost": 3, "controller_timeout": 3, "controller_stale": 3}
@@ -90,12 +91,14 @@ class Recorder:
     keep_series : bool, default True
         Keep every row in memory (``series``; 8 bytes per column and step, about 7 MB for a
         20 s run at 1 kHz); False for long runs that only need the files.
-    block_rows : int, default 1000
-        Steps per block: a run killed mid-block loses at most these rows.
+    block_rows : int, optional
+        Steps per block (a run killed mid-block loses at most these rows): 1,000 in lockstep,
+        where fewer, larger blocks cost least; 100 in real time, where deriving a block
+        (~0.2 ms here) must fit in the slack of one period without making the next step late.
     """
 
     def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = True,
-                 block_rows: int = 1000) -> None:
+                 block_rows: int | None = None) -> None:
         import numpy as np
 
         self.h = scenario.step
@@ -115,7 +118,7 @@ class Recorder:
         self._raw = struct.Struct(f"<{n_raw}d")
         self._raw_size = self._raw.size
         self._pack = self._raw.pack_into
-        self._block_rows = block_rows
+        self._block_rows = block_rows = block_rows or (REALTIME_BLOCK_ROWS if realtime else LOCKSTEP_BLOCK_ROWS)
         self._block = bytearray(self._raw_size * block_rows)
         self._pending = 0
 
@@ -282,8 +285,27 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
 def _plant_for(scenario: Scenario):
     from .plant import FmuPlant
 
-    return FmuPlant(fmi=scenario.data["simulation"]["fmi"], step=scenario.step,
-                    parameters=scenario.fmu_parameters())
+    setup = scenario.plant()
+    fmi = scenario.data["simulation"]["fmi"]
+    return FmuPlant(fmi=fmi, step=scenario.step, fmu_path=setup.fmu_path(fmi), variables=setup.variables,
+                    parameters=setup.parameters)
+
+
+def _disturbance_input(scenario: Scenario):
+    """What the loops send to the plant's d_ext inputs: the step, plus the profile for a plant
+    that does not evaluate it itself (plant_spec.PlantSetup.profile_in_fmu)."""
+    step_spec = scenario.disturbance_step()
+    profiles = scenario.disturbance_profiles()
+    if not scenario.plant().profile_in_fmu and any(p["bias"] or p["amp"] for p in profiles.values()):
+        return SampledDisturbance(profiles, scenario.step, step_spec)
+    return DisturbanceStep(*step_spec) if step_spec is not None else None
+
+
+def model_document(scenario: Scenario) -> dict:
+    """metrics.json's ``model`` block: the values each side used (they may differ on purpose)."""
+    geometry = scenario.geometry
+    return {"controller": {"l": geometry.l, "delta": geometry.delta, "phi_max": geometry.phi_max},
+            "plant": scenario.plant().describe(scenario.data["simulation"]["fmi"])}
 
 
 def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
@@ -344,8 +366,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
                                {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
                                base_dir=scenario.base_dir)
     noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
-    step_spec = scenario.disturbance_step()
-    d_step = DisturbanceStep(*step_spec) if step_spec is not None else None
+    d_step = _disturbance_input(scenario)
     faulty = None
     if faults_active(scenario.data["faults"]):
         link = faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed, on_crash=on_crash)
@@ -398,6 +419,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         "metrics_parameters": dict(scenario.data["metrics"]),
         "timing": recorder.timing.summary(wall_s, recorder.steps),
         "faults": faulty.summary() if faulty is not None else None,
+        "model": model_document(scenario),
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     if metrics_path is not None:
