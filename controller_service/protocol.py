@@ -1,6 +1,7 @@
 """Wire protocol between a plant driver (the orchestrator, a robot bridge) and the controller service.
 
-Shared by both sides; ``docs/protocol.md`` documents every byte. Two planes:
+Shared by both sides; ``docs/protocol.md`` is the normative specification (this module follows
+it, not the other way round). Two planes:
 
 * **Control plane**: JSON documents over a Zenoh queryable at ``{prefix}/{service}/control``
   (open, close, list, health), low rate.
@@ -21,10 +22,12 @@ __all__ = [
     "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
     "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
-    "ERROR_CODES", "session_tag",
+    "ERROR_CODES", "session_tag", "KNOWN_FLAGS", "SEQ_MODULUS", "seq_follows", "CLIENT_ID_CHARS",
 ]
 
-PROTOCOL_VERSION = 1
+#: Version 2 (2026-12-16): the rules on k, seq and flags, the client liveliness token and the
+#: idle timeout; a version-1 open is refused with ``bad_version`` (docs/protocol.md §7).
+PROTOCOL_VERSION = 2
 KEY_PREFIX = "wmr/ctl"
 
 #: Record kinds (byte 1 of every data-plane record).
@@ -33,6 +36,16 @@ COMMAND = 2
 
 #: Measurement flag: reset the session's law before this step.
 FLAG_RESET = 0x0001
+#: Every flag bit this version defines; a measurement with any other bit set is refused (bad_flags).
+KNOWN_FLAGS = FLAG_RESET
+
+#: seq is a u32 counter compared in serial-number arithmetic (RFC 1982): b follows a when
+#: 0 < (b − a) mod 2³² < 2³¹.
+SEQ_MODULUS = 1 << 32
+_SEQ_HALF = 1 << 31
+
+#: Characters of a client id (the last chunk of the client's liveliness token key).
+CLIENT_ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
 
 N_DIAGNOSTICS = 10
 
@@ -61,7 +74,15 @@ ERROR_CODES = {
     "bad_request": "the control-plane document is malformed",
     "bad_field": "a field of the request is missing or out of range",
     "law_error": "the control law raised while stepping",
+    "bad_flags": "a measurement sets a flag bit this version does not define",
+    "bad_k": "a measurement's step index k breaks the k rules",
+    "bad_seq": "a measurement's seq does not follow the session's previous seq",
 }
+
+
+def seq_follows(seq: int, previous: int) -> bool:
+    """True when ``seq`` comes after ``previous`` in serial-number arithmetic modulo 2³²."""
+    return 0 < (seq - previous) % SEQ_MODULUS < _SEQ_HALF
 
 
 class ProtocolError(ValueError):
@@ -181,6 +202,15 @@ class ServiceKeys:
     @property
     def alive(self) -> str:
         return f"{self.prefix}/{self.service_id}/alive"
+
+    def client(self, client_id: str) -> str:
+        """Key of the liveliness token a client declares before it opens sessions."""
+        return f"{self.prefix}/{self.service_id}/client/{client_id}"
+
+    @property
+    def clients(self) -> str:
+        """Wildcard over every client token of this service (what the service watches)."""
+        return f"{self.prefix}/{self.service_id}/client/*"
 
     def session(self, sid: str) -> "SessionKeys":
         base = f"{self.prefix}/{self.service_id}/session/{sid}"

@@ -3,6 +3,8 @@
 ``wmr-controller`` (or ``python -m controller_service``) opens a Zenoh session, declares
 
 * a liveliness token on ``{prefix}/{id}/alive`` (clients watch it to notice a dead service),
+* a liveliness subscriber on ``{prefix}/{id}/client/*``: a session ends when the token of the
+  client that opened it vanishes, or after :data:`DEFAULT_IDLE_TIMEOUT` s without a record,
 * a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, close, list, health),
 * per open session, a subscriber on that session's meas key (:meth:`ControlSession.start`),
 * a catch-all subscriber on ``{prefix}/{id}/session/*/meas`` into a ring buffer, scanned every
@@ -28,13 +30,13 @@ from typing import Any
 
 import zenoh
 
-from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
+from .protocol import CLIENT_ID_CHARS, KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
 __all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_SCAN_PERIOD",
-           "CLOSED_GRACE"]
+           "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
 
 log = logging.getLogger("controller_service")
 
@@ -49,6 +51,20 @@ CLOSED_GRACE = 0.5
 #: Capacity of the catch-all ring: ~0.5 s of 8 sessions at full lockstep speed. A ring drops the
 #: oldest sample when full (a FIFO would block the Zenoh thread feeding it).
 UNKNOWN_RING = 16384
+#: A session without a record on its meas key for this long (s) is closed: the orchestrator's
+#: step timeout (0.5 s) plus a margin for a client that is slow but alive. ``--idle-timeout``.
+DEFAULT_IDLE_TIMEOUT = 5.0
+#: How often (s) sessions are checked against the idle timeout (by the scanner thread).
+IDLE_SCAN_PERIOD = 0.1
+#: How long (s) open waits for a client token it has not seen yet (declared just before the open).
+CLIENT_TOKEN_WAIT = 1.0
+#: The fields each control-plane request may carry; any other is refused (bad_field).
+REQUEST_FIELDS = {
+    "open": frozenset({"op", "version", "client", "controller", "robot", "h", "timing", "period"}),
+    "close": frozenset({"op", "session"}),
+    "list": frozenset({"op"}),
+    "health": frozenset({"op"}),
+}
 
 
 def error_reply(code: str, message: str, field: str | None = None) -> dict:
@@ -70,9 +86,15 @@ class ControllerService:
         Instance name used in every key.
     prefix : str
         Key prefix (``KEY_PREFIX``).
+    idle_timeout : float, default DEFAULT_IDLE_TIMEOUT
+        Seconds without a record on a session's meas key after which the session is closed.
     """
 
-    def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX) -> None:
+    def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX,
+                 idle_timeout: float = DEFAULT_IDLE_TIMEOUT) -> None:
+        if not (isinstance(idle_timeout, (int, float)) and math.isfinite(idle_timeout) and idle_timeout > 0):
+            raise ValueError(f"idle_timeout: got {idle_timeout!r}, expected a number of seconds > 0")
+        self.idle_timeout = float(idle_timeout)
         self._zenoh = session
         self.service_id = service_id
         self.keys = ServiceKeys(service_id, prefix)
@@ -83,6 +105,7 @@ class ControllerService:
         self._unknown_log = ErrorLogLimiter()
         self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
         self._recently_closed: dict[str, float] = {}   # sid -> time.monotonic() of its close
+        self._alive_clients: set[str] = set()   # client ids whose liveliness token is declared
         # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
         # every UNKNOWN_SCAN_PERIOD. Routing the data plane itself through this wildcard with a
         # Python callback (as before) cost 0.08-0.15 of the lockstep/ping-pong ratio;
@@ -92,17 +115,61 @@ class ControllerService:
         self._stop_scan = threading.Event()
         self._scanner = threading.Thread(target=self._scan_loop, name="unknown-session-scan", daemon=True)
         self._scanner.start()
+        # history: tokens declared before the service started count too
+        self._client_tokens = session.liveliness().declare_subscriber(self.keys.clients, self._on_client_token,
+                                                                      history=True)
         self._queryable = session.declare_queryable(self.keys.control, self._on_query)
         self._token = session.liveliness().declare_token(self.keys.alive)
 
     # -- data plane ---------------------------------------------------------------------------
 
     def _scan_loop(self) -> None:
+        next_idle_check = time.monotonic() + IDLE_SCAN_PERIOD
         while not self._stop_scan.wait(UNKNOWN_SCAN_PERIOD):
             try:
                 self.scan_unknown()
+                if time.monotonic() >= next_idle_check:
+                    next_idle_check = time.monotonic() + IDLE_SCAN_PERIOD
+                    self.close_idle()
             except Exception:   # the scanner must not die: log and keep scanning
                 log.exception("unknown-session scan failed")
+
+    def close_idle(self) -> int:
+        """Close every session idle for longer than ``idle_timeout``; returns how many."""
+        timeout = self.idle_timeout
+        with self._lock:
+            idle = [s for s in self._sessions.values() if s.idle_s() > timeout]
+            for control_session in idle:
+                del self._sessions[control_session.sid]
+        for control_session in idle:
+            self._close_session(control_session, "idle")
+        return len(idle)
+
+    def _on_client_token(self, sample: zenoh.Sample) -> None:
+        client = str(sample.key_expr).rpartition("/")[2]
+        if sample.kind != zenoh.SampleKind.DELETE:
+            with self._lock:
+                self._alive_clients.add(client)
+            return
+        with self._lock:
+            self._alive_clients.discard(client)
+            gone = [s for s in self._sessions.values() if s.client == client]
+            for control_session in gone:
+                del self._sessions[control_session.sid]
+        for control_session in gone:
+            self._close_session(control_session, "client_gone")
+
+    def _client_alive(self, client: str) -> bool:
+        """Whether the token of ``client`` is declared: seen by the subscriber, or found by a get."""
+        if client in self._alive_clients:
+            return True
+        # declared just before the open: its declaration may still be on its way to the subscriber
+        key = self.keys.client(client)
+        if not any(reply.ok is not None for reply in self._zenoh.liveliness().get(key, timeout=CLIENT_TOKEN_WAIT)):
+            return False
+        with self._lock:
+            self._alive_clients.add(client)
+        return True
 
     def scan_unknown(self) -> int:
         """Answer every measurement in the catch-all ring whose session is not open; returns how many.
@@ -126,14 +193,15 @@ class ControllerService:
         return answered
 
     def _unknown_session(self, sid: str, payload: bytes) -> None:
-        doc: dict[str, Any] = {"code": "unknown_session", "message": f"no open session {sid!r}", "field": "session"}
+        doc: dict[str, Any] = {"code": "unknown_session", "message": f"no open session {session_tag(sid)}…",
+                               "field": "session"}
         seq = peek_seq(payload)
         if seq is not None:
             doc["seq"] = seq
         if not self._closed:
             self._zenoh.put(self.keys.session(sid).err, json.dumps(doc), **_ERR_QOS)
         if self._unknown_log.should_log():
-            log.warning("measurement for unknown session %r (error #%d)", sid, self._unknown_log.count)
+            log.warning("measurement for unknown session %s (error #%d)", session_tag(sid), self._unknown_log.count)
 
     # -- control plane ------------------------------------------------------------------------
 
@@ -164,14 +232,27 @@ class ControllerService:
         if self._closed:
             return error_reply("bad_request", "the service is shutting down")
         try:
+            if op != "open":   # open checks its version first, so a v1 client learns why
+                self._refuse_unknown_fields(op, request)
             return handler(request)
         except ProtocolError as exc:
             return error_reply(exc.code, str(exc), exc.field)
 
+    @staticmethod
+    def _refuse_unknown_fields(op: str, request: dict) -> None:
+        known = REQUEST_FIELDS[op]
+        for name in request:
+            if name not in known:
+                raise ProtocolError("bad_field", f"unknown field of {op}, expected one of {', '.join(sorted(known))}",
+                                    name)
+
     def _open(self, request: dict) -> dict:
         version = request.get("version")
         if version != PROTOCOL_VERSION or isinstance(version, bool):
-            raise ProtocolError("bad_version", f"got {version!r}, expected {PROTOCOL_VERSION}", "version")
+            hint = ("; version 1 is no longer served: declare a client liveliness token and send its id "
+                    "as client (docs/protocol.md)") if version == 1 else ""
+            raise ProtocolError("bad_version", f"got {version!r}, expected {PROTOCOL_VERSION}{hint}", "version")
+        self._refuse_unknown_fields("open", request)
         controller = request.get("controller")
         if not isinstance(controller, dict):
             raise ProtocolError("bad_field", "expected a table with kind and gains", "controller")
@@ -188,17 +269,32 @@ class ControllerService:
             raise ProtocolError("bad_field", f"got {period!r}, expected a period in [0.0001, 1] s", "period")
         kind = controller.get("kind")
         law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3))
+        client = request.get("client")
+        if not isinstance(client, str) or not 1 <= len(client) <= 64 or not set(client) <= CLIENT_ID_CHARS:
+            raise ProtocolError("bad_field", f"got {client!r}, expected the id of the client's liveliness token "
+                                "(1-64 of A-Z a-z 0-9 - _)", "client")
+        if not self._client_alive(client):
+            raise ProtocolError("bad_field", f"no liveliness token on {self.keys.client(client)}: declare it "
+                                "before open", "client")
         sid = secrets.token_hex(16)
         keys = self.keys.session(sid)
         if timing == "realtime":
-            control_session: ControlSession = RealtimeSession(self._zenoh, sid, keys, law, kind, period=float(period))
+            control_session: ControlSession = RealtimeSession(self._zenoh, sid, keys, law, kind, client=client,
+                                                              period=float(period))
         else:
-            control_session = LockstepSession(self._zenoh, sid, keys, law, kind)
+            control_session = LockstepSession(self._zenoh, sid, keys, law, kind, client=client)
         with self._lock:
-            self._sessions[sid] = control_session
+            # the token may have vanished since the check: then the session must not outlive it
+            registered = client in self._alive_clients
+            if registered:
+                self._sessions[sid] = control_session
+        if not registered:
+            control_session.close()
+            raise ProtocolError("bad_field", f"the liveliness token on {self.keys.client(client)} vanished "
+                                "during open", "client")
         control_session.start()   # before the reply: the client publishes once it has the keys
-        log.info("session opened sid=%s kind=%s timing=%s%s open_sessions=%d", sid, kind, timing,
-                 f" period={period}" if timing == "realtime" else "", len(self._sessions))
+        log.info("session opened session=%s kind=%s timing=%s%s open_sessions=%d", control_session.tag, kind,
+                 timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
         return {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
 
     def _close(self, request: dict) -> dict:
@@ -206,19 +302,23 @@ class ControllerService:
         with self._lock:
             control_session = self._sessions.pop(sid, None) if isinstance(sid, str) else None
         if control_session is None:
-            raise ProtocolError("unknown_session", f"no open session {sid!r}", "session")
+            # the tag only: replies end up in logs, and a full id is a capability
+            named = f"{session_tag(sid)}…" if isinstance(sid, str) else repr(sid)
+            raise ProtocolError("unknown_session", f"no open session {named}", "session")
         self._close_session(control_session, "client")
         return {"ok": True, "session": sid}
 
     def _close_session(self, control_session: ControlSession, reason: str) -> None:
-        self._recently_closed[control_session.sid] = time.monotonic()
+        if reason != "idle":   # an idle session has no measurement of its own left in the ring
+            self._recently_closed[control_session.sid] = time.monotonic()
+        idle_s = control_session.idle_s()
         control_session.close()
-        log.info("session closed sid=%s reason=%s steps=%d errors=%d", control_session.sid, reason,
-                 control_session.steps, control_session.errors)
+        log.info("session closed session=%s reason=%s steps=%d errors=%d idle_s=%.3f", control_session.tag,
+                 reason, control_session.steps, control_session.errors, idle_s)
 
     def _list(self, request: dict) -> dict:
-        sessions = [{"tag": session_tag(sid), "kind": s.kind, "timing": s.timing, "steps": s.steps}
-                    for sid, s in list(self._sessions.items())]
+        sessions = [{"tag": s.tag, "kind": s.kind, "timing": s.timing, "steps": s.steps,
+                     "idle_s": s.idle_s()} for s in list(self._sessions.values())]
         return {"ok": True, "sessions": sessions}
 
     def _health(self, request: dict) -> dict:
@@ -244,6 +344,7 @@ class ControllerService:
             self._close_session(control_session, "shutdown")
         self._token.undeclare()
         self._queryable.undeclare()
+        self._client_tokens.undeclare()
         self._stop_scan.set()
         if self._scanner is not threading.current_thread():
             self._scanner.join(timeout=2.0)
@@ -260,6 +361,16 @@ def _service_id(text: str) -> str:
     if not text or not set(text) <= _ID_CHARS:
         raise argparse.ArgumentTypeError(f"{text!r} is not a service id (letters, digits, '-', '_', '.')")
     return text
+
+
+def _idle_timeout(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"got {text!r}, expected a number of seconds > 0")
+    return value
 
 
 def _listen_endpoints(conf: zenoh.Config) -> str:
@@ -282,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="service id used in every key (default: default)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                         help="Python log level (default: INFO)")
+    parser.add_argument("--idle-timeout", type=_idle_timeout, default=DEFAULT_IDLE_TIMEOUT, metavar="SECONDS",
+                        help="close a session after this long without a measurement "
+                             f"(default: {DEFAULT_IDLE_TIMEOUT:g})")
     parser.add_argument("--exit-on-stdin-eof", action="store_true",
                         help="shut down when standard input closes: a service embedded by a run dies with it")
     add_zenoh_arguments(parser)
@@ -330,8 +444,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("cannot open the Zenoh session (check --listen/--connect/--config): %s", exc)
         return 1
     with zenoh_session:
-        with ControllerService(zenoh_session, args.id) as service:
-            log.info("wmr-controller ready id=%s listen=%s", args.id, _listen_endpoints(conf))
+        with ControllerService(zenoh_session, args.id, idle_timeout=args.idle_timeout) as service:
+            log.info("wmr-controller ready id=%s listen=%s idle_timeout=%g", args.id, _listen_endpoints(conf),
+                     args.idle_timeout)
             # Waiting with a timeout keeps the main thread responsive to signals.
             while not stop.wait(0.2):
                 pass

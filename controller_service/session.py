@@ -31,8 +31,8 @@ from typing import Any, ClassVar
 import zenoh
 
 from .laws import ControlLaw, GainError, make_law
-from .protocol import (FLAG_RESET, Measurement, ProtocolError, SessionKeys, decode_measurement,
-                       encode_command)
+from .protocol import (FLAG_RESET, KNOWN_FLAGS, Measurement, ProtocolError, SessionKeys, decode_measurement,
+                       encode_command, seq_follows, session_tag)
 from .robot import ReferenceSample, RobotGeometry
 
 __all__ = [
@@ -190,12 +190,21 @@ class ControlSession(ABC):
         A freshly built law.
     kind : str
         The law's kind, for reports.
+    client : str or None, default None
+        Id of the client liveliness token the session lives on (the service watches it).
+
+    Notes
+    -----
+    Only :attr:`tag` may appear in logs: the full ``sid`` is a capability (docs/protocol.md §2).
     """
 
     timing: ClassVar[str]
 
-    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str) -> None:
+    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str, *,
+                 client: str | None = None) -> None:
         self.sid = sid
+        self.tag = session_tag(sid)
+        self.client = client
         self.keys = keys
         self.law = law
         self.kind = kind
@@ -203,6 +212,11 @@ class ControlSession(ABC):
         self.errors = 0
         self.exec_us = RunningStats()
         self.opened_at = time.monotonic()
+        # perf_counter_ns() of the last record on the meas key (or of the open): the idle clock
+        self.last_activity_ns = time.perf_counter_ns()
+        # the k and seq rules (docs/protocol.md §4.1): None until the first accepted measurement
+        self._next_k: int | None = None
+        self._last_seq: int | None = None
         self.closed = False
         self._log_limiter = ErrorLogLimiter()
         # Guards every put against close(): a zenoh publisher used by one thread while another
@@ -234,7 +248,7 @@ class ControlSession(ABC):
         try:
             self.on_measurement(sample.payload.to_bytes())
         except Exception:   # a callback must not die: log and keep serving
-            log.exception("session %s: measurement handler failed", self.sid)
+            log.exception("session %s: measurement handler failed", self.tag)
 
     @classmethod
     def command_qos(cls) -> dict:
@@ -258,14 +272,18 @@ class ControlSession(ABC):
             if not self.closed:
                 self._err.put(json.dumps(doc))
         if self._log_limiter.should_log():
-            log.warning("session %s: %s: %s (seq=%s, error #%d)", self.sid, code, message, seq,
+            log.warning("session %s: %s: %s (seq=%s, error #%d)", self.tag, code, message, seq,
                         self._log_limiter.count)
 
     def report(self) -> dict:
         """Health entry of this session."""
         return {"kind": self.kind, "timing": self.timing, "steps": self.steps, "errors": self.errors,
                 "exec_us": self._stats_doc(self.exec_us),
-                "age_s": time.monotonic() - self.opened_at}
+                "age_s": time.monotonic() - self.opened_at, "idle_s": self.idle_s()}
+
+    def idle_s(self) -> float:
+        """Seconds since the last record on the session's meas key (or since the open)."""
+        return (time.perf_counter_ns() - self.last_activity_ns) * 1e-9
 
     @staticmethod
     def _stats_doc(stats: RunningStats) -> dict:
@@ -294,6 +312,38 @@ class ControlSession(ABC):
             self.report_error(exc.code, str(exc), field=exc.field, seq=peek_seq(payload))
             return None
 
+    def _breaks_rules(self, measurement: Measurement, *, contiguous: bool) -> bool:
+        """Report a measurement that breaks the flags, k or seq rules (docs/protocol.md §4.1).
+
+        Called only when the inline check of the hot path failed (and for the first
+        measurement). ``contiguous``: lockstep, where k must be the previous k + 1; in real time
+        k must only increase. Returns True when the measurement was refused.
+        """
+        flags, k, seq = measurement.flags, measurement.k, measurement.seq
+        if flags & ~KNOWN_FLAGS:
+            self.report_error("bad_flags", f"flags = 0x{flags:04x} sets bits outside 0x{KNOWN_FLAGS:04x}",
+                              field="flags", seq=seq)
+            return True
+        if k < 0:
+            self.report_error("bad_k", f"k = {k} is negative", field="k", seq=seq)
+            return True
+        expected = self._next_k
+        if expected is not None and not flags & FLAG_RESET:
+            if contiguous and k != expected:
+                self.report_error("bad_k", f"k = {k}, expected {expected} (the previous k + 1) or FLAG_RESET",
+                                  field="k", seq=seq)
+                return True
+            if not contiguous and k < expected:
+                self.report_error("bad_k", f"k = {k}, expected at least {expected} (k must increase) or "
+                                  "FLAG_RESET", field="k", seq=seq)
+                return True
+        last = self._last_seq
+        if last is not None and not seq_follows(seq, last):
+            self.report_error("bad_seq", f"seq = {seq} does not follow the previous seq {last}",
+                              field="seq", seq=seq)
+            return True
+        return False
+
 
 class LockstepSession(ControlSession):
     """One command per measurement, same ``seq``, computed in the subscriber callback."""
@@ -301,7 +351,7 @@ class LockstepSession(ControlSession):
     timing = "lockstep"
 
     def on_measurement(self, payload: bytes) -> None:
-        started = time.perf_counter_ns()
+        started = self.last_activity_ns = time.perf_counter_ns()
         measurement = self._decode(payload)
         if measurement is None:
             return
@@ -311,6 +361,14 @@ class LockstepSession(ControlSession):
         with self._lock:
             if self.closed:
                 return
+            # the rules in three integer tests; the slow path only runs when one fails
+            k = measurement.k
+            if (k != self._next_k or measurement.flags & ~FLAG_RESET
+                    or not 0 < (measurement.seq - self._last_seq) & 0xFFFFFFFF < 0x80000000):
+                if self._breaks_rules(measurement, contiguous=True):
+                    return
+            self._next_k = k + 1
+            self._last_seq = measurement.seq
             if measurement.flags & FLAG_RESET:
                 law.reset()
             try:
@@ -343,8 +401,8 @@ class RealtimeSession(ControlSession):
     timing = "realtime"
 
     def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str, *,
-                 period: float = DEFAULT_PERIOD, spin_ns: int = DEFAULT_SPIN_NS) -> None:
-        super().__init__(session, sid, keys, law, kind)
+                 client: str | None = None, period: float = DEFAULT_PERIOD, spin_ns: int = DEFAULT_SPIN_NS) -> None:
+        super().__init__(session, sid, keys, law, kind, client=client)
         self.period = period
         self._period_ns = max(1, round(period * 1e9))
         self._spin_ns = spin_ns
@@ -369,9 +427,12 @@ class RealtimeSession(ControlSession):
                     congestion_control=zenoh.CongestionControl.DROP)
 
     def on_measurement(self, payload: bytes) -> None:
+        self.last_activity_ns = time.perf_counter_ns()
         measurement = self._decode(payload)
-        if measurement is None:
+        if measurement is None or self._breaks_rules(measurement, contiguous=False):
             return
+        self._next_k = measurement.k + 1
+        self._last_seq = measurement.seq
         if measurement.flags & FLAG_RESET:
             self._resets_requested += 1
         self._arrivals += 1

@@ -220,6 +220,9 @@ class ZenohLink(ControllerLink):
         self.open_timeout = float(open_timeout)
         self.sid: str | None = None
         self.keys: SessionKeys | None = None
+        # the id of this link's liveliness token: the service ends the session when it vanishes
+        self.client_id = secrets.token_hex(16)
+        self._client_token = None
         self.timing: str | None = None
         self._seq = 0
         self._closed = False
@@ -272,15 +275,22 @@ class ZenohLink(ControllerLink):
             raise LinkError("this link is already open or closed; use a new ZenohLink")
         _check_timing(timing)
         request: dict[str, Any] = {
-            "op": "open", "version": PROTOCOL_VERSION,
+            "op": "open", "version": PROTOCOL_VERSION, "client": self.client_id,
             "controller": {"kind": kind, "gains": gains},
             "robot": {"l": geometry.l, "delta": geometry.delta, "phi_max": geometry.phi_max},
             "h": h, "timing": timing,
         }
         if period is not None:
             request["period"] = period
-        reply = self.request(request)
+        # declared before the open, which names it; gone with this process however it dies
+        self._client_token = self._session.liveliness().declare_token(self.service_keys.client(self.client_id))
+        try:
+            reply = self.request(request)
+        except BaseException:
+            self._undeclare_token()
+            raise
         if not reply.get("ok"):
+            self._undeclare_token()
             raise _error_from_document(reply.get("error"), "bad_request")
         z = self._z
         self.sid = reply["session"]
@@ -461,6 +471,15 @@ class ZenohLink(ControllerLink):
                     pass   # the Zenoh session was closed first: already undeclared
         self._meas_pub = self._cmd_sub = self._err_sub = self._alive_sub = None
         self._recv = None
+        self._undeclare_token()   # after the close request: else the service closes it as client_gone
+
+    def _undeclare_token(self) -> None:
+        token, self._client_token = self._client_token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except self._z.ZError:
+                pass   # the Zenoh session was closed first: the token is gone with it
 
 
 def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":

@@ -89,8 +89,9 @@ def test_reset_flag_makes_the_law_behave_as_fresh(zsession, service):
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         before = closed_loop(link, 500)
-        after_reset = closed_loop(link, 300, reset_at=0)
-        again = closed_loop(link, 300)   # no reset: the state carries on from the last run
+        after_reset = closed_loop(link, 300, reset_at=0)   # a reset may restart k anywhere (here 0)
+        # no reset: k must go on from 300 (docs/protocol.md §4.1), and the law's state carries on
+        again = closed_loop(link, 300, k0=300)
     assert bits(after_reset) == bits(fresh)
     assert bits(before[:300]) == bits(fresh)
     assert bits(again) != bits(fresh)
@@ -103,7 +104,9 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         listing = link.request({"op": "list"})
         assert listing["ok"] is True
         entry = next(item for item in listing["sessions"] if item["tag"] == link.sid[:8])
+        idle_s = entry.pop("idle_s")
         assert entry == {"tag": link.sid[:8], "kind": "ftc", "timing": "lockstep", "steps": 250}
+        assert 0 <= idle_s < 5.0   # seconds since its last measurement, below the idle timeout
         health = link.request({"op": "health"})
         # the full id drives the session: only its opener has it
         assert link.sid not in json.dumps(listing) and link.sid not in json.dumps(health)
@@ -111,12 +114,13 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         assert health["open_sessions"] >= 1
         report = health["sessions"][link.sid[:8]]
         assert report["kind"] == "ftc" and report["steps"] == 250 and report["errors"] == 0
+        assert report["idle_s"] >= idle_s
         assert 0 < report["exec_us"]["mean"] <= report["exec_us"]["p99"] * 10
         sid = link.sid
     # The link's close() closed the session on the service: it is unknown now.
     with ZenohLink(zsession, service.service_id) as probe:
         assert probe.request({"op": "close", "session": sid}) == {
-            "ok": False, "error": {"code": "unknown_session", "message": f"no open session {sid!r}",
+            "ok": False, "error": {"code": "unknown_session", "message": f"no open session {sid[:8]}…",
                                    "field": "session"}}
         assert sid[:8] not in probe.request({"op": "health"})["sessions"]
         assert all(item["tag"] != sid[:8] for item in probe.request({"op": "list"})["sessions"])
@@ -155,7 +159,9 @@ def test_stale_commands_are_discarded(zsession, service):
 def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
     # A zenoh publisher undeclared by one thread while another puts on it raises "Already
     # borrowed"; SIGTERM during a run did exactly that. Close races a tight publishing loop.
-    payload = b"\x00" * 7 if bad_payload else encode_measurement(0, 0, START, reference(0.0))
+    # good records follow the k and seq rules (k and seq go up by one), so each one is stepped
+    ref0 = reference(0.0)
+    record = (lambda n: b"\x00" * 7) if bad_payload else (lambda n: encode_measurement(n, n, START, ref0))
     failures: list[BaseException] = []
     with zenoh.open(make_config(mode="peer")) as zsession:
         for attempt in range(40):
@@ -168,8 +174,10 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
                         started: threading.Event = started) -> None:
                 try:
                     started.set()
+                    n = 0
                     while not control_session.closed:
-                        control_session.on_measurement(payload)
+                        control_session.on_measurement(record(n))
+                        n += 1
                 except BaseException as exc:   # noqa: BLE001 - the test reports whatever escaped
                     failures.append(exc)
 
