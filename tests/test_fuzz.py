@@ -28,7 +28,8 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from controller_service.protocol import ERROR_CODES, FLAG_RESET, MEASUREMENT_SIZE, encode_measurement
+from controller_service.protocol import (ERROR_CODES, FLAG_RESET, MEASUREMENT_SIZE, PROTOCOL_VERSION,
+                                         encode_measurement)
 from orchestration.links import InprocLink, ZenohLink, open_zenoh_session
 
 from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop
@@ -140,14 +141,18 @@ _SPECIAL = [math.nan, -math.nan, math.inf, -math.inf, 1e308, -1e308, 1.797693134
             5e-324, -5e-324, 0.0, -0.0, 1e154, 1e200, math.pi / 2, -math.pi / 2]
 _doubles = st.one_of(st.sampled_from(_SPECIAL), st.floats(allow_nan=True, allow_infinity=True),
                      st.floats(-10.0, 10.0))
+# flags and k mostly within the rules (a reset allows any k >= 0), so many records reach the law;
+# the rest break the flags, k or seq rules (bad_flags, bad_k, bad_seq)
 _valid_header_records = st.builds(
-    lambda flags, seq, k, numbers: _MEAS.pack(1, 1, flags, seq, k, *numbers),
-    st.sampled_from([0, FLAG_RESET, 0xFFFF]), st.integers(0, 2**32 - 1), st.integers(-2**63, 2**63 - 1),
+    lambda flags, seq, k, numbers: _MEAS.pack(PROTOCOL_VERSION, 1, flags, seq, k, *numbers),
+    st.sampled_from([0, FLAG_RESET, FLAG_RESET, FLAG_RESET, 0xFFFF]), st.integers(0, 2**32 - 1),
+    st.one_of(st.integers(-2**63, 2**63 - 1), st.integers(0, 2**62), st.integers(0, 2**62)),
     st.lists(_doubles, min_size=12, max_size=12))
 _payloads = st.one_of(
     st.binary(min_size=0, max_size=300),                                     # random length and bytes
     st.binary(min_size=MEASUREMENT_SIZE, max_size=MEASUREMENT_SIZE),         # right length, random bytes
-    st.binary(min_size=MEASUREMENT_SIZE - 2, max_size=MEASUREMENT_SIZE - 2).map(lambda b: b"\x01\x01" + b),
+    st.binary(min_size=MEASUREMENT_SIZE - 2, max_size=MEASUREMENT_SIZE - 2).map(
+        lambda b: bytes([PROTOCOL_VERSION, 1]) + b),
     _valid_header_records,                                                   # NaN, ±inf, 1e308 ...
     _valid_header_records.map(lambda b: b[:-1]),                             # one byte short
 )
@@ -165,10 +170,11 @@ def random_payload(rng: random.Random) -> bytes:
     if kind == 1:
         return rng.randbytes(MEASUREMENT_SIZE)
     if kind == 2:
-        return b"\x01\x01" + rng.randbytes(MEASUREMENT_SIZE - 2)
+        return bytes([PROTOCOL_VERSION, 1]) + rng.randbytes(MEASUREMENT_SIZE - 2)
     numbers = [rng.choice(_SPECIAL) if rng.random() < 0.3 else rng.uniform(-10.0, 10.0) for _ in range(12)]
-    record = _MEAS.pack(1, 1, rng.choice([0, FLAG_RESET, 0xFFFF]), rng.getrandbits(32),
-                        rng.randrange(-2**63, 2**63), *numbers)
+    k = rng.randrange(-2**63, 2**63) if rng.random() < 0.3 else rng.randrange(2**62)
+    record = _MEAS.pack(PROTOCOL_VERSION, 1, rng.choice([0, FLAG_RESET, FLAG_RESET, FLAG_RESET, 0xFFFF]),
+                        rng.getrandbits(32), k, *numbers)
     return record if kind == 3 else record[:rng.randrange(MEASUREMENT_SIZE)]
 
 
@@ -194,15 +200,22 @@ class DataPlaneCampaign:
         self.sent_unknown = 0
         prefix = f"wmr/ctl/{service_id}/session/"
         keys = self.link.keys
+        self.last_stepped_seq: int | None = None   # seq of the last record the session accepted
         self._subs = [
-            session.declare_subscriber(keys.cmd, lambda s: self.counter.add("cmd")),
+            session.declare_subscriber(keys.cmd, self._on_command),
             session.declare_subscriber(f"{prefix}*/err", self._on_error),
         ]
         self._err_key = keys.err
 
+    def _on_command(self, sample) -> None:
+        self.last_stepped_seq = struct.unpack_from("<I", sample.payload.to_bytes(), 4)[0]
+        self.counter.add("cmd")
+
     def _on_error(self, sample) -> None:
         doc = json.loads(sample.payload.to_bytes())
         if str(sample.key_expr) == self._err_key:
+            if doc.get("code") == "law_error":   # accepted by the rules, then the law failed
+                self.last_stepped_seq = doc["seq"]
             self.counter.add("session_err", doc.get("code"))
         elif doc.get("code") == "unknown_session":
             self.counter.add("unknown_err", doc.get("code"))
@@ -280,7 +293,9 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
         assert c["other_err"] == 0
         assert set(c.codes) <= set(ERROR_CODES)
         assert c.codes.get("not_finite", 0) > 100 and c.codes.get("bad_length", 0) > 100
-        assert c["cmd"] - warm_cmd > 100   # huge-but-finite values are stepped, not refused
+        # huge-but-finite values within the rules are stepped, not refused (a command or law_error)
+        assert c["cmd"] - warm_cmd + c.codes.get("law_error", 0) > 50
+        assert all(c.codes.get(code, 0) > 10 for code in ("bad_flags", "bad_k", "bad_seq")), c.codes
         # the service's own counters agree: every payload stepped the law or was counted as an error
         entry = _health(session, service.service_id)["sessions"][campaign.link.sid[:8]]
         assert entry["steps"] + entry["errors"] == campaign.sent_session
@@ -288,8 +303,9 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
         assert rss_after - rss_before < RSS_LIMIT_KB
         # and the fuzzed session itself still answers a valid measurement (law reset) after all that
         commands = c["cmd"]
-        campaign.send(encode_measurement(7, 0, (0.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0),
-                                         FLAG_RESET), None)
+        next_seq = (campaign.last_stepped_seq + 1) & 0xFFFFFFFF   # seq must follow the last accepted one
+        campaign.send(encode_measurement(next_seq, 0, (0.0, 0.0, 0.0, 0.0),
+                                         (0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0), FLAG_RESET), None)
         poll(lambda: c["cmd"] == commands + 1, 5.0, "a command for a valid measurement")
     finally:
         campaign.close()
@@ -297,7 +313,7 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
 
 # -- control plane ------------------------------------------------------------------------------
 
-_VALID_OPEN = {"op": "open", "version": 1, "controller": {"kind": "hc", "gains": {"beta2": 700.0}},
+_VALID_OPEN = {"op": "open", "version": PROTOCOL_VERSION, "client": "fuzz", "controller": {"kind": "hc", "gains": {"beta2": 700.0}},
                "robot": {"l": 0.5, "delta": 0.3, "phi_max": 1.45}, "h": 0.001, "timing": "lockstep"}
 _json_leaves = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
                          st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=20))
@@ -327,7 +343,7 @@ def _dumps(doc) -> bytes:
 
 _bad_opens = st.one_of(
     st.sampled_from([("version",), ("controller",), ("controller", "kind")]).map(lambda p: _mutated(p, ...)),
-    _json.filter(lambda v: v != 1 or isinstance(v, bool)).map(lambda v: _mutated(("version",), v)),
+    _json.filter(lambda v: v != PROTOCOL_VERSION or isinstance(v, bool)).map(lambda v: _mutated(("version",), v)),
     _json.filter(lambda v: not isinstance(v, dict)).map(lambda v: _mutated(("controller",), v)),
     _json.filter(lambda v: v not in ("hc", "fc", "ftc")).map(lambda v: _mutated(("controller", "kind"), v)),
     _not_a_number.filter(lambda v: v is not None).map(lambda v: _mutated(("controller", "gains", "beta2"), v)),

@@ -133,7 +133,7 @@ def test_unknown_session_is_answered_on_its_err_key(zsession, service, healthy):
         documents = collector.wait_for(1)
     finally:
         collector.close()
-    assert documents == [{"code": "unknown_session", "message": f"no open session {sid!r}", "field": "session",
+    assert documents == [{"code": "unknown_session", "message": f"no open session {sid[:8]}…", "field": "session",
                           "seq": 12}]
 
 
@@ -187,7 +187,7 @@ def test_a_flood_of_garbage_is_answered_but_logged_sparingly(zsession, service, 
     assert errors_counted() == 10_000
     assert collector.documents, "no error document arrived at all"
     assert {document["code"] for document in collector.documents} == {"bad_length"}
-    flood_lines = [line for line in service.log_lines if link.sid in line and "bad_length" in line]
+    flood_lines = [line for line in service.log_lines if f"session {link.sid[:8]}:" in line and "bad_length" in line]
     assert 10 <= len(flood_lines) <= 30   # the first 10, then every 1000th
     # The flooded session itself still works.
     with InprocLink() as solo:
@@ -212,7 +212,7 @@ def test_reset_flag_on_a_bad_record_does_not_reset(victim):
 
 
 def _open_request(**overrides) -> dict:
-    request = {"op": "open", "version": 1, "controller": {"kind": "hc", "gains": None},
+    request = {"op": "open", "version": PROTOCOL_VERSION, "client": "c" * 32, "controller": {"kind": "hc", "gains": None},
                "robot": {"l": 0.5, "delta": 0.3, "phi_max": 1.45}, "h": 0.001, "timing": "lockstep"}
     request.update(overrides)
     return request
@@ -222,9 +222,15 @@ BAD_CONTROL = [
     ("not_json", b"{not json", "bad_request", None),
     ("not_utf8", b"\xff\xfe", "bad_request", None),
     ("array", b"[1, 2]", "bad_request", None),
-    ("no_op", json.dumps({"version": 1}), "bad_request", "op"),
+    ("no_op", json.dumps({"version": PROTOCOL_VERSION}), "bad_request", "op"),
     ("unknown_op", json.dumps({"op": "explode"}), "bad_request", "op"),
-    ("bad_version", json.dumps(_open_request(version=2)), "bad_version", "version"),
+    ("bad_version", json.dumps(_open_request(version=PROTOCOL_VERSION + 1)), "bad_version", "version"),
+    ("version_1", json.dumps(_open_request(version=1)), "bad_version", "version"),
+    ("unknown_open_field", json.dumps(_open_request(extra=1)), "bad_field", "extra"),
+    ("unknown_list_field", json.dumps({"op": "list", "verbose": True}), "bad_field", "verbose"),
+    ("no_client", json.dumps({k: v for k, v in _open_request().items() if k != "client"}), "bad_field", "client"),
+    ("bad_client_id", json.dumps(_open_request(client="a/b")), "bad_field", "client"),
+    ("client_without_token", json.dumps(_open_request(client="f" * 32)), "bad_field", "client"),
     ("no_version", json.dumps({k: v for k, v in _open_request().items() if k != "version"}), "bad_version", "version"),
     ("bad_gain", json.dumps(_open_request(controller={"kind": "hc", "gains": {"beta2": -1.0}})),
      "bad_field", "controller.gains.beta2"),
@@ -271,6 +277,79 @@ def test_link_open_raises_link_error_naming_the_field(zsession, service, healthy
         InprocLink().open(kind="hc", gains={"beta2": -1.0}, geometry=GEOMETRY, h=H)
 
 
+# -- the k, seq and flags rules (docs/protocol.md §4.1) ------------------------------------------
+
+def _record(seq: int, k: int, flags: int = 0) -> bytes:
+    return struct.pack("<BBHIq12d", PROTOCOL_VERSION, MEASUREMENT, flags, seq, k, *Q, *REF)
+
+
+RULE_BREAKS = [
+    ("unknown_flag_bits", [_record(1, 0, 0xFFFE)], "bad_flags", "flags"),
+    ("reset_plus_unknown_bit", [_record(1, 0), _record(2, 1, FLAG_RESET | 0x8000)], "bad_flags", "flags"),
+    ("negative_k_first", [_record(1, -5)], "bad_k", "k"),
+    ("negative_k_with_reset", [_record(1, 0), _record(2, -1, FLAG_RESET)], "bad_k", "k"),
+    ("k_jump", [_record(1, 0), _record(2, 999_999)], "bad_k", "k"),
+    ("k_repeated", [_record(1, 7), _record(2, 7)], "bad_k", "k"),
+    ("k_backwards", [_record(1, 7), _record(2, 8), _record(3, 7)], "bad_k", "k"),
+    ("seq_repeated", [_record(5, 0), _record(5, 1)], "bad_seq", "seq"),
+    ("seq_backwards", [_record(5, 0), _record(4, 1)], "bad_seq", "seq"),
+    ("seq_half_the_circle_ahead", [_record(5, 0), _record(5 + 2**31, 1)], "bad_seq", "seq"),
+]
+
+RULE_KEEPERS = [
+    ("first_k_anywhere", [_record(1, 12_345)]),
+    ("reset_restarts_k", [_record(1, 0), _record(2, 1), _record(3, 0, FLAG_RESET), _record(4, 1)]),
+    ("reset_jumps_k", [_record(1, 0), _record(2, 500, FLAG_RESET)]),
+    ("seq_gap", [_record(1, 0), _record(10, 1)]),
+    ("seq_wraps", [_record(2**32 - 1, 0), _record(0, 1), _record(1, 2)]),
+]
+
+
+class _Commands:
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.seqs: list[int] = []
+        self._subscriber = session.declare_subscriber(key, lambda s: self.seqs.append(
+            struct.unpack_from("<I", s.payload.to_bytes(), 4)[0]))
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+@pytest.mark.parametrize("name, records, code, field", RULE_BREAKS, ids=[case[0] for case in RULE_BREAKS])
+def test_a_measurement_breaking_a_rule_is_refused_and_not_stepped(zsession, victim, name, records, code, field):
+    link, publisher, collector = victim
+    commands = _Commands(zsession, link.keys.cmd)
+    try:
+        for record in records[:-1]:
+            publisher.put(record)
+            seq = struct.unpack_from("<I", record, 4)[0]
+            assert wait_until(lambda: seq in commands.seqs), (name, commands.seqs, collector.documents)
+        publisher.put(records[-1])
+        documents = collector.wait_for(1)
+        assert [(d["code"], d.get("field"), d.get("seq")) for d in documents] == [
+            (code, field, struct.unpack_from("<I", records[-1], 4)[0])]
+        assert len(commands.seqs) == len(records) - 1   # no command for the refused record
+    finally:
+        commands.close()
+    # refused, not stepped: the session's step count is that of the accepted records
+    assert link.request({"op": "health"})["sessions"][link.sid[:8]]["steps"] == len(records) - 1
+
+
+@pytest.mark.parametrize("name, records", RULE_KEEPERS, ids=[case[0] for case in RULE_KEEPERS])
+def test_measurements_within_the_rules_are_all_answered(zsession, victim, name, records):
+    link, publisher, collector = victim
+    commands = _Commands(zsession, link.keys.cmd)
+    try:
+        for record in records:
+            publisher.put(record)
+        expected = [struct.unpack_from("<I", record, 4)[0] for record in records]
+        assert wait_until(lambda: len(commands.seqs) == len(records)), (commands.seqs, collector.documents)
+        assert commands.seqs == expected
+        assert collector.documents == []
+    finally:
+        commands.close()
+
+
 def test_zz_healthy_session_was_unaffected(healthy):
     """Runs last in this module: the background session ended bit-identical to a solo run."""
     thread, stop, outcome = healthy
@@ -299,3 +378,4 @@ def test_a_non_finite_command_is_never_published_and_reset_recovers(zsession, se
         fresh = InprocLink()
         fresh.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         assert (v1, v2) == fresh.step(0, START, reference_at(0))[:2]
+

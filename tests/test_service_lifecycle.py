@@ -84,7 +84,7 @@ def test_sigterm_during_a_run_closes_sessions_and_exits_0():
     assert isinstance(outcome["error"], (ControllerLost, ControllerTimeout))
     log = service.output()
     for sid in sids:
-        assert f"session closed sid={sid} reason=shutdown" in log
+        assert f"session closed session={sid[:8]} reason=shutdown" in log
     assert "received SIGTERM" in log and "wmr-controller stopped" in log
 
 
