@@ -1,0 +1,305 @@
+"""Session lifetime on the controller service: a session ends with its client, or when idle.
+
+docs/protocol.md §2.6: a session ends on ``close``, when the liveliness token of the client
+that opened it vanishes (its process died, it undeclared the token, the network parted for
+longer than the Zenoh lease), or after ``--idle-timeout`` s without a record on its meas key.
+These tests watch the service from outside: its ``list``/``health`` replies, its log, its
+threads and RSS (``/proc/PID/status``), and its per-session subscribers in the Zenoh admin
+space (``@/<zid>/peer/subscriber/<key>``, enabled for these services by a ``--config`` file).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import secrets
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+import zenoh
+
+from controller_service.protocol import PROTOCOL_VERSION, ServiceKeys, encode_measurement
+from orchestration.links import ZenohLink, open_zenoh_session
+
+from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
+
+ADMIN_SPACE = '{ adminspace: { enabled: true, permissions: { read: true, write: false } } }'
+#: Zenoh 1.10.2 keeps ~3 KB of native memory per subscriber declared (and undeclared) on a fresh
+#: key while a peer is connected, on each side (measured with bare zenoh; cf. eclipse-zenoh/zenoh
+#: #1518). A session declares three such keys on the service (its meas subscriber, the client's
+#: cmd and err subscribers): ~7 KB per session measured, so the bound is per session, not flat.
+RSS_GROWTH_LIMIT_KB = 12 * 1024
+CYCLES = 1000
+#: the documented bound (docs/protocol.md §2.6) for a client whose process dies on this host
+CLIENT_GONE_BOUND_S = 2.0
+
+
+#: how long Zenoh's runtime keeps an idle pool thread it grew for a new transport (measured ~10 s)
+ZENOH_POOL_IDLE_S = 20.0
+
+
+def python_threads(pid: int) -> int:
+    """Threads of ``pid`` named ``python``: the interpreter's own (Zenoh's are rx-N, tx-N, net-N ...)."""
+    names = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/comm", encoding="utf-8") as comm:
+                names.append(comm.read().strip())
+        except FileNotFoundError:
+            pass   # the thread ended meanwhile
+    return names.count("python")
+
+
+def proc_status(pid: int, field: str) -> int:
+    """An integer field of ``/proc/PID/status`` (``Threads``, ``VmRSS`` in kB)."""
+    with open(f"/proc/{pid}/status", encoding="ascii") as status:
+        for line in status:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise AssertionError(f"no {field} in /proc/{pid}/status")
+
+
+@pytest.fixture(scope="module")
+def admin_config(tmp_path_factory):
+    path = tmp_path_factory.mktemp("zenoh") / "admin.json5"
+    path.write_text(ADMIN_SPACE)
+    return str(path)
+
+
+def session_subscribers(session: zenoh.Session, service_id: str) -> set[str]:
+    """The sids with a subscriber on their exact meas key, as the Zenoh admin space lists them."""
+    sids = set()
+    pattern = re.compile(rf"/subscriber/wmr/ctl/{re.escape(service_id)}/session/([0-9a-f]{{32}})/meas$")
+    for reply in session.get("@/**", timeout=2.0):
+        if reply.ok is not None:
+            match = pattern.search(str(reply.ok.key_expr))
+            if match:
+                sids.add(match.group(1))
+    return sids
+
+
+def open_tags(session: zenoh.Session, service_id: str) -> set[str]:
+    link = ZenohLink(session, service_id)
+    return {entry["tag"] for entry in link.request({"op": "list"})["sessions"]}
+
+
+class RawClient:
+    """Opens sessions by hand (token, open, one step) and abandons them without ``close``."""
+
+    def __init__(self, session: zenoh.Session, service_id: str) -> None:
+        self.session = session
+        self.keys = ServiceKeys(service_id)
+
+    def open(self, client_id: str) -> dict:
+        request = {"op": "open", "version": PROTOCOL_VERSION, "client": client_id,
+                   "controller": {"kind": "fc"}, "timing": "lockstep"}
+        for reply in self.session.get(self.keys.control, payload=json.dumps(request), timeout=5.0):
+            if reply.ok is not None:
+                answer = json.loads(reply.ok.payload.to_bytes())
+                assert answer["ok"], answer
+                return answer
+        raise AssertionError("no reply to open")
+
+    def one_step(self, keys: dict) -> None:
+        commands = self.session.declare_subscriber(keys["cmd"], zenoh.handlers.FifoChannel(4))
+        try:
+            self.session.put(keys["meas"], encode_measurement(1, 0, START, reference(0.0)))
+            assert commands.recv() is not None
+        finally:
+            commands.undeclare()
+
+
+def test_sigkilled_client_frees_its_session_subscriber_and_threads(admin_config):
+    with running_service(extra_args=["--config", admin_config, "--idle-timeout", "60"]) as service, \
+            open_zenoh_session(client_config(service.endpoint)) as session:
+        # warm-up: thread pools that grow on first use, then the baseline
+        for _ in range(3):
+            with ZenohLink(session, service.service_id) as link:
+                link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+                closed_loop(link, 20)
+        assert wait_until(lambda: not open_tags(session, service.service_id))
+        time.sleep(0.5)
+        threads_before = proc_status(service.pid, "Threads")
+        python_before = python_threads(service.pid)
+        script = textwrap.dedent(f"""
+            import sys
+            from controller_service.zenoh_config import make_config
+            from orchestration.links import ZenohLink, open_zenoh_session
+            sys.path.insert(0, {os.path.dirname(__file__)!r})
+            from _zenoh_helpers import GEOMETRY, H, START, reference
+            with open_zenoh_session(make_config(mode="peer", connect=[{service.endpoint!r}])) as z:
+                link = ZenohLink(z, {service.service_id!r})
+                link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+                print(link.sid, flush=True)
+                k = 0
+                while True:
+                    link.step(k, START, reference(k * H))
+                    k += 1
+        """)
+        client = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                                  env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+        try:
+            sid = client.stdout.readline().strip()
+            assert re.fullmatch(r"[0-9a-f]{32}", sid), sid
+            tag = sid[:8]
+            health = ZenohLink(session, service.service_id)
+            assert wait_until(lambda: health.request({"op": "health"})["sessions"].get(tag, {}).get("steps", 0) > 100)
+            assert sid in session_subscribers(session, service.service_id)
+            threads_during = proc_status(service.pid, "Threads")
+            client.send_signal(signal.SIGKILL)
+            killed_at = time.monotonic()
+            client.wait()
+        finally:
+            if client.poll() is None:
+                client.kill()
+                client.wait()
+        assert wait_until(lambda: tag not in open_tags(session, service.service_id), timeout=10, interval=0.01)
+        freed_after = time.monotonic() - killed_at
+        # the session's own thread (its subscriber's handler) goes with the session
+        assert wait_until(lambda: python_threads(service.pid) <= python_before, timeout=CLIENT_GONE_BOUND_S)
+        assert sid not in session_subscribers(session, service.service_id)
+        assert wait_until(lambda: f"session closed session={tag} reason=client_gone" in service.output())
+        # Zenoh's runtime grew pool threads (rx-N, net-N, acc-N) for the client's transport;
+        # it keeps idle ones ~10 s, then the total is back too
+        assert wait_until(lambda: proc_status(service.pid, "Threads") <= threads_before, timeout=ZENOH_POOL_IDLE_S)
+        print(f"session freed {freed_after * 1e3:.0f} ms after SIGKILL; threads {threads_before} -> "
+              f"{threads_during} -> {proc_status(service.pid, 'Threads')} (Python {python_before})")
+        assert threads_during > threads_before   # the session really had a thread of its own
+        assert freed_after < CLIENT_GONE_BOUND_S
+
+
+def test_an_idle_session_is_closed_after_the_idle_timeout_and_then_unknown(admin_config):
+    with running_service(extra_args=["--config", admin_config, "--idle-timeout", "1.5"]) as service, \
+            open_zenoh_session(client_config(service.endpoint)) as session:
+        raw = RawClient(session, service.service_id)
+        client_id = secrets.token_hex(16)
+        token = session.liveliness().declare_token(raw.keys.client(client_id))   # the client stays alive
+        try:
+            answer = raw.open(client_id)
+            raw.one_step(answer["keys"])
+            sid, tag = answer["session"], answer["session"][:8]
+            entry = next(e for e in ZenohLink(session, service.service_id).request({"op": "list"})["sessions"]
+                         if e["tag"] == tag)
+            assert 0 <= entry["idle_s"] < 1.5
+            assert wait_until(lambda: tag not in open_tags(session, service.service_id), timeout=10)
+            assert sid not in session_subscribers(session, service.service_id)
+            line = next(line for line in service.log_lines if f"session closed session={tag} reason=idle" in line)
+            idle_s = float(re.search(r"idle_s=([0-9.]+)", line).group(1))
+            assert 1.5 <= idle_s < 1.5 + 1.0
+            # an idle-closed session has no grace period: its next record is unknown at once
+            documents = []
+            errors = session.declare_subscriber(answer["keys"]["err"],
+                                                lambda s: documents.append(json.loads(s.payload.to_bytes())))
+            session.put(answer["keys"]["meas"], encode_measurement(2, 1, START, reference(H)))
+            assert wait_until(lambda: documents, timeout=5)
+            errors.undeclare()
+            assert [(d["code"], d["seq"]) for d in documents] == [("unknown_session", 2)]
+        finally:
+            token.undeclare()
+
+
+def test_a_thousand_abandoned_sessions_leave_rss_and_threads_flat(admin_config):
+    # Half the cycles abandon the session by undeclaring the client token (as a client that
+    # exits), half keep the token and just stop sending (a hung client: the idle timeout).
+    with running_service(extra_args=["--config", admin_config, "--idle-timeout", "0.5"]) as service, \
+            open_zenoh_session(client_config(service.endpoint)) as session:
+        raw = RawClient(session, service.service_id)
+        hung_tokens = []
+
+        def cycles(n: int) -> None:
+            for i in range(n):
+                client_id = secrets.token_hex(16)
+                token = session.liveliness().declare_token(raw.keys.client(client_id))
+                raw.one_step(raw.open(client_id)["keys"])
+                if i % 2:
+                    hung_tokens.append(token)
+                else:
+                    token.undeclare()
+
+        def all_freed() -> bool:
+            return not open_tags(session, service.service_id)
+
+        cycles(100)   # warm-up: allocator pools, key caches, Zenoh threads
+        assert wait_until(all_freed, timeout=10)
+        for token in hung_tokens:
+            token.undeclare()
+        hung_tokens.clear()
+        time.sleep(1.0)
+        rss_before = proc_status(service.pid, "VmRSS")
+        threads_before = proc_status(service.pid, "Threads")
+        started = time.monotonic()
+        cycles(CYCLES)
+        elapsed = time.monotonic() - started
+        assert wait_until(all_freed, timeout=10)
+        for token in hung_tokens:
+            token.undeclare()
+        time.sleep(1.0)
+        rss_after = proc_status(service.pid, "VmRSS")
+        assert wait_until(lambda: proc_status(service.pid, "Threads") <= threads_before, timeout=5)
+        threads_after = proc_status(service.pid, "Threads")
+        log = service.output()
+        closed_gone, closed_idle = log.count("reason=client_gone"), log.count("reason=idle")
+        print(f"{CYCLES} open-and-abandon cycles in {elapsed:.1f} s: RSS {rss_before} -> {rss_after} kB "
+              f"({(rss_after - rss_before) / CYCLES:.1f} kB per session), "
+              f"threads {threads_before} -> {threads_after}; closed client_gone {closed_gone}, idle {closed_idle}")
+        assert closed_gone >= (CYCLES + 100) // 2 and closed_idle >= (CYCLES + 100) // 2
+        assert not session_subscribers(session, service.service_id)
+        assert rss_after - rss_before < RSS_GROWTH_LIMIT_KB
+        assert service.process.poll() is None
+
+
+def test_the_service_log_never_holds_a_full_session_id():
+    """Normal, failing, abandoned, idle and real-time sessions: the log shows tags only."""
+    sids = []
+    with running_service(extra_args=["--idle-timeout", "1", "--log-level", "DEBUG"]) as service, \
+            open_zenoh_session(client_config(service.endpoint)) as session:
+        with ZenohLink(session, service.service_id) as link:   # normal
+            link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+            closed_loop(link, 50)
+            sids.append(link.sid)
+        with ZenohLink(session, service.service_id) as link:   # failing: every kind of bad record
+            link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+            sids.append(link.sid)
+            for payload in (b"x", encode_measurement(1, -5, START, reference(0.0)),
+                            encode_measurement(2, 0, (math.nan,) * 4, reference(0.0)),
+                            encode_measurement(3, 0, START, reference(0.0), flags=0xFFFE),
+                            encode_measurement(4, 0, (1e308, -1e308, 1e308, 0.0), reference(0.0))):
+                session.put(link.keys.meas, payload)
+            time.sleep(0.3)
+            link.request({"op": "close", "session": "0" * 32})
+        raw = RawClient(session, service.service_id)
+        for keep_token in (False, True):   # abandoned: client gone, then hung (idle)
+            client_id = secrets.token_hex(16)
+            token = session.liveliness().declare_token(raw.keys.client(client_id))
+            answer = raw.open(client_id)
+            sids.append(answer["session"])
+            raw.one_step(answer["keys"])
+            if not keep_token:
+                token.undeclare()
+            else:
+                assert wait_until(lambda: f"session={answer['session'][:8]} reason=idle" in service.output(),
+                                  timeout=10)
+                token.undeclare()
+        link = ZenohLink(session, service.service_id)   # real time, then an unknown-session record
+        link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H, timing="realtime")
+        sids.append(link.sid)
+        for k in range(50):
+            link.publish(k, START, reference(k * H))
+            time.sleep(0.002)
+        link.close()
+        time.sleep(0.6)
+        session.put(f"wmr/ctl/{service.service_id}/session/{sids[0]}/meas", encode_measurement(9, 0, START,
+                                                                                                reference(0.0)))
+        assert wait_until(lambda: "measurement for unknown session" in service.output())
+        assert service.stop() == 0
+    log = service.output()
+    assert all(f"session opened session={sid[:8]}" in log for sid in sids), log
+    assert "bad_k" in log and "bad_flags" in log and "law_error" in log and "reason=idle" in log
+    full_ids = re.findall(r"(?<![0-9a-f])[0-9a-f]{32}(?![0-9a-f])", log)
+    assert full_ids == [], f"full 32-hex ids in the service log: {full_ids}"
