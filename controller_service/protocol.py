@@ -26,7 +26,7 @@ __all__ = [
 ]
 
 #: Version 2 (2026-12-16): the rules on k, seq and flags, the client liveliness token and the
-#: idle timeout; a version-1 open is refused with ``bad_version`` (docs/protocol.md §7).
+#: idle timeout; a version-1 open is refused with ``bad_version`` (docs/protocol.md §1).
 PROTOCOL_VERSION = 2
 KEY_PREFIX = "wmr/ctl"
 

@@ -109,7 +109,7 @@ class ControllerService:
         # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
         # every UNKNOWN_SCAN_PERIOD. Routing the data plane itself through this wildcard with a
         # Python callback (as before) cost 0.08-0.15 of the lockstep/ping-pong ratio;
-        # docs/protocol.md §5.
+        # docs/protocol.md §9.
         self._catch_all = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas",
                                                      zenoh.handlers.RingChannel(UNKNOWN_RING))
         self._stop_scan = threading.Event()

@@ -1,6 +1,6 @@
 """One control session of the controller service: a law, its data-plane publishers, statistics.
 
-Two timings (``docs/protocol.md`` §4):
+Two timings (``docs/protocol.md`` §6):
 
 * :class:`LockstepSession` steps the law once per measurement, in its subscriber's callback,
   and answers with one command carrying the measurement's ``seq``. It is deterministic:
@@ -214,7 +214,7 @@ class ControlSession(ABC):
         self.opened_at = time.monotonic()
         # perf_counter_ns() of the last record on the meas key (or of the open): the idle clock
         self.last_activity_ns = time.perf_counter_ns()
-        # the k and seq rules (docs/protocol.md §4.1): None until the first accepted measurement
+        # the k and seq rules (docs/protocol.md §6.1): None until the first accepted measurement
         self._next_k: int | None = None
         self._last_seq: int | None = None
         self.closed = False
@@ -241,7 +241,7 @@ class ControlSession(ABC):
                 return
             self._started = True
             # zenoh-python's default handler: the callback runs on a Python thread of its own
-            # (one per subscriber), not on the Zenoh receive thread; docs/protocol.md §5.
+            # (one per subscriber), not on the Zenoh receive thread; docs/protocol.md §9.
             self._measurements = self._zenoh.declare_subscriber(self.keys.meas, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -313,7 +313,7 @@ class ControlSession(ABC):
             return None
 
     def _breaks_rules(self, measurement: Measurement, *, contiguous: bool) -> bool:
-        """Report a measurement that breaks the flags, k or seq rules (docs/protocol.md §4.1).
+        """Report a measurement that breaks the flags, k or seq rules (docs/protocol.md §6.1).
 
         Called only when the inline check of the hot path failed (and for the first
         measurement). ``contiguous``: lockstep, where k must be the previous k + 1; in real time

@@ -277,7 +277,7 @@ def test_link_open_raises_link_error_naming_the_field(zsession, service, healthy
         InprocLink().open(kind="hc", gains={"beta2": -1.0}, geometry=GEOMETRY, h=H)
 
 
-# -- the k, seq and flags rules (docs/protocol.md §4.1) ------------------------------------------
+# -- the k, seq and flags rules (docs/protocol.md §6.1) ------------------------------------------
 
 def _record(seq: int, k: int, flags: int = 0) -> bytes:
     return struct.pack("<BBHIq12d", PROTOCOL_VERSION, MEASUREMENT, flags, seq, k, *Q, *REF)

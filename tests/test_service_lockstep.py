@@ -90,7 +90,7 @@ def test_reset_flag_makes_the_law_behave_as_fresh(zsession, service):
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         before = closed_loop(link, 500)
         after_reset = closed_loop(link, 300, reset_at=0)   # a reset may restart k anywhere (here 0)
-        # no reset: k must go on from 300 (docs/protocol.md §4.1), and the law's state carries on
+        # no reset: k must go on from 300 (docs/protocol.md §6.1), and the law's state carries on
         again = closed_loop(link, 300, k0=300)
     assert bits(after_reset) == bits(fresh)
     assert bits(before[:300]) == bits(fresh)

@@ -1,6 +1,6 @@
 """Session lifetime on the controller service: a session ends with its client, or when idle.
 
-docs/protocol.md §2.6: a session ends on ``close``, when the liveliness token of the client
+docs/protocol.md §4.6: a session ends on ``close``, when the liveliness token of the client
 that opened it vanishes (its process died, it undeclared the token, the network parted for
 longer than the Zenoh lease), or after ``--idle-timeout`` s without a record on its meas key.
 These tests watch the service from outside: its ``list``/``health`` replies, its log, its
@@ -36,7 +36,7 @@ ADMIN_SPACE = '{ adminspace: { enabled: true, permissions: { read: true, write: 
 #: cmd and err subscribers): ~7 KB per session measured, so the bound is per session, not flat.
 RSS_GROWTH_LIMIT_KB = 12 * 1024
 CYCLES = 1000
-#: the documented bound (docs/protocol.md §2.6) for a client whose process dies on this host
+#: the documented bound (docs/protocol.md §4.6) for a client whose process dies on this host
 CLIENT_GONE_BOUND_S = 2.0
 
 

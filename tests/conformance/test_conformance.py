@@ -1,0 +1,426 @@
+"""Every rule of docs/protocol.md, checked against a real service subprocess by the minimal client.
+
+Each test names the section of the doc it checks. Nothing here imports the project: the
+service is a subprocess (conftest.py), the client is ``wmr_client.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import secrets
+import struct
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from service_process import IDLE_TIMEOUT, ServiceProcess
+from wmr_client import (DIAGNOSTICS, FLAG_RESET, MEASUREMENT, PREFIX, VERSION, Client, Command, ControlError,
+                        ErrorDocument, encode_measurement, plant_step, reference, zenoh_config)
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
+H = 0.001
+Q0 = (-2.0, -1.0, math.atan(math.pi), 0.0)
+#: §4.3: a closed session's records go unanswered for this long, then are unknown_session
+CLOSED_GRACE = 0.5
+#: §4.6: the bound within which a session whose client token vanished is closed (same host)
+CLIENT_GONE_BOUND = 2.0
+
+
+def documented_error_codes() -> set[str]:
+    """The codes of the error-code table of §7 of the doc."""
+    text = DOC.read_text(encoding="utf-8")
+    section = text[text.index("## 7. Error codes"):]
+    section = section[:section.index("\n## ", 1)]
+    return set(re.findall(r"^\| `([a-z_]+)` \|", section, flags=re.M))
+
+
+def run(session, steps: int, k0: int = 0, q0=Q0, flags_at: dict | None = None) -> list[Command]:
+    """A closed loop of lockstep steps; every answer must be a command."""
+    q, commands = q0, []
+    for k in range(k0, k0 + steps):
+        answer = session.step(k, q, reference(k * H), (flags_at or {}).get(k, 0))
+        assert isinstance(answer, Command), answer
+        commands.append(answer)
+        q = plant_step(q, answer.v, H)
+    return commands
+
+
+def bits(commands: list[Command]) -> bytes:
+    return b"".join(c.bits() for c in commands)
+
+
+# -- §4 control plane -------------------------------------------------------------------------------
+
+def test_open_reply_names_the_session_and_its_keys(client, service):
+    session = client.open("hc")
+    reply = session.reply
+    assert reply["ok"] is True and reply["version"] == VERSION
+    assert re.fullmatch(r"[0-9a-f]{32}", reply["session"])
+    base = f"{PREFIX}/{service.service_id}/session/{reply['session']}"
+    assert reply["keys"] == {"meas": f"{base}/meas", "cmd": f"{base}/cmd", "err": f"{base}/err"}
+    assert session.close() == {"ok": True, "session": reply["session"]}
+
+
+def test_list_and_health_show_the_tag_idle_time_and_never_the_full_id(client):
+    session = client.open("ftc")
+    run(session, 25)
+    listing = client.request({"op": "list"})
+    health = client.request({"op": "health"})
+    tag = session.sid[:8]
+    entry = next(e for e in listing["sessions"] if e["tag"] == tag)
+    assert entry["kind"] == "ftc" and entry["timing"] == "lockstep" and entry["steps"] == 25
+    assert 0 <= entry["idle_s"] < IDLE_TIMEOUT
+    report = health["sessions"][tag]
+    assert report["steps"] == 25 and report["errors"] == 0 and report["idle_s"] >= 0 and report["age_s"] > 0
+    assert health["ok"] and health["service"] and health["open_sessions"] >= 1 and health["uptime_s"] > 0
+    assert session.sid not in json.dumps(listing) + json.dumps(health)
+    session.close()
+
+
+BAD_REQUESTS = [
+    ("not_json", b"{oops", "bad_request", None),
+    ("not_an_object", b"[1]", "bad_request", None),
+    ("unknown_op", {"op": "explode"}, "bad_request", "op"),
+    ("version_1", {"op": "open", "version": 1}, "bad_version", "version"),
+    ("version_missing", {"op": "open"}, "bad_version", "version"),
+    ("unknown_open_field", {"op": "open", "version": VERSION, "extra": 1}, "bad_field", "extra"),
+    ("unknown_list_field", {"op": "list", "extra": 1}, "bad_field", "extra"),
+    ("unknown_health_field", {"op": "health", "x": None}, "bad_field", "x"),
+    ("unknown_close_field", {"op": "close", "session": "0" * 32, "force": True}, "bad_field", "force"),
+    ("no_controller", {"op": "open", "version": VERSION}, "bad_field", "controller"),
+    ("unknown_kind", {"op": "open", "version": VERSION, "controller": {"kind": "pid"}}, "bad_field",
+     "controller.kind"),
+    ("unknown_gain", {"op": "open", "version": VERSION, "controller": {"kind": "hc", "gains": {"kp1": 1.0}}},
+     "bad_field", "controller.gains.kp1"),
+    ("gain_not_positive", {"op": "open", "version": VERSION, "controller": {"kind": "fc", "gains": {"kp1": 0}}},
+     "bad_field", "controller.gains.kp1"),
+    ("robot_l", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "robot": {"l": 0}},
+     "bad_field", "robot.l"),
+    ("robot_delta", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "robot": {"delta": 0}},
+     "bad_field", "robot.delta"),
+    ("h", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "h": -1}, "bad_field", "h"),
+    ("timing", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "timing": "soon"},
+     "bad_field", "timing"),
+    ("period", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "timing": "realtime",
+                "period": 5}, "bad_field", "period"),
+    ("no_client", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}}, "bad_field", "client"),
+    ("client_chars", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "client": "a/b"},
+     "bad_field", "client"),
+    ("client_without_token", {"op": "open", "version": VERSION, "controller": {"kind": "hc"},
+                              "client": "nobody" + secrets.token_hex(8)}, "bad_field", "client"),
+    ("close_unknown", {"op": "close", "session": "0" * 32}, "unknown_session", "session"),
+]
+
+
+@pytest.mark.parametrize("name, document, code, field", BAD_REQUESTS, ids=[case[0] for case in BAD_REQUESTS])
+def test_a_bad_request_gets_one_ok_false_reply_naming_code_and_field(client, name, document, code, field):
+    reply = client.request(document)   # §4.1: an ordinary reply, never a Zenoh error reply
+    assert reply["ok"] is False
+    assert reply["error"]["code"] == code and reply["error"].get("field") == field
+    assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
+
+
+def test_a_version_1_open_is_told_why(client):
+    reply = client.request({"op": "open", "version": 1, "controller": {"kind": "hc"}})
+    assert reply["error"]["code"] == "bad_version" and "client" in reply["error"]["message"]
+
+
+# -- §8 laws: gain names and defaults -----------------------------------------------------------------
+
+DOCUMENTED_DEFAULTS = {   # §8, copied from the doc's table
+    "hc": {"ko1": 100.0, "ko2": 100.0, "lo1": 1.0, "lo2": 1.0, "beta2": 700.0, "beta3": 300.0,
+           "beta5": 1200.0, "beta6": 300.0},
+    "fc": {"ka1": 15.0, "kv1": 75.0, "kp1": 125.0, "ka2": 15.0, "kv2": 75.0, "kp2": 125.0, "xi1_min": 0.05},
+    "ftc": {"k1": 3.0, "k2": 3.0, "k3": 3.0, "k4": 5.0, "alpha": 0.75, "theta_max": 1.5, "w1_min": 0.05},
+}
+#: §5.2: the diagnostics each law defines (the others are NaN)
+DEFINED_DIAGNOSTICS = {"hc": set(DIAGNOSTICS), "fc": {"u1", "u2"}, "ftc": {"u1", "u2"}}
+
+
+@pytest.mark.parametrize("kind", sorted(DOCUMENTED_DEFAULTS))
+def test_the_documented_defaults_are_the_defaults_and_diagnostics_are_as_documented(client, kind):
+    implicit = client.open(kind)
+    explicit = client.open(kind, gains=DOCUMENTED_DEFAULTS[kind], robot={"l": 0.5, "delta": 0.3, "phi_max": 1.45},
+                           h=H, timing="lockstep")
+    a, b = run(implicit, 300), run(explicit, 300)
+    assert bits(a) == bits(b)   # §6.2: deterministic; and the defaults are what the doc says
+    for command in a:
+        assert command.version == VERSION and command.kind == 2 and command.status == 0
+        defined = {name for name, value in zip(DIAGNOSTICS, command.diagnostics) if not math.isnan(value)}
+        assert defined == DEFINED_DIAGNOSTICS[kind]
+    other = client.open(kind, gains={next(iter(DOCUMENTED_DEFAULTS[kind])): 2.0})
+    assert bits(run(other, 300)) != bits(a)   # a gain really changes the law
+    for session in (implicit, explicit, other):
+        session.close()
+
+
+def test_delta_is_part_of_the_law(client):
+    near, far = client.open("hc", robot={"delta": 0.3}), client.open("hc", robot={"delta": 0.6})
+    assert bits(run(near, 50)) != bits(run(far, 50))
+    near.close(), far.close()
+
+
+# -- §6 lockstep ----------------------------------------------------------------------------------------
+
+def test_a_command_echoes_seq_and_k_and_the_first_step_needs_no_reset(client):
+    session = client.open("hc")
+    seq = session.send(41, Q0, reference(41 * H), seq=1000)   # any k >= 0, any seq to start
+    command = session.answer(seq)
+    assert isinstance(command, Command) and (command.seq, command.k) == (1000, 41)
+    assert all(math.isfinite(v) for v in command.v)
+    session.close()
+
+
+def test_reset_makes_the_law_fresh_and_may_restart_k(client):
+    fresh = run(client.open("hc"), 100)
+    session = client.open("hc")
+    run(session, 250)
+    again = run(session, 100, k0=0, flags_at={0: FLAG_RESET})
+    assert bits(again) == bits(fresh)
+
+
+def test_measurements_are_answered_in_arrival_order(client):
+    session = client.open("fc")
+    seqs = [session.send(k, Q0, reference(k * H)) for k in range(5)]   # pipelined (§6.2 says: don't)
+    answers = [session.answer(seq) for seq in seqs]
+    assert [(a.seq, a.k) for a in answers] == list(zip(seqs, range(5)))
+    session.close()
+
+
+def test_commands_are_not_stored_for_a_late_subscriber(client, zsession):
+    # §3.3: why the cmd subscriber must exist before the first measurement
+    client.declare_token()
+    reply = client.request({"op": "open", "version": VERSION, "client": client.client_id,
+                            "controller": {"kind": "hc"}})
+    keys = reply["keys"]
+    zsession.put(keys["meas"], encode_measurement(1, 0, Q0, reference(0.0)))
+    time.sleep(0.3)
+    got: list[bytes] = []
+    sub = zsession.declare_subscriber(keys["cmd"], lambda s: got.append(s.payload.to_bytes()))
+    time.sleep(0.3)
+    assert got == []
+    zsession.put(keys["meas"], encode_measurement(2, 1, Q0, reference(H)))   # k = 1: k = 0 was stepped
+    deadline = time.monotonic() + 5
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.undeclare()
+    assert [Command.decode(p).k for p in got] == [1]
+    client.request({"op": "close", "session": reply["session"]})
+
+
+# -- §5, §6.1, §7: every error code ---------------------------------------------------------------------
+
+def _record(**fields) -> bytes:
+    values = {"version": VERSION, "kind": MEASUREMENT, "flags": 0, "seq": 7, "k": 0, "q": Q0,
+              "ref": reference(0.0), **fields}
+    return struct.pack("<BBHIq4d8d", values["version"], values["kind"], values["flags"], values["seq"],
+                       values["k"], *values["q"], *values["ref"])
+
+
+def _data_error(session, payload: bytes) -> ErrorDocument:
+    session.send_raw(payload)
+    return session.next_error()
+
+
+def _code_on_session(kind: str, before: list[bytes], payload: bytes):
+    def trigger(client: Client, zsession) -> ErrorDocument:
+        session = client.open(kind)
+        for record in before:
+            session.send_raw(record)
+            assert isinstance(session.answer(struct.unpack_from("<I", record, 4)[0]), Command)
+        document = _data_error(session, payload)
+        # §5.3: the session goes on after an error (seq 1000 follows the records' 7, §6.1)
+        assert isinstance(session.answer(session.send(1000, Q0, reference(1.0), FLAG_RESET, seq=1000)), Command)
+        session.close()
+        return document
+    return trigger
+
+
+def _unknown_session_on_the_data_plane(client: Client, zsession) -> ErrorDocument:
+    base = f"{client.base}/session/{secrets.token_hex(16)}"
+    documents: list[ErrorDocument] = []
+    sub = zsession.declare_subscriber(f"{base}/err", lambda s: documents.append(ErrorDocument.decode(
+        s.payload.to_bytes())))
+    zsession.put(f"{base}/meas", _record(seq=12))
+    deadline = time.monotonic() + 5
+    while not documents and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.undeclare()
+    return documents[0]
+
+
+def _control_code(document):
+    def trigger(client: Client, zsession) -> ErrorDocument:
+        error = client.request(document)["error"]
+        return ErrorDocument(error["code"], error["message"], error.get("field"))
+    return trigger
+
+
+ZERO_SPEED = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)   # §5.1: the reference speed must not be zero
+#: one way to provoke each documented code: (trigger, expected field, expected seq)
+CODE_RECIPES = {
+    "bad_request": (_control_code(b"\xff"), None, None),
+    "bad_field": (_control_code({"op": "open", "version": VERSION, "extra": 1}), "extra", None),
+    "bad_version": (_code_on_session("hc", [], _record(version=1)), None, 7),
+    "bad_length": (_code_on_session("hc", [], _record()[:50]), None, 7),
+    "bad_kind": (_code_on_session("hc", [], _record(kind=2)), None, 7),
+    "not_finite": (_code_on_session("hc", [], _record(q=(0.0, math.nan, 0.0, 0.0))), "y", 7),
+    "law_error": (_code_on_session("hc", [], _record(ref=ZERO_SPEED)), None, 7),
+    "bad_flags": (_code_on_session("hc", [], _record(flags=0xFFFE)), "flags", 7),
+    "bad_k": (_code_on_session("hc", [], _record(k=-5)), "k", 7),
+    "bad_seq": (_code_on_session("hc", [_record(seq=7)], _record(seq=7, k=1)), "seq", 7),
+    "unknown_session": (_unknown_session_on_the_data_plane, "session", 12),
+}
+
+
+def test_every_documented_error_code_has_a_recipe():
+    assert set(CODE_RECIPES) == documented_error_codes()
+
+
+@pytest.mark.parametrize("code", sorted(CODE_RECIPES))
+def test_every_error_code_is_sent_as_documented(client, zsession, code):
+    trigger, field, seq = CODE_RECIPES[code]
+    document = trigger(client, zsession)
+    assert (document.code, document.field, document.seq) == (code, field, seq)
+    assert document.message
+
+
+def test_an_error_document_has_no_seq_when_the_record_is_shorter_than_8_bytes(client):
+    session = client.open("fc")
+    document = _data_error(session, b"\x02\x01\x00")
+    assert (document.code, document.seq) == ("bad_length", None)
+    session.close()
+
+
+K_AND_SEQ_BREAKS = [   # §6.1, lockstep: (records accepted first, the record refused, code)
+    ("negative_k", [], _record(k=-1, flags=FLAG_RESET), "bad_k"),
+    ("k_jump", [_record(seq=1, k=0)], _record(seq=2, k=999_999), "bad_k"),
+    ("k_repeated", [_record(seq=1, k=3)], _record(seq=2, k=3), "bad_k"),
+    ("seq_repeated", [_record(seq=1, k=3)], _record(seq=1, k=4), "bad_seq"),
+    ("seq_backwards", [_record(seq=9, k=3)], _record(seq=8, k=4), "bad_seq"),
+    ("unknown_flag", [_record(seq=1, k=3)], _record(seq=2, k=4, flags=0x0002), "bad_flags"),
+]
+
+
+@pytest.mark.parametrize("name, before, refused, code", K_AND_SEQ_BREAKS, ids=[c[0] for c in K_AND_SEQ_BREAKS])
+def test_out_of_rule_measurements_are_refused_and_not_stepped(client, name, before, refused, code):
+    session = client.open("hc")
+    for record in before:
+        session.send_raw(record)
+        assert isinstance(session.answer(struct.unpack_from("<I", record, 4)[0]), Command)
+    assert _data_error(session, refused).code == code
+    entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert entry["steps"] == len(before) and entry["errors"] == 1
+    session.close()
+
+
+def test_seq_wraps_and_may_skip(client):
+    session = client.open("hc")
+    for seq, k in ((2**32 - 2, 0), (2**32 - 1, 1), (0, 2), (5, 3)):
+        assert isinstance(session.answer(session.send(k, Q0, reference(k * H), seq=seq)), Command)
+    session.close()
+
+
+# -- §6.3 real time ---------------------------------------------------------------------------------
+
+def test_realtime_ticks_on_the_freshest_measurement_and_k_must_increase(client):
+    session = client.open("hc", timing="realtime", period=0.002)
+    time.sleep(0.1)
+    assert session.commands.empty()   # nothing before the first measurement
+    for k in range(40):
+        session.send(k, Q0, reference(k * H))
+        time.sleep(0.002)
+    time.sleep(0.05)
+    commands = []
+    while not session.commands.empty():
+        commands.append(session.commands.get())
+    assert len(commands) > 5
+    seqs = [c.seq for c in commands]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)   # seq = tick number
+    assert all(0 <= c.k < 40 for c in commands) and commands[-1].k == 39
+    session.send(39, Q0, reference(0.039))          # k did not increase
+    assert session.next_error().code == "bad_k"
+    session.send(100, Q0, reference(0.1))           # gaps are allowed in real time
+    time.sleep(0.1)
+    assert session.errors.empty()
+    session.close()
+
+
+# -- §4.6 session lifetime ------------------------------------------------------------------------------
+
+def _open_tags(client: Client) -> set[str]:
+    return {entry["tag"] for entry in client.request({"op": "list"})["sessions"]}
+
+
+def _unknown_after_grace(zsession, keys: dict) -> str:
+    time.sleep(CLOSED_GRACE + 0.1)
+    documents: list[ErrorDocument] = []
+    sub = zsession.declare_subscriber(keys["err"], lambda s: documents.append(ErrorDocument.decode(
+        s.payload.to_bytes())))
+    zsession.put(keys["meas"], _record(seq=99, k=500))
+    deadline = time.monotonic() + 5
+    while not documents and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.undeclare()
+    return documents[0].code
+
+
+def test_close_ends_the_session(client, zsession):
+    session = client.open("fc")
+    run(session, 5)
+    keys = session.keys
+    session.close()
+    assert session.sid[:8] not in _open_tags(client)
+    assert _unknown_after_grace(zsession, keys) == "unknown_session"
+
+
+def test_a_session_ends_when_its_client_token_vanishes(client, zsession, service):
+    session = client.open("hc")
+    run(session, 5)
+    other = Client(zsession, service.service_id)
+    try:
+        survivor = other.open("hc")   # another client's session is not affected
+        client.undeclare_token()
+        deadline = time.monotonic() + CLIENT_GONE_BOUND
+        while session.sid[:8] in _open_tags(other):
+            assert time.monotonic() < deadline, "the session outlived its client's token"
+            time.sleep(0.02)
+        assert survivor.sid[:8] in _open_tags(other)
+        assert _unknown_after_grace(zsession, session.keys) == "unknown_session"
+        session.undeclare()
+        survivor.close()
+    finally:
+        other.undeclare_token()
+
+
+def test_an_idle_session_is_closed_after_the_idle_timeout(client, zsession):
+    session = client.open("hc")
+    run(session, 3)
+    deadline = time.monotonic() + IDLE_TIMEOUT + 2.0
+    while session.sid[:8] in _open_tags(client):
+        assert time.monotonic() < deadline, "the idle session was not closed"
+        time.sleep(0.05)
+    assert _unknown_after_grace(zsession, session.keys) == "unknown_session"
+    session.undeclare()
+
+
+def test_the_service_token_goes_when_the_service_stops():
+    service = ServiceProcess()
+    with zenoh.open(zenoh_config(service.endpoint)) as z:
+        alive = f"{PREFIX}/{service.service_id}/alive"
+        events: list[zenoh.SampleKind] = []
+        sub = z.liveliness().declare_subscriber(alive, lambda s: events.append(s.kind), history=True)
+        deadline = time.monotonic() + 10
+        while zenoh.SampleKind.PUT not in events:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert service.stop() == 0
+        deadline = time.monotonic() + 10
+        while zenoh.SampleKind.DELETE not in events:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        sub.undeclare()

@@ -1,0 +1,248 @@
+"""A minimal client of the wmr-cosim controller protocol, version 2, written from docs/protocol.md alone.
+
+It imports only ``zenoh``, ``struct``, ``json`` and the standard library — nothing of the
+project — so it shows what a client in any language has to do. Section numbers (§) refer to
+``docs/protocol.md``. It is deliberately small: no retries, no threads of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import secrets
+import struct
+import time
+from dataclasses import dataclass
+from dataclasses import field as dataclass_field
+
+import zenoh
+
+VERSION = 2                     # §1
+PREFIX = "wmr/ctl"              # §2
+MEASUREMENT, COMMAND = 1, 2     # record kinds, byte 1 (§5)
+FLAG_RESET = 0x0001             # §5.1
+RECORD_SIZE = 112
+MEASUREMENT_FORMAT = struct.Struct("<BBHIq4d8d")   # version, kind, flags, seq, k, q[4], ref[8]
+COMMAND_FORMAT = struct.Struct("<BBHIq2d10d")      # version, kind, status, seq, k, v[2], diagnostics[10]
+DIAGNOSTICS = ("x1", "x2", "x3", "x4", "sigma_hat1", "sigma_hat2", "u1", "u2", "u21", "u22")   # §5.2
+
+
+def zenoh_config(endpoint: str, *, mode: str = "peer", low_latency: bool = False) -> zenoh.Config:
+    """The client-side Zenoh settings of §3.1: connect to the service, no scouting."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    if low_latency:   # only if the service runs with --low-latency (§3.1)
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
+    return conf
+
+
+def encode_measurement(seq: int, k: int, q, ref, flags: int = 0, *, version: int = VERSION,
+                       kind: int = MEASUREMENT) -> bytes:
+    """A measurement record (§5.1); ``version``/``kind`` may be overridden to build bad records."""
+    return MEASUREMENT_FORMAT.pack(version, kind, flags, seq, k, *q, *ref)
+
+
+@dataclass(frozen=True)
+class Command:
+    """A decoded command record (§5.2)."""
+
+    version: int
+    kind: int
+    status: int
+    seq: int
+    k: int
+    v: tuple[float, float]
+    diagnostics: tuple[float, ...]
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Command":
+        if len(payload) != RECORD_SIZE:
+            raise ValueError(f"a command is {RECORD_SIZE} bytes, got {len(payload)}")
+        values = COMMAND_FORMAT.unpack(payload)
+        return cls(values[0], values[1], values[2], values[3], values[4], values[5:7], values[7:])
+
+    def bits(self) -> bytes:
+        """The exact IEEE bits of v and the diagnostics, for bit-identity checks (NaN included)."""
+        return struct.pack("<12d", *self.v, *self.diagnostics)
+
+
+@dataclass
+class ErrorDocument:
+    """An error document from a session's err key (§5.3)."""
+
+    code: str
+    message: str
+    field: str | None = None
+    seq: int | None = None
+    extra: dict = dataclass_field(default_factory=dict)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "ErrorDocument":
+        doc = json.loads(payload.decode("utf-8"))
+        known = {name: doc.pop(name) for name in ("code", "message", "field", "seq") if name in doc}
+        return cls(**known, extra=doc)
+
+
+class ControlError(Exception):
+    """An ``ok: false`` control-plane reply (§4.1); ``code`` and ``field`` as the service sent them."""
+
+    def __init__(self, error: dict) -> None:
+        super().__init__(f"{error.get('code')}: {error.get('field')}: {error.get('message')}")
+        self.code = error.get("code")
+        self.field = error.get("field")
+        self.message = error.get("message")
+
+
+class Client:
+    """One Zenoh session to one controller service, and the client's liveliness token (§3, §4.6).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Open, reaching the service (see :func:`zenoh_config`).
+    service_id : str
+        The service's ``--id``.
+    """
+
+    def __init__(self, session: zenoh.Session, service_id: str) -> None:
+        self.zenoh = session
+        self.service_id = service_id
+        self.base = f"{PREFIX}/{service_id}"
+        self.client_id = secrets.token_hex(16)   # random: §4.6
+        self.token = None
+
+    def declare_token(self) -> None:
+        """Declare ``{prefix}/{id}/client/{client_id}``; MUST precede open (§4.6)."""
+        if self.token is None:
+            self.token = self.zenoh.liveliness().declare_token(f"{self.base}/client/{self.client_id}")
+
+    def undeclare_token(self) -> None:
+        """Going away: every session opened under this token ends (§4.6)."""
+        if self.token is not None:
+            self.token.undeclare()
+            self.token = None
+
+    def request(self, document: dict | bytes | str, timeout: float = 5.0) -> dict:
+        """Send one control-plane document and return the first ``ok`` reply's JSON (§4.1)."""
+        payload = document if isinstance(document, (bytes, str)) else json.dumps(document)
+        for reply in self.zenoh.get(f"{self.base}/control", payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            # a Zenoh error reply is not an answer of the service (§4.1): keep waiting
+        raise TimeoutError(f"no reply from {self.base}/control within {timeout} s")
+
+    def open(self, kind: str = "hc", *, gains: dict | None = None, robot: dict | None = None,
+             h: float | None = None, timing: str | None = None, period: float | None = None,
+             **extra) -> "Session":
+        """Declare the token (if needed), send ``open`` and set the session up (§4.2).
+
+        Raises
+        ------
+        ControlError
+            For an ``ok: false`` reply.
+        """
+        self.declare_token()
+        request: dict = {"op": "open", "version": VERSION, "client": self.client_id,
+                         "controller": {"kind": kind, "gains": gains}}
+        for name, value in (("robot", robot), ("h", h), ("timing", timing), ("period", period)):
+            if value is not None:
+                request[name] = value
+        request.update(extra)
+        reply = self.request(request)
+        if not reply.get("ok"):
+            raise ControlError(reply["error"])
+        return Session(self, reply)
+
+
+class Session:
+    """One open session: its data keys, subscribers declared before the first measurement (§4.2)."""
+
+    def __init__(self, client: Client, reply: dict) -> None:
+        self.client = client
+        self.reply = reply
+        self.sid: str = reply["session"]
+        self.keys: dict = reply["keys"]
+        z = client.zenoh
+        self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self.errors: queue.SimpleQueue[ErrorDocument] = queue.SimpleQueue()
+        # §3.3: cmd and err subscribers first, then the publisher, then measurements
+        self._subscribers = [
+            z.declare_subscriber(self.keys["cmd"], lambda s: self.commands.put(Command.decode(s.payload.to_bytes()))),
+            z.declare_subscriber(self.keys["err"], lambda s: self.errors.put(ErrorDocument.decode(s.payload.to_bytes()))),
+        ]
+        # §3.2: express, REAL_TIME priority, BLOCK congestion control
+        self.publisher = z.declare_publisher(self.keys["meas"], express=True, priority=zenoh.Priority.REAL_TIME,
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+        self.seq = 0
+
+    # -- sending ----------------------------------------------------------------------------
+
+    def send_raw(self, payload: bytes) -> None:
+        """Put any payload on the meas key (to break rules on purpose)."""
+        self.publisher.put(payload)
+
+    def send(self, k: int, q, ref, flags: int = 0, *, seq: int | None = None) -> int:
+        """Send a measurement with the next seq (or the given one); returns its seq (§4.1 of the rules)."""
+        if seq is None:
+            self.seq = (self.seq + 1) % 2**32
+            seq = self.seq
+        self.publisher.put(encode_measurement(seq, k, q, ref, flags))
+        return seq
+
+    # -- waiting ----------------------------------------------------------------------------
+
+    def answer(self, seq: int, timeout: float = 5.0) -> Command | ErrorDocument:
+        """The command or error document for ``seq``; older ones are discarded (§6.2)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                error = self.errors.get_nowait()
+            except queue.Empty:
+                pass
+            else:
+                if error.seq == seq:
+                    return error
+            try:
+                command = self.commands.get(timeout=0.005)
+            except queue.Empty:
+                continue
+            if command.seq == seq:
+                return command
+        raise TimeoutError(f"no command or error document for seq {seq} within {timeout} s")
+
+    def step(self, k: int, q, ref, flags: int = 0, timeout: float = 5.0) -> Command | ErrorDocument:
+        """One lockstep step: at most one measurement in flight (§6.2)."""
+        return self.answer(self.send(k, q, ref, flags), timeout)
+
+    def next_error(self, timeout: float = 5.0) -> ErrorDocument:
+        return self.errors.get(timeout=timeout)
+
+    def close(self) -> dict:
+        """``close`` (§4.3), then undeclare this session's entities."""
+        reply = self.client.request({"op": "close", "session": self.sid})
+        self.undeclare()
+        return reply
+
+    def undeclare(self) -> None:
+        for entity in (*self._subscribers, self.publisher):
+            entity.undeclare()
+        self._subscribers = []
+
+
+def reference(t: float) -> tuple[float, ...]:
+    """A reference sample (§5.1): x_d = t, y_d = sin(πt) and their 1st–3rd time derivatives."""
+    s, c = math.sin(math.pi * t), math.cos(math.pi * t)
+    return (t, 1.0, 0.0, 0.0, s, math.pi * c, -math.pi ** 2 * s, -math.pi ** 3 * c)
+
+
+def plant_step(q, v, h: float):
+    """A forward-Euler car-like robot, only to close the loop deterministically in the tests."""
+    x, y, theta, phi = q
+    v1, v2 = v
+    return (x + h * math.cos(theta) * v1, y + h * math.sin(theta) * v1,
+            theta + h * math.tan(phi) / 0.5 * v1, max(-1.45, min(1.45, phi + h * v2)))
