@@ -216,7 +216,7 @@ def sessions_scaling(session, service_id: str, n_per_session: int, counts=(1, 2,
                 for k in range(100):
                     link.step(k, _Q, _REF)
                 barrier.wait()
-                for k in range(n_per_session):
+                for k in range(100, 100 + n_per_session):   # k goes on (protocol v2 rules)
                     link.step(k, _Q, _REF)
             except BaseException as exc:   # reported after the join
                 failures.append(exc)
