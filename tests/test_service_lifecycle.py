@@ -144,6 +144,9 @@ def test_killed_service_raises_controller_lost_quickly():
     (["--mode", "router"], "--mode"),
     (["--config", "/nonexistent/zenoh.json5"], "--config"),
     (["--id", "a/b"], "--id"),
+    (["--idle-timeout", "0"], "--idle-timeout"),
+    (["--idle-timeout", "soon"], "--idle-timeout"),
+    (["--idle-timeout", "inf"], "--idle-timeout"),
 ])
 def test_bad_cli_values_exit_2_naming_the_option(args, option):
     completed = subprocess.run([sys.executable, "-m", "controller_service", *args], capture_output=True, text=True,
