@@ -220,7 +220,13 @@ class Session:
         return self.answer(self.send(k, q, ref, flags), timeout)
 
     def next_error(self, timeout: float = 5.0) -> ErrorDocument:
-        return self.errors.get(timeout=timeout)
+        """The next error document on the err key (TimeoutError if none comes: the record was accepted)."""
+        try:
+            return self.errors.get(timeout=timeout)
+        except queue.Empty:
+            commands = self.commands.qsize()
+            raise TimeoutError(f"no error document on {self.keys['err']} within {timeout} s "
+                               f"({commands} command(s) arrived instead)") from None
 
     def close(self) -> dict:
         """``close`` (§4.3), then undeclare this session's entities."""
