@@ -428,3 +428,65 @@ def test_the_service_token_goes_when_the_service_stops():
             assert time.monotonic() < deadline
             time.sleep(0.02)
         sub.undeclare()
+
+
+# -- smaller rules --------------------------------------------------------------------------------------
+
+def test_numbers_are_json_numbers_and_lockstep_ignores_period(client):
+    # §4.2: version 2.0 is 2; period is only read in real time; absent gains are the defaults
+    client.declare_token()
+    reply = client.request({"op": "open", "version": 2.0, "client": client.client_id,
+                            "controller": {"kind": "fc"}, "period": 99})
+    assert reply["ok"] is True, reply
+    assert client.request({"op": "close", "session": reply["session"]})["ok"] is True
+    assert client.request({"op": "open", "version": True, "client": client.client_id,
+                           "controller": {"kind": "fc"}})["error"]["code"] == "bad_version"
+
+
+def test_the_reset_flag_of_a_refused_record_is_not_acted_on(client):
+    # §5.3: a record that gets an error document is not acted on, FLAG_RESET included
+    reference_run = run(client.open("hc"), 6)
+    session = client.open("hc")
+    first = run(session, 3)
+    bad = _record(seq=50, k=0, flags=FLAG_RESET, q=(math.nan, 0.0, 0.0, 0.0))
+    assert _data_error(session, bad).code == "not_finite"
+    q = Q0
+    for command in first:
+        q = plant_step(q, command.v, H)
+    session.seq = 50
+    rest = run(session, 3, k0=3, q0=q)
+    assert bits(first + rest) == bits(reference_run)
+    session.close()
+
+
+def test_one_token_may_stand_for_several_sessions_and_all_end_with_it(client):
+    sessions = [client.open("hc"), client.open("fc")]
+    for session in sessions:
+        run(session, 3)
+    client.undeclare_token()
+    deadline = time.monotonic() + CLIENT_GONE_BOUND
+    observer = Client(client.zenoh, client.service_id)
+    try:
+        while {s.sid[:8] for s in sessions} & _open_tags(observer):
+            assert time.monotonic() < deadline, "a session outlived its client's token"
+            time.sleep(0.02)
+    finally:
+        observer.undeclare_token()
+    for session in sessions:
+        session.undeclare()
+
+
+def test_a_closed_sessions_records_go_unanswered_during_the_grace_period(client, zsession):
+    # §4.3: no answer at all for 0.5 s after close. Timed from before the close request, which
+    # precedes the service's close, so a slow machine can only make answers later, never earlier.
+    session = client.open("fc")
+    run(session, 3)
+    keys = session.keys
+    arrivals: list[float] = []
+    sub = zsession.declare_subscriber(keys["err"], lambda s: arrivals.append(time.monotonic()))
+    close_sent = time.monotonic()
+    session.close()
+    zsession.put(keys["meas"], _record(seq=77, k=3))
+    time.sleep(CLOSED_GRACE + 0.3)
+    sub.undeclare()
+    assert all(arrived - close_sent >= CLOSED_GRACE for arrived in arrivals), [a - close_sent for a in arrivals]
