@@ -84,7 +84,7 @@ def test_sigterm_during_a_run_closes_sessions_and_exits_0():
     assert isinstance(outcome["error"], (ControllerLost, ControllerTimeout))
     log = service.output()
     for sid in sids:
-        assert f"session closed sid={sid} reason=shutdown" in log
+        assert f"session closed session={sid[:8]} reason=shutdown" in log
     assert "received SIGTERM" in log and "wmr-controller stopped" in log
 
 
@@ -144,6 +144,9 @@ def test_killed_service_raises_controller_lost_quickly():
     (["--mode", "router"], "--mode"),
     (["--config", "/nonexistent/zenoh.json5"], "--config"),
     (["--id", "a/b"], "--id"),
+    (["--idle-timeout", "0"], "--idle-timeout"),
+    (["--idle-timeout", "soon"], "--idle-timeout"),
+    (["--idle-timeout", "inf"], "--idle-timeout"),
 ])
 def test_bad_cli_values_exit_2_naming_the_option(args, option):
     completed = subprocess.run([sys.executable, "-m", "controller_service", *args], capture_output=True, text=True,
