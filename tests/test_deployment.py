@@ -137,8 +137,9 @@ def test_a_client_outside_the_rules_cannot_publish_into_a_lab_session(lab_and_ou
     sub = outsider.declare_subscriber(f"wmr/ctl/{SERVICE_ID}/**", replies.append, allowed_origin=REMOTE)
     for seq in range(1, 21):
         outsider.put(target, encode_measurement(link._seq + seq, 5 + seq, START, reference(0.0)))
-    # The lab's own client, publishing the same way, is served: the check above can fail.
-    lab.put(link.keys.meas, encode_measurement(link._seq + 1, 5, START, reference(0.0)))
+    # The lab's own client, publishing the same way, is served: the check above can fail. Its
+    # record continues the session (protocol §6.1): k one more than the last, seq after the last.
+    lab.put(link.keys.meas, encode_measurement(before + 1, before, START, reference(0.0)))
     assert wait_until(lambda: _steps(lab, link.sid) == before + 1, timeout=5.0)
     time.sleep(0.3)
     assert _steps(lab, link.sid) == before + 1
