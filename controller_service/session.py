@@ -258,7 +258,7 @@ class ControlSession(ABC):
         if str(sample.key_expr) != self.keys.meas:
             if self._log_limiter.should_log():
                 log.warning("session %s: dropped a measurement sent to %s, not to its own key (#%d)",
-                            self.sid, sample.key_expr, self._log_limiter.count)
+                            self.tag, sample.key_expr, self._log_limiter.count)
             return
         try:
             self.on_measurement(sample.payload.to_bytes())
