@@ -29,6 +29,7 @@ from typing import Any
 import zenoh
 
 from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
+from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
@@ -83,6 +84,8 @@ class ControllerService:
         self._unknown_log = ErrorLogLimiter()
         self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
         self._recently_closed: dict[str, float] = {}   # sid -> time.monotonic() of its close
+        #: set by main(): the --rt-priority/--cpu privileges the service asked for
+        self.privileges: RealtimePrivileges | None = None
         # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
         # every UNKNOWN_SCAN_PERIOD. Routing the data plane itself through this wildcard with a
         # Python callback (as before) cost 0.08-0.15 of the lockstep/ping-pong ratio;
@@ -199,7 +202,18 @@ class ControllerService:
         control_session.start()   # before the reply: the client publishes once it has the keys
         log.info("session opened sid=%s kind=%s timing=%s%s open_sessions=%d", sid, kind, timing,
                  f" period={period}" if timing == "realtime" else "", len(self._sessions))
-        return {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+        reply = {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+        if timing == "realtime":   # what the session's tick thread actually got (docs/realtime.md)
+            reply["realtime"] = self.realtime_report(getattr(control_session, "tick_thread_id", None))
+        return reply
+
+    def realtime_report(self, thread_id: int | None = None) -> dict:
+        """The service's real-time privileges: asked for (``--rt-priority``), had, refused."""
+        privileges = self.privileges
+        report = observe(thread_id)
+        if privileges is not None:
+            report = {"requested": privileges.settings.as_dict(), **report, "problems": list(privileges.problems)}
+        return report
 
     def _close(self, request: dict) -> dict:
         sid = request.get("session")
@@ -224,7 +238,7 @@ class ControllerService:
     def _health(self, request: dict) -> dict:
         sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
         return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
-                "open_sessions": len(sessions), "sessions": sessions}
+                "open_sessions": len(sessions), "sessions": sessions, "realtime": self.realtime_report()}
 
     # -- lifetime -----------------------------------------------------------------------------
 
@@ -285,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--exit-on-stdin-eof", action="store_true",
                         help="shut down when standard input closes: a service embedded by a run dies with it")
     add_zenoh_arguments(parser)
+    add_realtime_arguments(parser)
     return parser
 
 
@@ -324,6 +339,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, request_stop)
     if args.exit_on_stdin_eof:
         threading.Thread(target=_stop_on_stdin_eof, args=(stop,), name="stdin-watch", daemon=True).start()
+    # For the service's whole life; applied before the session opens, so Zenoh's threads
+    # inherit it, and again once the service's own threads exist.
+    privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller", hold_gc=False,
+                                    restore=False).apply()
     try:
         zenoh_session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -331,6 +350,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     with zenoh_session:
         with ControllerService(zenoh_session, args.id) as service:
+            service.privileges = privileges.apply()
+            if privileges.settings.enabled or privileges.settings.cpus:
+                got = observe()
+                log.info("real-time privileges: %s priority %d on CPUs %s, memory locked %d kB (threads: %s)",
+                         got["policy"], got["priority"], got["cpus"], got["memory_locked_kb"], got["threads"])
             log.info("wmr-controller ready id=%s listen=%s", args.id, _listen_endpoints(conf))
             # Waiting with a timeout keeps the main thread responsive to signals.
             while not stop.wait(0.2):

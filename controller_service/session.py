@@ -33,6 +33,7 @@ import zenoh
 from .laws import ControlLaw, GainError, make_law
 from .protocol import (FLAG_RESET, Measurement, ProtocolError, SessionKeys, decode_measurement,
                        encode_command)
+from .realtime import GC_HOLD
 from .robot import ReferenceSample, RobotGeometry
 
 __all__ = [
@@ -48,6 +49,9 @@ DEFAULT_PERIOD = 1e-3
 #: Sleep until this long before a deadline, then spin: time.sleep overshoots by ~60–80 µs here,
 #: so 150 µs leaves a short spin (cheap on CPU) that absorbs the overshoot.
 DEFAULT_SPIN_NS = 150_000
+
+#: Capacity of a real-time session's measurement ring, drained by its tick thread every tick.
+MEASUREMENT_RING = 64
 
 _SEQ = struct.Struct("<I")
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
@@ -337,7 +341,10 @@ class RealtimeSession(ControlSession):
     Notes
     -----
     Commands carry ``seq`` = tick number and ``k`` = the step index of the measurement used.
-    Nothing is published before the first measurement arrives.
+    Nothing is published before the first measurement arrives. Measurements wait in a ring
+    (:data:`MEASUREMENT_RING`) that the tick thread drains at each tick, so no subscriber
+    thread competes with the tick for the GIL. While a real-time session is open the garbage
+    collector of the process is held off (``realtime.GC_HOLD``).
     """
 
     timing = "realtime"
@@ -359,8 +366,27 @@ class RealtimeSession(ControlSession):
         # previous one is not lost.
         self._resets_requested = 0
         self._stop = threading.Event()
+        self._try_recv = None
+        self._gc_held = False
         self._thread = threading.Thread(target=self._run, name=f"realtime-{sid[:8]}", daemon=True)
         self._thread.start()
+
+    @property
+    def tick_thread_id(self) -> int | None:
+        """Native id of the tick thread (for its scheduling report)."""
+        return self._thread.native_id
+
+    def start(self) -> None:
+        """Subscribe to the meas key into a ring the tick thread drains; hold the collector off."""
+        with self._close_lock:
+            if self._started or self.closed:
+                return
+            self._started = True
+            GC_HOLD.acquire()
+            self._gc_held = True
+            self._measurements = self._zenoh.declare_subscriber(
+                self.keys.meas, zenoh.handlers.RingChannel(MEASUREMENT_RING))
+            self._try_recv = self._measurements.try_recv
 
     @classmethod
     def command_qos(cls) -> dict:
@@ -405,6 +431,10 @@ class RealtimeSession(ControlSession):
                 late -= missed * period
             self.period_error_us.add(late / 1000.0)
             self.ticks += 1
+            try_recv = self._try_recv
+            if try_recv is not None:
+                while (sample := try_recv()) is not None:
+                    self._on_sample(sample)
             latest = self._latest
             if latest is not None:
                 measurement, arrival = latest
@@ -440,4 +470,8 @@ class RealtimeSession(ControlSession):
         self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+        self._try_recv = None
         super().close()
+        if self._gc_held:
+            self._gc_held = False
+            GC_HOLD.release()

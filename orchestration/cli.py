@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from controller_service.realtime import add_realtime_arguments, service_arguments
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
 from .scenario import ScenarioError, apply_overrides, load_scenario
@@ -64,8 +65,8 @@ class _Links:
 
 
 @contextlib.contextmanager
-def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
-    """Owns the embedded service and the Zenoh session for the duration of the command."""
+def _links(args: argparse.Namespace, step_timeout: float, service_args: Sequence[str] = ()) -> Iterator[_Links]:
+    """Owns the embedded service (started with ``service_args``) and the Zenoh session for the command."""
     from .links import EmbeddedService, InprocLink, ZenohLink, open_zenoh_session
 
     if args.link == "inproc":
@@ -81,7 +82,7 @@ def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
                                  low_latency=args.zenoh_low_latency)
         else:
             service = stack.enter_context(
-                EmbeddedService(extra_args=["--low-latency"] if args.zenoh_low_latency else ()))
+                EmbeddedService(extra_args=[*(["--low-latency"] if args.zenoh_low_latency else []), *service_args]))
             service_id = service.service_id
             config = make_config(mode="peer", connect=[service.endpoint], low_latency=args.zenoh_low_latency)
             kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
@@ -116,6 +117,10 @@ def _load(args: argparse.Namespace):
         overrides["simulation.mode"] = args.mode
     if getattr(args, "seed", None) is not None:
         overrides["simulation.seed"] = args.seed
+    for option, key in (("rt_priority", "realtime.priority"), ("cpu", "realtime.cpu"),
+                        ("lock_memory", "realtime.lock_memory")):
+        if getattr(args, option, None) is not None:
+            overrides[key] = list(args.cpu) if option == "cpu" else getattr(args, option)
     return load_scenario(args.scenario, overrides)
 
 
@@ -126,7 +131,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args)
     step_timeout = args.step_timeout if args.step_timeout is not None else scenario.data["link"]["step_timeout"]
     out = Path(args.out)
-    with _links(args, step_timeout) as links:
+    # the embedded service inherits the run's real-time privileges
+    service_args = service_arguments(scenario.realtime_settings()) if scenario.mode == "realtime" else ()
+    with _links(args, step_timeout, service_args) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name
     if not args.no_figures and result.figure_rows:
@@ -212,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    add_realtime_arguments(run)
     _add_link_arguments(run)
     run.set_defaults(handler=_cmd_run)
 

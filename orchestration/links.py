@@ -47,6 +47,9 @@ __all__ = [
     "EmbeddedService", "open_zenoh_session",
 ]
 
+#: Capacity of the real-time command ring (drained every loop step; only the newest counts).
+REALTIME_RING = 64
+
 
 class LinkError(RuntimeError):
     """A controller link failed.
@@ -232,6 +235,9 @@ class ZenohLink(ControllerLink):
         self._err_sub = None
         self._alive_sub = None
         self._recv = None
+        self._recv_realtime = None
+        #: the service's real-time privileges, from its open reply (None if it sent none)
+        self.service_realtime: dict | None = None
         # perf_counter_ns() when step() started waiting, 0 when it is not waiting; read by the watchdog.
         self._waiting_since = 0
         self._wake_pending = False
@@ -267,7 +273,7 @@ class ZenohLink(ControllerLink):
 
     def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
              timing: str = "lockstep", period: float | None = None) -> None:
-        """Open a session on the service (``period``: real-time tick period in s, default 1 ms)."""
+        """Open a session on the service (``period``: real-time tick period in s, default ``h``)."""
         if self.sid is not None or self._closed:
             raise LinkError("this link is already open or closed; use a new ZenohLink")
         _check_timing(timing)
@@ -277,7 +283,10 @@ class ZenohLink(ControllerLink):
             "robot": {"l": geometry.l, "delta": geometry.delta, "phi_max": geometry.phi_max},
             "h": h, "timing": timing,
         }
-        if period is not None:
+        if timing == "realtime":
+            # the service ticks at the plant's rate unless told otherwise
+            request["period"] = h if period is None else period
+        elif period is not None:
             request["period"] = period
         reply = self.request(request)
         if not reply.get("ok"):
@@ -286,6 +295,7 @@ class ZenohLink(ControllerLink):
         self.sid = reply["session"]
         self.keys = SessionKeys(**reply["keys"])
         self.timing = timing
+        self.service_realtime = reply.get("realtime")
         session = self._session
         self._alive_sub = session.liveliness().declare_subscriber(self.service_keys.alive, self._on_liveliness,
                                                                   history=True)
@@ -298,7 +308,10 @@ class ZenohLink(ControllerLink):
                                               daemon=True)
             self._watchdog.start()
         else:
-            self._cmd_sub = session.declare_subscriber(self.keys.cmd, self._on_realtime_command)
+            # Drained by latest() on the loop's thread: no Python callback thread competes with
+            # the loop for the GIL, and a loop that stalled finds the commands that came meanwhile.
+            self._cmd_sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(REALTIME_RING))
+            self._recv_realtime = self._cmd_sub.try_recv
         self._meas_pub = session.declare_publisher(self.keys.meas, express=True, priority=z.Priority.REAL_TIME,
                                                    congestion_control=z.CongestionControl.BLOCK)
 
@@ -333,13 +346,6 @@ class ZenohLink(ControllerLink):
             doc = {"code": "bad_request", "message": f"malformed error document: {doc!r}"}
         self._errors.append(doc)
         self._wake()
-
-    def _on_realtime_command(self, sample: "zenoh.Sample") -> None:
-        try:
-            command = decode_command(sample.payload.to_bytes())
-        except ProtocolError:
-            return   # not a command record; nothing the service sends
-        self._latest = (command, time.perf_counter_ns())
 
     def _watch(self) -> None:
         interval = min(0.1, max(0.01, self.step_timeout / 10))
@@ -427,6 +433,21 @@ class ZenohLink(ControllerLink):
         self._meas_pub.put(encode_measurement(self._seq, k, q, ref))
 
     def latest(self) -> tuple[Command, int] | None:
+        """The freshest command and when this link first saw it (``time.perf_counter_ns()``).
+
+        Drains the command ring: the receive time is the drain's, at most one loop period
+        after the command's arrival.
+        """
+        try_recv = self._recv_realtime
+        if try_recv is not None:
+            newest = None
+            while (sample := try_recv()) is not None:
+                newest = sample
+            if newest is not None:
+                try:
+                    self._latest = (decode_command(newest.payload.to_bytes()), time.perf_counter_ns())
+                except ProtocolError:
+                    pass   # not a command record; nothing the service sends
         return self._latest
 
     @property
@@ -460,7 +481,7 @@ class ZenohLink(ControllerLink):
                 except self._z.ZError:
                     pass   # the Zenoh session was closed first: already undeclared
         self._meas_pub = self._cmd_sub = self._err_sub = self._alive_sub = None
-        self._recv = None
+        self._recv = self._recv_realtime = None
 
 
 def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from controller_service.realtime import RealtimePrivileges
 from controller_service.robot import flat_state
 
 from .faults import FaultyLink, faults_active
@@ -285,6 +286,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         noise = faulty.measurement_injector(noise)
     status, message = "ok", ""
     plant = None
+    privileges_report = None
     t_wall = time.perf_counter()
     try:
         plant = (plant_factory or _plant_for)(scenario)
@@ -293,9 +295,12 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         t_wall = time.perf_counter()
         if realtime:
             rt = scenario.data["realtime"]
-            realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
-                          watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
-                          startup_grace_s=scenario.data["link"]["step_timeout"], progress=progress)
+            # after link.open(): the threads that carry the loop's messages exist by now
+            with RealtimePrivileges(scenario.realtime_settings()) as privileges:
+                privileges_report = privileges.report()
+                realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
+                              watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
+                              startup_grace_s=scenario.data["link"]["step_timeout"], progress=progress)
         else:
             lockstep_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
                           progress=progress)
@@ -332,6 +337,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         "faults": faulty.summary() if faulty is not None else None,
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    if realtime:   # what the loop and the service actually got (docs/realtime.md)
+        document["timing"]["realtime"] = privileges_report
+        document["timing"]["service_realtime"] = getattr(getattr(link, "link", link), "service_realtime", None)
     if metrics_path is not None:
         write_json_atomic(metrics_path, document)
     return RunResult(status=status, metrics=document, out_dir=out_dir, figure_rows=recorder.figures.rows)

@@ -40,6 +40,28 @@ COLUMNS: tuple[str, ...] = (
 REALTIME_COLUMNS: tuple[str, ...] = ("lateness_us", "cmd_age_us", "stale")
 
 
+#: Pipe capacity asked for towards the CSV writer: a block of 200 real-time rows (65,600 bytes)
+#: overflowed Linux's default 64 KiB, so every 200th step of a real-time run blocked until the
+#: writer had formatted the previous block (23 ms on a slow machine: a stale command).
+WRITER_PIPE_BYTES = 1 << 20
+
+
+def _widen_pipe(stream) -> None:
+    """Grow a pipe to WRITER_PIPE_BYTES where Linux allows it (best effort, at most pipe-max-size)."""
+    import fcntl
+
+    set_size = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+    try:
+        with open("/proc/sys/fs/pipe-max-size", encoding="ascii") as f:
+            ceiling = int(f.read())
+    except (OSError, ValueError):
+        ceiling = WRITER_PIPE_BYTES
+    try:
+        fcntl.fcntl(stream.fileno(), set_size, min(WRITER_PIPE_BYTES, ceiling))
+    except OSError:
+        pass   # a smaller pipe still works; rows then wait for the writer sooner
+
+
 class TimeseriesCsv:
     """Streams rows of floats to a CSV file as the run goes.
 
@@ -68,6 +90,7 @@ class TimeseriesCsv:
             if metrics_path is not None:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
+            _widen_pipe(self._proc.stdin)
         else:
             self._file = open(self.path, "a", encoding="ascii", newline="")
         self._closed = False

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -79,6 +80,9 @@ DEFAULTS: dict[str, Any] = {
     "realtime": {
         "watchdog": 0.02,        # O: a command older than this (s) is stale
         "on_stale": "stop",      # "stop" (safe stop, v = 0) | "hold" the last command
+        "priority": 0,           # O: SCHED_FIFO priority of the loop, 0 = normal (docs/realtime.md)
+        "cpu": [],               # O: CPUs of every thread of the run, [] = any
+        "lock_memory": True,     # O: mlockall with priority > 0 (ros2_control's lock_memory)
     },
     "link": {"step_timeout": 0.5},   # O: lockstep command wait (s)
     "faults": dict(FAULT_DEFAULTS),  # O: none unless asked (orchestration/faults.py)
@@ -182,6 +186,13 @@ class Scenario:
         if dist["step_time"] is None:
             return None
         return int(round(dist["step_time"] / self.step)), tuple(dist["step_value"])
+
+    def realtime_settings(self):
+        """The real-time privileges the run asks for (``realtime.priority``, ``.cpu``, ``.lock_memory``)."""
+        from controller_service.realtime import RealtimeSettings
+
+        rt = self.data["realtime"]
+        return RealtimeSettings(priority=rt["priority"], cpus=tuple(rt["cpu"]), lock_memory=rt["lock_memory"])
 
     def fmu_parameters(self) -> dict[str, float]:
         """Parameters of the plant FMU for this scenario (names of plant_fmu's model)."""
@@ -398,11 +409,34 @@ def _validate(data: dict, source: str, base_dir: Path) -> None:
         _number(data, "metrics", key, source, low=0.0)
     _number(data, "realtime", "watchdog", source, low=0.0)
     _choice(data, "realtime", "on_stale", ("stop", "hold"), source)
+    _validate_realtime_privileges(data, source)
     _number(data, "link", "step_timeout", source, low=0.0)
 
     _validate_faults(data, source)
     if ctl["kind"] == "ftc":
         _check_ftc_reference(data, source, base_dir)
+
+
+def _validate_realtime_privileges(data: dict, source: str) -> None:
+    from controller_service.realtime import MAX_PRIORITY, RealtimeError, parse_cpu_list
+
+    _number(data, "realtime", "priority", source, low=0, high=MAX_PRIORITY, low_open=False, high_open=False,
+            integer=True)
+    rt = data["realtime"]
+    cpu = rt["cpu"]
+    available = os.cpu_count() or 1
+    expected = f"a list of CPU numbers in 0..{available - 1} or a CPU list like \"0-1\""
+    if isinstance(cpu, str):
+        try:
+            cpu = list(parse_cpu_list(cpu))
+        except RealtimeError:
+            raise ScenarioError(source, "realtime.cpu", rt["cpu"], expected) from None
+    if not isinstance(cpu, list) or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c < available
+                                            for c in cpu):
+        raise ScenarioError(source, "realtime.cpu", rt["cpu"], expected)
+    rt["cpu"] = sorted(set(cpu))
+    if not isinstance(rt["lock_memory"], bool):
+        raise ScenarioError(source, "realtime.lock_memory", rt["lock_memory"], "true or false")
 
 
 def _validate_faults(data: dict, source: str) -> None:

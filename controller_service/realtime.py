@@ -1,0 +1,454 @@
+"""Real-time privileges of a process, for both sides: the orchestrator's loop and the service.
+
+What a real-time loop asks of the operating system, after ros2_control's controller manager
+(``thread_priority``, 50 when enabled; ``lock_memory``; ``cpu_affinity``):
+
+* **SCHED_FIFO at priority N** for the loop thread *and* the threads that carry its messages.
+  Those are Zenoh's runtime threads (``rx-*``, ``tx-*``, ``net-*``, ``acc-*``, ``app-*``) and
+  zenoh-python's handler threads, which a Python program cannot name one by one; so the
+  policy goes to every thread of the process when :meth:`RealtimePrivileges.apply` runs
+  (after the Zenoh session is open), and threads created later inherit it from their creator
+  (Linux copies the policy on ``clone``). A Python thread left at normal priority would be a
+  priority inversion anyway: it can hold the GIL the loop waits for.
+* **Locked memory**: ``mlockall(MCL_CURRENT | MCL_FUTURE)``, so no page of the loop is ever
+  paged out or faulted in from disk during the run.
+* **The garbage collector out of the loop**: ``gc.collect()`` and ``gc.freeze()`` before,
+  ``gc.disable()`` during, ``gc.enable()``, ``gc.unfreeze()`` and ``gc.collect()`` after
+  (:class:`GcHold`, shared by every loop of a process). Not a privilege: real-time loops get
+  it at any priority.
+* **CPU affinity** (optional): every thread of the process on the listed CPUs.
+
+Without the privilege (``EPERM``: not root, no ``CAP_SYS_NICE``, ``rtprio`` limit too low) the
+process says so **once** — what it wanted, what it got, how to grant it — and runs at normal
+priority. :func:`observe` reads back what the threads actually have, from the kernel; that is
+what ``metrics.json`` and the service's replies report.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+import resource
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+__all__ = ["DEFAULT_PRIORITY", "MAX_PRIORITY", "RealtimeError", "RealtimeSettings", "RealtimePrivileges",
+           "GcHold", "GC_HOLD", "observe", "parse_cpu_list", "format_cpu_list", "add_realtime_arguments",
+           "settings_from_args", "service_arguments"]
+
+log = logging.getLogger("controller_service.realtime")
+
+#: ros2_control's default ``thread_priority`` when real time is enabled.
+DEFAULT_PRIORITY = 50
+#: The highest SCHED_FIFO priority Linux allows.
+MAX_PRIORITY = 99
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR",
+                 getattr(os, "SCHED_BATCH", 3): "SCHED_BATCH", getattr(os, "SCHED_IDLE", 5): "SCHED_IDLE"}
+
+_HOW_TO_GRANT = ("grant it by running as root, by giving the interpreter CAP_SYS_NICE "
+                 "(setcap cap_sys_nice,cap_ipc_lock+ep on the python binary) or by raising the "
+                 "limits in /etc/security/limits.conf (e.g. '@realtime - rtprio 99' and "
+                 "'@realtime - memlock unlimited' for a group you are in), then log in again")
+
+
+class RealtimeError(ValueError):
+    """Real-time settings that cannot be used; the message names the setting."""
+
+
+def parse_cpu_list(text: str) -> tuple[int, ...]:
+    """Parse a CPU list like ``taskset -c``: ``"1"``, ``"0,2"``, ``"0-3"``, ``"0-1,3"``.
+
+    Raises
+    ------
+    RealtimeError
+        If ``text`` is not such a list.
+    """
+    cpus: set[int] = set()
+    for part in str(text).split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            low = int(first)
+            high = int(last) if dash else low
+        except ValueError:
+            raise RealtimeError(f"got {text!r}, expected a CPU list like 0,2-3") from None
+        if low < 0 or high < low:
+            raise RealtimeError(f"got {text!r}, expected a CPU list like 0,2-3")
+        cpus.update(range(low, high + 1))
+    return tuple(sorted(cpus))
+
+
+def format_cpu_list(cpus: Iterable[int]) -> str:
+    """The inverse of :func:`parse_cpu_list` (``(0, 1, 3)`` → ``"0,1,3"``)."""
+    return ",".join(str(c) for c in sorted(cpus))
+
+
+@dataclass(frozen=True)
+class RealtimeSettings:
+    """What a real-time loop asks for.
+
+    Parameters
+    ----------
+    priority : int, default 0
+        SCHED_FIFO priority 1–99 for the loop and its message threads; 0 leaves the normal
+        scheduler (nothing privileged is attempted).
+    cpus : tuple of int, default ()
+        CPUs every thread of the process may run on; empty leaves the affinity alone.
+    lock_memory : bool, default True
+        ``mlockall`` while the loop runs, when ``priority`` > 0.
+    """
+
+    priority: int = 0
+    cpus: tuple[int, ...] = ()
+    lock_memory: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.priority, bool) or not isinstance(self.priority, int) \
+                or not 0 <= self.priority <= MAX_PRIORITY:
+            raise RealtimeError(f"priority: got {self.priority!r}, expected an integer in 0..{MAX_PRIORITY}")
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in self.cpus):
+            raise RealtimeError(f"cpus: got {self.cpus!r}, expected CPU numbers >= 0")
+        object.__setattr__(self, "cpus", tuple(sorted(set(self.cpus))))
+
+    @property
+    def enabled(self) -> bool:
+        """True when a real-time priority is asked for."""
+        return self.priority > 0
+
+    def as_dict(self) -> dict:
+        return {"priority": self.priority, "cpus": list(self.cpus) or None, "lock_memory": self.lock_memory}
+
+
+class GcHold:
+    """The garbage collector kept out of real-time loops, shared by every loop of a process.
+
+    The first :meth:`acquire` collects, freezes what survives (later collections never scan
+    it) and disables the collector; the last :meth:`release` re-enables it, unfreezes and
+    collects, so cycles made during the loops are freed between runs.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._holders = 0
+        self._was_enabled = True
+
+    @property
+    def held(self) -> bool:
+        return self._holders > 0
+
+    def acquire(self) -> None:
+        with self._lock:
+            if self._holders == 0:
+                self._was_enabled = gc.isenabled()
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+            self._holders += 1
+
+    def release(self) -> None:
+        with self._lock:
+            if self._holders == 0:
+                return
+            self._holders -= 1
+            if self._holders == 0:
+                if self._was_enabled:
+                    gc.enable()
+                gc.unfreeze()
+                gc.collect()
+
+
+#: The process's one hold (the collector is process-wide).
+GC_HOLD = GcHold()
+
+_libc = None
+
+
+def _c_library():
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    return _libc
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return sorted(int(name) for name in os.listdir("/proc/self/task"))
+    except OSError:   # not Linux, or no /proc: the calling thread only
+        return [threading.get_native_id()]
+
+
+def _scheduling(tid: int) -> tuple[str, int] | None:
+    try:
+        return _POLICY_NAMES.get(os.sched_getscheduler(tid), "other"), os.sched_getparam(tid).sched_priority
+    except OSError:   # the thread ended meanwhile
+        return None
+
+
+def _locked_kb() -> int:
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmLck:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def observe(loop_thread: int | None = None) -> dict:
+    """What this process actually has, read back from the kernel.
+
+    Parameters
+    ----------
+    loop_thread : int, optional
+        Native id of the loop thread (default: the calling thread).
+
+    Returns
+    -------
+    dict
+        ``policy``, ``priority`` and ``cpus`` of the loop thread; ``threads``: how many of the
+        process's threads run under each ``"POLICY PRIORITY"``; ``memory_locked_kb``
+        (``VmLck``); ``gc_enabled``.
+    """
+    tid = threading.get_native_id() if loop_thread is None else loop_thread
+    policy, priority = _scheduling(tid) or ("unknown", 0)
+    counts: dict[str, int] = {}
+    for other in _thread_ids():
+        got = _scheduling(other)
+        if got is not None:
+            key = f"{got[0]} {got[1]}"
+            counts[key] = counts.get(key, 0) + 1
+    try:
+        cpus = sorted(os.sched_getaffinity(tid))
+    except OSError:
+        cpus = []
+    return {"policy": policy, "priority": priority, "cpus": cpus, "threads": counts,
+            "memory_locked_kb": _locked_kb(), "gc_enabled": gc.isenabled()}
+
+
+_warned = False
+_warn_lock = threading.Lock()
+
+
+def _warn_once(who: str, wanted: str, got: str, reasons: Sequence[str]) -> bool:
+    """Log the missing privilege once per process; True if this call logged it."""
+    global _warned
+    with _warn_lock:
+        if _warned:
+            return False
+        _warned = True
+    log.warning("%s: real-time privileges not granted: wanted %s, got %s (%s); running at normal "
+                "priority. To %s.", who, wanted, got, "; ".join(reasons), _HOW_TO_GRANT)
+    return True
+
+
+@dataclass
+class RealtimePrivileges:
+    """Apply :class:`RealtimeSettings` to this process for the duration of a loop.
+
+    Use as a context manager around the loop, *after* the Zenoh session and the link are open
+    (their threads exist then): ``with RealtimePrivileges(settings, who="wmr-cosim") as rt:``.
+    On exit the threads it changed get their old policy back, memory is unlocked and the
+    garbage collector is released.
+
+    Parameters
+    ----------
+    settings : RealtimeSettings
+        What to ask for.
+    who : str, default "wmr-cosim"
+        Program name at the start of the warning.
+    hold_gc : bool, default True
+        Keep the garbage collector out of the loop (:data:`GC_HOLD`).
+    restore : bool, default True
+        Give the threads their old scheduling back on exit (a service that keeps its
+        privileges for its whole life passes False).
+
+    Attributes
+    ----------
+    problems : list of str
+        What could not be had, each with its reason (empty when everything was granted).
+    """
+
+    settings: RealtimeSettings
+    who: str = "wmr-cosim"
+    hold_gc: bool = True
+    restore: bool = True
+    problems: list[str] = field(default_factory=list)
+    warned: bool = False
+    _previous: dict[int, tuple[int, int]] = field(default_factory=dict, repr=False)
+    _previous_affinity: dict[int, set[int]] = field(default_factory=dict, repr=False)
+    _locked: bool = False
+    _gc_held: bool = False
+    _loop_thread: int = 0
+
+    def __enter__(self) -> "RealtimePrivileges":
+        self.apply()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.release()
+
+    def apply(self) -> "RealtimePrivileges":
+        """Apply the settings to every thread of the process now (again: to the new ones)."""
+        settings = self.settings
+        self._loop_thread = self._loop_thread or threading.get_native_id()
+        if self.hold_gc and not self._gc_held:
+            GC_HOLD.acquire()
+            self._gc_held = True
+        tids = _thread_ids()
+        if settings.cpus:
+            self._set_affinity(tids, settings.cpus)
+        if settings.enabled:
+            self._set_fifo(tids, settings.priority)
+            if settings.lock_memory and not self._locked:
+                self._lock_memory()
+        if self.problems and not self.warned:
+            got = observe(self._loop_thread)
+            self.warned = _warn_once(self.who, self._wanted(), f"{got['policy']} priority {got['priority']}"
+                                     f"{', memory not locked' if not got['memory_locked_kb'] else ''}",
+                                     self.problems)
+        return self
+
+    def _wanted(self) -> str:
+        s = self.settings
+        parts = [f"SCHED_FIFO priority {s.priority} for the loop and its message threads"]
+        if s.lock_memory:
+            parts.append("locked memory (mlockall)")
+        if s.cpus:
+            parts.append(f"CPUs {format_cpu_list(s.cpus)}")
+        return ", ".join(parts)
+
+    def _set_fifo(self, tids: Sequence[int], priority: int) -> None:
+        param = os.sched_param(priority)
+        for tid in tids:
+            if tid in self._previous:
+                continue
+            try:
+                before = os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except PermissionError as exc:
+                limit = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+                self._problem(f"SCHED_FIFO {priority}: {exc.strerror} (rtprio limit "
+                              f"{'unlimited' if limit == resource.RLIM_INFINITY else limit}, no CAP_SYS_NICE)")
+                return   # the same answer for every other thread
+            except ProcessLookupError:
+                continue   # the thread ended meanwhile
+            self._previous[tid] = before
+
+    def _set_affinity(self, tids: Sequence[int], cpus: tuple[int, ...]) -> None:
+        for tid in tids:
+            if tid in self._previous_affinity:
+                continue
+            try:
+                before = os.sched_getaffinity(tid)
+                os.sched_setaffinity(tid, cpus)
+            except ProcessLookupError:
+                continue
+            except OSError as exc:   # EINVAL: none of the CPUs is usable here
+                self._problem(f"CPUs {format_cpu_list(cpus)}: {exc.strerror} (this process may use "
+                              f"{format_cpu_list(os.sched_getaffinity(0))})")
+                return
+            self._previous_affinity[tid] = before
+
+    def _lock_memory(self) -> None:
+        libc = _c_library()
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            self._locked = True
+            return
+        errno = ctypes.get_errno()
+        limit = resource.getrlimit(resource.RLIMIT_MEMLOCK)[0]
+        shown = "unlimited" if limit == resource.RLIM_INFINITY else f"{limit // 1024} KiB"
+        self._problem(f"mlockall: {os.strerror(errno)} (memlock limit {shown}, no CAP_IPC_LOCK)")
+
+    def _problem(self, text: str) -> None:
+        if text not in self.problems:
+            self.problems.append(text)
+
+    def report(self) -> dict:
+        """What was asked for, what the kernel says this process has, and what was refused."""
+        return {"requested": self.settings.as_dict(), **observe(self._loop_thread or None),
+                "problems": list(self.problems)}
+
+    def release(self) -> None:
+        """Undo :meth:`apply`: old scheduling and affinity, memory unlocked, the collector back."""
+        if self.restore:
+            for tid, (policy, priority) in self._previous.items():
+                try:
+                    os.sched_setscheduler(tid, policy, os.sched_param(priority))
+                except OSError:
+                    pass   # the thread ended
+            for tid, cpus in self._previous_affinity.items():
+                try:
+                    os.sched_setaffinity(tid, cpus)
+                except OSError:
+                    pass
+            self._previous.clear()
+            self._previous_affinity.clear()
+            if self._locked:
+                _c_library().munlockall()
+                self._locked = False
+        if self._gc_held:
+            GC_HOLD.release()
+            self._gc_held = False
+
+
+def _priority_argument(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer in 0..{MAX_PRIORITY}") from None
+    if not 0 <= value <= MAX_PRIORITY:
+        raise argparse.ArgumentTypeError(f"got {value}, expected an integer in 0..{MAX_PRIORITY}")
+    return value
+
+
+def _cpu_argument(text: str) -> tuple[int, ...]:
+    import argparse
+
+    try:
+        return parse_cpu_list(text)
+    except RealtimeError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_realtime_arguments(parser, *, lock_memory_option: bool = True) -> None:
+    """Add ``--rt-priority [N]`` (bare: 50), ``--cpu LIST`` and, optionally, ``--no-lock-memory``.
+
+    The defaults are None (not given), so a caller can tell them from a scenario's values.
+    """
+    group = parser.add_argument_group("real-time privileges (docs/realtime.md)")
+    group.add_argument("--rt-priority", type=_priority_argument, nargs="?", const=DEFAULT_PRIORITY, default=None,
+                       metavar="N", help=f"SCHED_FIFO priority 1-{MAX_PRIORITY} for the real-time loop and the "
+                                         f"threads carrying its messages (bare: {DEFAULT_PRIORITY}; 0: normal "
+                                         "priority, the default); needs root, CAP_SYS_NICE or an rtprio limit")
+    group.add_argument("--cpu", type=_cpu_argument, default=None, metavar="LIST",
+                       help="run every thread on these CPUs, e.g. 1 or 0-1 (taskset -c syntax)")
+    if lock_memory_option:
+        group.add_argument("--no-lock-memory", dest="lock_memory", action="store_false", default=None,
+                           help="do not mlockall with --rt-priority")
+
+
+def settings_from_args(args) -> RealtimeSettings:
+    """Settings from :func:`add_realtime_arguments` options (unset ones take the defaults)."""
+    lock = getattr(args, "lock_memory", None)
+    return RealtimeSettings(priority=args.rt_priority or 0, cpus=args.cpu or (),
+                            lock_memory=True if lock is None else lock)
+
+
+def service_arguments(settings: RealtimeSettings) -> list[str]:
+    """The ``wmr-controller`` options that give a service the same settings (for an embedded one)."""
+    argv: list[str] = []
+    if settings.priority:
+        argv += ["--rt-priority", str(settings.priority)]
+        if not settings.lock_memory:
+            argv.append("--no-lock-memory")
+    if settings.cpus:
+        argv += ["--cpu", format_cpu_list(settings.cpus)]
+    return argv
