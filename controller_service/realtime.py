@@ -51,10 +51,10 @@ _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR",
                  getattr(os, "SCHED_BATCH", 3): "SCHED_BATCH", getattr(os, "SCHED_IDLE", 5): "SCHED_IDLE"}
 
-_HOW_TO_GRANT = ("grant it by running as root, by giving the interpreter CAP_SYS_NICE "
-                 "(setcap cap_sys_nice,cap_ipc_lock+ep on the python binary) or by raising the "
+_HOW_TO_GRANT = ("run as root, give the interpreter CAP_SYS_NICE "
+                 "(setcap cap_sys_nice,cap_ipc_lock+ep on the python binary) or raise the "
                  "limits in /etc/security/limits.conf (e.g. '@realtime - rtprio 99' and "
-                 "'@realtime - memlock unlimited' for a group you are in), then log in again")
+                 "'@realtime - memlock unlimited' for a group you are in) and log in again")
 
 
 class RealtimeError(ValueError):
@@ -242,8 +242,8 @@ def _warn_once(who: str, wanted: str, got: str, reasons: Sequence[str]) -> bool:
         if _warned:
             return False
         _warned = True
-    log.warning("%s: real-time privileges not granted: wanted %s, got %s (%s); running at normal "
-                "priority. To %s.", who, wanted, got, "; ".join(reasons), _HOW_TO_GRANT)
+    log.warning("%s: real-time privileges not granted: wanted %s, got %s (%s); running without them. "
+                "To have them, %s.", who, wanted, got, "; ".join(reasons), _HOW_TO_GRANT)
     return True
 
 
@@ -309,15 +309,15 @@ class RealtimePrivileges:
                 self._lock_memory()
         if self.problems and not self.warned:
             got = observe(self._loop_thread)
-            self.warned = _warn_once(self.who, self._wanted(), f"{got['policy']} priority {got['priority']}"
-                                     f"{', memory not locked' if not got['memory_locked_kb'] else ''}",
+            memory = ", memory not locked" if settings.enabled and settings.lock_memory and not self._locked else ""
+            self.warned = _warn_once(self.who, self._wanted(), f"{got['policy']} priority {got['priority']}{memory}",
                                      self.problems)
         return self
 
     def _wanted(self) -> str:
         s = self.settings
         parts = [f"SCHED_FIFO priority {s.priority} for the loop and its message threads"]
-        if s.lock_memory:
+        if s.lock_memory and s.enabled:
             parts.append("locked memory (mlockall)")
         if s.cpus:
             parts.append(f"CPUs {format_cpu_list(s.cpus)}")
@@ -372,7 +372,12 @@ class RealtimePrivileges:
     def report(self) -> dict:
         """What was asked for, what the kernel says this process has, and what was refused."""
         return {"requested": self.settings.as_dict(), **observe(self._loop_thread or None),
-                "problems": list(self.problems)}
+                "memory_locked": self._locked, "problems": list(self.problems)}
+
+    @property
+    def memory_locked(self) -> bool:
+        """True while this object holds ``mlockall``."""
+        return self._locked
 
     def release(self) -> None:
         """Undo :meth:`apply`: old scheduling and affinity, memory unlocked, the collector back."""

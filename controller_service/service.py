@@ -212,7 +212,8 @@ class ControllerService:
         privileges = self.privileges
         report = observe(thread_id)
         if privileges is not None:
-            report = {"requested": privileges.settings.as_dict(), **report, "problems": list(privileges.problems)}
+            report = {"requested": privileges.settings.as_dict(), **report,
+                      "memory_locked": privileges.memory_locked, "problems": list(privileges.problems)}
         return report
 
     def _close(self, request: dict) -> dict:

@@ -1,0 +1,188 @@
+"""Real time that holds: ``paper_c1`` paced to the wall clock, idle and under load, against the
+machine's own wake-up latency floor measured the standard way, in the same run.
+
+Three conditions, each with its floor measured right before its runs:
+
+* ``idle``: as shipped, normal priority;
+* ``load``: two CPU-bound hog processes (one per core of a 2-core machine), normal priority;
+* ``load_rt``: the same hogs, ``--rt-priority 80`` (SCHED_FIFO for the loop and its message
+  threads on both sides, locked memory).
+
+For each: ``cyclictest`` (Debian ``rt-tests``) at the same priority and period (the kernel's
+wake-up latency, no Python), the pacing floor (a bare Python absolute-deadline loop with the
+master's sleep-then-spin, at the same priority), then ``wmr-cosim run scenarios/paper_c1.toml
+--mode realtime`` in a fresh process at 1 kHz, and at 2 and 5 kHz (``simulation.step`` 0.5 and
+0.2 ms; the service ticks at the plant's rate). A rate is *sustained* when its run ends ``ok``
+with a miss rate within the target of its condition (1 %, or 0.5 % with priority).
+
+    python benchmarks/bench_realtime.py [--quick] [--json FILE]
+
+Needs root (or CAP_SYS_NICE) for the priority rows; without it those rows report the
+normal-priority figures and ``policy`` says so. Without ``cyclictest`` the floor is reported
+as missing (``apt-get install rt-tests``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+C1 = ROOT / "scenarios" / "paper_c1.toml"
+
+#: the priority of the ``load_rt`` condition (the issue's figure)
+RT_PRIORITY = 80
+#: (name, hog processes, priority, miss-rate target)
+CONDITIONS = (("idle", 0, 0, 0.01), ("load", 2, 0, 0.01), ("load_rt", 2, RT_PRIORITY, 0.005))
+RATES_HZ = (1000, 2000, 5000)
+
+__all__ = ["cpu_hogs", "cyclictest", "pacing_floor_at", "realtime_run", "run", "CONDITIONS", "RATES_HZ"]
+
+
+@contextlib.contextmanager
+def cpu_hogs(count: int) -> Iterator[list[int]]:
+    """``count`` CPU-bound processes (a Python busy loop each) for the duration of the block.
+
+    Yields their pids; each is killed by its pid on exit.
+    """
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+             for _ in range(count)]
+    try:
+        time.sleep(0.2 if count else 0.0)   # let them reach the busy loop
+        yield [p.pid for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+def _histogram_percentile(histogram: dict, q: float) -> float | None:
+    counts = sorted((int(us), int(n)) for us, n in histogram.items())
+    total = sum(n for _, n in counts)
+    if not total:
+        return None
+    rank, seen = q / 100.0 * total, 0
+    for us, n in counts:
+        seen += n
+        if seen >= rank:
+            return float(us)
+    return float(counts[-1][0])
+
+
+def cyclictest(priority: int, period_us: int, seconds: float) -> dict | None:
+    """The machine's wake-up latency: ``cyclictest -m -p PRIORITY -i PERIOD`` for ``seconds``.
+
+    One measuring thread, memory locked, absolute clock_nanosleep on CLOCK_MONOTONIC
+    (cyclictest's defaults); p99 from its 1-µs histogram. Returns None if cyclictest is not
+    installed (Debian: ``apt-get install rt-tests``).
+    """
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "ct.json"
+        command = [exe, "-q", "-m", "-p", str(priority), "-i", str(period_us), "-D", f"{max(1, round(seconds))}",
+                   "-h", "20000", f"--json={out}"]
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds + 60)
+        if proc.returncode != 0 or not out.exists():
+            return {"error": (proc.stderr or proc.stdout).strip()[-300:]}
+        thread = next(iter(json.loads(out.read_text())["thread"].values()))
+    return {"p99_us": _histogram_percentile(thread["histogram"], 99.0), "max_us": float(thread["max"]),
+            "avg_us": float(thread["avg"]), "cycles": int(thread["cycles"]), "priority": priority}
+
+
+def pacing_floor_at(priority: int, seconds: float, period: float = 1e-3) -> dict:
+    """The bare Python pacing loop (``bench_zenoh.pacing_floor``) with this thread at ``priority``."""
+    from benchmarks.bench_zenoh import pacing_floor
+    from controller_service.realtime import RealtimePrivileges, RealtimeSettings
+
+    with RealtimePrivileges(RealtimeSettings(priority=priority)) as privileges:
+        floor = pacing_floor(seconds, period)
+        floor["policy"] = privileges.report()["policy"]
+    return floor
+
+
+def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
+    """``wmr-cosim run paper_c1 --mode realtime`` at ``rate_hz`` in a fresh process."""
+    step = 1.0 / rate_hz
+    with tempfile.TemporaryDirectory() as tmp:
+        command = [sys.executable, "-m", "orchestration.cli", "run", str(C1), "--out", tmp, "--mode", "realtime",
+                   "--no-figures", "--set", f"simulation.duration={seconds:g}", "--set", f"simulation.step={step!r}",
+                   "--rt-priority", str(priority)]
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds * 4 + 120,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+        metrics_file = Path(tmp) / "metrics.json"
+        if not metrics_file.exists():
+            return {"status": f"failed to run: {proc.stderr.strip()[-300:]}", "rate_hz": rate_hz}
+        m = json.loads(metrics_file.read_text())
+    timing = m["timing"]
+    steps = max(1, m["steps"])
+    obtained = timing.get("realtime") or {}
+    return {"rate_hz": rate_hz, "status": m["status"], "message": m["message"], "steps": m["steps"],
+            "miss_rate": timing["deadline_misses"] / steps,
+            "p99_lateness_us": (timing["lateness_us"] or {}).get("p99"),
+            "max_lateness_us": (timing["lateness_us"] or {}).get("max"),
+            "p99_cmd_age_us": (timing["cmd_age_us"] or {}).get("p99"),
+            "stale_commands": timing["stale_commands"],
+            "policy": f"{obtained.get('policy')} {obtained.get('priority')}",
+            "service_policy": "{policy} {priority}".format(**(timing.get("service_realtime") or
+                                                               {"policy": None, "priority": None}))}
+
+
+def run(quick: bool = False) -> dict:
+    """Every condition; returns the figures (keys ``rt_<condition>_...``, see the module docstring)."""
+    floor_s = 2.0 if quick else 10.0
+    run_s = 2.0 if quick else 20.0
+    rate_s = 1.0 if quick else 10.0
+    results: dict = {"rt_quick": quick, "rt_load_hogs": 2, "rt_cpus": os.cpu_count(),
+                     "cyclictest_available": shutil.which("cyclictest") is not None}
+    for name, hogs, priority, target in CONDITIONS:
+        with cpu_hogs(hogs):
+            ct = cyclictest(priority, 1000, floor_s)
+            floor = pacing_floor_at(priority, floor_s)
+            runs = [realtime_run(1000, run_s, priority)]
+            runs += [realtime_run(rate, rate_s, priority) for rate in RATES_HZ[1:]]
+        main = runs[0]
+        results[f"rt_{name}_cyclictest"] = ct
+        results[f"rt_{name}_cyclictest_p99_us"] = (ct or {}).get("p99_us")
+        results[f"rt_{name}_floor_p99_us"] = floor["p99_us"]
+        results[f"rt_{name}_floor"] = floor
+        results[f"rt_{name}_status"] = main["status"]
+        results[f"rt_{name}_miss_rate"] = main["miss_rate"] if "miss_rate" in main else None
+        results[f"rt_{name}_p99_lateness_us"] = main.get("p99_lateness_us")
+        if main.get("p99_lateness_us") is not None:
+            results[f"rt_{name}_p99_over_floor_us"] = main["p99_lateness_us"] - floor["p99_us"]
+        results[f"rt_{name}_policy"] = main.get("policy")
+        results[f"rt_{name}_runs"] = runs
+        sustained = [r["rate_hz"] for r in runs if r["status"] == "ok" and r.get("miss_rate", 1.0) <= target]
+        results[f"rt_{name}_max_rate_hz"] = max(sustained) if sustained else 0
+        results[f"rt_{name}_miss_rate_by_rate"] = {str(r["rate_hz"]): r.get("miss_rate") for r in runs}
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short runs (about 40 s)")
+    parser.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
+    args = parser.parse_args(argv)
+    results = run(quick=args.quick)
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    sys.exit(main())
