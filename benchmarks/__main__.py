@@ -13,7 +13,7 @@ import math
 import sys
 import time
 
-from . import bench_cosim, bench_fmu, bench_laws, bench_zenoh
+from . import bench_cosim, bench_fmu, bench_laws, bench_realtime, bench_zenoh
 
 #: (key, baseline key or None, target text, check(value, ratio) -> bool or None)
 TABLE = [
@@ -27,6 +27,18 @@ TABLE = [
     ("lowlatency_lockstep_rtt_us", "lowlatency_pingpong_rtt_us", "(--low-latency)", None),
     ("realtime_miss_rate", None, "<= 0.01", lambda v, r: v <= 0.01),
     ("realtime_p99_lateness_us", "pacing_floor_p99_us", "<= 300 us", lambda v, r: v <= 300.0),
+    # bench_realtime: paper_c1 paced at 1 kHz, idle / two CPU hogs / two hogs with --rt-priority 80,
+    # against cyclictest at the same priority and period and the bare pacing loop (same run)
+    ("rt_idle_miss_rate", None, "<= 0.01", lambda v, r: v <= 0.01),
+    ("rt_idle_p99_lateness_us", "rt_idle_cyclictest_p99_us", "(vs cyclictest)", None),
+    ("rt_idle_p99_over_floor_us", None, "<= 100 us over pacing floor", lambda v, r: v <= 100.0),
+    ("rt_load_miss_rate", None, "(2 hogs, no priority)", None),
+    ("rt_load_p99_lateness_us", "rt_load_cyclictest_p99_us", "(2 hogs, no priority)", None),
+    ("rt_load_rt_miss_rate", None, "<= 0.005 (2 hogs, prio 80)", lambda v, r: v <= 0.005),
+    ("rt_load_rt_p99_lateness_us", "rt_load_rt_cyclictest_p99_us", "<= 300 us (prio 80)", lambda v, r: v <= 300.0),
+    ("rt_idle_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
+    ("rt_load_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
+    ("rt_load_rt_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     ("reproduce_wall_s", None, "<= 30 s (20 s runs)", lambda v, r: v <= 30.0),
     ("rss_mb_20s", None, "<= 200 MB", lambda v, r: v <= 200.0),
     ("rss_growth_mb_long", None, "<= 20 MB", lambda v, r: v <= 20.0),
@@ -41,7 +53,8 @@ RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong",
 
 def run(quick: bool) -> dict:
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick}
-    for name, module in (("fmu", bench_fmu), ("laws", bench_laws), ("zenoh", bench_zenoh), ("cosim", bench_cosim)):
+    for name, module in (("fmu", bench_fmu), ("laws", bench_laws), ("zenoh", bench_zenoh), ("cosim", bench_cosim),
+                         ("realtime", bench_realtime)):
         t0 = time.perf_counter()
         results.update(module.run(quick=quick))
         results[f"{name}_bench_s"] = time.perf_counter() - t0
@@ -90,6 +103,10 @@ def main(argv=None) -> int:
         print("  ".join(str(c).ljust(w) for c, w in zip(cells, widths)))
     print("sessions_scaling (aggregate lockstep steps/s):",
           ", ".join(f"{n}: {v:.0f}" for n, v in results["sessions_scaling"].items()))
+    for name, *_ in bench_realtime.CONDITIONS:
+        rates = results.get(f"rt_{name}_miss_rate_by_rate") or {}
+        print(f"rt_{name} ({results.get(f'rt_{name}_policy')}): miss rate by rate",
+              ", ".join(f"{hz} Hz: {_fmt(v)}" for hz, v in rates.items()))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(results, f, indent=2, default=str)

@@ -5,7 +5,6 @@ dropped with setpriv), and under two CPU hogs. No test asserts a latency or a wa
 
 from __future__ import annotations
 
-import fcntl
 import gc
 import json
 import os
@@ -138,14 +137,33 @@ def test_the_collector_is_held_across_nested_loops_and_released_after_the_last()
     assert gc.isenabled() and gc.get_freeze_count() == 0
 
 
-def test_the_csv_writer_pipe_holds_several_real_time_blocks(tmp_path):
-    csv = TimeseriesCsv(tmp_path / "t.csv", COLUMNS + REALTIME_COLUMNS)
+def test_a_stalled_csv_writer_does_not_block_the_loop_for_several_blocks(tmp_path):
+    # A 200-row block of real-time rows (65,600 bytes) overflowed the default 64 KiB pipe, so
+    # the loop blocked every 200 steps until the writer had formatted the previous block.
+    import signal
+    import threading
+
+    columns = COLUMNS + REALTIME_COLUMNS
+    csv = TimeseriesCsv(tmp_path / "t.csv", columns)
+    rows = 800                                            # four blocks
+    written = threading.Event()
+
+    def loop() -> None:
+        for k in range(rows):
+            csv.write((float(k),) * len(columns))
+        written.set()
+
+    os.kill(csv._proc.pid, signal.SIGSTOP)                # the writer gets no CPU at all
     try:
-        size = fcntl.fcntl(csv._proc.stdin.fileno(), getattr(fcntl, "F_GETPIPE_SZ", 1032))
+        writer = threading.Thread(target=loop, daemon=True)
+        writer.start()
+        assert written.wait(30.0), "the loop blocked on the stalled CSV writer"
     finally:
-        csv.close()
-    block = 8 * len(COLUMNS + REALTIME_COLUMNS) * 200
-    assert size >= 4 * block, (size, block)
+        os.kill(csv._proc.pid, signal.SIGCONT)
+    writer.join()
+    csv.close()
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    assert len(lines) == rows + 1 and lines[-1].split(",")[0] == repr(float(rows - 1))
 
 
 def test_privileges_reach_every_thread_and_are_given_back(privileged):
