@@ -354,7 +354,8 @@ class RealtimeSession(ControlSession):
         super().__init__(session, sid, keys, law, kind)
         self.period = period
         self._period_ns = max(1, round(period * 1e9))
-        self._spin_ns = spin_ns
+        # at most a fifth of the period, as the master's loop (orchestration/master.py)
+        self._spin_ns = min(spin_ns, self._period_ns // 5)
         self.ticks = 0
         self.overruns = 0
         self.no_new_measurement = 0

@@ -172,9 +172,12 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     out = plant.outputs()
     t_start = time.perf_counter_ns() + 2 * period_ns
     last_seq = None
+    # spin at most a fifth of the period: a loop that spins through the whole period (200 µs at
+    # 5 kHz) would starve its own message threads when they share its SCHED_FIFO priority
+    spin_ns = min(200_000, period_ns // 5)
     for k in range(n_steps):
         deadline = t_start + k * period_ns
-        now = sleep_until_ns(deadline)
+        now = sleep_until_ns(deadline, spin_ns)
         lateness = now - deadline
         if lateness > period_ns:
             timing.deadline_misses += 1

@@ -201,6 +201,10 @@ class Scenario:
         for channel, profile in self.disturbance_profiles().items():
             for key, value in profile.items():
                 params[f"{channel}_{key}"] = float(value)
+        if self.step < 1e-3:
+            # the FMU's internal RK4 step defaults to 1 ms (plant_fmu/c/config.h) and a
+            # communication step must be a whole multiple of it: 2 and 5 kHz runs step at h
+            params["h_int"] = self.step
         return params
 
     def to_toml(self) -> str:
