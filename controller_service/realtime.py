@@ -267,6 +267,9 @@ class RealtimePrivileges:
     restore : bool, default True
         Give the threads their old scheduling back on exit (a service that keeps its
         privileges for its whole life passes False).
+    helper_pids : sequence of int, default ()
+        Processes the loop depends on (the CSV writer): SCHED_FIFO one level below the loop,
+        so normal load cannot starve them and they never preempt the loop.
 
     Attributes
     ----------
@@ -278,6 +281,7 @@ class RealtimePrivileges:
     who: str = "wmr-cosim"
     hold_gc: bool = True
     restore: bool = True
+    helper_pids: Sequence[int] = ()
     problems: list[str] = field(default_factory=list)
     warned: bool = False
     _previous: dict[int, tuple[int, int]] = field(default_factory=dict, repr=False)
@@ -305,6 +309,8 @@ class RealtimePrivileges:
             self._set_affinity(tids, settings.cpus)
         if settings.enabled:
             self._set_fifo(tids, settings.priority)
+            if self.helper_pids and not self.problems:
+                self._set_fifo(self.helper_pids, max(1, settings.priority - 1))
             if settings.lock_memory and not self._locked:
                 self._lock_memory()
         if self.problems and not self.warned:
@@ -371,8 +377,9 @@ class RealtimePrivileges:
 
     def report(self) -> dict:
         """What was asked for, what the kernel says this process has, and what was refused."""
+        helpers = {str(pid): "{} {}".format(*(_scheduling(pid) or ("gone", 0))) for pid in self.helper_pids}
         return {"requested": self.settings.as_dict(), **observe(self._loop_thread or None),
-                "memory_locked": self._locked, "problems": list(self.problems)}
+                "memory_locked": self._locked, "helpers": helpers, "problems": list(self.problems)}
 
     @property
     def memory_locked(self) -> bool:

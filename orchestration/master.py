@@ -299,7 +299,8 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         if realtime:
             rt = scenario.data["realtime"]
             # after link.open(): the threads that carry the loop's messages exist by now
-            with RealtimePrivileges(scenario.realtime_settings()) as privileges:
+            writer = getattr(recorder.csv, "writer_pid", None)
+            with RealtimePrivileges(scenario.realtime_settings(), helper_pids=[writer] if writer else ()) as privileges:
                 privileges_report = privileges.report()
                 realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
                               watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],

@@ -95,6 +95,11 @@ class TimeseriesCsv:
             self._file = open(self.path, "a", encoding="ascii", newline="")
         self._closed = False
 
+    @property
+    def writer_pid(self) -> int | None:
+        """Pid of the writer process (None when rows are formatted in this process)."""
+        return self._proc.pid if self._proc is not None else None
+
     def write(self, row) -> None:
         self._row.pack_into(self._block, self._pending * self._row.size, *row)
         self._pending += 1

@@ -199,6 +199,7 @@ def test_a_run_with_rt_priority_reports_fifo_on_both_sides(tmp_path, privileged)
     assert m["status"] == "ok"
     ours, service = m["timing"]["realtime"], m["timing"]["service_realtime"]
     assert ours["requested"] == {"priority": 70, "cpus": [0, 1], "lock_memory": True}
+    assert list(ours["helpers"].values()) == ["SCHED_FIFO 69"]         # the CSV writer, below the loop
     for got in (ours, service):
         assert (got["policy"], got["priority"], got["cpus"]) == ("SCHED_FIFO", 70, [0, 1]), got
         assert set(got["threads"]) == {"SCHED_FIFO 70"}, got["threads"]   # message threads too
