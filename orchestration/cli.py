@@ -131,8 +131,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args)
     step_timeout = args.step_timeout if args.step_timeout is not None else scenario.data["link"]["step_timeout"]
     out = Path(args.out)
+    from .links import law_service_arguments
+
     # the embedded service inherits the run's real-time privileges
-    service_args = service_arguments(scenario.realtime_settings()) if scenario.mode == "realtime" else ()
+    service_args = [*law_service_arguments(scenario.controller_kind, scenario.base_dir),
+                    *(service_arguments(scenario.realtime_settings()) if scenario.mode == "realtime" else ())]
     with _links(args, step_timeout, service_args) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name

@@ -19,7 +19,7 @@ from typing import Any
 
 from controller_service.laws import DIAGNOSTIC_FIELDS
 
-from ._csv_writer import END_MARKER
+from ._csv_writer import END_MARKER, format_rows
 
 __all__ = ["COLUMNS", "REALTIME_COLUMNS", "TimeseriesCsv", "FigureBuffer", "write_json_atomic", "read_timeseries"]
 
@@ -40,32 +40,10 @@ COLUMNS: tuple[str, ...] = (
 REALTIME_COLUMNS: tuple[str, ...] = ("lateness_us", "cmd_age_us", "stale")
 
 
-#: Pipe capacity asked for towards the CSV writer: a block of 200 real-time rows (65,600 bytes)
-#: overflowed Linux's default 64 KiB, so every 200th step of a real-time run blocked until the
-#: writer had formatted the previous block (23 ms on a slow machine: a stale command).
-WRITER_PIPE_BYTES = 1 << 20
-
-
-def _widen_pipe(stream) -> None:
-    """Grow a pipe to WRITER_PIPE_BYTES where Linux allows it (best effort, at most pipe-max-size)."""
-    import fcntl
-
-    set_size = getattr(fcntl, "F_SETPIPE_SZ", 1031)
-    try:
-        with open("/proc/sys/fs/pipe-max-size", encoding="ascii") as f:
-            ceiling = int(f.read())
-    except (OSError, ValueError):
-        ceiling = WRITER_PIPE_BYTES
-    try:
-        fcntl.fcntl(stream.fileno(), set_size, min(WRITER_PIPE_BYTES, ceiling))
-    except OSError:
-        pass   # a smaller pipe still works; rows then wait for the writer sooner
-
-
 class TimeseriesCsv:
     """Streams rows of floats to a CSV file as the run goes.
 
-    Floats are written with ``repr`` (shortest round-trip form), so the file holds exactly the
+    Floats are written in their shortest round-trip form (``format_rows``), so the file holds exactly the
     numbers of the run. With ``background=True`` (default) rows are packed as doubles and sent
     in blocks of ``block_rows`` to a writer process (``orchestration._csv_writer``) that formats
     them on the other core; otherwise they are formatted here. Either way only whole lines reach
@@ -90,9 +68,9 @@ class TimeseriesCsv:
             if metrics_path is not None:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
-            _widen_pipe(self._proc.stdin)
+            _widen_pipe(self._proc.stdin.fileno())
         else:
-            self._file = open(self.path, "a", encoding="ascii", newline="")
+            self._file = open(self.path, "ab")
         self._closed = False
 
     @property
@@ -106,6 +84,20 @@ class TimeseriesCsv:
         if self._pending == self._block_rows:
             self.flush()
 
+    def write_block(self, rows) -> None:
+        """Write whole rows at once: a C-contiguous float64 array of shape (n, len(columns))."""
+        if self._closed or not len(rows):
+            return
+        self.flush()
+        data = memoryview(rows).cast("B")
+        if self._proc is not None:
+            self._proc.stdin.write(data)
+            self._proc.stdin.flush()
+        else:
+            self._file.write(format_rows(rows))
+            self._file.flush()
+        self.rows += len(rows)
+
     def flush(self) -> None:
         if not self._pending or self._closed:
             return
@@ -115,10 +107,9 @@ class TimeseriesCsv:
             self._proc.stdin.write(data)
             self._proc.stdin.flush()
         else:
-            ncols = len(self.columns)
-            values = data.cast("d").tolist()
-            self._file.write("\n".join(",".join(map(repr, values[i:i + ncols]))
-                                        for i in range(0, len(values), ncols)) + "\n")
+            import numpy as np
+
+            self._file.write(format_rows(np.frombuffer(data, dtype=np.float64).reshape(-1, len(self.columns))))
             self._file.flush()
         self.rows += self._pending
         self._pending = 0
@@ -144,16 +135,51 @@ class TimeseriesCsv:
         self.close()
 
 
+#: Bytes the pipe to the CSV writer holds: several blocks of rows (a 1000-row block is 300 kB),
+#: so handing one over never waits for the writer to catch up unless it really falls behind.
+PIPE_BYTES = 1 << 20
+
+
+def _widen_pipe(fd: int) -> None:
+    """Grow a pipe to ``PIPE_BYTES`` (Linux; 64 kB otherwise, and where the limit is lower)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, AttributeError, OSError):
+        pass   # a narrower pipe only means the run waits on the writer sooner
+
+
 class FigureBuffer:
-    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures."""
+    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures.
+
+    Blocks keep their kept rows as arrays; ``rows`` turns them into tuples once, when the
+    figures ask for them.
+    """
 
     def __init__(self, n_steps: int, max_points: int = 4000) -> None:
         self.stride = max(1, math.ceil(n_steps / max_points))
-        self.rows: list[tuple] = []
+        self._rows: list[tuple] = []
+        self._blocks: list = []
+
+    @property
+    def rows(self) -> list[tuple]:
+        """The kept rows, in step order."""
+        if self._blocks:
+            for block in self._blocks:
+                self._rows.extend(map(tuple, block.tolist()))
+            self._blocks.clear()
+        return self._rows
 
     def record(self, k: int, row: tuple) -> None:
         if k % self.stride == 0:
             self.rows.append(row)
+
+    def record_block(self, k0: int, rows) -> None:
+        """Keep the rows of steps k0, k0 + 1, … (an array) whose step is a multiple of the stride."""
+        kept = rows[-k0 % self.stride::self.stride]
+        if len(kept):
+            self._blocks.append(kept.copy())   # a copy: the block's array is reused
 
 
 def write_json_atomic(path: str | Path, document: Any) -> None:
