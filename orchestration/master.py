@@ -283,6 +283,19 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             progress(k)
 
 
+def _warm_recorder(scenario: Scenario, plant, reference) -> None:
+    """Derive one throwaway block before the clock starts.
+
+    The first block of a process pays lazy imports and dispatch (45 ms here); inside a
+    real-time loop that would be 45 late steps.
+    """
+    warm = Recorder(scenario, None, realtime=True, keep_series=False, block_rows=1)
+    out = plant.outputs()
+    warm.record(0, out[:4], out[:4], reference.sample(0.0), 0.0, 0.0, out[4:8], (math.nan,) * 10, None,
+                (0.0, 0.0, 0))
+    warm.close()
+
+
 def _plant_for(scenario: Scenario):
     from .plant import FmuPlant
 
@@ -343,7 +356,11 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     if metrics_path is not None:
         write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
 
-    recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series)
+    # Real time: a block every 0.1 s (at least 100 rows). Deriving a block costs ~0.2 ms + ~2 µs
+    # a row here, inside one step: 1000 rows made every 1000th step 1.7 ms late (up to 9 ms),
+    # 100 rows fit in the slack of a 1 ms period.
+    recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
+                        **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
     reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
                                {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
                                base_dir=scenario.base_dir)
@@ -367,6 +384,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         if realtime:
             rt = scenario.data["realtime"]
             # after link.open(): the threads that carry the loop's messages exist by now
+            _warm_recorder(scenario, plant, reference)
             writer = getattr(recorder.csv, "writer_pid", None)
             with RealtimePrivileges(scenario.realtime_settings(), helper_pids=[writer] if writer else ()) as privileges:
                 privileges_report = privileges.report()
