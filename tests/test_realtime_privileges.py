@@ -262,3 +262,16 @@ def test_under_two_cpu_hogs_rt_priority_80_keeps_the_run_ok_with_fifo(tmp_path, 
     assert m["status"] == "ok" and m["steps"] == 3000, m["message"]
     for got in (m["timing"]["realtime"], m["timing"]["service_realtime"]):
         assert (got["policy"], got["priority"]) == ("SCHED_FIFO", 80), got
+
+
+def test_wmr_controller_takes_the_options_and_reports_them_in_health(privileged):
+    from _zenoh_helpers import client_config
+    from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
+
+    with EmbeddedService(extra_args=["--rt-priority", "60", "--cpu", "0", "--no-lock-memory"]) as service, \
+            open_zenoh_session(client_config(service.endpoint)) as session:
+        got = ZenohLink(session, service.service_id).request({"op": "health"})["realtime"]
+    assert got["requested"] == {"priority": 60, "cpus": [0], "lock_memory": False}
+    assert (got["policy"], got["priority"], got["cpus"]) == ("SCHED_FIFO", 60, [0])
+    assert set(got["threads"]) == {"SCHED_FIFO 60"}, got["threads"]
+    assert got["memory_locked"] is False and got["problems"] == []
