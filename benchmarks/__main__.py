@@ -75,7 +75,8 @@ def table(results: dict) -> list[dict]:
         ratio = value / base if (value is not None and base) else None
         ratio = results.get(RATIO_KEYS.get(key), ratio)
         met = check(value, ratio) if (check is not None and value is not None) else None
-        rows.append({"figure": key, "value": value, "baseline": base_key and f"{base_key} = {base:.4g}",
+        shown = f"{base_key} = {base:.4g}" if base is not None else f"{base_key} missing"   # e.g. no cyclictest
+        rows.append({"figure": key, "value": value, "baseline": base_key and shown,
                      "ratio": ratio, "target": target, "met": met})
     return rows
 
