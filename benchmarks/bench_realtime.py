@@ -11,8 +11,8 @@ Three conditions, each with its floor measured right before its runs:
 For each: ``cyclictest`` (Debian ``rt-tests``) at the same priority and period (the kernel's
 wake-up latency, no Python), the pacing floor (a bare Python absolute-deadline loop with the
 master's sleep-then-spin, at the same priority), then ``wmr-cosim run scenarios/paper_c1.toml
---mode realtime`` in a fresh process at 1 kHz, and at 2 and 5 kHz (``simulation.step`` 0.5 and
-0.2 ms; the service ticks at the plant's rate). A rate is *sustained* when its run ends ``ok``
+--mode realtime`` in a fresh process at 1 kHz, and at 2 and 5 kHz (``simulation.step`` and the
+FMU's ``plant.start.h_int`` 0.5 and 0.2 ms; the service ticks at the plant's rate). A rate is *sustained* when its run ends ``ok``
 with a miss rate within the target of its condition (1 %, or 0.5 % with priority).
 
     python benchmarks/bench_realtime.py [--quick] [--json FILE]
@@ -119,6 +119,8 @@ def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
         command = [sys.executable, "-m", "orchestration.cli", "run", str(C1), "--out", tmp, "--mode", "realtime",
                    "--no-figures", "--set", f"simulation.duration={seconds:g}", "--set", f"simulation.step={step!r}",
                    "--rt-priority", str(priority)]
+    if step < 1e-3:   # the built-in FMU's RK4 step is 1 ms; a communication step must be a multiple of it
+        command += ["--set", f"plant.start.h_int={step!r}"]
         proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds * 4 + 120,
                               env={**os.environ, "PYTHONPATH": str(ROOT)})
         metrics_file = Path(tmp) / "metrics.json"

@@ -86,6 +86,8 @@ DEFAULTS: dict[str, Any] = {
     },
     "link": {"step_timeout": 0.5},   # O: lockstep command wait (s)
     "faults": dict(FAULT_DEFAULTS),  # O: none unless asked (orchestration/faults.py)
+    # O: the plant; model None and fmu None: the built-in "wmr" (orchestration/plant_spec.py)
+    "plant": {"model": None, "fmu": None, "variables": {}, "start": {}},
 }
 
 _MODES = ("lockstep", "realtime")
@@ -198,18 +200,15 @@ class Scenario:
         rt = self.data["realtime"]
         return RealtimeSettings(priority=rt["priority"], cpus=tuple(rt["cpu"]), lock_memory=rt["lock_memory"])
 
+    def plant(self):
+        """The plant to run: FMU, role mapping and start values (:class:`orchestration.plant_spec.PlantSetup`)."""
+        from .plant_spec import plant_setup
+
+        return plant_setup(self.data)
+
     def fmu_parameters(self) -> dict[str, float]:
-        """Parameters of the plant FMU for this scenario (names of plant_fmu's model)."""
-        r = self.data["robot"]
-        params = {name: float(r[name]) for name in ("l", "phi_max", "x0", "y0", "theta0", "phi0")}
-        for channel, profile in self.disturbance_profiles().items():
-            for key, value in profile.items():
-                params[f"{channel}_{key}"] = float(value)
-        if self.step < 1e-3:
-            # the FMU's internal RK4 step defaults to 1 ms (plant_fmu/c/config.h) and a
-            # communication step must be a whole multiple of it: 2 and 5 kHz runs step at h
-            params["h_int"] = self.step
-        return params
+        """Values set in the plant FMU before initialization, by FMU variable name."""
+        return self.plant().parameters
 
     def to_toml(self) -> str:
         """The resolved scenario as TOML (keys whose value is None are left out)."""
@@ -306,7 +305,7 @@ def _set_dotted(data: dict, key: str, value: Any, source: str = "--set") -> None
 # -- schema ----------------------------------------------------------------------------------------
 
 # Tables whose keys are free-form here and validated by their owner (law, reference, profiles).
-_OPEN_TABLES = {"controller.gains", "reference", "disturbance"}
+_OPEN_TABLES = {"controller.gains", "reference", "disturbance", "plant.variables", "plant.start"}
 
 
 def _merge(defaults: Mapping, raw: Any, source: str, prefix: str) -> dict:
@@ -412,6 +411,7 @@ def _validate(data: dict, source: str, base_dir: Path) -> None:
     _number(data, "link", "step_timeout", source, low=0.0)
 
     _validate_faults(data, source)
+    _validate_plant(data, source, base_dir)
     if ctl["kind"] == "ftc":
         _check_ftc_reference(data, source, base_dir)
 
@@ -436,6 +436,14 @@ def _validate_realtime_privileges(data: dict, source: str) -> None:
     rt["cpu"] = sorted(set(cpu))
     if not isinstance(rt["lock_memory"], bool):
         raise ScenarioError(source, "realtime.lock_memory", rt["lock_memory"], "true or false")
+
+
+def _validate_plant(data: dict, source: str, base_dir: Path) -> None:
+    from .plant_spec import validate_plant
+
+    if not isinstance(data["plant"], Mapping):
+        raise ScenarioError(source, "plant", data["plant"], "a table")
+    validate_plant(data, source, base_dir)
 
 
 def _validate_law(ctl: dict, data: dict, source: str, base_dir: Path) -> None:

@@ -21,6 +21,7 @@ import pytest
 
 from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, control, running_service
 from controller_service.laws import DIAGNOSTIC_FIELDS, ENTRY_POINT_GROUP, LawSpecError, resolve_law
+from controller_service.protocol import PROTOCOL_VERSION
 from orchestration.cli import main as cli_main
 from orchestration.links import InprocLink, LinkError, ZenohLink, law_service_arguments, open_zenoh_session
 from orchestration.master import run_scenario
@@ -277,7 +278,7 @@ def test_an_allowed_user_law_over_zenoh_is_bit_identical_to_in_process(allowed_s
 def test_a_law_not_allowed_is_unknown_law_and_nothing_is_imported(allowed_service, law_dir):
     service, session = allowed_service
     for kind in (law_dir["side_effect"], "os:system", "pid"):
-        request = {"op": "open", "version": 1, "controller": {"kind": kind}, "h": H}
+        request = {"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": kind}, "h": H}
         reply = control(session, service.service_id, json.dumps(request))
         assert reply["ok"] is False
         assert reply["error"]["code"] == "unknown_law" and reply["error"]["field"] == "controller.kind"
