@@ -119,8 +119,8 @@ def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
         command = [sys.executable, "-m", "orchestration.cli", "run", str(C1), "--out", tmp, "--mode", "realtime",
                    "--no-figures", "--set", f"simulation.duration={seconds:g}", "--set", f"simulation.step={step!r}",
                    "--rt-priority", str(priority)]
-    if step < 1e-3:   # the built-in FMU's RK4 step is 1 ms; a communication step must be a multiple of it
-        command += ["--set", f"plant.start.h_int={step!r}"]
+        if step < 1e-3:   # the built-in FMU's RK4 step is 1 ms; a communication step must be a multiple of it
+            command += ["--set", f"plant.start.h_int={step!r}"]
         proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds * 4 + 120,
                               env={**os.environ, "PYTHONPATH": str(ROOT)})
         metrics_file = Path(tmp) / "metrics.json"
