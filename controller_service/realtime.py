@@ -322,7 +322,7 @@ class RealtimePrivileges:
 
     def _wanted(self) -> str:
         s = self.settings
-        parts = [f"SCHED_FIFO priority {s.priority} for the loop and its message threads"]
+        parts = [f"SCHED_FIFO priority {s.priority} for the loop and its message threads"] if s.enabled else []
         if s.lock_memory and s.enabled:
             parts.append("locked memory (mlockall)")
         if s.cpus:
