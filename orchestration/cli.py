@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from controller_service.realtime import add_realtime_arguments, service_arguments
 from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
@@ -137,6 +138,10 @@ def _load(args: argparse.Namespace):
         overrides["simulation.mode"] = args.mode
     if getattr(args, "seed", None) is not None:
         overrides["simulation.seed"] = args.seed
+    for option, key in (("rt_priority", "realtime.priority"), ("cpu", "realtime.cpu"),
+                        ("lock_memory", "realtime.lock_memory")):
+        if getattr(args, option, None) is not None:
+            overrides[key] = list(args.cpu) if option == "cpu" else getattr(args, option)
     return load_scenario(args.scenario, overrides)
 
 
@@ -149,7 +154,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     from .links import law_service_arguments
 
-    with _links(args, step_timeout, law_service_arguments(scenario.controller_kind, scenario.base_dir)) as links:
+    # the embedded service inherits the run's real-time privileges
+    service_args = [*law_service_arguments(scenario.controller_kind, scenario.base_dir),
+                    *(service_arguments(scenario.realtime_settings()) if scenario.mode == "realtime" else ())]
+    with _links(args, step_timeout, service_args) as links:
         result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
     link_name = links.name
     if args.record == "mcap":   # every step recorded, even of a run that stopped early
@@ -244,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    add_realtime_arguments(run)
     run.add_argument("--record", choices=("mcap",), default=None,
                      help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_link_arguments(run)

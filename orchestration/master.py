@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from controller_service.realtime import RealtimePrivileges
 from controller_service.robot import elementwise, flat_state
 
 from .faults import FaultyLink, faults_active
@@ -238,9 +239,12 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     out = plant.outputs()
     t_start = time.perf_counter_ns() + 2 * period_ns
     last_seq = None
+    # spin at most a fifth of the period: a loop that spins through the whole period (200 µs at
+    # 5 kHz) would starve its own message threads when they share its SCHED_FIFO priority
+    spin_ns = min(200_000, period_ns // 5)
     for k in range(n_steps):
         deadline = t_start + k * period_ns
-        now = sleep_until_ns(deadline)
+        now = sleep_until_ns(deadline, spin_ns)
         lateness = now - deadline
         if lateness > period_ns:
             timing.deadline_misses += 1
@@ -280,6 +284,19 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
         out = plant.step(v1, v2, d_ext(k))
         if progress is not None and k % progress_every == 0:
             progress(k)
+
+
+def _warm_recorder(scenario: Scenario, plant, reference) -> None:
+    """Derive one throwaway block before the clock starts.
+
+    The first block of a process pays lazy imports and dispatch (45 ms here); inside a
+    real-time loop that would be 45 late steps.
+    """
+    warm = Recorder(scenario, None, realtime=True, keep_series=False, block_rows=1)
+    out = plant.outputs()
+    warm.record(0, out[:4], out[:4], reference.sample(0.0), 0.0, 0.0, out[4:8], (math.nan,) * 10, None,
+                (0.0, 0.0, 0))
+    warm.close()
 
 
 def _plant_for(scenario: Scenario):
@@ -361,7 +378,11 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     if metrics_path is not None:
         write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
 
-    recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series)
+    # Real time: a block every 0.1 s (at least 100 rows). Deriving a block costs ~0.2 ms + ~2 µs
+    # a row here, inside one step: 1000 rows made every 1000th step 1.7 ms late (up to 9 ms),
+    # 100 rows fit in the slack of a 1 ms period.
+    recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
+                        **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
     reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
                                {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
                                base_dir=scenario.base_dir)
@@ -373,6 +394,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         noise = faulty.measurement_injector(noise)
     status, message = "ok", ""
     plant = None
+    privileges_report = None
     t_wall = time.perf_counter()
     try:
         plant = (plant_factory or _plant_for)(scenario)
@@ -382,9 +404,14 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         t_wall = time.perf_counter()
         if realtime:
             rt = scenario.data["realtime"]
-            realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
-                          watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
-                          startup_grace_s=scenario.data["link"]["step_timeout"], progress=progress)
+            # after link.open(): the threads that carry the loop's messages exist by now
+            _warm_recorder(scenario, plant, reference)
+            writer = getattr(recorder.csv, "writer_pid", None)
+            with RealtimePrivileges(scenario.realtime_settings(), helper_pids=[writer] if writer else ()) as privileges:
+                privileges_report = privileges.report()
+                realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
+                              watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
+                              startup_grace_s=scenario.data["link"]["step_timeout"], progress=progress)
         else:
             lockstep_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
                           progress=progress)
@@ -422,6 +449,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         "model": model_document(scenario),
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    if realtime:   # what the loop and the service actually got (docs/realtime.md)
+        document["timing"]["realtime"] = privileges_report
+        document["timing"]["service_realtime"] = getattr(getattr(link, "link", link), "service_realtime", None)
     if metrics_path is not None:
         write_json_atomic(metrics_path, document)
     series = recorder.series[:recorder.steps] if recorder.series is not None else None
