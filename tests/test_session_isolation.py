@@ -84,10 +84,17 @@ def test_without_access_control_a_wildcard_subscriber_reads_every_sessions_comma
 
     sub = intruder.declare_subscriber(f"wmr/ctl/{service.service_id}/session/*/cmd", on_command)
     try:
-        for k in range(5, 10):
+        # The subscription reaches the service after a moment: step until it sees a command.
+        k = 5
+        while not seen and k < 500:
             victim.step(k, START, reference(k * 1e-3))
-        assert wait_until(lambda: len(seen) >= 5)
+            k += 1
+        assert seen, "the wildcard subscriber saw no command in 500 steps"
+        first = victim._seq + 1
+        for k in range(k, k + 5):
+            victim.step(k, START, reference(k * 1e-3))
+        assert wait_until(lambda: seen[-1][1] == first + 4)
     finally:
         sub.undeclare()
     assert {key for key, _ in seen} == {victim.keys.cmd}   # the key names the session id
-    assert [seq for _, seq in seen] == list(range(6, 11))
+    assert [seq for _, seq in seen if seq >= first] == list(range(first, first + 5))
