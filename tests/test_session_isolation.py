@@ -72,7 +72,8 @@ def test_a_measurement_on_a_wildcard_key_drives_no_session(service, zsession, in
     assert wait_until(lambda: _steps(zsession, service.service_id, victim.sid) == 6)
     time.sleep(0.3)
     assert _steps(zsession, service.service_id, victim.sid) == 6
-    assert any("not to its own key" in line for line in service.log_lines)
+    # ...and the wildcard records did reach the session's subscriber, which dropped them.
+    assert wait_until(lambda: any("not to its own key" in line for line in service.log_lines))
 
 
 def test_without_access_control_a_wildcard_subscriber_reads_every_sessions_commands(service, intruder, victim):
