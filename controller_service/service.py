@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import os
+import re
 import secrets
 import signal
 import sys
@@ -43,6 +44,7 @@ __all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_
 log = logging.getLogger("controller_service")
 
 _ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+_PLAIN_CHUNK = re.compile(r"[^/*$?#]+")   # one key-expression chunk without wildcards
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
 
 #: How often (s) the catch-all ring is scanned for measurements to sessions that are not open.
@@ -195,8 +197,12 @@ class ControllerService:
         try_recv = self._catch_all.try_recv
         answered = 0
         while (sample := try_recv()) is not None:
-            sid = str(sample.key_expr)[prefix_len:-5]   # strip ".../session/" and "/meas"
-            if sid not in sessions and sid not in recently_closed:
+            key = str(sample.key_expr)
+            sid = key[prefix_len:-5]   # strip ".../session/" and "/meas"
+            # A put on a wildcard key (.../session/*/meas, .../**) names no session: answering
+            # it would put the error on a wildcard err key, into every client's session.
+            if (sid not in sessions and sid not in recently_closed and _PLAIN_CHUNK.fullmatch(sid)
+                    and key == self.keys.session(sid).meas):
                 self._unknown_session(sid, sample.payload.to_bytes())
                 answered += 1
         return answered

@@ -64,16 +64,28 @@ def test_a_guessed_session_id_reaches_no_session(service, zsession, intruder, vi
 
 
 def test_a_measurement_on_a_wildcard_key_drives_no_session(service, zsession, intruder, victim):
-    for ahead in range(1, 11):
+    def dropped() -> bool:
+        return any("not to its own key" in line for line in service.log_lines)
+
+    # The service must not answer them either: an unknown_session error put on the wildcard
+    # err key would reach every session's client.
+    errors = ErrorCollector(zsession, victim.keys.err)
+    # Until the service's log shows the session's subscriber got (and dropped) them: the
+    # intruder's session may learn of that subscriber a moment after it was declared.
+    for ahead in range(1, 201):
         intruder.put(f"wmr/ctl/{service.service_id}/session/*/meas", _measurement(victim, ahead))
         intruder.put(f"wmr/ctl/{service.service_id}/**", _measurement(victim, ahead))
-    # The victim's own exact-key measurement is served: the count below can move.
+        if wait_until(dropped, timeout=0.02):
+            break
+    assert dropped()
+    assert _steps(zsession, service.service_id, victim.sid) == 5
+    # The victim's own exact-key measurement is served: the count can move.
     zsession.put(victim.keys.meas, _measurement(victim, 1))
     assert wait_until(lambda: _steps(zsession, service.service_id, victim.sid) == 6)
     time.sleep(0.3)
     assert _steps(zsession, service.service_id, victim.sid) == 6
-    # ...and the wildcard records did reach the session's subscriber, which dropped them.
-    assert wait_until(lambda: any("not to its own key" in line for line in service.log_lines))
+    errors.close()
+    assert errors.documents == []
 
 
 def test_without_access_control_a_wildcard_subscriber_reads_every_sessions_commands(service, intruder, victim):
