@@ -20,29 +20,38 @@ import json
 import os
 import sys
 
-import numpy as np
 import orjson
 
 #: Sent by the run before closing the pipe; 8 bytes, so never a whole row.
 END_MARKER = b"WMR-END!"
 
+# +inf and -inf as little-endian doubles; finding either byte pattern anywhere in a block
+# (even astride two numbers) only sends the block down the slow path, never a wrong one
+_INFINITIES = (b"\x00\x00\x00\x00\x00\x00\xf0\x7f", b"\x00\x00\x00\x00\x00\x00\xf0\xff")
 
-def format_rows(rows: np.ndarray) -> bytes:
-    """CSV lines of a float64 array of shape (n, ncols), each number in its shortest exact form.
 
-    orjson formats a float in its shortest round-trip digits (the digits of ``repr``) about
-    30 times faster than ``repr`` and ``join`` (0.7 against ~20 µs for a 38-column row), which
-    made the CSV writer the slowest part of a run. The text differs from ``repr`` only in
-    how small exponents are written (``0.00001``, ``2.5e-7``); every number reads back to the
-    same double. JSON has no NaN or infinity: orjson writes both as null, so null is written as
-    ``nan``, and a block holding an infinity (a diverging run) is formatted with ``repr``.
+def format_rows(data, ncols: int) -> bytes:
+    """CSV lines of whole rows of ``ncols`` little-endian doubles, each in its shortest exact form.
+
+    ``data`` is any bytes-like object (a block as the run packs it, or a float64 array of
+    shape (n, ncols)). orjson formats a float in its shortest round-trip digits (the digits
+    of ``repr``) about ten times faster than ``repr`` and ``join`` (~2.5 against ~20 µs for a
+    38-column row), which made the CSV writer the slowest part of a run. The text differs
+    from ``repr`` only in how small exponents are written (``0.00001``, ``2.5e-7``); every
+    number reads back to the same double. JSON has no NaN or infinity: orjson writes both as
+    null, so null is written as ``nan``, and a block holding an infinity (a diverging run) is
+    formatted with ``repr``. No numpy here: this runs in a child process that must start fast.
     """
-    if not len(rows):
+    view = memoryview(data)
+    if not view.nbytes:
         return b""
-    if np.isinf(rows).any():
-        return ("\n".join(",".join(map(repr, row)) for row in rows.tolist()) + "\n").encode("ascii")
-    text = b"\n".join(orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2].split(b"],["))
-    if np.isnan(rows).any():
+    raw = bytes(view.cast("B"))
+    values = memoryview(raw).cast("d").tolist()
+    rows = [values[i:i + ncols] for i in range(0, len(values), ncols)]
+    if any(pattern in raw for pattern in _INFINITIES):
+        return ("\n".join(",".join(map(repr, row)) for row in rows) + "\n").encode("ascii")
+    text = b"\n".join(orjson.dumps(rows)[2:-2].split(b"],["))
+    if b"null" in text:
         text = b"nan".join(text.split(b"null"))   # split + join: twice as fast as replace here
     return text + b"\n"
 
@@ -81,10 +90,9 @@ def main(argv: list[str]) -> int:
             pending = data[whole:]
             if not whole:
                 continue
-            block = np.frombuffer(data, dtype=np.float64, count=whole // 8).reshape(-1, ncols)
-            out.write(format_rows(block))
+            out.write(format_rows(memoryview(data)[:whole], ncols))
             out.flush()
-            rows += len(block)
+            rows += whole // row_bytes
     if pending != END_MARKER and metrics_path is not None:
         _mark_killed(metrics_path, rows)
     return 0

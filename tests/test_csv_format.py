@@ -25,13 +25,13 @@ def test_format_rows_reads_back_bit_for_bit(with_inf):
     rows[0] = [0.0, -0.0, math.nan, 5e-324, 1.7976931348623157e308, 1e-5, 1e16]
     if with_inf:
         rows[1, 2], rows[2, 3] = math.inf, -math.inf
-    parsed = _parse(format_rows(rows))
+    parsed = _parse(format_rows(rows, rows.shape[1]))
     assert len(parsed) == 300
     for got, want in zip(parsed, rows.tolist()):
         assert all(_same(g, w) for g, w in zip(got, want)), (got, want)
 
 
 def test_format_rows_uses_the_shortest_digits():
-    text = format_rows(np.array([[0.1, 0.001, 2.5, 1.0 / 3.0]]))
+    text = format_rows(np.array([[0.1, 0.001, 2.5, 1.0 / 3.0]]), 4)
     assert text == b"0.1,0.001,2.5," + repr(1.0 / 3.0).encode() + b"\n"
-    assert format_rows(np.empty((0, 3))) == b""
+    assert format_rows(np.empty((0, 3)), 3) == b""
