@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import csv
 import math
+import multiprocessing
 import threading
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -111,40 +112,56 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
                                                     {**(overrides or {}), "controller.kind": kind})
     meter = _Progress(sum(s.n_steps for s in scenarios.values()), len(scenarios)) if progress else None
 
-    def one(key: tuple[str, str]) -> RunResult:
-        kind, case = key
-        name = f"{kind}_{case}"
-        callback = (lambda k: meter.update(name, k)) if meter is not None else None
-        result = run_scenario(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
-                              progress=callback)
-        if meter is not None:
-            meter.finish(name, result.metrics["steps"])
-        return result
-
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        results = dict(zip(scenarios, pool.map(one, scenarios)))
-    if meter is not None:
-        meter.line.close()
-
     gamma = next(iter(scenarios.values())).data["metrics"]["gamma"]
-    for (kind, case), result in results.items():
-        run_figures(result.figure_rows, result.out_dir / "figures", title=f"{kind.upper()} {case.upper()}",
-                    gamma=gamma)
-    write_table1(results, out_dir)
-    (out_dir / "claims.md").write_text(claims_markdown(results, gamma), encoding="utf-8")
-    _paper_figures(results, out_dir / "figures", gamma)
+    # Drawing is a third of a reproduction's time and needs no controller: each run's figures
+    # are drawn in worker processes as soon as it ends, while the other runs go on.
+    with _figure_pool() as drawing:
+        figures = []
+
+        def one(key: tuple[str, str]) -> RunResult:
+            kind, case = key
+            name = f"{kind}_{case}"
+            callback = (lambda k: meter.update(name, k)) if meter is not None else None
+            result = run_scenario(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
+                                  progress=callback)
+            if meter is not None:
+                meter.finish(name, result.metrics["steps"])
+            figures.append(drawing.submit(run_figures, result.figure_rows, result.out_dir / "figures",
+                                          title=f"{kind.upper()} {case.upper()}", gamma=gamma))
+            return result
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            results = dict(zip(scenarios, pool.map(one, scenarios)))
+        if meter is not None:
+            meter.line.close()
+        write_table1(results, out_dir)
+        (out_dir / "claims.md").write_text(claims_markdown(results, gamma), encoding="utf-8")
+        figures += _paper_figures(results, out_dir / "figures", gamma, drawing)
+        for figure in figures:
+            figure.result()   # a figure that failed raises here
     return results
 
 
-def _paper_figures(results: Mapping[tuple[str, str], RunResult], fig_dir: Path, gamma: float) -> None:
+def _figure_pool() -> ProcessPoolExecutor:
+    """Two drawing processes, spawned (this process runs Zenoh's threads: no fork)."""
+    return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn"))
+
+
+def _paper_figures(results: Mapping[tuple[str, str], RunResult], fig_dir: Path, gamma: float,
+                   drawing: Executor) -> list[Future]:
+    """Figs. 3–5 and the x–y paths, submitted to ``drawing``; returns their futures."""
     fig_dir.mkdir(parents=True, exist_ok=True)
     columns = {key: rows_to_columns(r.figure_rows) for key, r in results.items()}
+    futures = []
     for case, number in (("c1", 3), ("c2", 4)):
         runs = {kind: columns[(kind, case)] for kind in CONTROLLERS}
-        compare_errors_figure(runs, fig_dir / f"fig{number}_{case}_errors.png",
-                              title=f"Fig. {number}: error signals, case {case.upper()}")
-        paths_figure(runs, fig_dir / f"paths_{case}.png", title=f"x–y paths, case {case.upper()}")
-    l2_figure({case.upper(): columns[("hc", case)] for case in CASES}, fig_dir / "fig5_l2_gain.png", gamma=gamma)
+        futures.append(drawing.submit(compare_errors_figure, runs, fig_dir / f"fig{number}_{case}_errors.png",
+                                      title=f"Fig. {number}: error signals, case {case.upper()}"))
+        futures.append(drawing.submit(paths_figure, runs, fig_dir / f"paths_{case}.png",
+                                      title=f"x–y paths, case {case.upper()}"))
+    futures.append(drawing.submit(l2_figure, {case.upper(): columns[("hc", case)] for case in CASES},
+                                  fig_dir / "fig5_l2_gain.png", gamma=gamma))
+    return futures
 
 
 def table1_rows(results: Mapping[tuple[str, str], RunResult]) -> list[dict[str, Any]]:
