@@ -46,7 +46,7 @@ from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, session_
 from controller_service.robot import RobotGeometry
 from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
-from orchestration.links import EmbeddedService, ZenohLink, _free_loopback_port, open_zenoh_session
+from orchestration.links import EmbeddedService, ZenohLink, free_loopback_port, open_zenoh_session
 
 __all__ = ["run", "echo_main", "round_trips", "realtime", "pacing_floor", "sessions_scaling"]
 
@@ -93,7 +93,7 @@ def echo_main(endpoint: str, low_latency: bool = False) -> int:
 @contextlib.contextmanager
 def _echo_process(low_latency: bool = False) -> Iterator[str]:
     """Start the echo process; yields its endpoint."""
-    endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_zenoh", "--echo", endpoint,
                              *(["--low-latency"] if low_latency else [])],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,

@@ -80,7 +80,7 @@ def _links(args: argparse.Namespace, step_timeout: float, service_args: Sequence
     from controller_service.zenoh_config import make_config
 
     if args.link == "ros2":
-        from .ros2_link import Ros2RobotLink
+        from .links.ros2 import Ros2RobotLink
 
         # without --connect: rmw_zenoh_cpp's router on localhost (docs/ros2.md)
         config = make_config(mode=args.zenoh_mode, connect=args.connect or ["tcp/localhost:7447"],

@@ -26,7 +26,8 @@ from controller_service.robot import elementwise, flat_state
 from .faults import FaultyLink, faults_active
 from .injectors import DisturbanceStep, SampledDisturbance, make_noise
 from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors_block
-from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, TimeseriesCsv, write_json_atomic
+from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, write_json_atomic
+from .recorders.csv import TimeseriesCsv
 from .references import make_reference
 from .scenario import Scenario
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from orchestration._csv_writer import format_rows
+from orchestration.recorders._csv_writer import format_rows
 
 
 def _parse(text: bytes) -> list[list[float]]:

@@ -18,7 +18,8 @@ import pytest
 from benchmarks.bench_realtime import cpu_hogs
 from controller_service.realtime import (GcHold, RealtimeError, RealtimePrivileges, RealtimeSettings, observe,
                                          parse_cpu_list, service_arguments)
-from orchestration.observers import COLUMNS, REALTIME_COLUMNS, TimeseriesCsv
+from orchestration.observers import COLUMNS, REALTIME_COLUMNS
+from orchestration.recorders.csv import TimeseriesCsv
 from orchestration.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent

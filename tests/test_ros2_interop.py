@@ -25,7 +25,7 @@ from controller_service.ros2.graph import Ros2Node
 from controller_service.ros2.wire import (MESSAGE_TYPES, dds_type_name, decode_attachment, encode_attachment,
                                           endpoint_token, node_token, Qos, topic_key, type_hash)
 from controller_service.zenoh_config import make_config
-from orchestration.links import _free_loopback_port
+from orchestration.links import free_loopback_port
 
 ROOT_SCENARIO = str(Path(__file__).resolve().parents[1] / "scenarios" / "paper_c1.toml")
 
@@ -104,7 +104,7 @@ def test_keys_tokens_and_attachments_agree_with_the_sdk():
 @pytest.fixture(scope="module")
 def router():
     """A Zenoh router on a free port, standing in for rmw_zenohd."""
-    port = _free_loopback_port()
+    port = free_loopback_port()
     conf = make_config(mode=None, listen=[f"tcp/127.0.0.1:{port}"], scouting=True,
                        extra_json5={"mode": "router", "scouting/multicast/enabled": False})
     with zenoh.open(conf) as session:
@@ -209,7 +209,7 @@ def test_sdk_graph_query_lists_our_controller_topics(router, sdk_session, our_se
 def test_bench_plays_the_robot_for_an_sdk_controller(router, sdk_session, our_session, tmp_path):
     """An external ROS 2 controller written with the SDK drives the plant FMU through the router."""
     from orchestration.master import run_scenario
-    from orchestration.ros2_link import Ros2RobotLink
+    from orchestration.links.ros2 import Ros2RobotLink
     from orchestration.scenario import load_scenario
 
     port, _ = router

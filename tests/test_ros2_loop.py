@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from orchestration.cli import main as cosim
-from orchestration.links import _free_loopback_port
+from orchestration.links import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
@@ -36,7 +36,7 @@ class ControllerProcess:
     """``wmr-controller --ros2`` as a subprocess listening on a free loopback port."""
 
     def __init__(self, *extra: str) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         self.lines: list[str] = []
         self.process = subprocess.Popen(
             [sys.executable, "-m", "controller_service", "--ros2", "--scenario", SCENARIO, "--start", "stamp",
@@ -144,7 +144,7 @@ def test_ros2_controller_command_line_errors(capsys, argv, match):
     from controller_service.service import main as controller_main
 
     with pytest.raises(SystemExit) as exc:
-        controller_main(["--ros2", "--listen", f"tcp/127.0.0.1:{_free_loopback_port()}", *argv])
+        controller_main(["--ros2", "--listen", f"tcp/127.0.0.1:{free_loopback_port()}", *argv])
     assert exc.value.code == 2
     assert match in capsys.readouterr().err
 
@@ -173,6 +173,6 @@ def test_ros2_controller_refuses_a_law_that_does_not_resolve(capsys):
 
     with pytest.raises(SystemExit) as exc:
         controller_main(["--ros2", "--scenario", SCENARIO, "--law", "no_such_module:Law",
-                         "--listen", f"tcp/127.0.0.1:{_free_loopback_port()}"])
+                         "--listen", f"tcp/127.0.0.1:{free_loopback_port()}"])
     assert exc.value.code == 2
     assert "--law: controller.kind: got 'no_such_module:Law'" in capsys.readouterr().err

@@ -24,9 +24,9 @@ from controller_service.ros2.controller import Ros2Controller
 from controller_service.ros2.graph import Ros2Node, graph_tokens
 from controller_service.ros2.wire import Qos, WireError, endpoint_token, node_token, parse_token, topic_key
 from controller_service.zenoh_config import make_config
-from orchestration.links import ControllerTimeout, LinkError, _free_loopback_port
+from orchestration.links import ControllerTimeout, LinkError, free_loopback_port
 from orchestration.references import make_reference
-from orchestration.ros2_link import Ros2RobotLink
+from orchestration.links.ros2 import Ros2RobotLink
 
 GEOMETRY = RobotGeometry()
 PERIOD = 5e-3      # 200 Hz keeps the shared test machine's CPU free
@@ -43,7 +43,7 @@ def wait_until(predicate, timeout: float = 5.0, what: str = "condition") -> None
 
 @pytest.fixture(scope="module")
 def endpoint():
-    return f"tcp/127.0.0.1:{_free_loopback_port()}"
+    return f"tcp/127.0.0.1:{free_loopback_port()}"
 
 
 @pytest.fixture(scope="module")

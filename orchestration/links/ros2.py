@@ -28,7 +28,7 @@ from controller_service.ros2 import messages
 from controller_service.ros2.graph import Ros2Node, graph_tokens
 from controller_service.ros2.wire import DEFAULT_TOPICS, Qos, serialize
 
-from .links import ControllerLink, ControllerTimeout, LinkError
+from .base import ControllerLink, ControllerTimeout, LinkError
 
 __all__ = ["Ros2RobotLink"]
 

@@ -1,10 +1,4 @@
-"""How the orchestrator talks to a controller: in-process, or over Zenoh to the controller service.
-
-:class:`ControllerLink` is the one interface the master loop drives. :class:`InprocLink` runs
-the law in this process (the reference for bit-identity checks); :class:`ZenohLink` runs one
-session of the controller service (``controller_service.service``) over Zenoh, following
-``docs/protocol.md``. :class:`EmbeddedService` starts the service as a subprocess on a free
-loopback port, for tests, benchmarks and single-machine runs.
+"""One session of the controller service over Zenoh, following ``docs/protocol.md``.
 
 A lockstep :meth:`ZenohLink.step` is on the hot path (thousands per second), so it waits for
 its command with a blocking ``recv()`` on a Zenoh channel handler: of the primitives measured
@@ -20,178 +14,26 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 import secrets
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
-from abc import ABC, abstractmethod
-from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from controller_service.laws import GainError, is_builtin, make_law
-from controller_service.laws.registry import check_diagnostics, law_step_error
 from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, Command,
                                          ProtocolError, ServiceKeys, SessionKeys, decode_command,
                                          encode_measurement)
-from controller_service.robot import ReferenceSample, RobotGeometry
-from controller_service.session import TIMINGS, field_of_error
+from controller_service.robot import RobotGeometry
+
+from .base import ControllerLink, ControllerLost, ControllerTimeout, LinkError, check_timing, error_from_document
 
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = [
-    "LinkError", "ControllerTimeout", "ControllerLost", "ControllerLink", "InprocLink", "ZenohLink",
-    "EmbeddedService", "open_zenoh_session", "law_service_arguments",
-]
+__all__ = ["ZenohLink", "open_zenoh_session", "REALTIME_RING"]
 
 #: Capacity of the real-time command ring (drained every loop step; only the newest counts).
 REALTIME_RING = 64
 
-
-class LinkError(RuntimeError):
-    """A controller link failed.
-
-    Attributes
-    ----------
-    code : str or None
-        The service's error code (``docs/protocol.md``), where it sent one.
-    field : str or None
-        The request or record field the service named.
-    seq : int or None
-        The measurement ``seq`` an error document referred to.
-    """
-
-    def __init__(self, message: str, *, code: str | None = None, field: str | None = None,
-                 seq: int | None = None) -> None:
-        super().__init__(message)
-        self.code = code
-        self.field = field
-        self.seq = seq
-
-
-class ControllerTimeout(LinkError):
-    """No command (or control-plane reply) arrived within the timeout."""
-
-
-class ControllerLost(LinkError):
-    """The service's liveliness token vanished: the service died or the network parted."""
-
-
-def _error_from_document(error: Any, default_code: str) -> LinkError:
-    if not isinstance(error, dict):
-        return LinkError(f"malformed error document: {error!r}", code=default_code)
-    field = error.get("field")
-    message = error.get("message", "")
-    text = f"{field}: {message}" if field else str(message)
-    return LinkError(text, code=error.get("code", default_code), field=field, seq=error.get("seq"))
-
-
-class ControllerLink(ABC):
-    """One control session. Context manager (close on exit).
-
-    Lockstep use: :meth:`open`, then :meth:`step` per control step. Real-time use:
-    :meth:`open` with ``timing="realtime"``, then :meth:`publish` measurements and read the
-    freshest command with :meth:`latest`.
-    """
-
-    @abstractmethod
-    def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
-             timing: str = "lockstep") -> None:
-        """Open the session.
-
-        Raises
-        ------
-        LinkError
-            If the law, its gains or the geometry are refused; the message starts with the field.
-        """
-
-    @abstractmethod
-    def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
-        """One lockstep round trip: the command (v1, v2) for step k and the law's diagnostics."""
-
-    @abstractmethod
-    def publish(self, k: int, q: tuple, ref: tuple) -> None:
-        """Real time: send a measurement without waiting."""
-
-    @abstractmethod
-    def latest(self) -> tuple[Command, int] | None:
-        """Real time: the freshest command and its receive time (``time.perf_counter_ns()``), or None."""
-
-    @abstractmethod
-    def close(self) -> None:
-        """Close the session; idempotent."""
-
-    def __enter__(self) -> "ControllerLink":
-        return self
-
-    def __exit__(self, *exc_info: Any) -> None:
-        self.close()
-
-
-def _check_timing(timing: str) -> None:
-    if timing not in TIMINGS:
-        raise LinkError(f"timing: got {timing!r}, expected one of {', '.join(TIMINGS)}",
-                        code="bad_field", field="timing")
-
-
-class InprocLink(ControllerLink):
-    """The law in this process: :meth:`step` is ``law.step``.
-
-    Inputs are converted to Python floats first, as the wire would convert them to doubles,
-    so results are bit-identical to a :class:`ZenohLink` session of the same law.
-    """
-
-    def __init__(self) -> None:
-        self.law = None
-        self.kind = ""
-        self._seq = 0
-        self._latest: tuple[Command, int] | None = None
-
-    def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
-             timing: str = "lockstep") -> None:
-        _check_timing(timing)
-        try:
-            self.law = make_law(kind, gains, geometry, h)
-        except (GainError, ValueError) as exc:
-            field, message = field_of_error(exc)
-            raise LinkError(f"{field}: {message}" if field else message, code="bad_field", field=field) from None
-        self.kind = kind
-        self._seq = 0
-        self._latest = None
-
-    def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
-        law = self.law
-        if law is None:
-            raise LinkError("the link is not open")
-        if reset:
-            law.reset()
-        # the master already hands over floats in these types; anything else is converted as
-        # the wire would convert it
-        if type(ref) is not ReferenceSample:
-            ref = ReferenceSample._make(map(float, ref))
-        if type(q) is not tuple:
-            q = tuple(map(float, q))
-        try:
-            v1, v2 = law.step(int(k), q, ref)
-            diagnostics = check_diagnostics(law.diagnostics)
-        except Exception as exc:   # as the service does: any exception of the law is a law_error
-            raise LinkError(law_step_error(self.kind, int(k), exc), code="law_error") from exc
-        return v1, v2, diagnostics
-
-    def publish(self, k: int, q: tuple, ref: tuple) -> None:
-        v1, v2, diagnostics = self.step(k, q, ref)
-        self._seq = (self._seq + 1) & 0xFFFFFFFF
-        self._latest = (Command(seq=self._seq, k=int(k), v=(v1, v2), diagnostics=diagnostics), time.perf_counter_ns())
-
-    def latest(self) -> tuple[Command, int] | None:
-        return self._latest
-
-    def close(self) -> None:
-        self.law = None
 
 
 class ZenohLink(ControllerLink):
@@ -218,7 +60,7 @@ class ZenohLink(ControllerLink):
 
     def __init__(self, session: "zenoh.Session", service_id: str = "default", *, step_timeout: float = 0.5,
                  open_timeout: float = 5.0, prefix: str = KEY_PREFIX) -> None:
-        import zenoh   # the in-process link must not need zenoh
+        import zenoh  # the in-process link must not need zenoh
 
         self._z = zenoh
         self._session = session
@@ -283,7 +125,7 @@ class ZenohLink(ControllerLink):
         """Open a session on the service (``period``: real-time tick period in s, default ``h``)."""
         if self.sid is not None or self._closed:
             raise LinkError("this link is already open or closed; use a new ZenohLink")
-        _check_timing(timing)
+        check_timing(timing)
         request: dict[str, Any] = {
             "op": "open", "version": PROTOCOL_VERSION, "client": self.client_id,
             "controller": {"kind": kind, "gains": gains},
@@ -304,7 +146,7 @@ class ZenohLink(ControllerLink):
             raise
         if not reply.get("ok"):
             self._undeclare_token()
-            raise _error_from_document(reply.get("error"), "bad_request")
+            raise error_from_document(reply.get("error"), "bad_request")
         z = self._z
         self.sid = reply["session"]
         self.keys = SessionKeys(**reply["keys"])
@@ -385,7 +227,7 @@ class ZenohLink(ControllerLink):
         while self._errors:
             doc = self._errors.popleft()
             if seq is None or doc.get("seq") == seq:
-                raise _error_from_document(doc, "bad_request")
+                raise error_from_document(doc, "bad_request")
 
     # -- data plane ---------------------------------------------------------------------------
 
@@ -507,161 +349,8 @@ class ZenohLink(ControllerLink):
                 pass   # the Zenoh session was closed first: the token is gone with it
 
 
-def law_service_arguments(kind: str, folder: str | os.PathLike) -> list[str]:
-    """``wmr-controller`` options that allow a scenario's own law: none for a built-in one.
-
-    A run's embedded service serves the law its scenario names, imported from the scenario's
-    ``folder`` (``--allow-law KIND --law-path FOLDER``), and nothing else.
-    """
-    if is_builtin(kind):
-        return []
-    return ["--allow-law", kind, "--law-path", os.path.abspath(folder)]
-
-
 def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":
     """Open a Zenoh session (so callers need not import zenoh)."""
     import zenoh
 
     return zenoh.open(config)
-
-
-def _free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class EmbeddedService:
-    """Start ``python -m controller_service`` as a subprocess on a free loopback TCP port.
-
-    :meth:`start` returns once the service's liveliness token is visible. Its log (stdout and
-    stderr) is kept in :attr:`log_lines`. Connect with ``make_config(mode="peer", connect=[endpoint])``.
-
-    Parameters
-    ----------
-    service_id : str, optional
-        Service id; default ``embedded-`` and 8 random hex digits.
-    python : str
-        Interpreter to run the service with.
-    extra_args : sequence of str
-        More command-line options for the service.
-    ready_timeout : float, default 20.0
-        Seconds to wait for the service to be ready.
-    """
-
-    def __init__(self, *, service_id: str | None = None, python: str = sys.executable,
-                 extra_args: Sequence[str] = (), ready_timeout: float = 20.0) -> None:
-        self.service_id = service_id or f"embedded-{secrets.token_hex(4)}"
-        self.python = python
-        self.extra_args = tuple(extra_args)
-        self.ready_timeout = ready_timeout
-        self.endpoint = ""
-        self.process: subprocess.Popen | None = None
-        self.log_lines: collections.deque[str] = collections.deque(maxlen=20_000)
-        self._ready = threading.Event()
-        self._reader: threading.Thread | None = None
-
-    @property
-    def pid(self) -> int:
-        if self.process is None:
-            raise LinkError("the service is not started")
-        return self.process.pid
-
-    def output(self) -> str:
-        """The service's log so far."""
-        return "\n".join(self.log_lines)
-
-    def _read_output(self, stream) -> None:
-        for line in stream:
-            line = line.rstrip("\n")
-            self.log_lines.append(line)
-            if "wmr-controller ready" in line:
-                self._ready.set()
-        stream.close()
-
-    def _spawn(self) -> bool:
-        self.endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
-        # --exit-on-stdin-eof: the pipe closes when this process dies, however it dies, so an
-        # embedded service never outlives the run that started it.
-        command = [self.python, "-m", "controller_service", "--id", self.service_id, "--listen", self.endpoint,
-                   "--exit-on-stdin-eof", *self.extra_args]
-        self._ready.clear()
-        self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                        stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self._reader = threading.Thread(target=self._read_output, args=(self.process.stdout,),
-                                        name=f"service-log-{self.service_id}", daemon=True)
-        self._reader.start()
-        deadline = time.monotonic() + self.ready_timeout
-        while not self._ready.wait(0.05):
-            if self.process.poll() is not None:
-                self._reader.join(timeout=1.0)
-                return False
-            if time.monotonic() > deadline:
-                self.stop()
-                raise ControllerTimeout(f"the controller service did not get ready within {self.ready_timeout:g} s:\n"
-                                        + self.output(), code="timeout")
-        return True
-
-    def _wait_for_token(self, deadline: float) -> None:
-        import zenoh
-
-        from controller_service.zenoh_config import make_config
-
-        alive = ServiceKeys(self.service_id).alive
-        with zenoh.open(make_config(mode="client", connect=[self.endpoint])) as probe:
-            while time.monotonic() < deadline:
-                if any(reply.ok is not None for reply in probe.liveliness().get(alive, timeout=1.0)):
-                    return
-                time.sleep(0.05)
-        self.stop()
-        raise ControllerTimeout(f"no liveliness token on {alive} within {self.ready_timeout:g} s", code="timeout")
-
-    def start(self) -> "EmbeddedService":
-        """Start the service and wait for its liveliness token.
-
-        Raises
-        ------
-        LinkError
-            If the service exits before it is ready (its log is in the message).
-        ControllerTimeout
-            If it is not ready within ``ready_timeout``.
-        """
-        if self.process is not None and self.process.poll() is None:
-            return self
-        deadline = time.monotonic() + self.ready_timeout
-        for _attempt in range(3):   # the free port may be taken between probing and binding
-            if self._spawn():
-                self._wait_for_token(deadline)
-                return self
-        raise LinkError(f"the controller service exited with {self.process.returncode}:\n{self.output()}",
-                        code="service_failed")
-
-    def stop(self, timeout: float = 5.0) -> int:
-        """SIGTERM, wait up to ``timeout``, SIGKILL if needed; returns the exit code."""
-        process = self.process
-        if process is None:
-            raise LinkError("the service was never started")
-        if process.poll() is None:
-            try:
-                process.send_signal(signal.SIGCONT)   # a stopped process cannot act on SIGTERM
-                process.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        if process.stdin is not None:
-            process.stdin.close()
-        if self._reader is not None:
-            self._reader.join(timeout=2.0)
-        return process.returncode
-
-    def __enter__(self) -> "EmbeddedService":
-        return self.start()
-
-    def __exit__(self, *exc_info: Any) -> None:
-        if self.process is not None:
-            self.stop()
