@@ -28,7 +28,7 @@ from controller_service.robot import RobotGeometry
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerTimeout, ZenohLink, open_zenoh_session
 
-#: The refusal of a run no service answers (orchestration/links.py, issue #15 point 2).
+#: The refusal of a run no service answers (issue #15 point 2).
 REFUSED = (rf"no controller service (?:'{SERVICE_ID}' )?answered on wmr/ctl/{SERVICE_ID}/control "
            r"within \d+(\.\d+)? s")
 SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
