@@ -21,11 +21,19 @@ __all__ = [
     "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
     "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
-    "ERROR_CODES", "session_tag",
+    "ERROR_CODES", "session_tag", "SERVICE_ID_CHARS", "is_service_id",
 ]
 
 PROTOCOL_VERSION = 1
 KEY_PREFIX = "wmr/ctl"
+
+#: Characters of a service id: it is one chunk of every key expression, so no '/', '*', '$'.
+SERVICE_ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+
+
+def is_service_id(text: object) -> bool:
+    """True if ``text`` can be a service id (a non-empty string of :data:`SERVICE_ID_CHARS`)."""
+    return isinstance(text, str) and bool(text) and set(text) <= SERVICE_ID_CHARS
 
 #: Record kinds (byte 1 of every data-plane record).
 MEASUREMENT = 1

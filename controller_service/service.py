@@ -28,7 +28,7 @@ from typing import Any
 
 import zenoh
 
-from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
+from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id, session_tag
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
@@ -38,7 +38,6 @@ __all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_
 
 log = logging.getLogger("controller_service")
 
-_ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
 
 #: How often (s) the catch-all ring is scanned for measurements to sessions that are not open.
@@ -257,7 +256,7 @@ class ControllerService:
 
 
 def _service_id(text: str) -> str:
-    if not text or not set(text) <= _ID_CHARS:
+    if not is_service_id(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not a service id (letters, digits, '-', '_', '.')")
     return text
 

@@ -22,7 +22,8 @@ from typing import Any
 import zenoh
 
 __all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments",
-           "config_from_args", "parse_endpoint", "endpoint_argument", "config_file_argument"]
+           "config_from_args", "parse_endpoint", "endpoint_argument", "config_file_argument",
+           "configured_mode", "configured_endpoints"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -190,3 +191,30 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
         mode = "peer"
     return make_config(mode=mode, connect=args.connect, listen=args.listen, config_file=args.config,
                        scouting=args.scouting, low_latency=args.low_latency)
+
+
+def configured_mode(conf: zenoh.Config) -> str:
+    """The session mode a configuration will open in (Zenoh's default, ``peer``, if unset)."""
+    mode = json.loads(conf.get_json("mode"))
+    return mode if isinstance(mode, str) else "peer"
+
+
+def configured_endpoints(conf: zenoh.Config, which: str = "connect") -> list[str]:
+    """The ``connect`` (or ``listen``) endpoints a configuration uses in its mode.
+
+    Zenoh accepts a list or a per-mode table (``{peer: [...], client: [...]}``); for a table
+    the entry of :func:`configured_mode` is returned.
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+        The configuration, as built by :func:`make_config`.
+    which : {"connect", "listen"}, default "connect"
+        Which endpoints.
+    """
+    if which not in ("connect", "listen"):
+        raise ValueError(f"which: got {which!r}, expected 'connect' or 'listen'")
+    endpoints = json.loads(conf.get_json(f"{which}/endpoints"))
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get(configured_mode(conf), [])
+    return [str(e) for e in endpoints] if isinstance(endpoints, list) else []

@@ -1,23 +1,24 @@
 """``wmr-cosim``: run a scenario, reproduce the paper, run a sweep, check an H∞ design.
 
+A thin layer over the Python API (``wmr_cosim``, docs/api.md): parse the arguments, call it,
+print, map the outcome to an exit status.
+
 Exit status: 0 ok; 1 a run that failed (diverged, plant error); 2 bad input (scenario file,
-command-line value), before anything runs; 3 the controller was lost, timed out or went stale.
+command-line value), before anything runs; 3 the controller was lost, timed out or went stale,
+or no controller service answered (then nothing ran).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
-import threading
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
-from .scenario import ScenarioError, apply_overrides, load_scenario
+from .connection import DEFAULT_CONTROL_TIMEOUT, NoControllerService
+from .scenario import ScenarioError, apply_overrides
 
 __all__ = ["main"]
 
@@ -39,14 +40,19 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--link", choices=("zenoh", "inproc"), default="zenoh",
                        help="zenoh (default): over the controller service; inproc: the same law in this process")
     group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
-                       help="a deployed controller service's Zenoh endpoint (repeatable); "
-                            "without it an embedded service is started on a free loopback port")
-    group.add_argument("--service-id", default="default", metavar="ID",
-                       help="the deployed service's --id (default: default)")
-    group.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
-                       help="Zenoh session mode towards a deployed service (default: peer)")
+                       help="a deployed controller service's Zenoh endpoint (repeatable); an embedded "
+                            "service is started only when no endpoint, --service-id or config names one")
+    group.add_argument("--service-id", default=None, metavar="ID",
+                       help="the deployed service's --id; given, it means a deployed service "
+                            "(default: 'default' for a deployed service)")
+    group.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                       help="Zenoh session mode (default: the --zenoh-config file's, else peer)")
     group.add_argument("--zenoh-config", type=config_file_argument, default=None, metavar="FILE.json5",
-                       help="Zenoh JSON5 configuration (TLS, auth); --connect applies on top")
+                       help="Zenoh JSON5 configuration (TLS, auth); its connect endpoints mean a deployed "
+                            "service; --connect applies on top")
+    group.add_argument("--control-timeout", type=float, default=DEFAULT_CONTROL_TIMEOUT, metavar="S",
+                       help=f"seconds to wait for the service's control-plane answer "
+                            f"(default: {DEFAULT_CONTROL_TIMEOUT:g})")
     group.add_argument("--zenoh-low-latency", action="store_true",
                        help="Zenoh's low-latency transport (the embedded service gets it too; a service "
                             "reached with --connect must run with --low-latency)")
@@ -54,105 +60,45 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
 
 
-@dataclass
-class _Links:
-    """How this invocation reaches its controller."""
-
-    factory: Callable[[], Any]          # a new, unopened ControllerLink per call
-    name: str                           # "inproc" or "zenoh"
-    kill_controller: Callable[[], None] | None = None   # for the controller-crash fault
-
-
-@contextlib.contextmanager
-def _links(args: argparse.Namespace, step_timeout: float) -> Iterator[_Links]:
-    """Owns the embedded service and the Zenoh session for the duration of the command."""
-    from .links import EmbeddedService, InprocLink, ZenohLink, open_zenoh_session
-
-    if args.link == "inproc":
-        yield _Links(InprocLink, "inproc")
-        return
-    from controller_service.zenoh_config import make_config
-
-    with contextlib.ExitStack() as stack:
-        kill = None
-        if args.connect:
-            service_id = args.service_id
-            config = make_config(mode=args.zenoh_mode, connect=args.connect, config_file=args.zenoh_config,
-                                 low_latency=args.zenoh_low_latency)
-        else:
-            service = stack.enter_context(
-                EmbeddedService(extra_args=["--low-latency"] if args.zenoh_low_latency else ()))
-            service_id = service.service_id
-            config = make_config(mode="peer", connect=[service.endpoint], low_latency=args.zenoh_low_latency)
-            kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
-        session = open_zenoh_session(config)
-        stack.callback(_close_session, session)
-        yield _Links(lambda: ZenohLink(session, service_id, step_timeout=step_timeout), "zenoh", kill)
-
-
-def _close_session(session, timeout: float = 0.5) -> None:
-    """Close a Zenoh session without waiting on an unreachable peer.
-
-    With the peer partitioned away and data queued, ``close()`` waits out Zenoh's own 10 s
-    timeout and then raises; the run's results are on disk by then, so close in a daemon
-    thread and move on after ``timeout`` (a healthy close takes milliseconds).
-    """
-    import zenoh
-
-    def close() -> None:
-        try:
-            session.close()
-        except zenoh.ZError:
-            pass   # the peer is gone; nothing left to flush to it
-
-    closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
-    closer.start()
-    closer.join(timeout)
-
-
-def _load(args: argparse.Namespace):
+def _overrides(args: argparse.Namespace) -> dict:
+    """``--set`` pairs, then ``--mode`` and ``--seed`` (they win)."""
     overrides = apply_overrides(args.set)
     if getattr(args, "mode", None):
         overrides["simulation.mode"] = args.mode
     if getattr(args, "seed", None) is not None:
         overrides["simulation.seed"] = args.seed
-    return load_scenario(args.scenario, overrides)
+    return overrides
+
+
+def _controller_arguments(args: argparse.Namespace) -> dict:
+    """The controller-link options as keyword arguments of ``wmr_cosim.run`` / ``reproduce``."""
+    return dict(link=args.link, connect=args.connect, service_id=args.service_id, zenoh_config=args.zenoh_config,
+                zenoh_mode=args.zenoh_mode, low_latency=args.zenoh_low_latency, step_timeout=args.step_timeout,
+                control_timeout=args.control_timeout, log=print)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .figures import run_figures
-    from .master import run_scenario
+    import wmr_cosim
 
-    scenario = _load(args)
-    step_timeout = args.step_timeout if args.step_timeout is not None else scenario.data["link"]["step_timeout"]
-    out = Path(args.out)
-    with _links(args, step_timeout) as links:
-        result = run_scenario(scenario, out, links.factory(), link_name=links.name, on_crash=links.kill_controller)
-    link_name = links.name
-    if not args.no_figures and result.figure_rows:
-        run_figures(result.figure_rows, out / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
-                    gamma=scenario.data["metrics"]["gamma"])
+    result = wmr_cosim.run(args.scenario, overrides=_overrides(args), out=args.out, figures=not args.no_figures,
+                           **_controller_arguments(args))
     m = result.metrics
+    name = result.scenario.name
     iae = ", ".join(f"{k} {v:.4g}" for k, v in m["iae_paper"].items())
-    print(f"{scenario.name}: {m['status']} after {m['steps']} steps "
-          f"({m['timing']['steps_per_s'] or 0:.0f} steps/s over {link_name}); IAE {iae}; ISV {m['isv_paper']:.4g}")
+    print(f"{name}: {m['status']} after {m['steps']} steps "
+          f"({m['timing']['steps_per_s'] or 0:.0f} steps/s over {m['link']}); IAE {iae}; ISV {m['isv_paper']:.4g}")
     if m["status"] != "ok":
-        print(f"{scenario.name}: {m['message']}", file=sys.stderr)
-    print(out)
+        print(f"{name}: {m['message']}", file=sys.stderr)
+    print(Path(args.out))
     return result.exit_code
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from .reproduce import reproduce, scenario_path
+    import wmr_cosim
 
-    overrides = apply_overrides(args.set)
-    # validate both cases before anything starts
-    for case in ("c1", "c2"):
-        load_scenario(scenario_path(case), overrides)
     out = Path(args.out)
-    step_timeout = args.step_timeout if args.step_timeout is not None else 0.5
-    with _links(args, step_timeout) as links:
-        results = reproduce(out, links.factory, link_name=links.name, overrides=overrides, progress=not args.quiet)
+    results = wmr_cosim.reproduce(out, overrides=apply_overrides(args.set), progress=not args.quiet,
+                                  **_controller_arguments(args))
     print((out / "table1.md").read_text(encoding="utf-8"))
     print((out / "claims.md").read_text(encoding="utf-8"))
     print(out)
@@ -160,14 +106,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import SweepError, run_sweep
+    import wmr_cosim
 
-    try:
-        result = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                           keep_runs=args.keep_runs, progress=not args.quiet)
-    except SweepError as exc:
-        print(f"wmr-cosim: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    result = wmr_cosim.sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
+                             keep_runs=args.keep_runs, progress=not args.quiet)
     total = len(result.records)
     print(f"{args.sweep}: {total} runs ({result.ran} run now, {total - result.ran} already in results.jsonl); "
           f"{result.failed} not ok")
@@ -183,7 +125,9 @@ def _cmd_design(argv: Sequence[str]) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    scenario = _load(args)
+    import wmr_cosim
+
+    scenario = wmr_cosim.load_scenario(args.scenario, _overrides(args))
     if args.print:
         print(scenario.to_toml())
     else:
@@ -253,9 +197,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.handler(args)
-    except ScenarioError as exc:
+    except ScenarioError as exc:   # SweepError and ControllerOptionError too
         print(f"wmr-cosim: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except NoControllerService as exc:
+        print(f"wmr-cosim: {exc}", file=sys.stderr)
+        if exc.detail:
+            print(f"wmr-cosim: zenoh: {exc.detail}", file=sys.stderr)
+        return EXIT_CONTROLLER
     except KeyboardInterrupt:
         print("wmr-cosim: interrupted", file=sys.stderr)
         return 130

@@ -225,7 +225,8 @@ def _plant_for(scenario: Scenario):
 def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
-                 on_crash: Callable[[], None] | None = None) -> RunResult:
+                 on_crash: Callable[[], None] | None = None,
+                 service: dict | None = None) -> RunResult:
     """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
 
     Writes ``scenario.toml`` (the resolved scenario), ``timeseries.csv`` as the run goes, and
@@ -251,6 +252,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     on_crash : callable, optional
         Kills the controller for the ``faults.controller_crash_time`` fault (the CLI passes one
         that kills its embedded service); without it the crash is simulated in the link.
+    service : dict, optional
+        Which controller service answers (``orchestration.connection``), recorded as the
+        ``service`` block of metrics.json; None for the in-process link.
     """
     from .links import ControllerLost, ControllerTimeout, LinkError
 
@@ -266,6 +270,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         "seed": scenario.seed,
         "mode": scenario.mode,
         "link": link_name,
+        "service": service,
         "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     metrics_path = out_dir / "metrics.json" if out_dir is not None else None

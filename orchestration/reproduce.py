@@ -86,7 +86,7 @@ class _Progress:
 
 def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name: str,
               overrides: Mapping[str, Any] | None = None, workers: int = 6,
-              progress: bool = True) -> dict[tuple[str, str], RunResult]:
+              progress: bool = True, service: dict | None = None) -> dict[tuple[str, str], RunResult]:
     """Run the six paper runs into ``out_dir`` and write the table, claims and figures.
 
     Parameters
@@ -99,8 +99,12 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         ``zenoh`` or ``inproc``, recorded in each run's metrics.
     overrides : mapping, optional
         Scenario overrides applied to all six (e.g. a shorter ``simulation.duration`` for tests).
-    workers : int
+    workers : int, default 6
         Runs in parallel.
+    progress : bool, default True
+        Show the progress line on stderr.
+    service : dict, optional
+        The ``service`` block of each run's metrics.json (which controller service answers).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -116,7 +120,7 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         name = f"{kind}_{case}"
         callback = (lambda k: meter.update(name, k)) if meter is not None else None
         result = run_scenario(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
-                              progress=callback)
+                              progress=callback, service=service)
         if meter is not None:
             meter.finish(name, result.metrics["steps"])
         return result

@@ -242,8 +242,18 @@ def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) 
 
 
 def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>",
-                       base_dir: Path | str = ".") -> Scenario:
-    """Validate a (partial) scenario table against the schema and fill in the defaults."""
+                       base_dir: Path | str = ".", overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Validate a (partial) scenario table against the schema and fill in the defaults.
+
+    ``overrides`` (dotted keys, as ``--set``) are applied to a copy of ``raw`` first; ``base_dir``
+    is where relative file names in the table (``reference.file``) are looked up.
+    """
+    if overrides:
+        if not isinstance(raw, Mapping):
+            raise ScenarioError(source, "scenario", raw, "a table")
+        raw = copy.deepcopy(dict(raw))
+        for key, value in overrides.items():
+            _set_dotted(raw, key, value, source=source)
     data = _merge(DEFAULTS, raw, source, prefix="")
     _validate(data, source, Path(base_dir))
     return Scenario(data=data, source=source, base_dir=Path(base_dir))

@@ -1,0 +1,357 @@
+"""Which controller a run talks to: the law in this process, an embedded service, or a deployed one.
+
+The rule (issue #15): a *deployed* service is meant whenever something names one — ``connect``
+endpoints (given, or in the Zenoh configuration file) or an explicit service id. Only when
+nothing names another is an *embedded* service started on a free loopback port. Before any
+run the service is asked for its ``health`` (``docs/protocol.md``), so a run never starts
+against a service that is not there:
+
+* it answered: :attr:`Controller.service` is the ``service`` block of metrics.json (its id,
+  embedded or deployed, the endpoints, the session mode, the configuration file, its uptime);
+* nothing answered within the control-plane timeout: :class:`NoControllerService`, whose
+  message names the service id, the endpoints tried and the likely causes.
+
+``wmr-cosim run | reproduce`` and ``wmr_cosim.run | reproduce`` both go through
+:func:`open_controller`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from controller_service.protocol import ServiceKeys, is_service_id
+
+from .links import ControllerLink, ControllerTimeout, EmbeddedService, InprocLink, ZenohLink
+from .scenario import ScenarioError
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = ["LINKS", "DEFAULT_CONTROL_TIMEOUT", "NO_SERVICE_CAUSES", "ControllerOptionError",
+           "NoControllerService", "no_service_message", "ControllerOptions", "Controller", "open_controller",
+           "describe_service"]
+
+#: The controller links a run can use.
+LINKS = ("inproc", "zenoh")
+
+#: Seconds to wait for a service's control-plane answer (health, open) before giving up.
+DEFAULT_CONTROL_TIMEOUT = 5.0
+
+#: What the no-service message lists as likely causes.
+NO_SERVICE_CAUSES = ("the service is not running, a wrong endpoint, or its TLS certificate or credentials "
+                     "were refused")
+
+
+class ControllerOptionError(ScenarioError):
+    """A controller option that cannot be used; the message reads ``OPTION: got X, expected Y``.
+
+    A :class:`~orchestration.scenario.ScenarioError`, so the command line exits 2 on it before
+    anything runs.
+    """
+
+    def __init__(self, option: str, got: Any, expected: str) -> None:
+        self.source, self.key = option, option
+        ValueError.__init__(self, f"{option}: got {got!r}, expected {expected}")
+
+
+class NoControllerService(ControllerTimeout):
+    """No controller service answered; nothing ran.
+
+    Attributes
+    ----------
+    service_id : str
+        The service asked for.
+    endpoints : tuple of str
+        The endpoints tried (empty: scouting).
+    timeout : float
+        Seconds waited.
+    detail : str
+        What Zenoh said, if it refused to open the session (else "").
+    """
+
+    def __init__(self, service_id: str, endpoints: Sequence[str], timeout: float, detail: str = "") -> None:
+        super().__init__(no_service_message(service_id, endpoints, timeout), code="no_service")
+        self.service_id = service_id
+        self.endpoints = tuple(endpoints)
+        self.timeout = timeout
+        self.detail = detail
+
+
+def no_service_message(service_id: str, endpoints: Sequence[str], timeout: float) -> str:
+    """The one wording of "no service answered" (other tests match on it).
+
+    Examples
+    --------
+    >>> no_service_message("lab", ["tls/192.0.2.1:7447"], 5.0)  # doctest: +NORMALIZE_WHITESPACE
+    "no controller service 'lab' answered on wmr/ctl/lab/control within 5 s (endpoints tried:
+    tls/192.0.2.1:7447; likely causes: the service is not running, a wrong endpoint, or its TLS
+    certificate or credentials were refused)"
+    """
+    tried = ", ".join(endpoints) if endpoints else "none (scouting)"
+    return (f"no controller service {service_id!r} answered on {ServiceKeys(service_id).control} within "
+            f"{timeout:g} s (endpoints tried: {tried}; likely causes: {NO_SERVICE_CAUSES})")
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    """How a run reaches its controller (the link options of ``wmr-cosim run``).
+
+    Parameters
+    ----------
+    link : {"inproc", "zenoh"} or None, default None
+        ``inproc``: the law in this process; ``zenoh``: a controller service. None: ``zenoh``
+        if a service is named (``connect``, ``service_id``, or ``connect`` endpoints in
+        ``zenoh_config``), else ``inproc``.
+    connect : sequence of str, default ()
+        Endpoints of a deployed service; they replace the configuration file's.
+    service_id : str or None, default None
+        The deployed service's ``--id``. None: ``default`` for a deployed service, a random id
+        for an embedded one. Given, it means a deployed service.
+    zenoh_config : path or None, default None
+        A Zenoh JSON5 configuration (TLS, authentication, endpoints) for this side's session.
+    zenoh_mode : {"peer", "client"} or None, default None
+        Session mode; None keeps the configuration file's (Zenoh's default: ``peer``).
+    low_latency : bool, default False
+        Zenoh's low-latency transport (the embedded service gets it too; a deployed one must
+        run ``wmr-controller --low-latency``).
+    control_timeout : float, default DEFAULT_CONTROL_TIMEOUT
+        Seconds to wait for the service's control-plane answers.
+    """
+
+    link: str | None = None
+    connect: tuple[str, ...] = ()
+    service_id: str | None = None
+    zenoh_config: str | Path | None = None
+    zenoh_mode: str | None = None
+    low_latency: bool = False
+    control_timeout: float = DEFAULT_CONTROL_TIMEOUT
+    #: Further ``wmr-controller`` options for an embedded service.
+    embedded_args: tuple[str, ...] = field(default=(), repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "connect", tuple(self.connect))
+        object.__setattr__(self, "embedded_args", tuple(self.embedded_args))
+
+
+@dataclass
+class Controller:
+    """The controller of one command, opened by :func:`open_controller`.
+
+    Attributes
+    ----------
+    factory : callable
+        Returns a new, unopened :class:`~orchestration.links.ControllerLink` per call.
+    link : str
+        ``inproc`` or ``zenoh`` (metrics.json ``link``).
+    service : dict or None
+        The ``service`` block of metrics.json: ``id``, ``embedded``, ``endpoints``, ``mode``,
+        ``config_file``, ``uptime_s`` (the service's, when it answered); None in process.
+    kill : callable or None
+        Kills the embedded service (the ``controller_crash_time`` fault); None otherwise.
+    """
+
+    factory: Callable[[], ControllerLink]
+    link: str
+    service: dict | None = None
+    kill: Callable[[], None] | None = None
+
+    def describe(self) -> str:
+        """One line saying which controller answered, for the command's output."""
+        return describe_service(self.service)
+
+
+def describe_service(service: dict | None) -> str:
+    """``controller: ...`` — which controller answered a run, from its ``service`` block."""
+    if service is None:
+        return "controller: in process (no service)"
+    where = ", ".join(service["endpoints"]) or "scouting"
+    extra = f"; config {service['config_file']}" if service.get("config_file") else ""
+    kind = "embedded" if service["embedded"] else "deployed"
+    return f"controller: {kind} service {service['id']!r} answered on {where} ({service['mode']}{extra})"
+
+
+def _plan(options: ControllerOptions) -> tuple[str, bool]:
+    """Validate the options; returns the link to use and whether a deployed service is named."""
+    from controller_service.zenoh_config import MODES, parse_endpoint
+
+    if options.link is not None and options.link not in LINKS:
+        raise ControllerOptionError("--link", options.link, "one of inproc, zenoh")
+    for endpoint in options.connect:
+        try:
+            parse_endpoint(endpoint)
+        except ValueError as exc:
+            raise ControllerOptionError("--connect", endpoint, f"a Zenoh endpoint ({exc})") from None
+    if options.service_id is not None and not is_service_id(options.service_id):
+        raise ControllerOptionError("--service-id", options.service_id, "letters, digits, '-', '_', '.'")
+    if options.zenoh_mode is not None and options.zenoh_mode not in MODES:
+        raise ControllerOptionError("--zenoh-mode", options.zenoh_mode, f"one of {', '.join(MODES)}")
+    if options.zenoh_config is not None and not Path(options.zenoh_config).is_file():
+        raise ControllerOptionError("--zenoh-config", str(options.zenoh_config), "a Zenoh JSON5 file")
+    timeout = options.control_timeout
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not math.isfinite(timeout) \
+            or timeout <= 0:
+        raise ControllerOptionError("--control-timeout", timeout, "a number of seconds > 0")
+    if options.link == "inproc":
+        # the in-process link uses no service: an option naming one would be silently ignored
+        for option, value in (("--connect", list(options.connect)), ("--service-id", options.service_id),
+                              ("--zenoh-config", options.zenoh_config), ("--zenoh-mode", options.zenoh_mode),
+                              ("--zenoh-low-latency", options.low_latency or None)):
+            if value:
+                raise ControllerOptionError(option, value if not isinstance(value, Path) else str(value),
+                                            "nothing with --link inproc (the law runs in this process)")
+        return "inproc", False
+    deployed = bool(options.connect or options.service_id is not None or _file_endpoints(options.zenoh_config))
+    if options.link is None and not deployed:
+        return "inproc", False
+    return "zenoh", deployed
+
+
+def _file_endpoints(config_file: str | Path | None) -> list[str]:
+    """The connect endpoints a Zenoh configuration file names (in its mode)."""
+    if config_file is None:
+        return []
+    from controller_service.zenoh_config import configured_endpoints
+
+    return configured_endpoints(_make_config(mode=None, config_file=config_file, scouting=True))
+
+
+def _make_config(**kwargs: Any) -> "zenoh.Config":
+    from controller_service.zenoh_config import ZenohConfigError, make_config
+
+    try:
+        return make_config(**kwargs)
+    except ZenohConfigError as exc:
+        option = "--zenoh-config" if exc.option == "--config" else exc.option
+        raise ControllerOptionError(option, kwargs.get("config_file"),
+                                    f"a configuration Zenoh accepts ({exc})") from None
+
+
+def _close_session(session: "zenoh.Session", timeout: float = 0.5) -> None:
+    """Close a Zenoh session without waiting on an unreachable peer.
+
+    With the peer partitioned away and data queued, ``close()`` waits out Zenoh's own 10 s
+    timeout and then raises; the run's results are on disk by then, so close in a daemon
+    thread and move on after ``timeout`` (a healthy close takes milliseconds).
+    """
+    import zenoh
+
+    def close() -> None:
+        try:
+            session.close()
+        except zenoh.ZError:
+            pass   # the peer is gone; nothing left to flush to it
+
+    closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(timeout)
+
+
+def _open_and_ask(conf: "zenoh.Config", service_id: str, endpoints: Sequence[str],
+                  timeout: float) -> tuple["zenoh.Session", dict]:
+    """Open the session and ask the service for its health, retrying until ``timeout``.
+
+    A client-mode session refuses to open while no endpoint answers (or TLS refuses it); a
+    peer session opens and its query finds no queryable until the link is up. Both are
+    retried, so the message's "within T s" is what was waited.
+
+    Raises
+    ------
+    NoControllerService
+        If no service answered within ``timeout``.
+    """
+    import zenoh
+
+    deadline = time.monotonic() + timeout
+    session, detail = None, ""
+    try:
+        while True:
+            remaining = deadline - time.monotonic()
+            if session is None:
+                try:
+                    session = zenoh.open(conf)
+                except zenoh.ZError as exc:
+                    detail = str(exc)
+            if session is not None:
+                with ZenohLink(session, service_id, open_timeout=max(remaining, 0.05)) as probe:
+                    try:
+                        return session, probe.request({"op": "health"})
+                    except ControllerTimeout:
+                        pass
+            if time.monotonic() >= deadline:
+                raise NoControllerService(service_id, endpoints, timeout, detail)
+            time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
+    except BaseException:
+        if session is not None:
+            _close_session(session)
+        raise
+
+
+@contextlib.contextmanager
+def open_controller(options: ControllerOptions, *, step_timeout: float) -> Iterator[Controller]:
+    """Reach the controller the options name, for the duration of a command.
+
+    Owns the embedded service (if one is started) and the Zenoh session; both are closed on
+    exit.
+
+    Parameters
+    ----------
+    options : ControllerOptions
+        Which controller (see the class for the rule).
+    step_timeout : float
+        Seconds a lockstep step waits for its command.
+
+    Raises
+    ------
+    ControllerOptionError
+        For an option that cannot be used (before anything starts).
+    NoControllerService
+        If no service answered its health request within ``options.control_timeout``; no
+        embedded service is started when a deployed one was named.
+    """
+    link, deployed = _plan(options)
+    if link == "inproc":
+        yield Controller(factory=InprocLink, link="inproc")
+        return
+    from controller_service.zenoh_config import configured_endpoints, configured_mode
+
+    timeout = float(options.control_timeout)
+    with contextlib.ExitStack() as stack:
+        kill = None
+        if deployed:
+            service_id = options.service_id or "default"
+            probe = _make_config(mode=options.zenoh_mode, connect=options.connect, config_file=options.zenoh_config,
+                                 scouting=True)
+            # nothing names an endpoint: scouting is the only way to find the named service
+            conf = _make_config(mode=options.zenoh_mode, connect=options.connect, config_file=options.zenoh_config,
+                                low_latency=options.low_latency, scouting=not configured_endpoints(probe))
+        else:
+            extra = ("--low-latency",) if options.low_latency else ()
+            service = stack.enter_context(EmbeddedService(extra_args=(*extra, *options.embedded_args)))
+            service_id = service.service_id
+            mode = options.zenoh_mode or (None if options.zenoh_config is not None else "peer")
+            conf = _make_config(mode=mode, connect=[service.endpoint], config_file=options.zenoh_config,
+                                low_latency=options.low_latency)
+            kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
+        endpoints = configured_endpoints(conf)
+        session, health = _open_and_ask(conf, service_id, endpoints, timeout)
+        stack.callback(_close_session, session)
+        described = {
+            "id": service_id,
+            "embedded": not deployed,
+            "endpoints": endpoints,
+            "mode": configured_mode(conf),
+            "config_file": str(options.zenoh_config) if options.zenoh_config is not None else None,
+            "uptime_s": health.get("uptime_s") if health.get("ok") else None,
+        }
+
+        def factory() -> ZenohLink:
+            return ZenohLink(session, service_id, step_timeout=step_timeout, open_timeout=timeout)
+
+        yield Controller(factory=factory, link="zenoh", service=described, kill=kill)

@@ -1,0 +1,306 @@
+"""The bench as functions: load or build a scenario, run it, reproduce the paper, run a sweep.
+
+Each function delegates to ``orchestration`` (the machinery stays there); ``wmr-cosim`` is a
+thin command line over these. See ``docs/api.md``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestration.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptions, open_controller
+from orchestration.master import STATUS_EXIT_CODES
+from orchestration.scenario import Scenario, load_scenario, scenario_from_dict
+from orchestration.sweep import SweepResult, SweepSpec
+
+__all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep"]
+
+ScenarioLike = Scenario | str | os.PathLike | Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What one run produced: its status, its metrics and its whole time series.
+
+    ``result["e_y"]`` is the column ``e_y`` as a NumPy array (one value per step k, at
+    ``result.time`` = k·h); ``result.columns`` lists the columns (those of ``timeseries.csv``,
+    docs/scenarios.md).
+
+    Attributes
+    ----------
+    status : str
+        ``ok``, ``diverged``, ``controller_lost``, ``controller_timeout``, ``controller_stale``,
+        ``controller_error``, ``error`` or ``interrupted``.
+    metrics : dict
+        The metrics.json document (IAE, ISE, ISV, L2 gain, timing, the ``service`` block).
+    out_dir : Path or None
+        Where the run's files are; None if it wrote none.
+    scenario : Scenario
+        The resolved scenario that ran.
+    columns : tuple of str
+        Column names of :attr:`series`.
+    series : numpy.ndarray
+        Shape (steps, len(columns)): every recorded step.
+    """
+
+    status: str
+    metrics: dict
+    out_dir: Path | None
+    scenario: Scenario
+    columns: tuple[str, ...]
+    series: np.ndarray
+
+    @property
+    def exit_code(self) -> int:
+        """The exit status ``wmr-cosim run`` gives this run (0 ok, 3 controller, 1 otherwise)."""
+        return STATUS_EXIT_CODES.get(self.status, 1)
+
+    @property
+    def service(self) -> dict | None:
+        """Which controller service answered (metrics.json ``service``); None in process."""
+        return self.metrics.get("service")
+
+    @property
+    def time(self) -> np.ndarray:
+        """t_k = k·h of every recorded step, in s."""
+        return self["time"]
+
+    def __getitem__(self, column: str) -> np.ndarray:
+        try:
+            index = self.columns.index(column)
+        except ValueError:
+            raise KeyError(f"{column!r} is not a column; expected one of {', '.join(self.columns)}") from None
+        return self.series[:, index]
+
+    def __contains__(self, column: object) -> bool:
+        return column in self.columns
+
+
+def as_scenario(scenario: ScenarioLike, overrides: Mapping[str, Any] | None = None, *, mode: str | None = None,
+                seed: int | None = None) -> Scenario:
+    """A validated scenario from a Scenario, a TOML file or a table, with overrides applied.
+
+    Parameters
+    ----------
+    scenario : Scenario, path or mapping
+        A loaded scenario, a scenario file, or a (partial) scenario table as ``dict``.
+    overrides : mapping, optional
+        Dotted keys and values, as ``--set`` (``{"controller.kind": "fc"}``).
+    mode : {"lockstep", "realtime"} or None, default None
+        ``simulation.mode``; None keeps the scenario's.
+    seed : int or None, default None
+        ``simulation.seed``; None keeps the scenario's.
+
+    Raises
+    ------
+    ScenarioError
+        ``FILE: key: got X, expected Y`` for anything that cannot run.
+    TypeError
+        If ``scenario`` is none of the above.
+    """
+    extra = dict(overrides or {})
+    if mode is not None:
+        extra["simulation.mode"] = mode
+    if seed is not None:
+        extra["simulation.seed"] = seed
+    if isinstance(scenario, Scenario):
+        return scenario.with_overrides(extra) if extra else scenario
+    if isinstance(scenario, (str, os.PathLike)):
+        return load_scenario(scenario, extra)
+    if isinstance(scenario, Mapping):
+        return scenario_from_dict(scenario, overrides=extra)
+    raise TypeError(f"scenario: got {type(scenario).__name__}, expected a Scenario, a file path or a dict")
+
+
+def _controller_options(link: str | None, connect: Sequence[str], service_id: str | None,
+                        zenoh_config: str | os.PathLike | None, zenoh_mode: str | None, low_latency: bool,
+                        control_timeout: float) -> ControllerOptions:
+    if isinstance(connect, str):   # one endpoint given as a string, not a list of characters
+        connect = (connect,)
+    return ControllerOptions(link=link, connect=tuple(connect), service_id=service_id, zenoh_config=zenoh_config,
+                             zenoh_mode=zenoh_mode, low_latency=low_latency, control_timeout=control_timeout)
+
+
+def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
+        link: str | None = None, mode: str | None = None, seed: int | None = None, connect: Sequence[str] = (),
+        service_id: str | None = None, zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
+        low_latency: bool = False, figures: bool = True, step_timeout: float | None = None,
+        control_timeout: float = DEFAULT_CONTROL_TIMEOUT, progress: Callable[[int], None] | None = None,
+        log: Callable[[str], None] | None = None) -> RunResult:
+    """Run one scenario, lockstep or real time, over any link.
+
+    Parameters
+    ----------
+    scenario : Scenario, path or mapping
+        What to run (see :func:`as_scenario`).
+    overrides : mapping, optional
+        Dotted scenario keys, as ``--set``.
+    out : path or None, default None
+        Output directory (``timeseries.csv``, ``metrics.json``, ``scenario.toml``, ``figures/``);
+        None writes nothing and keeps the result in memory only.
+    link : {"inproc", "zenoh"} or None, default None
+        ``inproc``: the law in this process. ``zenoh``: a controller service — a deployed one if
+        ``connect``, ``service_id`` or ``zenoh_config``'s connect endpoints name it, else an
+        embedded one started for this run. None: ``zenoh`` if a service is named, else
+        ``inproc``. (``wmr-cosim run`` defaults to ``zenoh``.)
+    mode : {"lockstep", "realtime"} or None, default None
+        Time algorithm; None keeps the scenario's ``simulation.mode``.
+    seed : int or None, default None
+        Noise seed; None keeps the scenario's ``simulation.seed``.
+    connect : sequence of str, default ()
+        Endpoints of a deployed service (``tcp/192.0.2.10:7447``).
+    service_id : str or None, default None
+        The deployed service's id (None: ``default`` when a service is deployed).
+    zenoh_config : path or None, default None
+        Zenoh JSON5 configuration of this side (TLS, authentication, endpoints).
+    zenoh_mode : {"peer", "client"} or None, default None
+        Session mode; None keeps the configuration's (``peer``).
+    low_latency : bool, default False
+        Zenoh's low-latency transport (a deployed service must use it too).
+    figures : bool, default True
+        Draw the figures into ``out/figures`` (only with ``out``).
+    step_timeout : float or None, default None
+        Seconds a lockstep step waits for its command; None: the scenario's ``link.step_timeout``.
+    control_timeout : float, default 5.0
+        Seconds to wait for the service's control-plane answers.
+    progress : callable, optional
+        Called with the step index about 100 times per run.
+    log : callable, optional
+        Called with one line saying which controller answered, before the run starts.
+
+    Returns
+    -------
+    RunResult
+        Also when the run failed: see ``status`` and ``metrics["message"]``.
+
+    Raises
+    ------
+    ScenarioError
+        A bad scenario, override or controller option (``ControllerOptionError``), before
+        anything runs.
+    NoControllerService
+        No controller service answered (the message names the id, the endpoints tried and the
+        likely causes); nothing ran.
+    """
+    from orchestration.figures import run_figures
+    from orchestration.master import run_scenario
+
+    scenario = as_scenario(scenario, overrides, mode=mode, seed=seed)
+    options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout)
+    if step_timeout is None:
+        step_timeout = scenario.data["link"]["step_timeout"]
+    with open_controller(options, step_timeout=step_timeout) as controller:
+        if log is not None:
+            log(controller.describe())
+        raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
+                           on_crash=controller.kill, service=controller.service)
+    if figures and raw.out_dir is not None and raw.figure_rows:
+        run_figures(raw.figure_rows, raw.out_dir / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
+                    gamma=scenario.data["metrics"]["gamma"])
+    return _result(raw, scenario)
+
+
+def _result(raw, scenario: Scenario) -> RunResult:
+    if not hasattr(raw, "series"):   # TEMPORARY until main's RunResult carries the series
+        from orchestration.observers import read_timeseries
+        ts = read_timeseries(raw.out_dir / "timeseries.csv")
+        return RunResult(status=raw.status, metrics=raw.metrics, out_dir=raw.out_dir, scenario=scenario,
+                         columns=tuple(ts), series=np.column_stack(list(ts.values())))
+    return RunResult(status=raw.status, metrics=raw.metrics, out_dir=raw.out_dir, scenario=scenario,
+                     columns=tuple(raw.columns), series=raw.series)
+
+
+def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mapping[str, Any] | None = None,
+              link: str | None = None, connect: Sequence[str] = (), service_id: str | None = None,
+              zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
+              low_latency: bool = False, step_timeout: float | None = None,
+              control_timeout: float = DEFAULT_CONTROL_TIMEOUT, progress: bool = False,
+              log: Callable[[str], None] | None = None) -> dict[tuple[str, str], RunResult]:
+    """Reproduce the paper: HC, FTC and FC in cases C1 and C2, Table I, the claims, Figs. 3–5.
+
+    Writes ``table1.md``, ``table1.csv``, ``claims.md``, ``figures/`` and ``runs/<kind>_<case>/``
+    into ``out`` (docs/reproduction.md).
+
+    Parameters
+    ----------
+    out : path, default "results/reproduce"
+        Output directory.
+    overrides : mapping, optional
+        Scenario overrides applied to all six runs (``{"simulation.duration": 5.0}``).
+    link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout
+        As :func:`run` (the link defaults to ``inproc`` unless a service is named;
+        ``wmr-cosim reproduce`` defaults to ``zenoh``, six sessions on one embedded service).
+    step_timeout : float or None, default None
+        Seconds a lockstep step waits; None: the scenarios' ``link.step_timeout``.
+    progress : bool, default False
+        Show a progress line on stderr.
+    log : callable, optional
+        Called with one line saying which controller answered.
+
+    Returns
+    -------
+    dict
+        ``{(controller, case): RunResult}``, e.g. ``results[("hc", "c2")]``.
+
+    Raises
+    ------
+    ScenarioError, NoControllerService
+        As :func:`run`; both cases are validated before anything starts.
+    """
+    from orchestration import reproduce as paper
+
+    scenarios = {case: load_scenario(paper.scenario_path(case), overrides) for case in paper.CASES}
+    if step_timeout is None:
+        step_timeout = scenarios["c1"].data["link"]["step_timeout"]
+    options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout)
+    with open_controller(options, step_timeout=step_timeout) as controller:
+        if log is not None:
+            log(controller.describe())
+        raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
+                              progress=progress, service=controller.service)
+    return {(kind, case): _result(result, scenarios[case].with_overrides({"controller.kind": kind}))
+            for (kind, case), result in raw.items()}
+
+
+def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None,
+          scheduler: str | None = None, keep_runs: bool = False, progress: bool = False,
+          max_runs: int | None = None) -> SweepResult:
+    """Run a campaign: a base scenario over axes of scenario keys (docs/campaigns.md).
+
+    Parameters
+    ----------
+    spec : SweepSpec or path
+        A sweep file (TOML) or a loaded one (``orchestration.sweep.load_sweep``).
+    out : path
+        Output directory; a second call into the same directory resumes.
+    workers : int or None, default None
+        Local worker processes; None: the number of CPUs.
+    scheduler : str or None, default None
+        A Dask scheduler ``tcp://HOST:PORT`` instead of local processes.
+    keep_runs : bool, default False
+        Keep each run's files under ``out/runs/<run id>/``.
+    progress : bool, default False
+        Show a progress line on stderr.
+    max_runs : int or None, default None
+        Run at most this many of the pending runs (the next call finishes the sweep).
+
+    Returns
+    -------
+    SweepResult
+        ``records`` (one per run, with its metrics), ``complete``, ``failed``, ``out_dir``.
+
+    Raises
+    ------
+    SweepError
+        A bad sweep file or run, before anything runs (a ``ScenarioError``).
+    """
+    from orchestration.sweep import run_sweep
+
+    return run_sweep(spec, out, workers=workers, scheduler=scheduler, keep_runs=keep_runs, progress=progress,
+                     max_runs=max_runs)
