@@ -45,8 +45,9 @@ class RunResult:
         The resolved scenario that ran.
     columns : tuple of str
         Column names of :attr:`series`.
-    series : numpy.ndarray
-        Shape (steps, len(columns)): every recorded step.
+    series : numpy.ndarray or None
+        Shape (steps, len(columns)): every recorded step; None for a run made with
+        ``keep_series=False``.
     """
 
     status: str
@@ -54,7 +55,7 @@ class RunResult:
     out_dir: Path | None
     scenario: Scenario
     columns: tuple[str, ...]
-    series: np.ndarray
+    series: np.ndarray | None
 
     @property
     def exit_code(self) -> int:
@@ -76,6 +77,8 @@ class RunResult:
             index = self.columns.index(column)
         except ValueError:
             raise KeyError(f"{column!r} is not a column; expected one of {', '.join(self.columns)}") from None
+        if self.series is None:
+            raise KeyError(f"{column!r}: the run kept no series (keep_series=False); read timeseries.csv")
         return self.series[:, index]
 
     def __contains__(self, column: object) -> bool:
@@ -131,8 +134,8 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         link: str | None = None, mode: str | None = None, seed: int | None = None, connect: Sequence[str] = (),
         service_id: str | None = None, zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
         low_latency: bool = False, figures: bool = True, step_timeout: float | None = None,
-        control_timeout: float = DEFAULT_CONTROL_TIMEOUT, progress: Callable[[int], None] | None = None,
-        log: Callable[[str], None] | None = None) -> RunResult:
+        control_timeout: float = DEFAULT_CONTROL_TIMEOUT, keep_series: bool = True,
+        progress: Callable[[int], None] | None = None, log: Callable[[str], None] | None = None) -> RunResult:
     """Run one scenario, lockstep or real time, over any link.
 
     Parameters
@@ -169,6 +172,9 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         Seconds a lockstep step waits for its command; None: the scenario's ``link.step_timeout``.
     control_timeout : float, default 5.0
         Seconds to wait for the service's control-plane answers.
+    keep_series : bool, default True
+        Keep every row in memory as ``series`` (8 bytes per column and step, about 7 MB for
+        20 s at 1 kHz); False for long runs whose rows only need to reach ``out``.
     progress : callable, optional
         Called with the step index about 100 times per run.
     log : callable, optional
@@ -199,7 +205,7 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         if log is not None:
             log(controller.describe())
         raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
-                           on_crash=controller.kill, service=controller.service)
+                           on_crash=controller.kill, keep_series=keep_series, service=controller.service)
     if figures and raw.out_dir is not None and raw.figure_rows:
         run_figures(raw.figure_rows, raw.out_dir / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])
@@ -207,11 +213,6 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
 
 
 def _result(raw, scenario: Scenario) -> RunResult:
-    if not hasattr(raw, "series"):   # TEMPORARY until main's RunResult carries the series
-        from orchestration.observers import read_timeseries
-        ts = read_timeseries(raw.out_dir / "timeseries.csv")
-        return RunResult(status=raw.status, metrics=raw.metrics, out_dir=raw.out_dir, scenario=scenario,
-                         columns=tuple(ts), series=np.column_stack(list(ts.values())))
     return RunResult(status=raw.status, metrics=raw.metrics, out_dir=raw.out_dir, scenario=scenario,
                      columns=tuple(raw.columns), series=raw.series)
 
