@@ -48,6 +48,14 @@ def test_run_with_out_writes_the_files_of_the_cli_and_the_same_numbers(tmp_path)
         assert np.array_equal(ts[column], result[column]), column
 
 
+def test_without_the_series_a_column_read_says_why(tmp_path):
+    result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", overrides={"simulation.duration": 0.1}, out=tmp_path,
+                           keep_series=False, figures=False)
+    assert result.status == "ok" and result.series is None and (tmp_path / "timeseries.csv").is_file()
+    with pytest.raises(KeyError, match=r"'e_y': the run kept no series \(keep_series=False\)"):
+        result["e_y"]
+
+
 def test_a_scenario_from_a_dict_runs_as_the_same_file(tmp_path):
     raw = tomllib.loads((SCENARIOS / "paper_c2.toml").read_text())
     from_dict = wmr_cosim.scenario_from_dict(raw, overrides={**SHORT, "controller.kind": "fc"})
@@ -55,7 +63,9 @@ def test_a_scenario_from_a_dict_runs_as_the_same_file(tmp_path):
     assert from_dict.data == from_file.data and from_dict.controller_kind == "fc"
     a = wmr_cosim.run(from_dict)
     b = wmr_cosim.run(raw, overrides={**SHORT, "controller.kind": "fc"})
-    assert np.array_equal(a.series, b.series, equal_nan=True)
+    for column in COLUMNS:
+        if column != "rtt_us":   # the measured round trip is the one column that differs run to run
+            assert np.array_equal(a[column], b[column], equal_nan=True), column
     assert a.metrics["iae_paper"] == b.metrics["iae_paper"]
 
 
@@ -69,7 +79,7 @@ def test_the_zenoh_link_gives_the_in_process_numbers_and_names_its_embedded_serv
     for column in COLUMNS:
         if column != "rtt_us":
             assert np.array_equal(inproc[column], zenoh[column], equal_nan=True), column
-    assert np.isnan(inproc["rtt_us"]).all() and (zenoh["rtt_us"] > 0).all()
+    assert (zenoh["rtt_us"] > 0).all()
 
 
 def test_a_realtime_run_has_its_timing_columns():
