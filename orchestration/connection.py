@@ -107,8 +107,7 @@ class ControllerOptions:
     ----------
     link : {"inproc", "zenoh"} or None, default None
         ``inproc``: the law in this process; ``zenoh``: a controller service. None: ``zenoh``
-        if a service is named (``connect``, ``service_id``, or ``connect`` endpoints in
-        ``zenoh_config``), else ``inproc``.
+        if any of the Zenoh options below is given, else ``inproc``.
     connect : sequence of str, default ()
         Endpoints of a deployed service; they replace the configuration file's.
     service_id : str or None, default None
@@ -198,18 +197,17 @@ def _plan(options: ControllerOptions) -> tuple[str, bool]:
     if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not math.isfinite(timeout) \
             or timeout <= 0:
         raise ControllerOptionError("--control-timeout", timeout, "a number of seconds > 0")
-    if options.link == "inproc":
-        # the in-process link uses no service: an option naming one would be silently ignored
-        for option, value in (("--connect", list(options.connect)), ("--service-id", options.service_id),
-                              ("--zenoh-config", options.zenoh_config), ("--zenoh-mode", options.zenoh_mode),
-                              ("--zenoh-low-latency", options.low_latency or None)):
-            if value:
-                raise ControllerOptionError(option, value if not isinstance(value, Path) else str(value),
-                                            "nothing with --link inproc (the law runs in this process)")
+    zenoh_options = [(option, value) for option, value in (
+        ("--connect", list(options.connect)), ("--service-id", options.service_id),
+        ("--zenoh-config", None if options.zenoh_config is None else str(options.zenoh_config)),
+        ("--zenoh-mode", options.zenoh_mode), ("--zenoh-low-latency", options.low_latency or None)) if value]
+    if options.link == "inproc" and zenoh_options:
+        # the in-process link uses no service: an option for one would be silently ignored
+        option, value = zenoh_options[0]
+        raise ControllerOptionError(option, value, "nothing with --link inproc (the law runs in this process)")
+    if options.link == "inproc" or (options.link is None and not zenoh_options):
         return "inproc", False
     deployed = bool(options.connect or options.service_id is not None or _file_endpoints(options.zenoh_config))
-    if options.link is None and not deployed:
-        return "inproc", False
     return "zenoh", deployed
 
 

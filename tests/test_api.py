@@ -82,6 +82,15 @@ def test_the_zenoh_link_gives_the_in_process_numbers_and_names_its_embedded_serv
     assert (zenoh["rtt_us"] > 0).all()
 
 
+def test_without_a_link_a_zenoh_option_means_zenoh(tmp_path):
+    config = tmp_path / "local.json5"
+    config.write_text('{ mode: "client" }')            # no connect endpoints: names no service
+    result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", overrides={"simulation.duration": 0.1}, zenoh_config=config)
+    assert result.status == "ok" and result.metrics["link"] == "zenoh"
+    assert result.service["embedded"] is True and result.service["config_file"] == str(config)
+    assert result.service["mode"] == "client"            # the file's mode, not a forced peer
+
+
 def test_a_realtime_run_has_its_timing_columns():
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", mode="realtime",
                            overrides={"simulation.duration": 0.3, "realtime.watchdog": 0.5})

@@ -150,7 +150,8 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     link : {"inproc", "zenoh"} or None, default None
         ``inproc``: the law in this process. ``zenoh``: a controller service — a deployed one if
         ``connect``, ``service_id`` or ``zenoh_config``'s connect endpoints name it, else an
-        embedded one started for this run. None: ``zenoh`` if a service is named, else
+        embedded one started for this run. None: ``zenoh`` if any of ``connect``,
+        ``service_id``, ``zenoh_config``, ``zenoh_mode``, ``low_latency`` is given, else
         ``inproc``. (``wmr-cosim run`` defaults to ``zenoh``.)
     mode : {"lockstep", "realtime"} or None, default None
         Time algorithm; None keeps the scenario's ``simulation.mode``.
@@ -235,7 +236,7 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
     overrides : mapping, optional
         Scenario overrides applied to all six runs (``{"simulation.duration": 5.0}``).
     link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout
-        As :func:`run` (the link defaults to ``inproc`` unless a service is named;
+        As :func:`run` (the link defaults to ``inproc`` unless a Zenoh option is given;
         ``wmr-cosim reproduce`` defaults to ``zenoh``, six sessions on one embedded service).
     step_timeout : float or None, default None
         Seconds a lockstep step waits; None: the scenarios' ``link.step_timeout``.
