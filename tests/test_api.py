@@ -237,3 +237,15 @@ def test_the_worked_example_of_docs_api_md_runs(tmp_path, monkeypatch, capsys):
     assert not np.array_equal(hc, fc)
     # the paper's C2 finding the figure shows: HC holds e_y far smaller than FC
     assert np.abs(hc).sum() < np.abs(fc).sum()
+
+
+def test_the_cli_is_a_thin_layer_over_the_api():
+    """``wmr-cosim run | reproduce | sweep`` call wmr_cosim; only the API reaches the machinery."""
+    import ast
+
+    tree = ast.parse((ROOT / "orchestration" / "cli.py").read_text(encoding="utf-8"))
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module} \
+        | {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    assert "wmr_cosim" in imported
+    machinery = {"master", "links", "reproduce", "sweep", "figures", "plant"}
+    assert not {m for m in imported if m.rsplit(".", 1)[-1] in machinery}, imported
