@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -21,7 +22,8 @@ __all__ = [
     "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
     "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
-    "ERROR_CODES", "session_tag", "SERVICE_ID_CHARS", "is_service_id",
+    "ERROR_CODES", "session_tag", "SERVICE_ID_CHARS", "is_service_id", "NO_SERVICE_CAUSES",
+    "no_service_message",
 ]
 
 PROTOCOL_VERSION = 1
@@ -210,3 +212,35 @@ class SessionKeys(NamedTuple):
     meas: str
     cmd: str
     err: str
+
+
+#: What :func:`no_service_message` lists as likely causes.
+NO_SERVICE_CAUSES = ("the service is not running, a wrong endpoint, or its TLS certificate or credentials "
+                     "were refused")
+
+
+def no_service_message(service_id: str, endpoints: Sequence[str], timeout: float,
+                       prefix: str = KEY_PREFIX) -> str:
+    """The one wording of "no controller service answered" (a client's, for its user).
+
+    Parameters
+    ----------
+    service_id : str
+        The service asked for.
+    endpoints : sequence of str
+        The endpoints tried; empty means the session scouted for the service.
+    timeout : float
+        Seconds waited.
+    prefix : str, default KEY_PREFIX
+        Key prefix.
+
+    Examples
+    --------
+    >>> no_service_message("lab", ["tls/192.0.2.1:7447"], 5.0)  # doctest: +NORMALIZE_WHITESPACE
+    "no controller service 'lab' answered on wmr/ctl/lab/control within 5 s (endpoints tried:
+    tls/192.0.2.1:7447; likely causes: the service is not running, a wrong endpoint, or its TLS
+    certificate or credentials were refused)"
+    """
+    tried = ", ".join(endpoints) if endpoints else "none (scouting)"
+    return (f"no controller service {service_id!r} answered on {ServiceKeys(service_id, prefix).control} within "
+            f"{timeout:g} s (endpoints tried: {tried}; likely causes: {NO_SERVICE_CAUSES})")

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from controller_service.protocol import ServiceKeys, is_service_id
+from controller_service.protocol import is_service_id, no_service_message
 
 from .links import ControllerLink, ControllerTimeout, EmbeddedService, InprocLink, ZenohLink
 from .scenario import ScenarioError
@@ -34,19 +34,14 @@ from .scenario import ScenarioError
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["LINKS", "DEFAULT_CONTROL_TIMEOUT", "NO_SERVICE_CAUSES", "ControllerOptionError",
-           "NoControllerService", "no_service_message", "ControllerOptions", "Controller", "open_controller",
-           "describe_service"]
+__all__ = ["LINKS", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService", "ControllerOptions",
+           "Controller", "open_controller", "describe_service"]
 
 #: The controller links a run can use.
 LINKS = ("inproc", "zenoh")
 
 #: Seconds to wait for a service's control-plane answer (health, open) before giving up.
 DEFAULT_CONTROL_TIMEOUT = 5.0
-
-#: What the no-service message lists as likely causes.
-NO_SERVICE_CAUSES = ("the service is not running, a wrong endpoint, or its TLS certificate or credentials "
-                     "were refused")
 
 
 class ControllerOptionError(ScenarioError):
@@ -62,7 +57,8 @@ class ControllerOptionError(ScenarioError):
 
 
 class NoControllerService(ControllerTimeout):
-    """No controller service answered; nothing ran.
+    """No controller service answered; nothing ran. The message is
+    :func:`controller_service.protocol.no_service_message`'s.
 
     Attributes
     ----------
@@ -82,21 +78,6 @@ class NoControllerService(ControllerTimeout):
         self.endpoints = tuple(endpoints)
         self.timeout = timeout
         self.detail = detail
-
-
-def no_service_message(service_id: str, endpoints: Sequence[str], timeout: float) -> str:
-    """The one wording of "no service answered" (other tests match on it).
-
-    Examples
-    --------
-    >>> no_service_message("lab", ["tls/192.0.2.1:7447"], 5.0)  # doctest: +NORMALIZE_WHITESPACE
-    "no controller service 'lab' answered on wmr/ctl/lab/control within 5 s (endpoints tried:
-    tls/192.0.2.1:7447; likely causes: the service is not running, a wrong endpoint, or its TLS
-    certificate or credentials were refused)"
-    """
-    tried = ", ".join(endpoints) if endpoints else "none (scouting)"
-    return (f"no controller service {service_id!r} answered on {ServiceKeys(service_id).control} within "
-            f"{timeout:g} s (endpoints tried: {tried}; likely causes: {NO_SERVICE_CAUSES})")
 
 
 @dataclass(frozen=True)
