@@ -123,11 +123,19 @@ def as_scenario(scenario: ScenarioLike, overrides: Mapping[str, Any] | None = No
 
 def _controller_options(link: str | None, connect: Sequence[str], service_id: str | None,
                         zenoh_config: str | os.PathLike | None, zenoh_mode: str | None, low_latency: bool,
-                        control_timeout: float) -> ControllerOptions:
+                        control_timeout: float, embedded_args: Sequence[str] = ()) -> ControllerOptions:
     if isinstance(connect, str):   # one endpoint given as a string, not a list of characters
         connect = (connect,)
     return ControllerOptions(link=link, connect=tuple(connect), service_id=service_id, zenoh_config=zenoh_config,
-                             zenoh_mode=zenoh_mode, low_latency=low_latency, control_timeout=control_timeout)
+                             zenoh_mode=zenoh_mode, low_latency=low_latency, control_timeout=control_timeout,
+                             embedded_args=tuple(embedded_args))
+
+
+def _embedded_service_arguments(scenario: Scenario) -> list[str]:
+    """What the run's embedded service needs for this scenario: its own law allowed (a user law)."""
+    from orchestration.links import law_service_arguments
+
+    return law_service_arguments(scenario.controller_kind, scenario.base_dir)
 
 
 def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
@@ -199,7 +207,8 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     from orchestration.master import run_scenario
 
     scenario = as_scenario(scenario, overrides, mode=mode, seed=seed)
-    options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout)
+    options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout,
+                                  _embedded_service_arguments(scenario))
     if step_timeout is None:
         step_timeout = scenario.data["link"]["step_timeout"]
     with open_controller(options, step_timeout=step_timeout) as controller:
