@@ -36,7 +36,7 @@ class RunResult:
     ----------
     status : str
         ``ok``, ``diverged``, ``controller_lost``, ``controller_timeout``, ``controller_stale``,
-        ``controller_error``, ``error`` or ``interrupted``.
+        ``controller_error``, ``law_error``, ``error`` or ``interrupted``.
     metrics : dict
         The metrics.json document (IAE, ISE, ISV, L2 gain, timing, the ``service`` block).
     out_dir : Path or None
