@@ -91,6 +91,15 @@ def test_without_a_link_a_zenoh_option_means_zenoh(tmp_path):
     assert result.service["mode"] == "client"            # the file's mode, not a forced peer
 
 
+def test_a_user_law_runs_over_the_embedded_service_as_in_process():
+    scenario = ROOT / "examples" / "laws" / "lookahead.toml"
+    short = {"simulation.duration": 0.3}
+    inproc = wmr_cosim.run(scenario, overrides=short)
+    zenoh = wmr_cosim.run(scenario, overrides=short, link="zenoh")   # its service is allowed this law alone
+    assert inproc.status == zenoh.status == "ok" and zenoh.service["embedded"] is True
+    assert np.array_equal(inproc["v1"], zenoh["v1"]) and np.array_equal(inproc["e_y"], zenoh["e_y"])
+
+
 def test_a_realtime_run_has_its_timing_columns():
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", mode="realtime",
                            overrides={"simulation.duration": 0.3, "realtime.watchdog": 0.5})
