@@ -15,10 +15,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
-from .connection import DEFAULT_CONTROL_TIMEOUT, NoControllerService
-from .scenario import ScenarioError, apply_overrides
+import wmr_cosim
+
+from .connection import DEFAULT_CONTROL_TIMEOUT
+from .scenario import apply_overrides
 
 __all__ = ["main"]
 
@@ -37,8 +40,12 @@ def _seed(text: str) -> int:
 
 def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("controller link")
-    group.add_argument("--link", choices=("zenoh", "inproc"), default="zenoh",
-                       help="zenoh (default): over the controller service; inproc: the same law in this process")
+    group.add_argument("--link", choices=("zenoh", "inproc", "ros2"), default="zenoh",
+                       help="zenoh (default): over the controller service; inproc: the same law in this process; "
+                            "ros2: the plant as a ROS 2 robot for any ROS 2 controller (real time, docs/ros2.md)")
+    group.add_argument("--ros2-namespace", default="/", metavar="NS", help="--link ros2: the robot's namespace")
+    group.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID",
+                       help="--link ros2: ROS domain id (default: 0)")
     group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
                        help="a deployed controller service's Zenoh endpoint (repeatable); an embedded "
                             "service is started only when no endpoint, --service-id or config names one")
@@ -61,7 +68,7 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-    """``--set`` pairs, then ``--mode`` and ``--seed`` (they win)."""
+    """``--set`` pairs, then ``--mode`` and ``--seed`` (they win), for ``validate``."""
     overrides = apply_overrides(args.set)
     if getattr(args, "mode", None):
         overrides["simulation.mode"] = args.mode
@@ -77,11 +84,14 @@ def _controller_arguments(args: argparse.Namespace) -> dict:
                 control_timeout=args.control_timeout, log=print)
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    import wmr_cosim
+def _ros2_arguments(args: argparse.Namespace) -> dict:
+    return dict(ros2_namespace=args.ros2_namespace, ros2_domain=args.ros2_domain)
 
-    result = wmr_cosim.run(args.scenario, overrides=_overrides(args), out=args.out, figures=not args.no_figures,
-                           **_controller_arguments(args))
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    result = wmr_cosim.run(args.scenario, overrides=apply_overrides(args.set), mode=args.mode, seed=args.seed,
+                           out=args.out, figures=not args.no_figures, record=args.record,
+                           **_controller_arguments(args), **_ros2_arguments(args))
     m = result.metrics
     name = result.scenario.name
     iae = ", ".join(f"{k} {v:.4g}" for k, v in m["iae_paper"].items())
@@ -94,8 +104,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    import wmr_cosim
-
     out = Path(args.out)
     results = wmr_cosim.reproduce(out, overrides=apply_overrides(args.set), progress=not args.quiet,
                                   **_controller_arguments(args))
@@ -106,10 +114,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    import wmr_cosim
-
     result = wmr_cosim.sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                             keep_runs=args.keep_runs, progress=not args.quiet)
+                             keep_runs=args.keep_runs, progress=not args.quiet, record=args.record)
     total = len(result.records)
     print(f"{args.sweep}: {total} runs ({result.ran} run now, {total - result.ran} already in results.jsonl); "
           f"{result.failed} not ok")
@@ -125,8 +131,6 @@ def _cmd_design(argv: Sequence[str]) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    import wmr_cosim
-
     scenario = wmr_cosim.load_scenario(args.scenario, _overrides(args))
     if args.print:
         print(scenario.to_toml())
@@ -156,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    run.add_argument("--record", choices=("mcap",), default=None,
+                     help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_link_arguments(run)
     run.set_defaults(handler=_cmd_run)
 
@@ -182,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="a Dask distributed scheduler, tcp://HOST:PORT, instead of local processes")
     swp.add_argument("--keep-runs", action="store_true", help="keep each run's files under DIR/runs/<id>/")
+    swp.add_argument("--record", choices=("mcap",), default=None,
+                     help="with --keep-runs: also write each run's run.mcap (rosbag2 MCAP)")
     swp.add_argument("--quiet", action="store_true", help="no progress display")
     swp.set_defaults(handler=_cmd_sweep)
 
@@ -197,12 +205,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.handler(args)
-    except ScenarioError as exc:   # SweepError and ControllerOptionError too
+    except wmr_cosim.ScenarioError as exc:   # SweepError and ControllerOptionError too
         print(f"wmr-cosim: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except NoControllerService as exc:
+    except wmr_cosim.LinkError as exc:   # NoControllerService: nothing ran
         print(f"wmr-cosim: {exc}", file=sys.stderr)
-        if exc.detail:
+        if getattr(exc, "detail", ""):
             print(f"wmr-cosim: zenoh: {exc.detail}", file=sys.stderr)
         return EXIT_CONTROLLER
     except KeyboardInterrupt:

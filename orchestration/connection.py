@@ -1,4 +1,5 @@
-"""Which controller a run talks to: the law in this process, an embedded service, or a deployed one.
+"""Which controller a run talks to: the law in this process, an embedded service, a deployed one,
+or a ROS 2 controller (``--link ros2``: the plant plays a ROS 2 robot, docs/ros2.md).
 
 The rule (issue #15): a *deployed* service is meant whenever something names one — ``connect``
 endpoints (given, or in the Zenoh configuration file) or an explicit service id. Only when
@@ -28,17 +29,20 @@ from typing import TYPE_CHECKING, Any
 
 from controller_service.protocol import is_service_id, no_service_message
 
-from .links import ControllerLink, ControllerTimeout, EmbeddedService, InprocLink, ZenohLink
+from .links import ControllerLink, ControllerTimeout, EmbeddedService, InprocLink, LinkError, ZenohLink
 from .scenario import ScenarioError
 
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["LINKS", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService", "ControllerOptions",
+__all__ = ["LINKS", "ROS2_DEFAULT_ROUTER", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService", "ControllerOptions",
            "Controller", "open_controller", "describe_service"]
 
 #: The controller links a run can use.
-LINKS = ("inproc", "zenoh")
+LINKS = ("inproc", "zenoh", "ros2")
+
+#: Where ``--link ros2`` connects without ``--connect``: rmw_zenoh_cpp's router (docs/ros2.md).
+ROS2_DEFAULT_ROUTER = "tcp/localhost:7447"
 
 #: Seconds to wait for a service's control-plane answer (health, open) before giving up.
 DEFAULT_CONTROL_TIMEOUT = 5.0
@@ -86,11 +90,13 @@ class ControllerOptions:
 
     Parameters
     ----------
-    link : {"inproc", "zenoh"} or None, default None
-        ``inproc``: the law in this process; ``zenoh``: a controller service. None: ``zenoh``
-        if any of the Zenoh options below is given, else ``inproc``.
+    link : {"inproc", "zenoh", "ros2"} or None, default None
+        ``inproc``: the law in this process; ``zenoh``: a controller service; ``ros2``: the
+        plant as a ROS 2 robot for a ROS 2 controller (real time). None: ``zenoh`` if any of
+        the Zenoh options below is given, else ``inproc``.
     connect : sequence of str, default ()
-        Endpoints of a deployed service; they replace the configuration file's.
+        Endpoints of a deployed service (``ros2``: of the Zenoh router, default
+        :data:`ROS2_DEFAULT_ROUTER`); they replace the configuration file's.
     service_id : str or None, default None
         The deployed service's ``--id``. None: ``default`` for a deployed service, a random id
         for an embedded one. Given, it means a deployed service.
@@ -103,6 +109,10 @@ class ControllerOptions:
         run ``wmr-controller --low-latency``).
     control_timeout : float, default DEFAULT_CONTROL_TIMEOUT
         Seconds to wait for the service's control-plane answers.
+    ros2_namespace : str, default "/"
+        ``ros2``: the robot's namespace (``/robot1``).
+    ros2_domain : int, default 0
+        ``ros2``: the ROS domain id.
     """
 
     link: str | None = None
@@ -112,6 +122,8 @@ class ControllerOptions:
     zenoh_mode: str | None = None
     low_latency: bool = False
     control_timeout: float = DEFAULT_CONTROL_TIMEOUT
+    ros2_namespace: str = "/"
+    ros2_domain: int = 0
     #: Further ``wmr-controller`` options for an embedded service.
     embedded_args: tuple[str, ...] = field(default=(), repr=False)
 
@@ -129,22 +141,26 @@ class Controller:
     factory : callable
         Returns a new, unopened :class:`~orchestration.links.ControllerLink` per call.
     link : str
-        ``inproc`` or ``zenoh`` (metrics.json ``link``).
+        ``inproc``, ``zenoh`` or ``ros2`` (metrics.json ``link``).
     service : dict or None
         The ``service`` block of metrics.json: ``id``, ``embedded``, ``endpoints``, ``mode``,
-        ``config_file``, ``uptime_s`` (the service's, when it answered); None in process.
+        ``config_file``, ``uptime_s`` (the service's, when it answered); None in process and
+        over ROS 2.
     kill : callable or None
         Kills the embedded service (the ``controller_crash_time`` fault); None otherwise.
+    description : str
+        One line saying which controller answers, for the command's output.
     """
 
     factory: Callable[[], ControllerLink]
     link: str
     service: dict | None = None
     kill: Callable[[], None] | None = None
+    description: str = ""
 
     def describe(self) -> str:
         """One line saying which controller answered, for the command's output."""
-        return describe_service(self.service)
+        return self.description or describe_service(self.service)
 
 
 def describe_service(service: dict | None) -> str:
@@ -188,6 +204,13 @@ def _plan(options: ControllerOptions) -> tuple[str, bool]:
         raise ControllerOptionError(option, value, "nothing with --link inproc (the law runs in this process)")
     if options.link == "inproc" or (options.link is None and not zenoh_options):
         return "inproc", False
+    if options.link == "ros2":
+        from controller_service.ros2.wire import MAX_DOMAIN
+
+        domain = options.ros2_domain
+        if isinstance(domain, bool) or not isinstance(domain, int) or not 0 <= domain <= MAX_DOMAIN:
+            raise ControllerOptionError("--ros2-domain", domain, f"an integer 0..{MAX_DOMAIN}")
+        return "ros2", False
     deployed = bool(options.connect or options.service_id is not None or _file_endpoints(options.zenoh_config))
     return "zenoh", deployed
 
@@ -272,6 +295,32 @@ def _open_and_ask(conf: "zenoh.Config", service_id: str, endpoints: Sequence[str
         raise
 
 
+def _ros2_controller(options: ControllerOptions) -> Iterator[Controller]:
+    """The plant as a ROS 2 robot on a Zenoh session towards rmw_zenoh's router."""
+    import zenoh
+
+    from controller_service.zenoh_config import configured_endpoints
+
+    from .ros2_link import Ros2RobotLink
+
+    conf = _make_config(mode=options.zenoh_mode, connect=options.connect or [ROS2_DEFAULT_ROUTER],
+                        config_file=options.zenoh_config)
+    endpoints = configured_endpoints(conf)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise LinkError(f"--link ros2: no Zenoh session towards {', '.join(endpoints)} (is the router running?): "
+                        f"{exc}", code="no_service") from None
+    try:
+        yield Controller(factory=lambda: Ros2RobotLink(session, namespace=options.ros2_namespace,
+                                                       domain=options.ros2_domain),
+                         link="ros2", description=f"controller: a ROS 2 controller over Zenoh at "
+                                                  f"{', '.join(endpoints)} (namespace {options.ros2_namespace}, "
+                                                  f"domain {options.ros2_domain})")
+    finally:
+        _close_session(session)
+
+
 @contextlib.contextmanager
 def open_controller(options: ControllerOptions, *, step_timeout: float) -> Iterator[Controller]:
     """Reach the controller the options name, for the duration of a command.
@@ -300,6 +349,9 @@ def open_controller(options: ControllerOptions, *, step_timeout: float) -> Itera
         return
     from controller_service.zenoh_config import configured_endpoints, configured_mode
 
+    if link == "ros2":
+        yield from _ros2_controller(options)
+        return
     timeout = float(options.control_timeout)
     with contextlib.ExitStack() as stack:
         kill = None

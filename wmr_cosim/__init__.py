@@ -6,8 +6,8 @@
 
 * :func:`load_scenario` (a TOML file) and :func:`scenario_from_dict` (a table), both with
   overrides; :class:`Scenario` is the validated result (``.with_overrides``).
-* :func:`run`: one run, lockstep or real time, in process or over Zenoh (an embedded service
-  or a deployed one); returns a :class:`RunResult` with status, metrics and the time series
+* :func:`run`: one run, lockstep or real time, in process, over Zenoh (an embedded service
+  or a deployed one) or as a ROS 2 robot; returns a :class:`RunResult` with status, metrics and the time series
   as NumPy arrays by column name.
 * :func:`reproduce`: the paper's six runs, Table I, the claims and figures.
 * :func:`sweep`: a campaign over axes of scenario keys.

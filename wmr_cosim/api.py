@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from orchestration.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptions, open_controller
+from orchestration.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
 from orchestration.master import STATUS_EXIT_CODES
-from orchestration.scenario import Scenario, load_scenario, scenario_from_dict
+from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 from orchestration.sweep import SweepResult, SweepSpec
 
 __all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep"]
@@ -123,12 +123,21 @@ def as_scenario(scenario: ScenarioLike, overrides: Mapping[str, Any] | None = No
 
 def _controller_options(link: str | None, connect: Sequence[str], service_id: str | None,
                         zenoh_config: str | os.PathLike | None, zenoh_mode: str | None, low_latency: bool,
-                        control_timeout: float, embedded_args: Sequence[str] = ()) -> ControllerOptions:
+                        control_timeout: float, embedded_args: Sequence[str] = (), ros2_namespace: str = "/",
+                        ros2_domain: int = 0) -> ControllerOptions:
     if isinstance(connect, str):   # one endpoint given as a string, not a list of characters
         connect = (connect,)
     return ControllerOptions(link=link, connect=tuple(connect), service_id=service_id, zenoh_config=zenoh_config,
                              zenoh_mode=zenoh_mode, low_latency=low_latency, control_timeout=control_timeout,
-                             embedded_args=tuple(embedded_args))
+                             embedded_args=tuple(embedded_args), ros2_namespace=ros2_namespace,
+                             ros2_domain=ros2_domain)
+
+
+def _source(scenario: ScenarioLike) -> str:
+    """How errors name the scenario before it is loaded."""
+    if isinstance(scenario, Scenario):
+        return scenario.source
+    return str(scenario) if isinstance(scenario, (str, os.PathLike)) else "<scenario>"
 
 
 def _embedded_service_arguments(scenario: Scenario) -> list[str]:
@@ -142,8 +151,9 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         link: str | None = None, mode: str | None = None, seed: int | None = None, connect: Sequence[str] = (),
         service_id: str | None = None, zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
         low_latency: bool = False, figures: bool = True, step_timeout: float | None = None,
-        control_timeout: float = DEFAULT_CONTROL_TIMEOUT, keep_series: bool = True,
-        progress: Callable[[int], None] | None = None, log: Callable[[str], None] | None = None) -> RunResult:
+        control_timeout: float = DEFAULT_CONTROL_TIMEOUT, keep_series: bool = True, record: str | None = None,
+        ros2_namespace: str = "/", ros2_domain: int = 0, progress: Callable[[int], None] | None = None,
+        log: Callable[[str], None] | None = None) -> RunResult:
     """Run one scenario, lockstep or real time, over any link.
 
     Parameters
@@ -155,14 +165,16 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     out : path or None, default None
         Output directory (``timeseries.csv``, ``metrics.json``, ``scenario.toml``, ``figures/``);
         None writes nothing and keeps the result in memory only.
-    link : {"inproc", "zenoh"} or None, default None
+    link : {"inproc", "zenoh", "ros2"} or None, default None
         ``inproc``: the law in this process. ``zenoh``: a controller service — a deployed one if
         ``connect``, ``service_id`` or ``zenoh_config``'s connect endpoints name it, else an
-        embedded one started for this run. None: ``zenoh`` if any of ``connect``,
+        embedded one started for this run. ``ros2``: the plant as a ROS 2 robot for a ROS 2
+        controller, over rmw_zenoh's router (``connect``, default ``tcp/localhost:7447``), in
+        real time (docs/ros2.md). None: ``zenoh`` if any of ``connect``,
         ``service_id``, ``zenoh_config``, ``zenoh_mode``, ``low_latency`` is given, else
         ``inproc``. (``wmr-cosim run`` defaults to ``zenoh``.)
     mode : {"lockstep", "realtime"} or None, default None
-        Time algorithm; None keeps the scenario's ``simulation.mode``.
+        Time algorithm; None keeps the scenario's ``simulation.mode`` (``realtime`` with ``ros2``).
     seed : int or None, default None
         Noise seed; None keeps the scenario's ``simulation.seed``.
     connect : sequence of str, default ()
@@ -184,6 +196,12 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     keep_series : bool, default True
         Keep every row in memory as ``series`` (8 bytes per column and step, about 7 MB for
         20 s at 1 kHz); False for long runs whose rows only need to reach ``out``.
+    record : {"mcap"} or None, default None
+        Also write ``out/run.mcap``, a rosbag2 MCAP file of standard ROS 2 messages (needs ``out``).
+    ros2_namespace : str, default "/"
+        ``ros2``: the robot's namespace.
+    ros2_domain : int, default 0
+        ``ros2``: the ROS domain id.
     progress : callable, optional
         Called with the step index about 100 times per run.
     log : callable, optional
@@ -206,9 +224,17 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     from orchestration.figures import run_figures
     from orchestration.master import run_scenario
 
+    if record not in (None, "mcap"):
+        raise ScenarioError.from_message("--record", f"got {record!r}, expected 'mcap' or None")
+    if record is not None and out is None:
+        raise ScenarioError.from_message("--record", f"got {record!r} without an output directory, expected out")
+    if link == "ros2":   # a ROS 2 robot runs in real time
+        if mode == "lockstep":
+            raise ScenarioError(_source(scenario), "simulation.mode (--mode)", "lockstep", "'realtime' with --link ros2")
+        mode = "realtime"
     scenario = as_scenario(scenario, overrides, mode=mode, seed=seed)
     options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout,
-                                  _embedded_service_arguments(scenario))
+                                  _embedded_service_arguments(scenario), ros2_namespace, ros2_domain)
     if step_timeout is None:
         step_timeout = scenario.data["link"]["step_timeout"]
     with open_controller(options, step_timeout=step_timeout) as controller:
@@ -216,6 +242,10 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
             log(controller.describe())
         raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
                            on_crash=controller.kill, keep_series=keep_series, service=controller.service)
+    if record == "mcap":   # every step recorded, even of a run that stopped early
+        from orchestration.recorders.mcap import write_run_mcap
+
+        write_run_mcap(raw.out_dir, **({"columns": raw.columns, "rows": raw.series} if raw.series is not None else {}))
     if figures and raw.out_dir is not None and raw.figure_rows:
         run_figures(raw.figure_rows, raw.out_dir / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])
@@ -266,6 +296,8 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
     """
     from orchestration import reproduce as paper
 
+    if link == "ros2":
+        raise ControllerOptionError("--link", link, "inproc or zenoh (the paper's runs are lockstep)")
     scenarios = {case: load_scenario(paper.scenario_path(case), overrides) for case in paper.CASES}
     if step_timeout is None:
         step_timeout = scenarios["c1"].data["link"]["step_timeout"]
@@ -281,7 +313,7 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
 
 def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None,
           scheduler: str | None = None, keep_runs: bool = False, progress: bool = False,
-          max_runs: int | None = None) -> SweepResult:
+          max_runs: int | None = None, record: str | None = None) -> SweepResult:
     """Run a campaign: a base scenario over axes of scenario keys (docs/campaigns.md).
 
     Parameters
@@ -300,6 +332,8 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
         Show a progress line on stderr.
     max_runs : int or None, default None
         Run at most this many of the pending runs (the next call finishes the sweep).
+    record : {"mcap"} or None, default None
+        Also write each kept run's ``run.mcap`` (needs ``keep_runs``).
 
     Returns
     -------
@@ -311,7 +345,12 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
     SweepError
         A bad sweep file or run, before anything runs (a ``ScenarioError``).
     """
-    from orchestration.sweep import run_sweep
+    from orchestration.sweep import SweepError, run_sweep
 
+    if record not in (None, "mcap"):
+        raise SweepError.from_message("--record", f"got {record!r}, expected 'mcap' or None")
+    if record and not keep_runs:
+        raise SweepError.from_message("--record", f"got {record} without --keep-runs, expected --keep-runs "
+                                                  "(the bag is a run's file)")
     return run_sweep(spec, out, workers=workers, scheduler=scheduler, keep_runs=keep_runs, progress=progress,
-                     max_runs=max_runs)
+                     max_runs=max_runs, record=record)
