@@ -122,6 +122,12 @@ def test_a_realtime_run_has_its_timing_columns():
     ({"link": "zenoh", "control_timeout": 0}, wmr_cosim.ControllerOptionError, r"^--control-timeout: got 0"),
     ({"zenoh_config": "/nonexistent/client.json5"}, wmr_cosim.ControllerOptionError,
      r"^--zenoh-config: got '/nonexistent/client\.json5', expected a Zenoh JSON5 file$"),
+    ({"link": "ros2", "mode": "lockstep"}, wmr_cosim.ScenarioError,
+     r"paper_c1\.toml: simulation\.mode \(--mode\): got 'lockstep', expected 'realtime' with --link ros2$"),
+    ({"link": "ros2", "ros2_domain": 233}, wmr_cosim.ControllerOptionError,
+     r"^--ros2-domain: got 233, expected an integer 0\.\.232$"),
+    ({"record": "mcap"}, wmr_cosim.ScenarioError, r"^--record: got 'mcap' without an output directory, expected out$"),
+    ({"record": "bag", "out": "x"}, wmr_cosim.ScenarioError, r"^--record: got 'bag', expected 'mcap' or None$"),
 ])
 def test_bad_input_raises_the_errors_of_the_cli(kwargs, error, match):
     with pytest.raises(error, match=match):
@@ -181,6 +187,24 @@ def test_sweep_as_a_function_gives_the_metrics_of_single_runs(tmp_path):
         single = wmr_cosim.run(SCENARIOS / "paper_c1.toml", overrides={"simulation.duration": 0.2,
                                                                         "controller.kind": kind})
         assert record["metrics"]["iae_paper"] == single.metrics["iae_paper"], kind
+
+
+def test_reproduce_refuses_the_ros2_link_and_sweep_a_record_without_runs(tmp_path):
+    with pytest.raises(wmr_cosim.ControllerOptionError, match=r"^--link: got 'ros2', expected inproc or zenoh"):
+        wmr_cosim.reproduce(tmp_path / "rep", link="ros2")
+    with pytest.raises(wmr_cosim.SweepError, match=r"^--record: got mcap without --keep-runs, expected --keep-runs"):
+        wmr_cosim.sweep(SCENARIOS / "sweeps" / "noise_beyond.toml", tmp_path / "sweep", record="mcap")
+    assert not (tmp_path / "rep").exists() and not (tmp_path / "sweep").exists()
+
+
+def test_run_records_an_mcap_bag_of_every_step(tmp_path):
+    from mcap.reader import make_reader
+
+    result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", overrides={"simulation.duration": 0.1}, out=tmp_path,
+                           record="mcap", figures=False)
+    with open(tmp_path / "run.mcap", "rb") as handle:
+        summary = make_reader(handle).get_summary()
+    assert result.status == "ok" and summary.statistics.message_count == 7 * 100 + 1   # as tests/test_mcap.py
 
 
 def test_a_bad_sweep_raises_a_sweep_error_naming_the_file(tmp_path):
