@@ -21,7 +21,8 @@ from .master import RunResult, run_scenario
 from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
 
-__all__ = ["PAPER_TABLE1", "CONTROLLERS", "CASES", "scenario_path", "reproduce", "table1_rows", "claims"]
+__all__ = ["PAPER_TABLE1", "CONTROLLERS", "CASES", "scenario_path", "paper_scenarios", "reproduce", "table1_rows",
+           "claims"]
 
 CONTROLLERS = ("hc", "ftc", "fc")
 CASES = ("c1", "c2")
@@ -84,9 +85,22 @@ class _Progress:
         self.line.write(f"reproduce {100 * frac:5.1f}%  {elapsed:5.1f}s elapsed  ~{left:4.0f}s left  {runs}")
 
 
+def paper_scenarios(overrides: Mapping[str, Any] | None = None) -> dict[tuple[str, str], Scenario]:
+    """The six runs' scenarios, ``{(controller, case): Scenario}``, each validated.
+
+    Raises
+    ------
+    ScenarioError
+        For an override that does not validate in any of them.
+    """
+    return {(kind, case): load_scenario(scenario_path(case), {**(overrides or {}), "controller.kind": kind})
+            for case in CASES for kind in CONTROLLERS}
+
+
 def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name: str,
               overrides: Mapping[str, Any] | None = None, workers: int = 6,
-              progress: bool = True, service: dict | None = None) -> dict[tuple[str, str], RunResult]:
+              progress: bool = True, service: dict | None = None,
+              scenarios: Mapping[tuple[str, str], Scenario] | None = None) -> dict[tuple[str, str], RunResult]:
     """Run the six paper runs into ``out_dir`` and write the table, claims and figures.
 
     Parameters
@@ -105,14 +119,13 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         Show the progress line on stderr.
     service : dict, optional
         The ``service`` block of each run's metrics.json (which controller service answers).
+    scenarios : mapping, optional
+        The six scenarios as :func:`paper_scenarios` returns them (already validated by the
+        caller); default: ``paper_scenarios(overrides)``.
     """
     out_dir = Path(out_dir)
+    scenarios = dict(scenarios) if scenarios is not None else paper_scenarios(overrides)
     out_dir.mkdir(parents=True, exist_ok=True)
-    scenarios: dict[tuple[str, str], Scenario] = {}
-    for case in CASES:
-        for kind in CONTROLLERS:
-            scenarios[(kind, case)] = load_scenario(scenario_path(case),
-                                                    {**(overrides or {}), "controller.kind": kind})
     meter = _Progress(sum(s.n_steps for s in scenarios.values()), len(scenarios)) if progress else None
 
     def one(key: tuple[str, str]) -> RunResult:

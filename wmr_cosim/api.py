@@ -298,17 +298,16 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
 
     if link == "ros2":
         raise ControllerOptionError("--link", link, "inproc or zenoh (the paper's runs are lockstep)")
-    scenarios = {case: load_scenario(paper.scenario_path(case), overrides) for case in paper.CASES}
+    scenarios = paper.paper_scenarios(overrides)   # all six validated before anything starts
     if step_timeout is None:
-        step_timeout = scenarios["c1"].data["link"]["step_timeout"]
+        step_timeout = scenarios[("hc", "c1")].data["link"]["step_timeout"]
     options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout)
     with open_controller(options, step_timeout=step_timeout) as controller:
         if log is not None:
             log(controller.describe())
         raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
-                              progress=progress, service=controller.service)
-    return {(kind, case): _result(result, scenarios[case].with_overrides({"controller.kind": kind}))
-            for (kind, case), result in raw.items()}
+                              progress=progress, service=controller.service, scenarios=scenarios)
+    return {key: _result(result, scenarios[key]) for key, result in raw.items()}
 
 
 def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None,
