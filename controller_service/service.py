@@ -33,6 +33,7 @@ import zenoh
 from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
 from .protocol import (CLIENT_ID_CHARS, KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id,
                        session_tag)
+from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
@@ -112,6 +113,8 @@ class ControllerService:
         self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
         self._recently_closed: dict[str, float] = {}   # sid -> time.monotonic() of its close
         self._alive_clients: set[str] = set()   # client ids whose liveliness token is declared
+        #: set by main(): the --rt-priority/--cpu privileges the service asked for
+        self.privileges: RealtimePrivileges | None = None
         # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
         # every UNKNOWN_SCAN_PERIOD. Routing the data plane itself through this wildcard with a
         # Python callback (as before) cost 0.08-0.15 of the lockstep/ping-pong ratio;
@@ -301,7 +304,19 @@ class ControllerService:
         control_session.start()   # before the reply: the client publishes once it has the keys
         log.info("session opened session=%s kind=%s timing=%s%s open_sessions=%d", control_session.tag, kind,
                  timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
-        return {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+        reply = {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+        if timing == "realtime":   # what the session's tick thread actually got (docs/realtime.md)
+            reply["realtime"] = self.realtime_report(getattr(control_session, "tick_thread_id", None))
+        return reply
+
+    def realtime_report(self, thread_id: int | None = None) -> dict:
+        """The service's real-time privileges: asked for (``--rt-priority``), had, refused."""
+        privileges = self.privileges
+        report = observe(thread_id)
+        if privileges is not None:
+            report = {"requested": privileges.settings.as_dict(), **report,
+                      "memory_locked": privileges.memory_locked, "problems": list(privileges.problems)}
+        return report
 
     def _close(self, request: dict) -> dict:
         sid = request.get("session")
@@ -330,7 +345,8 @@ class ControllerService:
     def _health(self, request: dict) -> dict:
         sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
         return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
-                "open_sessions": len(sessions), "laws": list(self.laws), "sessions": sessions}
+                "open_sessions": len(sessions), "laws": list(self.laws), "sessions": sessions,
+                "realtime": self.realtime_report()}
 
     # -- lifetime -----------------------------------------------------------------------------
 
@@ -413,6 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     laws.add_argument("--law-path", action="append", default=[], type=_law_folder, metavar="DIR",
                       help="folder to import --allow-law modules from, before the Python path (repeatable)")
     add_zenoh_arguments(parser)
+    add_realtime_arguments(parser)
     return parser
 
 
@@ -467,6 +484,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, request_stop)
     if args.exit_on_stdin_eof:
         threading.Thread(target=_stop_on_stdin_eof, args=(stop,), name="stdin-watch", daemon=True).start()
+    # For the service's whole life; applied before the session opens, so Zenoh's threads
+    # inherit it, and again once the service's own threads exist.
+    privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller", hold_gc=False,
+                                    restore=False).apply()
     try:
         zenoh_session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -476,6 +497,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         with ControllerService(zenoh_session, args.id, laws=laws, idle_timeout=args.idle_timeout) as service:
             if args.allow_law:
                 log.info("user laws allowed: %s", ", ".join(args.allow_law))
+            service.privileges = privileges.apply()
+            if privileges.settings.enabled or privileges.settings.cpus:
+                got = observe()
+                log.info("real-time privileges: %s priority %d on CPUs %s, memory locked %d kB (threads: %s)",
+                         got["policy"], got["priority"], got["cpus"], got["memory_locked_kb"], got["threads"])
             log.info("wmr-controller ready id=%s listen=%s idle_timeout=%g", args.id, _listen_endpoints(conf),
                      args.idle_timeout)
             # Waiting with a timeout keeps the main thread responsive to signals.

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from controller_service.realtime import add_realtime_arguments
 from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import config_file_argument, endpoint_argument
 
@@ -67,9 +68,19 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
 
 
-def _overrides(args: argparse.Namespace) -> dict:
-    """``--set`` pairs, then ``--mode`` and ``--seed`` (they win), for ``validate``."""
+def _set_overrides(args: argparse.Namespace) -> dict:
+    """``--set`` pairs, then the real-time options ``--rt-priority``, ``--cpu``, ``--lock-memory``."""
     overrides = apply_overrides(args.set)
+    for option, key in (("rt_priority", "realtime.priority"), ("cpu", "realtime.cpu"),
+                        ("lock_memory", "realtime.lock_memory")):
+        if getattr(args, option, None) is not None:
+            overrides[key] = list(args.cpu) if option == "cpu" else getattr(args, option)
+    return overrides
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    """:func:`_set_overrides`, then ``--mode`` and ``--seed`` (they win), for ``validate``."""
+    overrides = _set_overrides(args)
     if getattr(args, "mode", None):
         overrides["simulation.mode"] = args.mode
     if getattr(args, "seed", None) is not None:
@@ -89,7 +100,7 @@ def _ros2_arguments(args: argparse.Namespace) -> dict:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    result = wmr_cosim.run(args.scenario, overrides=apply_overrides(args.set), mode=args.mode, seed=args.seed,
+    result = wmr_cosim.run(args.scenario, overrides=_set_overrides(args), mode=args.mode, seed=args.seed,
                            out=args.out, figures=not args.no_figures, record=args.record,
                            **_controller_arguments(args), **_ros2_arguments(args))
     m = result.metrics
@@ -160,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
+    add_realtime_arguments(run)
     run.add_argument("--record", choices=("mcap",), default=None,
                      help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_link_arguments(run)

@@ -141,10 +141,13 @@ def _source(scenario: ScenarioLike) -> str:
 
 
 def _embedded_service_arguments(scenario: Scenario) -> list[str]:
-    """What the run's embedded service needs for this scenario: its own law allowed (a user law)."""
+    """What the run's embedded service needs for this scenario: its own law allowed (a user
+    law) and, in real time, the run's real-time privileges."""
+    from controller_service.realtime import service_arguments
     from orchestration.links import law_service_arguments
 
-    return law_service_arguments(scenario.controller_kind, scenario.base_dir)
+    realtime = service_arguments(scenario.realtime_settings()) if scenario.mode == "realtime" else []
+    return [*law_service_arguments(scenario.controller_kind, scenario.base_dir), *realtime]
 
 
 def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
