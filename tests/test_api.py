@@ -100,6 +100,26 @@ def test_a_user_law_runs_over_the_embedded_service_as_in_process():
     assert np.array_equal(inproc["v1"], zenoh["v1"]) and np.array_equal(inproc["e_y"], zenoh["e_y"])
 
 
+def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(monkeypatch):
+    from orchestration import connection
+    from orchestration.links import EmbeddedService
+
+    started: list[EmbeddedService] = []
+
+    class Recorded(EmbeddedService):
+        def start(self):
+            started.append(self)
+            return super().start()
+
+    monkeypatch.setattr(connection, "EmbeddedService", Recorded)
+    result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", mode="realtime",
+                           overrides={"simulation.duration": 0.2, "realtime.watchdog": 0.5, "realtime.cpu": [0]})
+    assert result.status == "ok" and started[-1].extra_args == ("--cpu", "0")
+    wmr_cosim.run(ROOT / "examples" / "laws" / "lookahead.toml", link="zenoh", overrides={"simulation.duration": 0.1})
+    kind = wmr_cosim.load_scenario(ROOT / "examples" / "laws" / "lookahead.toml").controller_kind
+    assert started[-1].extra_args[:2] == ("--allow-law", kind)
+
+
 def test_a_realtime_run_has_its_timing_columns():
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", mode="realtime",
                            overrides={"simulation.duration": 0.3, "realtime.watchdog": 0.5})
