@@ -35,8 +35,8 @@ from .scenario import ScenarioError
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["LINKS", "ROS2_DEFAULT_ROUTER", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService", "ControllerOptions",
-           "Controller", "open_controller", "describe_service"]
+__all__ = ["LINKS", "ROS2_DEFAULT_ROUTER", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService",
+           "ControllerOptions", "Controller", "open_controller", "describe_service"]
 
 #: The controller links a run can use.
 LINKS = ("inproc", "zenoh", "ros2")

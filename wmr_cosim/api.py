@@ -223,6 +223,10 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     NoControllerService
         No controller service answered (the message names the id, the endpoints tried and the
         likely causes); nothing ran.
+    LinkError
+        ``ros2``: no Zenoh session towards the router could be opened; nothing ran.
+    TypeError
+        If ``scenario`` is not a Scenario, a path or a mapping.
     """
     from orchestration.figures import run_figures
     from orchestration.master import run_scenario
@@ -248,10 +252,11 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     if record == "mcap":   # every step recorded, even of a run that stopped early
         from orchestration.recorders.mcap import write_run_mcap
 
-        write_run_mcap(raw.out_dir, **({"columns": raw.columns, "rows": raw.series} if raw.series is not None else {}))
+        rows = {"columns": raw.columns, "rows": raw.series} if raw.series is not None else {}
+        write_run_mcap(raw.out_dir, **rows)
     if figures and raw.out_dir is not None and raw.figure_rows:
-        run_figures(raw.figure_rows, raw.out_dir / "figures", title=f"{scenario.controller_kind.upper()} {scenario.name}",
-                    gamma=scenario.data["metrics"]["gamma"])
+        run_figures(raw.figure_rows, raw.out_dir / "figures",
+                    title=f"{scenario.controller_kind.upper()} {scenario.name}", gamma=scenario.data["metrics"]["gamma"])
     return _result(raw, scenario)
 
 
