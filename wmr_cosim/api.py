@@ -237,7 +237,8 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         raise ScenarioError.from_message("--record", f"got {record!r} without an output directory, expected out")
     if link == "ros2":   # a ROS 2 robot runs in real time
         if mode == "lockstep":
-            raise ScenarioError(_source(scenario), "simulation.mode (--mode)", "lockstep", "'realtime' with --link ros2")
+            raise ScenarioError(_source(scenario), "simulation.mode (--mode)", "lockstep",
+                                "'realtime' with --link ros2")
         mode = "realtime"
     scenario = as_scenario(scenario, overrides, mode=mode, seed=seed)
     options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout,
@@ -256,7 +257,8 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         write_run_mcap(raw.out_dir, **rows)
     if figures and raw.out_dir is not None and raw.figure_rows:
         run_figures(raw.figure_rows, raw.out_dir / "figures",
-                    title=f"{scenario.controller_kind.upper()} {scenario.name}", gamma=scenario.data["metrics"]["gamma"])
+                    title=f"{scenario.controller_kind.upper()} {scenario.name}",
+                    gamma=scenario.data["metrics"]["gamma"])
     return _result(raw, scenario)
 
 
