@@ -301,7 +301,7 @@ def _ros2_controller(options: ControllerOptions) -> Iterator[Controller]:
 
     from controller_service.zenoh_config import configured_endpoints
 
-    from .ros2_link import Ros2RobotLink
+    from .links.ros2 import Ros2RobotLink
 
     conf = _make_config(mode=options.zenoh_mode, connect=options.connect or [ROS2_DEFAULT_ROUTER],
                         config_file=options.zenoh_config)
