@@ -199,48 +199,35 @@ def flat_state(ref: ReferenceSample, l: float) -> FlatState:
 class _ElementwiseMath:
     """``math`` for float64 arrays, bit-identical to ``math`` on each element.
 
-    Arithmetic, ``sqrt`` and ``fmod`` are correctly rounded in numpy as in Python, so numpy's
-    own are used. A transcendental function uses numpy's only where numpy gives libm's bits
-    (checked once, on the first use, over a few thousand arguments); otherwise it calls the
-    very libm function ``math`` calls, one element at a time (~45 ns each). numpy's SIMD
-    versions differ from libm in the last bit for some arguments: ``arctan2``, ``arctan`` and
-    ``tan`` on this project's machines, ``sin`` and ``cos`` too on AVX-512 ones.
+    Each function is chosen on its first use: numpy's own where it gives libm's bits over a
+    few thousand probe arguments (arithmetic, ``sqrt`` and ``fmod`` are correctly rounded
+    everywhere; ``sin`` and ``cos`` match on this project's machines), otherwise the very libm
+    function ``math`` calls, one element at a time (~45 ns each). numpy's SIMD versions differ
+    from libm in the last bit for some arguments: ``arctan2``, ``arctan`` and ``tan`` here,
+    ``sin`` and ``cos`` too on AVX-512 machines.
     """
 
     pi = math.pi
-    _chosen: dict[str, Callable] = {}
+    _NUMPY_NAMES = {"atan": "arctan", "atan2": "arctan2"}
+    _ARITY = {"atan2": 2, "fmod": 2}
 
-    @staticmethod
-    def sqrt(a):
-        import numpy as np   # here, not at the top: the service never needs numpy
-
-        return np.sqrt(a)
-
-    @staticmethod
-    def fmod(a, b):
-        import numpy as np
-
-        return np.fmod(a, b)
-
-    @classmethod
-    def _function(cls, name: str) -> Callable:
-        chosen = cls._chosen.get(name)
-        if chosen is None:
-            chosen = cls._chosen[name] = cls._choose(name)
+    def __getattr__(self, name: str) -> Callable:
+        chosen = self._choose(name)
+        setattr(self, name, chosen)   # found directly from now on
         return chosen
 
-    @staticmethod
-    def _choose(name: str) -> Callable:
-        import numpy as np
+    def _choose(self, name: str) -> Callable:
+        import numpy as np   # here, not at the top: the service never needs numpy
 
         scalar = getattr(math, name)
-        vectorized = getattr(np, {"atan": "arctan", "atan2": "arctan2"}.get(name, name))
-        nargs = 2 if name == "atan2" else 1
+        vectorized = getattr(np, self._NUMPY_NAMES.get(name, name))
         rng = np.random.default_rng(20261216)
-        probes = [np.concatenate([rng.uniform(-4.0, 4.0, 4096), rng.uniform(-1e4, 1e4, 1024),
-                                  rng.standard_normal(1024) * 1e-3]) for _ in range(nargs)]
+        probes = [np.concatenate([rng.uniform(-4.0, 4.0, 4096), rng.uniform(0.0, 1e4, 1024),
+                                  rng.standard_normal(1024) * 1e-3]) for _ in range(self._ARITY.get(name, 1))]
+        if name == "sqrt":
+            probes = [np.abs(p) for p in probes]
         expected = np.fromiter(map(scalar, *(p.tolist() for p in probes)), dtype=float)
-        if np.array_equal(vectorized(*probes), expected):
+        if np.array_equal(vectorized(*probes), expected, equal_nan=True):
             return vectorized
 
         def each(*arrays):
@@ -249,25 +236,8 @@ class _ElementwiseMath:
 
         return each
 
-    @classmethod
-    def sin(cls, a):
-        return cls._function("sin")(a)
 
-    @classmethod
-    def cos(cls, a):
-        return cls._function("cos")(a)
-
-    @classmethod
-    def tan(cls, a):
-        return cls._function("tan")(a)
-
-    @classmethod
-    def atan(cls, a):
-        return cls._function("atan")(a)
-
-    @classmethod
-    def atan2(cls, a, b):
-        return cls._function("atan2")(a, b)
+_ELEMENTWISE_MATH = _ElementwiseMath()
 
 
 def elementwise(function: Callable) -> Callable:
@@ -278,7 +248,7 @@ def elementwise(function: Callable) -> Callable:
     the same bits (see ``_ElementwiseMath``). Only for the branch-free functions of this
     module (a Python ``if`` on an array is an error, never a silent difference).
     """
-    namespace = dict(function.__globals__, math=_ElementwiseMath)
+    namespace = dict(function.__globals__, math=_ELEMENTWISE_MATH)
     vectorized = types.FunctionType(function.__code__, namespace, function.__name__, function.__defaults__,
                                     function.__closure__)
     vectorized.__doc__ = f"Element-wise over float64 arrays: {function.__name__}. " + (function.__doc__ or "")

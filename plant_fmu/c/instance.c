@@ -75,6 +75,34 @@ const char *wmr_format_real(double value, char buffer[WMR_REAL_TEXT_SIZE]) {
     return buffer;
 }
 
+int wmr_check_car_parameters(double l, double phi_max, double h_int, double phi0, char *message,
+                             size_t message_size) {
+    const double half_pi = 1.5707963267948966;
+    char text[WMR_REAL_TEXT_SIZE], low[WMR_REAL_TEXT_SIZE], high[WMR_REAL_TEXT_SIZE];
+    /* Written as negated comparisons so that NaN is rejected too. */
+    if (!(l > 0.0)) {
+        snprintf(message, message_size, "l = %s is invalid: the wheelbase must be > 0",
+                 wmr_format_real(l, text));
+        return 1;
+    }
+    if (!(phi_max > 0.0 && phi_max < half_pi)) {
+        snprintf(message, message_size,
+                 "phi_max = %s is invalid: must lie in the open interval (0, pi/2) = (0, %s)",
+                 wmr_format_real(phi_max, text), wmr_format_real(half_pi, low));
+        return 1;
+    }
+    if (!(h_int > 0.0)) {
+        snprintf(message, message_size, "h_int = %s is invalid: must be > 0", wmr_format_real(h_int, text));
+        return 1;
+    }
+    if (fabs(phi0) > phi_max) {
+        snprintf(message, message_size, "phi0 = %s is invalid: must lie in [-phi_max, phi_max] = [%s, %s]",
+                 wmr_format_real(phi0, text), wmr_format_real(-phi_max, low), wmr_format_real(phi_max, high));
+        return 1;
+    }
+    return 0;
+}
+
 long wmr_internal_steps(double step, double h_int) {
     const double n_real = floor(step / h_int + 0.5);
     if (!(n_real >= 1.0 && n_real <= 1e9)

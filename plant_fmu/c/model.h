@@ -47,6 +47,14 @@ int model_do_step(double values[N_VARIABLES], double t, double step, char *messa
  */
 const char *wmr_format_real(double value, char buffer[WMR_REAL_TEXT_SIZE]);
 
+/**
+ * The checks every car-like model shares: wheelbase l > 0, steering limit phi_max in
+ * (0, pi/2), internal step h_int > 0, |phi0| <= phi_max (NaN fails each). Returns 0, or 1
+ * with the first problem in message, naming the parameter. (Defined in instance.c.)
+ */
+int wmr_check_car_parameters(double l, double phi_max, double h_int, double phi0, char *message,
+                             size_t message_size);
+
 /** Tolerance for "the same time" and "a whole multiple of a step", relative. */
 #define WMR_RELATIVE_TOLERANCE 1e-9
 

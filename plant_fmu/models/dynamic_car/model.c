@@ -23,7 +23,6 @@
 #define N_STATES 7 /* x, y, theta, phi, u, w, s */
 
 /* pi/2 written out: M_PI is not part of C99. */
-#define HALF_PI 1.5707963267948966
 
 typedef struct {
     double wheelbase, phi_max, tau_v, tau_w, k_slip, tau_slip;
@@ -94,30 +93,9 @@ static int at_least_h_int(const double values[N_VARIABLES], int vr, const char *
 }
 
 int model_check_parameters(const double values[N_VARIABLES], char *message, size_t message_size) {
-    char text[WMR_REAL_TEXT_SIZE], low[WMR_REAL_TEXT_SIZE], high[WMR_REAL_TEXT_SIZE];
-    const double phi_max = values[VR_phi_max];
-    /* Written as negated comparisons so that NaN is rejected too. */
-    if (!(values[VR_l] > 0.0)) {
-        snprintf(message, message_size, "l = %s is invalid: the wheelbase must be > 0",
-                 wmr_format_real(values[VR_l], text));
-        return 1;
-    }
-    if (!(phi_max > 0.0 && phi_max < HALF_PI)) {
-        snprintf(message, message_size,
-                 "phi_max = %s is invalid: must lie in the open interval (0, pi/2) = (0, %s)",
-                 wmr_format_real(phi_max, text), wmr_format_real(HALF_PI, low));
-        return 1;
-    }
-    if (!(values[VR_h_int] > 0.0)) {
-        snprintf(message, message_size, "h_int = %s is invalid: must be > 0",
-                 wmr_format_real(values[VR_h_int], text));
-        return 1;
-    }
-    if (fabs(values[VR_phi0]) > phi_max) {
-        snprintf(message, message_size,
-                 "phi0 = %s is invalid: must lie in [-phi_max, phi_max] = [%s, %s]",
-                 wmr_format_real(values[VR_phi0], text), wmr_format_real(-phi_max, low),
-                 wmr_format_real(phi_max, high));
+    char text[WMR_REAL_TEXT_SIZE];
+    if (wmr_check_car_parameters(values[VR_l], values[VR_phi_max], values[VR_h_int], values[VR_phi0], message,
+                                 message_size)) {
         return 1;
     }
     if (!(values[VR_k_slip] >= 0.0)) {

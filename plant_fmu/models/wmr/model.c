@@ -13,7 +13,6 @@
 #define N_CHANNELS 4 /* d = [d1, d2, d3, d4] */
 
 /* pi/2 written out: M_PI is not part of C99. */
-#define HALF_PI 1.5707963267948966
 
 /* Parameters of the kinematics and of the disturbance profile. */
 typedef struct {
@@ -119,35 +118,8 @@ void model_calculate_values(double values[N_VARIABLES], double time, int before_
 }
 
 int model_check_parameters(const double values[N_VARIABLES], char *message, size_t message_size) {
-    char text[WMR_REAL_TEXT_SIZE];
-    char low[WMR_REAL_TEXT_SIZE];
-    char high[WMR_REAL_TEXT_SIZE];
-    const double phi_max = values[VR_phi_max];
-    /* Written as negated comparisons so that NaN is rejected too. */
-    if (!(values[VR_l] > 0.0)) {
-        snprintf(message, message_size, "l = %s is invalid: the wheelbase must be > 0",
-                 wmr_format_real(values[VR_l], text));
-        return 1;
-    }
-    if (!(phi_max > 0.0 && phi_max < HALF_PI)) {
-        snprintf(message, message_size,
-                 "phi_max = %s is invalid: must lie in the open interval (0, pi/2) = (0, %s)",
-                 wmr_format_real(phi_max, text), wmr_format_real(HALF_PI, low));
-        return 1;
-    }
-    if (!(values[VR_h_int] > 0.0)) {
-        snprintf(message, message_size, "h_int = %s is invalid: must be > 0",
-                 wmr_format_real(values[VR_h_int], text));
-        return 1;
-    }
-    if (fabs(values[VR_phi0]) > phi_max) {
-        snprintf(message, message_size,
-                 "phi0 = %s is invalid: must lie in [-phi_max, phi_max] = [%s, %s]",
-                 wmr_format_real(values[VR_phi0], text), wmr_format_real(-phi_max, low),
-                 wmr_format_real(phi_max, high));
-        return 1;
-    }
-    return 0;
+    return wmr_check_car_parameters(values[VR_l], values[VR_phi_max], values[VR_h_int], values[VR_phi0], message,
+                                    message_size);
 }
 
 int model_do_step(double values[N_VARIABLES], double t, double step, char *message,
