@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -23,12 +24,22 @@ __all__ = [
     "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
     "ERROR_CODES", "session_tag", "KNOWN_FLAGS", "SEQ_MODULUS", "seq_follows", "CLIENT_ID_CHARS",
+    "SERVICE_ID_CHARS", "is_service_id", "NO_SERVICE_CAUSES", "no_service_message",
 ]
 
 #: Version 2 (2026-12-16): the rules on k, seq and flags, the client liveliness token and the
 #: idle timeout; a version-1 open is refused with ``bad_version`` (docs/protocol.md §1).
 PROTOCOL_VERSION = 2
 KEY_PREFIX = "wmr/ctl"
+
+#: Characters of a service id: it is one chunk of every key expression, so no '/', '*', '$'.
+SERVICE_ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+
+
+def is_service_id(text: object) -> bool:
+    """True if ``text`` can be a service id (a non-empty string of :data:`SERVICE_ID_CHARS`)."""
+    return isinstance(text, str) and bool(text) and set(text) <= SERVICE_ID_CHARS
+
 
 #: Record kinds (byte 1 of every data-plane record).
 MEASUREMENT = 1
@@ -233,3 +244,35 @@ class SessionKeys(NamedTuple):
     meas: str
     cmd: str
     err: str
+
+
+#: What :func:`no_service_message` lists as likely causes.
+NO_SERVICE_CAUSES = ("the service is not running, a wrong endpoint, or its TLS certificate or credentials "
+                     "were refused")
+
+
+def no_service_message(service_id: str, endpoints: Sequence[str], timeout: float,
+                       prefix: str = KEY_PREFIX) -> str:
+    """The one wording of "no controller service answered" (a client's, for its user).
+
+    Parameters
+    ----------
+    service_id : str
+        The service asked for.
+    endpoints : sequence of str
+        The endpoints tried; empty means the session scouted for the service.
+    timeout : float
+        Seconds waited.
+    prefix : str, default KEY_PREFIX
+        Key prefix.
+
+    Examples
+    --------
+    >>> no_service_message("lab", ["tls/192.0.2.1:7447"], 5.0)  # doctest: +NORMALIZE_WHITESPACE
+    "no controller service 'lab' answered on wmr/ctl/lab/control within 5 s (endpoints tried:
+    tls/192.0.2.1:7447; likely causes: the service is not running, a wrong endpoint, or its TLS
+    certificate or credentials were refused)"
+    """
+    tried = ", ".join(endpoints) if endpoints else "none (scouting)"
+    return (f"no controller service {service_id!r} answered on {ServiceKeys(service_id, prefix).control} within "
+            f"{timeout:g} s (endpoints tried: {tried}; likely causes: {NO_SERVICE_CAUSES})")

@@ -32,7 +32,8 @@ from typing import Any
 import zenoh
 
 from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
-from .protocol import CLIENT_ID_CHARS, KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, session_tag
+from .protocol import (CLIENT_ID_CHARS, KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id,
+                       session_tag)
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
                       RealtimeSession, build_law, peek_seq)
@@ -43,7 +44,6 @@ __all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_
 
 log = logging.getLogger("controller_service")
 
-_ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
 _PLAIN_CHUNK = re.compile(r"[^/*$?#]+")   # one key-expression chunk without wildcards
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
 
@@ -386,7 +386,7 @@ class ControllerService:
 
 
 def _service_id(text: str) -> str:
-    if not text or not set(text) <= _ID_CHARS:
+    if not is_service_id(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not a service id (letters, digits, '-', '_', '.')")
     return text
 

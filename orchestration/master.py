@@ -329,7 +329,8 @@ def model_document(scenario: Scenario) -> dict:
 def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
-                 on_crash: Callable[[], None] | None = None, keep_series: bool = True) -> RunResult:
+                 on_crash: Callable[[], None] | None = None, keep_series: bool = True,
+                 service: dict | None = None) -> RunResult:
     """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
 
     Writes ``scenario.toml`` (the resolved scenario), ``timeseries.csv`` as the run goes, and
@@ -358,6 +359,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     keep_series : bool, default True
         Keep every recorded row in memory and return it as ``RunResult.series`` (about 7 MB
         for a 20 s run at 1 kHz); False for long runs whose rows only need to reach the CSV.
+    service : dict, optional
+        Which controller service answers (``orchestration.connection``), recorded as the
+        ``service`` block of metrics.json; None for the in-process link.
     """
     from .links import ControllerLost, ControllerTimeout, LinkError
 
@@ -373,6 +377,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         "seed": scenario.seed,
         "mode": scenario.mode,
         "link": link_name,
+        "service": service,
         "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     metrics_path = out_dir / "metrics.json" if out_dir is not None else None
