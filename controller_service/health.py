@@ -16,16 +16,25 @@ from collections.abc import Sequence
 
 import zenoh
 
-from .protocol import ServiceKeys
+from .protocol import ServiceKeys, no_service_message
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
-__all__ = ["HealthError", "health", "build_parser", "main"]
+__all__ = ["HealthError", "NoService", "health", "build_parser", "main"]
 
 EXIT_OK, EXIT_NO_SERVICE = 0, 1
 
 
 class HealthError(RuntimeError):
     """No service answered the health request (or it answered with an error)."""
+
+
+class NoService(HealthError):
+    """No reply came; the command line adds the endpoints tried (:func:`no_service_message`)."""
+
+    def __init__(self, service_id: str, timeout: float) -> None:
+        super().__init__(f"no controller service {service_id!r} answered within {timeout:g} s")
+        self.service_id = service_id
+        self.timeout = timeout
 
 
 def health(session: zenoh.Session, service_id: str, *, timeout: float = 5.0) -> dict:
@@ -42,8 +51,10 @@ def health(session: zenoh.Session, service_id: str, *, timeout: float = 5.0) -> 
 
     Raises
     ------
+    NoService
+        If no reply came within ``timeout``.
     HealthError
-        If no reply came within ``timeout``, or the reply is not ``ok``.
+        If the reply is not ``ok``.
     """
     key = ServiceKeys(service_id).control
     for reply in session.get(key, payload=json.dumps({"op": "health"}), timeout=timeout):
@@ -52,14 +63,14 @@ def health(session: zenoh.Session, service_id: str, *, timeout: float = 5.0) -> 
             if not document.get("ok"):
                 raise HealthError(f"service {service_id!r} answered with an error: {document.get('error')}")
             return document
-    raise HealthError(f"no controller service {service_id!r} answered on {key} within {timeout:g} s")
+    raise NoService(service_id, timeout)
 
 
-def _endpoints(conf: zenoh.Config) -> str:
+def _endpoints(conf: zenoh.Config) -> list[str]:
     endpoints = json.loads(conf.get_json("connect/endpoints") or "[]")
     if isinstance(endpoints, dict):   # per-mode form
         endpoints = [e for values in endpoints.values() for e in values]
-    return ", ".join(endpoints) or "none (scouting only)"
+    return list(endpoints)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,9 +96,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with zenoh.open(conf) as session:
             document = health(session, args.id, timeout=args.timeout)
-    except (HealthError, zenoh.ZError) as exc:
-        print(f"wmr-health: {exc} (endpoints tried: {_endpoints(conf)}; likely causes: the service is not "
-              "running, a wrong endpoint, or its TLS certificate or credentials were refused)", file=sys.stderr)
+    except (NoService, zenoh.ZError):
+        print(f"wmr-health: {no_service_message(args.id, _endpoints(conf), args.timeout)}", file=sys.stderr)
+        return EXIT_NO_SERVICE
+    except HealthError as exc:
+        print(f"wmr-health: {exc}", file=sys.stderr)
         return EXIT_NO_SERVICE
     print(json.dumps(document, indent=2))
     return EXIT_OK

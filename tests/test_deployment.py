@@ -31,6 +31,10 @@ from orchestration.links import ControllerTimeout, ZenohLink, open_zenoh_session
 #: The refusal of a run no service answers (issue #15 point 2).
 REFUSED = (rf"no controller service (?:'{SERVICE_ID}' )?answered on wmr/ctl/{SERVICE_ID}/control "
            r"within \d+(\.\d+)? s")
+#: What ``wmr-cosim run`` says then: the service, the endpoints tried and the likely causes.
+REFUSED_RUN = (rf"no controller service '{SERVICE_ID}' answered on wmr/ctl/{SERVICE_ID}/control within 2 s "
+               r"\(endpoints tried: {endpoint}; likely causes: the service is not running, a wrong endpoint, "
+               r"or its TLS certificate or credentials were refused\)")
 SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
 REMOTE = zenoh.Locality.REMOTE   # a subscriber that does not see its own session's puts
 START = (-2.0, -1.0, math.atan(math.pi), 0.0)
@@ -72,14 +76,17 @@ def test_only_the_labs_plant_machine_runs_a_cosimulation(pki, secure_service, tm
     if kwargs.get("cert_dir") == "other":
         kwargs = {**kwargs, "cert_dir": pki.other}
     config = plant_config(pki, tmp_path / "plant.json5", secure_service.endpoint, **kwargs)
-    result = _run(config, tmp_path / "out", "--connect", secure_service.endpoint)
+    result = _run(config, tmp_path / "out", "--control-timeout", "2")
     if runs:
         assert result.returncode == 0, result.stdout + result.stderr + secure_service.log()
         metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
         assert metrics["status"] == "ok" and metrics["steps"] == 200
+        # The deployed service answered, not an embedded one (issue #15 point 2).
+        assert f"controller: deployed service '{SERVICE_ID}' answered on {secure_service.endpoint}" in result.stdout
+        assert metrics["service"]["id"] == SERVICE_ID and metrics["service"]["embedded"] is False
     else:
         assert result.returncode == 3, result.stdout + result.stderr
-        assert re.search(REFUSED, result.stderr), result.stderr
+        assert re.search(REFUSED_RUN.format(endpoint=re.escape(secure_service.endpoint)), result.stderr), result.stderr
         assert not (tmp_path / "out" / "timeseries.csv").exists() or metrics_status(tmp_path) != "ok"
 
 
