@@ -396,8 +396,9 @@ class LockstepSession(ControlSession):
             except Exception as exc:   # a user law may raise anything
                 self.report_error("law_error", law_step_error(self.kind, measurement.k, exc), seq=measurement.seq)
                 return
-            self._cmd.put(command)
+            # counted before it is sent: a client that has its command may ask for the count
             self.steps += 1
+            self._cmd.put(command)
         self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
 
 
