@@ -101,7 +101,7 @@ def _ros2_arguments(args: argparse.Namespace) -> dict:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     result = wmr_cosim.run(args.scenario, overrides=_set_overrides(args), mode=args.mode, seed=args.seed,
-                           out=args.out, figures=not args.no_figures, record=args.record,
+                           out=args.out, figures=not args.no_figures, record=args.record, keep_series=False,
                            **_controller_arguments(args), **_ros2_arguments(args))
     m = result.metrics
     name = result.scenario.name

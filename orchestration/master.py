@@ -90,16 +90,16 @@ class Recorder:
         Where ``timeseries.csv`` goes; None: nothing is written.
     realtime : bool
         Record the real-time columns too (``REALTIME_COLUMNS``).
-    keep_series : bool, default True
+    keep_series : bool, default False
         Keep every row in memory (``series``; 8 bytes per column and step, about 7 MB for a
-        20 s run at 1 kHz); False for long runs that only need the files.
+        20 s run at 1 kHz, 180 MB for 10 minutes).
     block_rows : int, optional
         Steps per block (a run killed mid-block loses at most these rows): 1,000 in lockstep,
         where fewer, larger blocks cost least; 100 in real time, where deriving a block
         (~0.2 ms here) must fit in the slack of one period without making the next step late.
     """
 
-    def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = True,
+    def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = False,
                  block_rows: int | None = None) -> None:
         import numpy as np
 
@@ -329,7 +329,7 @@ def model_document(scenario: Scenario) -> dict:
 def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
-                 on_crash: Callable[[], None] | None = None, keep_series: bool = True,
+                 on_crash: Callable[[], None] | None = None, keep_series: bool = False,
                  service: dict | None = None) -> RunResult:
     """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
 
@@ -356,9 +356,10 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     on_crash : callable, optional
         Kills the controller for the ``faults.controller_crash_time`` fault (the CLI passes one
         that kills its embedded service); without it the crash is simulated in the link.
-    keep_series : bool, default True
-        Keep every recorded row in memory and return it as ``RunResult.series`` (about 7 MB
-        for a 20 s run at 1 kHz); False for long runs whose rows only need to reach the CSV.
+    keep_series : bool, default False
+        Keep every recorded row in memory and return it as ``RunResult.series`` (about 0.3 MB
+        per simulated second at 1 kHz: 7 MB for 20 s, 180 MB for 10 minutes). Off by default:
+        the rows always reach ``timeseries.csv``; the Python API turns it on.
     service : dict, optional
         Which controller service answers (``orchestration.connection``), recorded as the
         ``service`` block of metrics.json; None for the in-process link.

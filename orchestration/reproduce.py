@@ -101,7 +101,8 @@ def paper_scenarios(overrides: Mapping[str, Any] | None = None) -> dict[tuple[st
 def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name: str,
               overrides: Mapping[str, Any] | None = None, workers: int = 6,
               progress: bool = True, service: dict | None = None,
-              scenarios: Mapping[tuple[str, str], Scenario] | None = None) -> dict[tuple[str, str], RunResult]:
+              scenarios: Mapping[tuple[str, str], Scenario] | None = None,
+              keep_series: bool = False) -> dict[tuple[str, str], RunResult]:
     """Run the six paper runs into ``out_dir`` and write the table, claims and figures.
 
     Parameters
@@ -123,6 +124,8 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     scenarios : mapping, optional
         The six scenarios as :func:`paper_scenarios` returns them (already validated by the
         caller); default: ``paper_scenarios(overrides)``.
+    keep_series : bool, default False
+        Keep each run's rows in memory (``RunResult.series``, ~7 MB a run).
     """
     out_dir = Path(out_dir)
     scenarios = dict(scenarios) if scenarios is not None else paper_scenarios(overrides)
@@ -140,7 +143,7 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
             name = f"{kind}_{case}"
             callback = (lambda k: meter.update(name, k)) if meter is not None else None
             result = run_scenario(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
-                                  progress=callback, service=service)
+                                  progress=callback, service=service, keep_series=keep_series)
             if meter is not None:
                 meter.finish(name, result.metrics["steps"])
             figures.append(drawing.submit(run_figures, result.figure_rows, result.out_dir / "figures",

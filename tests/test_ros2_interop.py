@@ -229,7 +229,8 @@ def test_bench_plays_the_robot_for_an_sdk_controller(router, sdk_session, our_se
         scenario = load_scenario(ROOT_SCENARIO, {"simulation.mode": "realtime", "simulation.duration": 1.0,
                                                  "realtime.watchdog": 0.2, "realtime.on_stale": "hold",
                                                  "link.step_timeout": 5.0})
-        result = run_scenario(scenario, tmp_path, Ros2RobotLink(our_session, namespace="/lab"), link_name="ros2")
+        result = run_scenario(scenario, tmp_path, Ros2RobotLink(our_session, namespace="/lab"), link_name="ros2",
+                              keep_series=True)
     finally:
         sub.close()
         pub.close()

@@ -211,7 +211,7 @@ def test_the_series_of_a_run_is_its_csv_number_for_number(tmp_path):
     from orchestration.observers import read_timeseries
 
     scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 0.8})
-    result = run_scenario(scenario, tmp_path, InprocLink(), link_name="inproc")
+    result = run_scenario(scenario, tmp_path, InprocLink(), link_name="inproc", keep_series=True)
     csv = read_timeseries(tmp_path / "timeseries.csv")
     assert result.columns == tuple(csv)
     assert result.series.shape == (800, len(result.columns))

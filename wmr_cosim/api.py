@@ -316,7 +316,8 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
         if log is not None:
             log(controller.describe())
         raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
-                              progress=progress, service=controller.service, scenarios=scenarios)
+                              progress=progress, service=controller.service, scenarios=scenarios,
+                              keep_series=True)
     return {key: _result(result, scenarios[key]) for key, result in raw.items()}
 
 
