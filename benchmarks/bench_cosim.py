@@ -205,7 +205,7 @@ def run(quick: bool = False) -> dict:
     results["inproc_steps_per_s"] = max(results["inproc_steps_per_s_cold"], inproc_steps_per_s(duration))
     results["inproc_steps_per_s_by_duration"] = {
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
-    results.update(step_loop_vs_parts(3 if quick else 7, 2.0 if quick else 5.0, 3000 if quick else 10000))
+    results.update(step_loop_vs_parts(3 if quick else 7, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(3 if quick else 7, 1.0 if quick else 3.0))
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
     results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)

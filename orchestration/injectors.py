@@ -38,6 +38,7 @@ class _HeldGaussianNoise:
         self._rng = np.random.Generator(np.random.PCG64(seed))
         self._block_index = -1
         self._block: list[tuple[float, float, float, float]] = []
+        self._block_start = 0   # first hold-interval j of _block (apply's fast path)
 
     def sample(self, k: int) -> tuple[float, float, float, float]:
         j = k // self.hold
@@ -49,10 +50,13 @@ class _HeldGaussianNoise:
                 draws = self._rng.standard_normal((_BLOCK, 4))
                 self._block_index += 1
             self._block = [tuple(row) for row in (draws * self.std).tolist()]
+            self._block_start = block_index * _BLOCK
         return self._block[offset]
 
     def apply(self, k: int, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-        n = self.sample(k)
+        offset = k // self.hold - self._block_start
+        # inside the current block (every step but one in 4096): index it, skip sample()'s call
+        n = self._block[offset] if 0 <= offset < len(self._block) else self.sample(k)
         return (q[0] + n[0], q[1] + n[1], q[2] + n[2], q[3] + n[3])
 
 
