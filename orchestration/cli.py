@@ -21,7 +21,7 @@ from controller_service.zenoh_config import config_file_argument, endpoint_argum
 
 import wmr_cosim
 
-from .connection import DEFAULT_CONTROL_TIMEOUT
+from .links.connection import DEFAULT_CONTROL_TIMEOUT
 from .scenario import apply_overrides
 
 __all__ = ["main"]

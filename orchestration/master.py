@@ -361,7 +361,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         per simulated second at 1 kHz: 7 MB for 20 s, 180 MB for 10 minutes). Off by default:
         the rows always reach ``timeseries.csv``; the Python API turns it on.
     service : dict, optional
-        Which controller service answers (``orchestration.connection``), recorded as the
+        Which controller service answers (``orchestration.links.connection``), recorded as the
         ``service`` block of metrics.json; None for the in-process link.
     """
     from .links import ControllerLost, ControllerTimeout, LinkError

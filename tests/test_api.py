@@ -101,7 +101,7 @@ def test_a_user_law_runs_over_the_embedded_service_as_in_process():
 
 
 def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(monkeypatch):
-    from orchestration import connection
+    from orchestration.links import connection
     from orchestration.links import EmbeddedService
 
     started: list[EmbeddedService] = []

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration import connection
+from orchestration.links import connection
 from orchestration.cli import main as cli_main
 from orchestration.links import EmbeddedService
 

@@ -17,7 +17,7 @@ Errors are the command line's: :class:`ScenarioError` (``FILE: key: got X, expec
 and the :class:`LinkError` family. See ``docs/api.md``.
 """
 
-from orchestration.connection import ControllerOptionError, NoControllerService
+from orchestration.links.connection import ControllerOptionError, NoControllerService
 from orchestration.links import ControllerLost, ControllerTimeout, LinkError
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 from orchestration.sweep import SweepError, SweepResult, load_sweep

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from orchestration.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
+from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
 from orchestration.master import STATUS_EXIT_CODES
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 from orchestration.sweep import SweepResult, SweepSpec

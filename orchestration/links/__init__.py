@@ -11,6 +11,9 @@ one control session:
 - :class:`Ros2RobotLink` (``ros2``): the plant as a ROS 2 robot for any ROS 2 controller
   (``docs/ros2.md``), real time only; imported from ``orchestration.links.ros2`` (it needs
   the ROS 2 message packages).
+
+``connection`` picks the link of a run from the user's options (in process, an embedded or a
+deployed service, ROS 2) and checks first that its controller answers.
 """
 
 from .base import ControllerLink, ControllerLost, ControllerTimeout, LinkError

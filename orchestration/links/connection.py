@@ -29,8 +29,11 @@ from typing import TYPE_CHECKING, Any
 
 from controller_service.protocol import is_service_id, no_service_message
 
-from .links import ControllerLink, ControllerTimeout, EmbeddedService, InprocLink, LinkError, ZenohLink
-from .scenario import ScenarioError
+from .base import ControllerLink, ControllerTimeout, LinkError
+from .embedded import EmbeddedService
+from .inproc import InprocLink
+from .zenoh import ZenohLink
+from ..scenario import ScenarioError
 
 if TYPE_CHECKING:
     import zenoh
@@ -301,7 +304,7 @@ def _ros2_controller(options: ControllerOptions) -> Iterator[Controller]:
 
     from controller_service.zenoh_config import configured_endpoints
 
-    from .links.ros2 import Ros2RobotLink
+    from .ros2 import Ros2RobotLink
 
     conf = _make_config(mode=options.zenoh_mode, connect=options.connect or [ROS2_DEFAULT_ROUTER],
                         config_file=options.zenoh_config)
