@@ -103,10 +103,13 @@ int wmr_check_car_parameters(double l, double phi_max, double h_int, double phi0
     return 0;
 }
 
-long wmr_internal_steps(double step, double h_int) {
+long wmr_internal_steps(double step, double h_int, char *message, size_t message_size) {
     const double n_real = floor(step / h_int + 0.5);
     if (!(n_real >= 1.0 && n_real <= 1e9)
         || fabs(n_real * h_int - step) > WMR_RELATIVE_TOLERANCE * step) {
+        char step_text[WMR_REAL_TEXT_SIZE], h_text[WMR_REAL_TEXT_SIZE];
+        snprintf(message, message_size, "communicationStepSize = %s is not a whole multiple of h_int = %s",
+                 wmr_format_real(step, step_text), wmr_format_real(h_int, h_text));
         return 0;
     }
     return (long)n_real;

@@ -59,9 +59,10 @@ int wmr_check_car_parameters(double l, double phi_max, double h_int, double phi0
 #define WMR_RELATIVE_TOLERANCE 1e-9
 
 /**
- * Number of internal steps h_int in a communication step, or 0 when the step
- * is not a whole multiple of h_int (within WMR_RELATIVE_TOLERANCE).
+ * Number of internal steps h_int in a communication step, or 0 (the reason in
+ * message) when the step is not a whole multiple of h_int (within
+ * WMR_RELATIVE_TOLERANCE).
  */
-long wmr_internal_steps(double step, double h_int);
+long wmr_internal_steps(double step, double h_int, char *message, size_t message_size);
 
 #endif /* WMR_MODEL_H */

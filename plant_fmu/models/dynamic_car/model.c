@@ -113,15 +113,11 @@ int model_do_step(double values[N_VARIABLES], double t, double step, char *messa
     Car car;
     double q[N_STATES];
     const double h_int = values[VR_h_int];
-    const long n_steps = wmr_internal_steps(step, h_int);
+    const long n_steps = wmr_internal_steps(step, h_int, message, message_size);
     long j;
     int i;
 
     if (n_steps == 0) {
-        char step_text[WMR_REAL_TEXT_SIZE], h_text[WMR_REAL_TEXT_SIZE];
-        snprintf(message, message_size,
-                 "communicationStepSize = %s is not a whole multiple of h_int = %s",
-                 wmr_format_real(step, step_text), wmr_format_real(h_int, h_text));
         return 1;
     }
     car.wheelbase = values[VR_l];
