@@ -29,3 +29,19 @@ def private_fmu_cache(tmp_path_factory):
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("WMR_COSIM_CACHE", str(path))
         yield path
+
+
+@pytest.fixture
+def embedded_started(monkeypatch):
+    """Every EmbeddedService a run starts (it still starts; the test checks the list)."""
+    from orchestration.links import EmbeddedService, connection
+
+    started: list[EmbeddedService] = []
+
+    class Recorded(EmbeddedService):
+        def start(self):
+            started.append(self)
+            return super().start()
+
+    monkeypatch.setattr(connection, "EmbeddedService", Recorded)
+    return started

@@ -100,18 +100,8 @@ def test_a_user_law_runs_over_the_embedded_service_as_in_process():
     assert np.array_equal(inproc["v1"], zenoh["v1"]) and np.array_equal(inproc["e_y"], zenoh["e_y"])
 
 
-def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(monkeypatch):
-    from orchestration.links import connection
-    from orchestration.links import EmbeddedService
-
-    started: list[EmbeddedService] = []
-
-    class Recorded(EmbeddedService):
-        def start(self):
-            started.append(self)
-            return super().start()
-
-    monkeypatch.setattr(connection, "EmbeddedService", Recorded)
+def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(embedded_started):
+    started = embedded_started
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", mode="realtime",
                            overrides={"simulation.duration": 0.2, "realtime.watchdog": 0.5, "realtime.cpu": [0]})
     assert result.status == "ok" and started[-1].extra_args == ("--cpu", "0")

@@ -13,9 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.links import connection
 from orchestration.cli import main as cli_main
-from orchestration.links import EmbeddedService
 
 from _zenoh_helpers import running_service
 
@@ -31,20 +29,6 @@ def _unused_endpoint() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-@pytest.fixture
-def embedded_started(monkeypatch):
-    """Every EmbeddedService the command starts (it still starts; the test checks the list)."""
-    started: list[EmbeddedService] = []
-
-    class Recorded(EmbeddedService):
-        def start(self):
-            started.append(self)
-            return super().start()
-
-    monkeypatch.setattr(connection, "EmbeddedService", Recorded)
-    return started
 
 
 def _write(path: Path, text: str) -> Path:
