@@ -207,15 +207,22 @@ class DataPlaneCampaign:
         ]
         self._err_key = keys.err
 
+    def _accepted(self, seq: int) -> None:
+        # commands and error documents come on two subscribers' threads, in either order: keep
+        # the newest seq the session accepted (32-bit serial order, as the rule compares them)
+        last = self.last_stepped_seq
+        if last is None or 0 < (seq - last) & 0xFFFFFFFF < 0x80000000:
+            self.last_stepped_seq = seq
+
     def _on_command(self, sample) -> None:
-        self.last_stepped_seq = struct.unpack_from("<I", sample.payload.to_bytes(), 4)[0]
+        self._accepted(struct.unpack_from("<I", sample.payload.to_bytes(), 4)[0])
         self.counter.add("cmd")
 
     def _on_error(self, sample) -> None:
         doc = json.loads(sample.payload.to_bytes())
         if str(sample.key_expr) == self._err_key:
             if doc.get("code") == "law_error":   # accepted by the rules, then the law failed
-                self.last_stepped_seq = doc["seq"]
+                self._accepted(doc["seq"])
             self.counter.add("session_err", doc.get("code"))
         elif doc.get("code") == "unknown_session":
             self.counter.add("unknown_err", doc.get("code"))
