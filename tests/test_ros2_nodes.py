@@ -105,9 +105,14 @@ def test_controller_node_is_visible_in_the_ros2_graph(controller, robot_session,
     keys = lambda: {str(r.ok.key_expr) for r in robot_session.liveliness().get("@ros2_lv/7/**", timeout=1.0)  # noqa: E731
                     if r.ok is not None}
     wait_until(lambda: expected_node in keys(), what="the node token")
-    tokens = [t for t in graph_tokens(robot_session, 7) if t.zid == zid and t.node_name == "hc_node"]
-    kinds = sorted((t.kind, t.topic, t.dds_type, t.qos) for t in tokens)
-    assert kinds == [
+
+    def kinds():
+        tokens = [t for t in graph_tokens(robot_session, 7) if t.zid == zid and t.node_name == "hc_node"]
+        return sorted((t.kind, t.topic, t.dds_type, t.qos) for t in tokens)
+
+    # the endpoint tokens are declared after the node's and may reach the robot a moment later
+    wait_until(lambda: len(kinds()) >= 4, what="the node's endpoint tokens")
+    assert kinds() == [
         ("MP", "/robot1/ackermann_cmd", "ackermann_msgs::msg::dds_::AckermannDriveStamped_", "::,1:,:,:,,"),
         ("MS", "/robot1/joint_states", "sensor_msgs::msg::dds_::JointState_", "::,1:,:,:,,"),
         ("MS", "/robot1/odom", "nav_msgs::msg::dds_::Odometry_", "::,1:,:,:,,"),
