@@ -106,13 +106,13 @@ def test_controller_node_is_visible_in_the_ros2_graph(controller, robot_session,
                     if r.ok is not None}
     wait_until(lambda: expected_node in keys(), what="the node token")
 
-    def kinds():
-        tokens = [t for t in graph_tokens(robot_session, 7) if t.zid == zid and t.node_name == "hc_node"]
-        return sorted((t.kind, t.topic, t.dds_type, t.qos) for t in tokens)
+    def node_tokens():
+        return [t for t in graph_tokens(robot_session, 7) if t.zid == zid and t.node_name == "hc_node"]
 
     # the endpoint tokens are declared after the node's and may reach the robot a moment later
-    wait_until(lambda: len(kinds()) >= 4, what="the node's endpoint tokens")
-    assert kinds() == [
+    wait_until(lambda: len(node_tokens()) >= 4, what="the node's endpoint tokens")
+    tokens = node_tokens()
+    assert sorted((t.kind, t.topic, t.dds_type, t.qos) for t in tokens) == [
         ("MP", "/robot1/ackermann_cmd", "ackermann_msgs::msg::dds_::AckermannDriveStamped_", "::,1:,:,:,,"),
         ("MS", "/robot1/joint_states", "sensor_msgs::msg::dds_::JointState_", "::,1:,:,:,,"),
         ("MS", "/robot1/odom", "nav_msgs::msg::dds_::Odometry_", "::,1:,:,:,,"),
