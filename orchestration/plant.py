@@ -40,6 +40,9 @@ RECENT_MESSAGE_COUNT = 20
 
 _LOGGER = logging.getLogger(__name__)
 
+#: FMI 2 callbacks handed to fmpy's logger proxy, never freed (see FmuPlant._instantiate_fmi2).
+_PROXIED_CALLBACKS: list = []
+
 
 class PlantError(RuntimeError):
     """An FMI call of the plant FMU failed.
@@ -289,7 +292,12 @@ class FmuPlant:
         from fmpy.logging import addLoggerProxy
 
         addLoggerProxy(ctypes.byref(callbacks))
-        self._callbacks = callbacks  # keep the callbacks alive as long as the instance
+        # fmpy's proxy keeps the last logger it was given in a static variable and calls it for
+        # every FMU that logs through a proxy (fmpy's default callbacks too): a logger freed
+        # with its instance left it dangling (a segfault seen once in the test suite), so the
+        # callbacks live as long as the process (~100 bytes an instance)
+        _PROXIED_CALLBACKS.append(callbacks)
+        self._callbacks = callbacks
         self._fmu.instantiate(callbacks=callbacks)
 
     def _on_fmi2_message(self, environment, instance_name, status, category, message) -> None:
