@@ -14,12 +14,14 @@ from __future__ import annotations
 import collections
 import ctypes
 import hashlib
+import itertools
 import logging
 import math
 import os
 import pathlib
 import shutil
 import tempfile
+import weakref
 import zipfile
 from typing import Any, Callable
 
@@ -40,8 +42,71 @@ RECENT_MESSAGE_COUNT = 20
 
 _LOGGER = logging.getLogger(__name__)
 
-#: FMI 2 callbacks handed to fmpy's logger proxy, never freed (see FmuPlant._instantiate_fmi2).
-_PROXIED_CALLBACKS: list = []
+
+# -- FMI 2 log routing -----------------------------------------------------------------------
+#
+# The FMI 2 logger is variadic, so ctypes cannot receive it: fmpy's native proxy
+# (``addLoggerProxy``) formats the message and forwards it to the *last* Python logger any
+# caller handed it, for every FMU in the process that logs through a proxy, fmpy's default
+# callbacks included. A per-instance logger would get other instances' messages, and once freed
+# leave the proxy calling freed memory (a segfault in CI: a test FMU's logger was collected, the
+# next FMU instantiated with fmpy's defaults logged through it). So the proxy is only ever given
+# one logger that lives as long as the process; it routes each message by the instance's
+# ``componentEnvironment`` to that instance's handler.
+
+_FMI2_HANDLERS: dict[int, Callable[[], Callable[[int, bytes], None] | None]] = {}
+_FMI2_KEYS = itertools.count(1)
+
+
+def _route_fmi2_message(environment, instance_name, status, category, message) -> None:
+    handler_ref = _FMI2_HANDLERS.get(environment or 0)
+    handler = handler_ref() if handler_ref is not None else None
+    if handler is None:
+        # fmpy's default callbacks, or an instance whose handler is gone
+        text = message.decode("utf-8", errors="replace") if message is not None else ""
+        name = instance_name.decode("utf-8", errors="replace") if instance_name else "?"
+        level = LOG_LEVELS[status] if 0 <= status < len(LOG_LEVELS) else logging.ERROR
+        _LOGGER.log(level, "FMU %s: %s", name, text)
+        return
+    handler(status, message)
+
+
+_FMI2_ROUTER = fmi2.fmi2CallbackLoggerTYPE(_route_fmi2_message)
+
+
+def fmi2_callbacks(on_message: Callable[[int, bytes], None]) -> tuple[fmi2.fmi2CallbackFunctions, int]:
+    """FMI 2 callback functions whose log messages reach ``on_message(status, message)``.
+
+    Parameters
+    ----------
+    on_message : callable
+        Called with the FMI status (int) and the formatted message (bytes). A bound method is
+        held weakly, so the object it belongs to can still be collected.
+
+    Returns
+    -------
+    callbacks : fmi2CallbackFunctions
+        To pass to ``FMU2Slave.instantiate``; keep it alive as long as the instance.
+    key : int
+        The routing key (the callbacks' ``componentEnvironment``); hand it to
+        :func:`release_fmi2_callbacks` after ``fmi2FreeInstance``.
+    """
+    from fmpy.logging import addLoggerProxy
+
+    key = next(_FMI2_KEYS)
+    callbacks = fmi2.fmi2CallbackFunctions()
+    callbacks.logger = _FMI2_ROUTER
+    callbacks.allocateMemory = fmi2.fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
+    callbacks.freeMemory = fmi2.fmi2CallbackFreeMemoryTYPE(fmpy.free)
+    callbacks.componentEnvironment = key
+    addLoggerProxy(ctypes.byref(callbacks))
+    _FMI2_HANDLERS[key] = weakref.WeakMethod(on_message) if hasattr(on_message, "__self__") else (lambda: on_message)
+    return callbacks, key
+
+
+def release_fmi2_callbacks(key: int) -> None:
+    """Stop routing messages to the handler registered under ``key`` (unknown keys are ignored)."""
+    _FMI2_HANDLERS.pop(key, None)
 
 
 class PlantError(RuntimeError):
@@ -284,23 +349,10 @@ class FmuPlant:
     # -- logging -------------------------------------------------------------------------
 
     def _instantiate_fmi2(self) -> None:
-        callbacks = fmi2.fmi2CallbackFunctions()
-        callbacks.logger = fmi2.fmi2CallbackLoggerTYPE(self._on_fmi2_message)
-        callbacks.allocateMemory = fmi2.fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
-        callbacks.freeMemory = fmi2.fmi2CallbackFreeMemoryTYPE(fmpy.free)
-        # The FMI 2 logger is variadic; fmpy's native proxy formats the message for ctypes.
-        from fmpy.logging import addLoggerProxy
+        self._callbacks, self._log_key = fmi2_callbacks(self._on_fmi2_message)
+        self._fmu.instantiate(callbacks=self._callbacks)
 
-        addLoggerProxy(ctypes.byref(callbacks))
-        # fmpy's proxy keeps the last logger it was given in a static variable and calls it for
-        # every FMU that logs through a proxy (fmpy's default callbacks too): a logger freed
-        # with its instance left it dangling (a segfault seen once in the test suite), so the
-        # callbacks live as long as the process (~100 bytes an instance)
-        _PROXIED_CALLBACKS.append(callbacks)
-        self._callbacks = callbacks
-        self._fmu.instantiate(callbacks=callbacks)
-
-    def _on_fmi2_message(self, environment, instance_name, status, category, message) -> None:
+    def _on_fmi2_message(self, status: int, message: bytes) -> None:
         self._record_message(status, message)
 
     def _on_fmi3_message(self, environment, status, category, message) -> None:
@@ -515,6 +567,7 @@ class FmuPlant:
         self._closed = True
         fmu, self._fmu = self._fmu, None
         if fmu is None or not fmu.component:
+            release_fmi2_callbacks(getattr(self, "_log_key", 0))
             return
         if not self._failed:
             try:
@@ -523,6 +576,7 @@ class FmuPlant:
                 # Freeing is still right after a refused terminate.
                 _LOGGER.debug("terminate failed while closing the plant", exc_info=True)
         fmu.freeInstance()
+        release_fmi2_callbacks(getattr(self, "_log_key", 0))
 
     def __enter__(self) -> "FmuPlant":
         return self

@@ -4,6 +4,7 @@ error behaviour, validation, the build command and the build cache."""
 from __future__ import annotations
 
 import ctypes
+import gc
 import math
 import pathlib
 import re
@@ -17,13 +18,12 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy import fmi2, fmi3
 from fmpy.fmi1 import FMICallException
-from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 import plant_fmu
 from plant_fmu import build as plant_build
-from orchestration.plant import FmuPlant
+from orchestration.plant import FmuPlant, fmi2_callbacks, release_fmi2_callbacks
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 FMI_VERSIONS = (2, 3)
@@ -60,15 +60,10 @@ class RawFmu:
         kwargs = dict(guid=description.guid, unzipDirectory=unzip_dir, modelIdentifier="WMR", instanceName="test")
         if fmi == 2:
             self.fmu = fmi2.FMU2Slave(**kwargs)
-            callbacks = fmi2.fmi2CallbackFunctions()
-            callbacks.logger = fmi2.fmi2CallbackLoggerTYPE(
-                lambda env, name, status, category, message: self.messages.append(message.decode())
+            self._callbacks, self._log_key = fmi2_callbacks(
+                lambda status, message: self.messages.append(message.decode())
             )
-            callbacks.allocateMemory = fmi2.fmi2CallbackAllocateMemoryTYPE(fmi2.calloc)
-            callbacks.freeMemory = fmi2.fmi2CallbackFreeMemoryTYPE(fmi2.free)
-            addLoggerProxy(ctypes.byref(callbacks))
-            self._callbacks = callbacks
-            self.fmu.instantiate(callbacks=callbacks)
+            self.fmu.instantiate(callbacks=self._callbacks)
         else:
             self.fmu = fmi3.FMU3Slave(**kwargs)
             self.fmu.instantiate(
@@ -101,6 +96,8 @@ class RawFmu:
 
     def free(self) -> None:
         self.fmu.freeInstance()
+        if self.fmi == 2:
+            release_fmi2_callbacks(self._log_key)
 
 
 @pytest.fixture
@@ -376,13 +373,40 @@ def test_after_an_error_the_fmu_refuses_to_step_until_its_state_is_restored(fmi,
 @pytest.mark.parametrize("fmi", FMI_VERSIONS)
 def test_wrong_instantiation_token_is_refused(fmi, extracted):
     kwargs = dict(guid="{not-the-token}", unzipDirectory=extracted[fmi], modelIdentifier="WMR")
+    messages: list[str] = []
     fmu = fmi2.FMU2Slave(**kwargs) if fmi == 2 else fmi3.FMU3Slave(**kwargs)
     with pytest.raises(Exception, match="Failed to instantiate"):
         if fmi == 2:
-            fmu.instantiate(callbacks=None)
+            callbacks, key = fmi2_callbacks(lambda status, message: messages.append(message.decode()))
+            try:
+                fmu.instantiate(callbacks=callbacks)
+            finally:
+                release_fmi2_callbacks(key)
         else:
-            fmu.instantiate(logMessage=lambda *args: None)
+            fmu.instantiate(logMessage=lambda env, status, category, message: messages.append(message.decode()))
     fmu.freeLibrary()
+    assert any(re.search(r"expected \S+ = \{.*\} but was \{not-the-token\}", m) for m in messages), messages
+
+
+def test_fmi2_messages_reach_their_own_instance_and_survive_a_collected_handler(extracted, caplog):
+    """fmpy's native log proxy forwards every FMI 2 message to one process-wide logger: each
+    instance must still get only its own messages, and a handler collected with its instance
+    must not leave the proxy calling freed memory (fmpy's default callbacks log through it)."""
+    first, second = RawFmu(2, extracted[2]), RawFmu(2, extracted[2])
+    first.initialize()
+    with pytest.raises(FMICallException):
+        first.set(v1=float("nan"))
+    assert first.messages and not second.messages
+    second.free()
+    del second
+    gc.collect()
+    # fmpy's default callbacks carry no handler of ours: the message goes to the module's logger
+    fmu = fmi2.FMU2Slave(guid="{not-the-token}", unzipDirectory=extracted[2], modelIdentifier="WMR")
+    with caplog.at_level("ERROR", logger="orchestration.plant"), pytest.raises(Exception, match="Failed to instantiate"):
+        fmu.instantiate()
+    fmu.freeLibrary()
+    assert any("but was {not-the-token}" in record.getMessage() for record in caplog.records)
+    first.free()
 
 
 # -- 6. validation and archive contents ------------------------------------------------------
