@@ -16,17 +16,17 @@ import datetime as _dt
 import math
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from controller_service.realtime import RealtimePrivileges
-from controller_service.robot import elementwise, flat_state
 
+from .derive import RAW_RTT, BlockDeriver, DeriveParameters
 from .faults import FaultyLink, faults_active
 from .injectors import DisturbanceStep, SampledDisturbance, make_noise
-from .metrics import L2GainMetrics, TimingStats, TrackingMetrics, tracking_errors_block
-from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer, write_json_atomic
+from .metrics import TimingStats
+from .observers import FigureBuffer, write_json_atomic
 from .recorders.csv import TimeseriesCsv
 from .references import make_reference
 from .scenario import Scenario
@@ -34,11 +34,6 @@ from .scenario import Scenario
 __all__ = ["RunResult", "Recorder", "run_scenario", "lockstep_loop", "realtime_loop", "sleep_until_ns",
            "RunStopped", "STATUS_EXIT_CODES"]
 
-_flat_state_block = elementwise(flat_state)
-
-#: Raw values :meth:`Recorder.record` packs per step: q, q̂, the reference sample, v, d, the
-#: diagnostics and the round trip (the real-time columns follow when recorded).
-_RAW_WIDTH = 4 + 4 + 8 + 2 + 4 + 10 + 1
 LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
@@ -77,10 +72,13 @@ class Recorder:
     """Observer of every step: errors and metrics, the CSV stream, the figure buffer, the series.
 
     :meth:`record` only packs the step's raw values (states, reference, command, disturbance,
-    diagnostics) into a preallocated block; every ``block_rows`` steps the block is derived
-    at once with array math (reference state, errors, metric sums, L2 integrals; bit-identical
-    to the per-step formulas, see ``orchestration.metrics``), then streamed to the CSV, the
-    figure buffer and, with ``keep_series``, the run's in-memory series.
+    diagnostics) into a preallocated block; every ``block_rows`` steps the block is derived at
+    once (``orchestration.derive.BlockDeriver``: reference state, errors, metric sums, L2
+    integrals; bit-identical to the per-step formulas) and streamed to the CSV, the figure
+    buffer and, with ``keep_series``, the run's in-memory series. A run that writes a CSV and
+    keeps no series hands its raw blocks to the CSV writer process, which derives them on the
+    other core and returns the sums and figure rows at :meth:`close`; otherwise they are derived
+    here.
 
     Parameters
     ----------
@@ -95,34 +93,50 @@ class Recorder:
         20 s run at 1 kHz, 180 MB for 10 minutes).
     block_rows : int, optional
         Steps per block (a run killed mid-block loses at most these rows): 1,000 in lockstep,
-        where fewer, larger blocks cost least; 100 in real time, where deriving a block
-        (~0.2 ms here) must fit in the slack of one period without making the next step late.
+        where fewer, larger blocks cost least; 100 in real time, where handing a block on must
+        fit in the slack of one period without making the next step late.
     """
 
     def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = False,
                  block_rows: int | None = None) -> None:
         import numpy as np
 
-        self.h = scenario.step
-        self.l = scenario.geometry.l
-        self.tracking = TrackingMetrics(self.h)
-        self.l2 = L2GainMetrics(self.h, scenario.geometry, scenario.data["metrics"]["rho"]) \
-            if scenario.controller_kind == "hc" else None
+        parameters = DeriveParameters(h=scenario.step, geometry=asdict(scenario.geometry),
+                                      rho=scenario.data["metrics"]["rho"], l2=scenario.controller_kind == "hc",
+                                      n_steps=scenario.n_steps, realtime=realtime)
+        self.deriver = BlockDeriver(parameters)
         self.timing = TimingStats()
-        self.columns = COLUMNS + (REALTIME_COLUMNS if realtime else ())
+        self.columns = parameters.columns
+        # derived in the writer process when nothing here needs the rows as the run goes
+        self._derive_here = out_dir is None or keep_series
         # out_dir None: metrics only (campaigns), nothing written
-        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json") \
+        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json",
+                                 derive=None if self._derive_here else parameters) \
             if out_dir is not None else _NoCsv()
-        self.figures = FigureBuffer(scenario.n_steps)
         self.series = np.empty((scenario.n_steps, len(self.columns))) if keep_series else None
-        self.steps = 0          # steps derived so far; record() adds to the pending block
-        n_raw = _RAW_WIDTH + (len(REALTIME_COLUMNS) if realtime else 0)
-        self._raw = struct.Struct(f"<{n_raw}d")
+        self.steps = 0          # steps handed on so far; record() adds to the pending block
+        self._width = parameters.raw_width
+        self._raw = struct.Struct(f"<{self._width}d")
         self._raw_size = self._raw.size
         self._pack = self._raw.pack_into
         self._block_rows = block_rows = block_rows or (REALTIME_BLOCK_ROWS if realtime else LOCKSTEP_BLOCK_ROWS)
         self._block = bytearray(self._raw_size * block_rows)
         self._pending = 0
+
+    @property
+    def tracking(self):
+        """The tracking metric sums (complete after :meth:`close`)."""
+        return self.deriver.tracking
+
+    @property
+    def l2(self):
+        """The L2 metric sums of an HC run, else None (complete after :meth:`close`)."""
+        return self.deriver.l2
+
+    @property
+    def figures(self) -> FigureBuffer:
+        """The figure rows (complete after :meth:`close`)."""
+        return self.deriver.figures
 
     def record(self, k: int, q, qm, ref, v1: float, v2: float, d, diag, rtt_ns: int | None,
                realtime: tuple = ()) -> None:
@@ -135,39 +149,34 @@ class Recorder:
             self.flush()
 
     def flush(self) -> None:
-        """Derive the pending block and hand it to the CSV, the figures and the series."""
+        """Hand the pending block on: derive it here, or send it to the writer that derives it."""
         import numpy as np
 
         n = self._pending
         if n == 0:
             return
-        raw = np.frombuffer(self._block, count=n * (self._raw_size // 8)).reshape(n, -1).T
-        q, qm, ref = raw[0:4], raw[4:8], raw[8:16]
-        v1, v2, d, diag, rtt = raw[16], raw[17], raw[18:22], raw[22:32], raw[32]
-        with np.errstate(all="ignore"):   # a diverging run's NaN and inf are recorded as they are
-            fs = _flat_state_block(ref, self.l)
-            e = tracking_errors_block(q, fs)
-            self.tracking.update_block(e, v1, v2)
-            l2_cols = self.l2.update_block(q, fs, v1, v2, d, diag) if self.l2 is not None \
-                else (np.full(n, math.nan),) * 4
-        k0 = self.steps
-        time_column = np.arange(k0, k0 + n) * self.h     # t_k = k·h, as the loops compute it
-        rows = np.vstack((time_column, q, qm, fs.x, fs.y, fs.theta, fs.phi, v1, v2, *e, d, diag, *l2_cols, rtt,
-                          raw[33:])).T.copy()
+        block = bytes(memoryview(self._block)[:n * self._raw_size])   # a copy: _block is reused
+        raw = np.frombuffer(block).reshape(n, self._width)
+        rtt = raw[:, RAW_RTT]
         if not np.isnan(rtt).all():
             self.timing.rtt_us.frombytes(np.ascontiguousarray(rtt).tobytes())
         self._pending = 0
-        self.steps = k0 + n
+        k0, self.steps = self.steps, self.steps + n
+        if not self._derive_here:
+            self.csv.write_raw(block)
+            return
+        rows = self.deriver.derive(raw)
         if self.series is not None:
             self.series[k0:k0 + n] = rows
-        self.figures.record_block(k0, rows)
         self.csv.write_block(rows)
 
     def close(self) -> None:
         try:
             self.flush()
         finally:
-            self.csv.close()
+            result = self.csv.close()
+            if result is not None:
+                self.deriver.adopt(result)
 
 
 class _NoCsv:
@@ -175,7 +184,7 @@ class _NoCsv:
         pass
 
     def close(self) -> None:
-        pass
+        return None
 
 
 def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000) -> int:
@@ -198,25 +207,26 @@ def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
                   progress: Callable[[int], None] | None = None) -> None:
     """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
     out = plant.outputs()
-    perf = time.perf_counter_ns
-    sample, apply_noise, link_step, record = reference.sample, noise.apply, link.step, recorder.record
-    d_ext = d_step.d_ext if d_step is not None else (lambda k: None)
+    perf, isfinite = time.perf_counter_ns, math.isfinite
+    apply_noise, link_step, record, plant_step = noise.apply, link.step, recorder.record, plant.step
+    d_ext = d_step.d_ext if d_step is not None else None
     progress_every = max(1, n_steps // 100)
-    for k in range(n_steps):
-        q, d = out[:4], out[4:8]
-        if not (math.isfinite(q[0]) and math.isfinite(q[1])):
-            raise RunStopped("diverged", f"plant state is not finite at step {k}: {q}")
-        ref = sample(k * h)
-        qm = apply_noise(k, q)
-        t0 = perf()
-        v1, v2, diag = link_step(k, qm, ref)
-        rtt = perf() - t0
-        if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:     # NaN or ±inf: the law has blown up
-            raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
-        record(k, q, qm, ref, v1, v2, d, diag, rtt)
-        out = plant.step(v1, v2, d_ext(k))
-        if progress is not None and k % progress_every == 0:
-            progress(k)
+    # the reference is open loop: drawn a block ahead (array math), indexed per step
+    for k0 in range(0, n_steps, LOCKSTEP_BLOCK_ROWS):
+        for k, ref in enumerate(reference.sample_steps(k0, min(LOCKSTEP_BLOCK_ROWS, n_steps - k0), h), k0):
+            q, d = out[:4], out[4:8]
+            if not (isfinite(q[0]) and isfinite(q[1])):
+                raise RunStopped("diverged", f"plant state is not finite at step {k}: {q}")
+            qm = apply_noise(k, q)
+            t0 = perf()
+            v1, v2, diag = link_step(k, qm, ref)
+            rtt = perf() - t0
+            if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:     # NaN or ±inf: the law has blown up
+                raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
+            record(k, q, qm, ref, v1, v2, d, diag, rtt)
+            out = plant_step(v1, v2, d_ext(k) if d_ext is not None else None)
+            if progress is not None and k % progress_every == 0:
+                progress(k)
 
 
 def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder, *,
@@ -436,12 +446,18 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         status, message = "error", f"{type(exc).__name__}: {exc}"
     finally:
         wall_s = time.perf_counter() - t_wall
-        recorder.close()
         try:
-            link.close()
+            recorder.close()
+        except OSError as exc:   # the CSV writer died: the rows it wrote stay on disk
+            if status == "ok":
+                status, message = "error", (f"{exc}; the metrics cover only the steps derived before it failed "
+                                            "(none when the writer derived them)")
         finally:
-            if plant is not None:
-                plant.close()
+            try:
+                link.close()
+            finally:
+                if plant is not None:
+                    plant.close()
     document = {
         **base,
         "status": status,

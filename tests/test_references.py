@@ -336,3 +336,19 @@ def test_make_reference_errors_name_the_parameter(tmp_path: Path) -> None:
 
 def test_reference_error_is_a_value_error() -> None:
     assert issubclass(TrajectoryError, ValueError)
+
+
+@pytest.mark.parametrize("k0,n,h", [(0, 1000, 1e-3), (7321, 257, 1e-3), (0, 500, 2e-3), (3, 1, 1e-3)])
+def test_sample_steps_is_sample_at_each_step_bit_for_bit(reference: Reference, k0: int, n: int, h: float) -> None:
+    """The lockstep loop draws a block at once (array math for the analytic kinds): the same bits."""
+    if k0 * h > 10.0 and isinstance(reference, Waypoints):
+        k0 = 0
+    drawn = reference.sample_steps(k0, n, h)
+    one_by_one = [reference.sample(k * h) for k in range(k0, k0 + n)]
+    assert len(drawn) == n and all(type(sample) is ReferenceSample for sample in drawn)
+    # integer views: equal bits, so -0.0 against 0.0 would fail too
+    assert np.array_equal(np.array(drawn).view(np.int64), np.array(one_by_one).view(np.int64))
+
+
+def test_the_analytic_kinds_draw_blocks_with_array_math() -> None:
+    assert {kind for kind, cls in REFERENCE_KINDS.items() if cls.vectorizable} == {"sinusoid", "circle", "figure_eight"}

@@ -5,12 +5,14 @@ from __future__ import annotations
 import time
 
 from controller_service.laws import GainError, make_law
-from controller_service.laws.registry import check_diagnostics, law_step_error
+from controller_service.laws.registry import DIAGNOSTIC_FIELDS, check_diagnostics, law_step_error
 from controller_service.protocol import Command
 from controller_service.robot import ReferenceSample, RobotGeometry
 from controller_service.session import field_of_error
 
 from .base import ControllerLink, LinkError, check_timing
+
+_DIAGNOSTIC_COUNT = len(DIAGNOSTIC_FIELDS)
 
 __all__ = ["InprocLink"]
 
@@ -54,7 +56,9 @@ class InprocLink(ControllerLink):
             q = tuple(map(float, q))
         try:
             v1, v2 = law.step(int(k), q, ref)
-            diagnostics = check_diagnostics(law.diagnostics)
+            diagnostics = law.diagnostics
+            if len(diagnostics) != _DIAGNOSTIC_COUNT:   # the check's call only when it will raise
+                check_diagnostics(diagnostics)
         except Exception as exc:   # as the service does: any exception of the law is a law_error
             raise LinkError(law_step_error(self.kind, int(k), exc), code="law_error") from exc
         return v1, v2, diagnostics

@@ -10,8 +10,14 @@ died (SIGKILL, say): the writer then marks the run's ``metrics.json`` (the optio
 argument), if it still says ``running``, with status ``killed`` and the number of whole rows
 on disk, so the directory says how the run ended.
 
-Usage: ``python -m orchestration._csv_writer PATH NCOLS [METRICS_JSON]`` with the header
-already in PATH.
+With ``--derive PARAMETERS`` (JSON of ``orchestration.derive.DeriveParameters``) the input is
+the run's *raw* step values instead (NCOLS of them a row): this process derives each block into
+rows (``orchestration.derive.BlockDeriver``: errors, metric sums, figure rows) before writing
+it, and after ``END_MARKER`` writes the deriver's state to stdout (pickle) for the run to adopt.
+So the run's loop only packs its values; the array math runs on the other core.
+
+Usage: ``python -m orchestration.recorders._csv_writer PATH NCOLS [METRICS_JSON] [--derive PARAMETERS]``
+with the header already in PATH.
 """
 
 from __future__ import annotations
@@ -74,6 +80,13 @@ def _mark_killed(metrics_path: str, rows: int) -> None:
 
 
 def main(argv: list[str]) -> int:
+    deriver = None
+    if "--derive" in argv:
+        at = argv.index("--derive")
+        from orchestration.derive import BlockDeriver, DeriveParameters   # numpy: only in this mode
+
+        deriver = BlockDeriver(DeriveParameters.from_json(argv[at + 1]))
+        argv = argv[:at] + argv[at + 2:]
     path, ncols = argv[0], int(argv[1])
     metrics_path = argv[2] if len(argv) > 2 else None
     row_bytes = 8 * ncols
@@ -90,11 +103,24 @@ def main(argv: list[str]) -> int:
             pending = data[whole:]
             if not whole:
                 continue
-            out.write(format_rows(memoryview(data)[:whole], ncols))
+            block = memoryview(data)[:whole]
+            if deriver is not None:
+                import numpy as np
+
+                block = deriver.derive(np.frombuffer(block, dtype="<f8").reshape(-1, ncols))
+                out.write(format_rows(block, deriver.ncols))
+            else:
+                out.write(format_rows(block, ncols))
             out.flush()
             rows += whole // row_bytes
-    if pending != END_MARKER and metrics_path is not None:
-        _mark_killed(metrics_path, rows)
+    if pending != END_MARKER:
+        if metrics_path is not None:
+            _mark_killed(metrics_path, rows)
+    elif deriver is not None:
+        import pickle
+
+        sys.stdout.buffer.write(pickle.dumps(deriver.result(), protocol=pickle.HIGHEST_PROTOCOL))
+        sys.stdout.buffer.flush()
     return 0
 
 

@@ -12,8 +12,12 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ._csv_writer import END_MARKER, format_rows
+
+if TYPE_CHECKING:
+    from orchestration.derive import DeriveParameters
 
 __all__ = ["TimeseriesCsv", "QUEUED_BLOCKS", "PIPE_BYTES"]
 
@@ -31,7 +35,8 @@ class TimeseriesCsv:
     """
 
     def __init__(self, path: str | Path, columns: tuple[str, ...], *, block_rows: int = 200,
-                 background: bool = True, metrics_path: str | Path | None = None) -> None:
+                 background: bool = True, metrics_path: str | Path | None = None,
+                 derive: "DeriveParameters | None" = None) -> None:
         self.path = Path(path)
         self.columns = columns
         self.rows = 0
@@ -46,11 +51,18 @@ class TimeseriesCsv:
         self._queue: queue.Queue | None = None
         self._pump: threading.Thread | None = None
         self._pump_error: BaseException | None = None
+        self.derive = derive
+        if derive is not None and not background:
+            raise ValueError("derive: the rows are derived in the writer process, which needs background=True")
         if background:
-            command = [sys.executable, "-m", "orchestration.recorders._csv_writer", str(self.path), str(len(columns))]
+            command = [sys.executable, "-m", "orchestration.recorders._csv_writer", str(self.path),
+                       str(derive.raw_width if derive is not None else len(columns))]
             if metrics_path is not None:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
-            self._proc = subprocess.Popen(command, stdin=subprocess.PIPE)
+            if derive is not None:
+                command += ["--derive", derive.to_json()]
+            self._proc = subprocess.Popen(command, stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE if derive is not None else None)
             _widen_pipe(self._proc.stdin.fileno())
             self._queue = queue.Queue(maxsize=QUEUED_BLOCKS)
             self._pump = threading.Thread(target=self._feed_writer, name=f"csv-pump-{self._proc.pid}", daemon=True)
@@ -94,6 +106,16 @@ class TimeseriesCsv:
         if self._pending == self._block_rows:
             self.flush()
 
+    def write_raw(self, data) -> None:
+        """Hand over a block of raw step values to derive (``derive`` mode): whole raw rows, bytes-like.
+
+        The data is handed on as it is: the caller must not change it afterwards.
+        """
+        if self._closed or not len(data):
+            return
+        self._send(data)
+        self.rows += len(data) // (8 * self.derive.raw_width)
+
     def write_block(self, rows) -> None:
         """Write whole rows at once: a C-contiguous float64 array of shape (n, len(columns)).
 
@@ -113,8 +135,13 @@ class TimeseriesCsv:
         self.rows += self._pending
         self._pending = 0
 
-    def close(self) -> None:
+    def close(self) -> dict | None:
         """Flush and wait until every row is on disk.
+
+        Returns
+        -------
+        dict or None
+            In ``derive`` mode, the writer's deriver state (``BlockDeriver.result``); else None.
 
         Raises
         ------
@@ -122,23 +149,31 @@ class TimeseriesCsv:
             If the writer process died or failed (its rows so far are on disk).
         """
         if self._closed:
-            return
+            return None
         self.flush()
         self._closed = True
-        if self._proc is not None:
-            self._queue.put(None)
-            self._pump.join()
-            try:
-                if self._pump_error is None:
-                    self._proc.stdin.write(END_MARKER)
-                self._proc.stdin.close()
-            except OSError as exc:
-                self._pump_error = self._pump_error or exc
-            if self._proc.wait() != 0 or self._pump_error is not None:
-                raise OSError(f"CSV writer for {self.path} failed (exit status {self._proc.returncode}"
-                              + (f", {self._pump_error}" if self._pump_error else "") + ")")
-        else:
+        if self._proc is None:
             self._file.close()
+            return None
+        self._queue.put(None)
+        self._pump.join()
+        try:
+            if self._pump_error is None:
+                self._proc.stdin.write(END_MARKER)
+            self._proc.stdin.close()
+        except OSError as exc:
+            self._pump_error = self._pump_error or exc
+        # the writer's own child: its pickle is trusted like its rows
+        result = self._proc.stdout.read() if self._proc.stdout is not None else None
+        if self._proc.wait() != 0 or self._pump_error is not None or (self.derive is not None and not result):
+            raise OSError(f"CSV writer for {self.path} failed (exit status {self._proc.returncode}"
+                          + (f", {self._pump_error}" if self._pump_error else "")
+                          + (", no derived state returned" if self.derive is not None and not result else "") + ")")
+        if self.derive is None:
+            return None
+        import pickle
+
+        return pickle.loads(result)
 
     def __enter__(self) -> "TimeseriesCsv":
         return self

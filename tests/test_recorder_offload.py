@@ -1,0 +1,113 @@
+"""Blocks derived in the CSV writer's process give the numbers derived in the run's own, and a
+writer that dies mid-run ends the run with a clear status and keeps its rows."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestration.links import InprocLink
+from orchestration.master import Recorder, run_scenario
+from orchestration.observers import read_timeseries
+from orchestration.scenario import load_scenario
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+#: the keys of metrics.json that describe when and how fast, not what
+_CLOCK_KEYS = ("timing", "started", "finished")
+
+
+def _numbers(metrics: dict) -> dict:
+    return {key: value for key, value in metrics.items() if key not in _CLOCK_KEYS}
+
+
+def _csv_without_rtt(path: Path) -> dict:
+    columns = read_timeseries(path)
+    columns.pop("rtt_us")   # a measured round trip, different every run
+    return columns
+
+
+@pytest.mark.parametrize("scenario_name,overrides", [
+    ("paper_c2.toml", {"simulation.duration": 2.5}),                   # HC: L2 sums too
+    ("circle_disturbance_step.toml", {"simulation.duration": 2.5}),
+    ("paper_c1.toml", {"simulation.duration": 1.234, "controller.kind": "fc"}),   # a partial last block
+])
+def test_deriving_in_the_writer_process_gives_the_numbers_derived_here(tmp_path, scenario_name, overrides):
+    scenario = load_scenario(SCENARIOS / scenario_name, overrides)
+    offloaded = run_scenario(scenario, tmp_path / "offloaded", InprocLink(), keep_series=False)
+    here = run_scenario(scenario, tmp_path / "here", InprocLink(), keep_series=True)
+    bare = run_scenario(scenario, None, InprocLink(), keep_series=False)
+    assert offloaded.status == here.status == bare.status == "ok"
+    assert _numbers(offloaded.metrics) == _numbers(here.metrics)
+    assert {k: v for k, v in _numbers(bare.metrics).items() if k != "service"} == \
+        {k: v for k, v in _numbers(here.metrics).items() if k != "service"}
+    assert offloaded.metrics["steps"] == scenario.n_steps
+    rtt = offloaded.columns.index("rtt_us")
+    figure_rows = [[row[:rtt] + row[rtt + 1:] for row in result.figure_rows] for result in (offloaded, here)]
+    assert figure_rows[0] and np.array_equal(*figure_rows, equal_nan=True)
+    a, b = _csv_without_rtt(tmp_path / "offloaded" / "timeseries.csv"), _csv_without_rtt(tmp_path / "here" / "timeseries.csv")
+    assert list(a) == list(b)
+    for name in a:
+        assert np.array_equal(a[name], b[name], equal_nan=True), name
+    on_disk = json.loads((tmp_path / "offloaded" / "metrics.json").read_text())
+    assert on_disk["iae"] == here.metrics["iae"] and on_disk["status"] == "ok"
+
+
+def test_a_run_that_keeps_its_series_or_writes_nothing_derives_here(tmp_path):
+    scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 0.1})
+    assert Recorder(scenario, None, realtime=False)._derive_here
+    keeping = Recorder(scenario, tmp_path / "a", realtime=False, keep_series=True) \
+        if (tmp_path / "a").mkdir() is None else None
+    assert keeping._derive_here and keeping.csv.derive is None
+    keeping.close()
+    (tmp_path / "b").mkdir()
+    streaming = Recorder(scenario, tmp_path / "b", realtime=False)
+    assert not streaming._derive_here and streaming.csv.derive is not None
+    streaming.close()
+
+
+def _writer_children() -> list[int]:
+    """Pids of this process's CSV writer children."""
+    pids = []
+    for task in os.listdir(f"/proc/{os.getpid()}/task"):
+        with open(f"/proc/{os.getpid()}/task/{task}/children", encoding="ascii") as children:
+            for pid in children.read().split():
+                try:
+                    with open(f"/proc/{pid}/cmdline", "rb") as cmdline:
+                        if b"_csv_writer" in cmdline.read():
+                            pids.append(int(pid))
+                except FileNotFoundError:
+                    pass
+    return pids
+
+
+def test_a_writer_that_dies_mid_run_ends_the_run_with_its_rows_on_disk(tmp_path):
+    scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 6.0})
+    killed = []
+
+    def kill_the_writer(k: int) -> None:
+        if k >= 3000 and not killed:
+            # once it has written some rows (it starts slower than the loop runs)
+            csv_path = tmp_path / "timeseries.csv"
+            deadline = time.monotonic() + 30.0
+            while csv_path.read_bytes().count(b"\n") < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            killed.extend(_writer_children())
+            for pid in killed:
+                os.kill(pid, signal.SIGKILL)
+
+    result = run_scenario(scenario, tmp_path, InprocLink(), progress=kill_the_writer)
+    assert killed, "no CSV writer child found to kill"
+    assert result.status == "error"
+    assert "CSV writer" in result.metrics["message"] and str(tmp_path / "timeseries.csv") in result.metrics["message"]
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk["status"] == "error" and on_disk["message"] == result.metrics["message"]
+    rows = read_timeseries(tmp_path / "timeseries.csv")["time"]
+    assert 0 < len(rows) < scenario.n_steps
+    assert np.array_equal(rows, np.arange(len(rows)) * scenario.step)   # whole rows, in order
