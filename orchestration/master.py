@@ -35,6 +35,11 @@ __all__ = ["RunResult", "Recorder", "run_scenario", "lockstep_loop", "realtime_l
            "RunStopped", "STATUS_EXIT_CODES"]
 
 LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
+#: A lockstep run of at least this many steps has its blocks derived by the CSV writer process
+#: (a real-time run always): the loop saves ~1.2 µs a step, the writer starts ~0.15 s later
+#: (numpy) and derives and formats ~3.8 µs a row, so the whole run ends sooner from ~20,000
+#: steps on (measured 2026-12-16: 5 s runs 40k -> 22k steps/s, 20 s runs even).
+WRITER_DERIVES_FROM_STEPS = 20_000
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
 STATUS_EXIT_CODES = {"ok": 0, "controller_lost": 3, "controller_timeout": 3, "controller_stale": 3}
@@ -75,10 +80,10 @@ class Recorder:
     diagnostics) into a preallocated block; every ``block_rows`` steps the block is derived at
     once (``orchestration.derive.BlockDeriver``: reference state, errors, metric sums, L2
     integrals; bit-identical to the per-step formulas) and streamed to the CSV, the figure
-    buffer and, with ``keep_series``, the run's in-memory series. A run that writes a CSV and
-    keeps no series hands its raw blocks to the CSV writer process, which derives them on the
-    other core and returns the sums and figure rows at :meth:`close`; otherwise they are derived
-    here.
+    buffer and, with ``keep_series``, the run's in-memory series. A run that writes a CSV, keeps
+    no series and is long (``WRITER_DERIVES_FROM_STEPS``) or real time hands its raw blocks to
+    the CSV writer process, which derives them on the other core and returns the sums and
+    figure rows at :meth:`close`; otherwise they are derived here.
 
     Parameters
     ----------
@@ -107,8 +112,10 @@ class Recorder:
         self.deriver = BlockDeriver(parameters)
         self.timing = TimingStats()
         self.columns = parameters.columns
-        # derived in the writer process when nothing here needs the rows as the run goes
-        self._derive_here = out_dir is None or keep_series
+        # derived in the writer process when nothing here needs the rows as the run goes, and
+        # the run is long enough to pay for the writer's slower start (numpy, ~0.15 s)
+        self._derive_here = (out_dir is None or keep_series
+                             or not (realtime or scenario.n_steps >= WRITER_DERIVES_FROM_STEPS))
         # out_dir None: metrics only (campaigns), nothing written
         self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json",
                                  derive=None if self._derive_here else parameters) \

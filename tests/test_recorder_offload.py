@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from orchestration.links import InprocLink
+from orchestration import master
 from orchestration.master import Recorder, run_scenario
 from orchestration.observers import read_timeseries
 from orchestration.scenario import load_scenario
@@ -33,12 +34,19 @@ def _csv_without_rtt(path: Path) -> dict:
     return columns
 
 
+@pytest.fixture
+def writer_derives_short_runs(monkeypatch):
+    """Short runs derived in the writer process too (normally from WRITER_DERIVES_FROM_STEPS on)."""
+    monkeypatch.setattr(master, "WRITER_DERIVES_FROM_STEPS", 1)
+
+
 @pytest.mark.parametrize("scenario_name,overrides", [
     ("paper_c2.toml", {"simulation.duration": 2.5}),                   # HC: L2 sums too
     ("circle_disturbance_step.toml", {"simulation.duration": 2.5}),
     ("paper_c1.toml", {"simulation.duration": 1.234, "controller.kind": "fc"}),   # a partial last block
 ])
-def test_deriving_in_the_writer_process_gives_the_numbers_derived_here(tmp_path, scenario_name, overrides):
+def test_deriving_in_the_writer_process_gives_the_numbers_derived_here(tmp_path, scenario_name, overrides,
+                                                                       writer_derives_short_runs):
     scenario = load_scenario(SCENARIOS / scenario_name, overrides)
     offloaded = run_scenario(scenario, tmp_path / "offloaded", InprocLink(), keep_series=False)
     here = run_scenario(scenario, tmp_path / "here", InprocLink(), keep_series=True)
@@ -59,17 +67,21 @@ def test_deriving_in_the_writer_process_gives_the_numbers_derived_here(tmp_path,
     assert on_disk["iae"] == here.metrics["iae"] and on_disk["status"] == "ok"
 
 
-def test_a_run_that_keeps_its_series_or_writes_nothing_derives_here(tmp_path):
-    scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 0.1})
-    assert Recorder(scenario, None, realtime=False)._derive_here
-    keeping = Recorder(scenario, tmp_path / "a", realtime=False, keep_series=True) \
-        if (tmp_path / "a").mkdir() is None else None
-    assert keeping._derive_here and keeping.csv.derive is None
-    keeping.close()
-    (tmp_path / "b").mkdir()
-    streaming = Recorder(scenario, tmp_path / "b", realtime=False)
-    assert not streaming._derive_here and streaming.csv.derive is not None
-    streaming.close()
+@pytest.mark.parametrize("out,keep_series,mode,duration,in_writer", [
+    ("csv", False, "lockstep", 20.0, True),     # long: the writer derives
+    ("csv", False, "lockstep", 19.999, False),  # short: the writer's start-up would cost more
+    ("csv", False, "realtime", 0.1, True),      # real time: always the writer
+    ("csv", True, "lockstep", 20.0, False),     # the series is kept here
+    (None, False, "lockstep", 20.0, False),     # no CSV, no writer
+])
+def test_where_the_blocks_are_derived(tmp_path, out, keep_series, mode, duration, in_writer):
+    scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": duration, "simulation.mode": mode})
+    recorder = Recorder(scenario, tmp_path if out else None, realtime=mode == "realtime", keep_series=keep_series)
+    try:
+        assert recorder._derive_here is not in_writer
+        assert (getattr(recorder.csv, "derive", None) is not None) is in_writer
+    finally:
+        recorder.close()
 
 
 def _writer_children() -> list[int]:
@@ -87,7 +99,7 @@ def _writer_children() -> list[int]:
     return pids
 
 
-def test_a_writer_that_dies_mid_run_ends_the_run_with_its_rows_on_disk(tmp_path):
+def test_a_writer_that_dies_mid_run_ends_the_run_with_its_rows_on_disk(tmp_path, writer_derives_short_runs):
     scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 6.0})
     killed = []
 

@@ -23,7 +23,6 @@ import keyword
 import sys
 import threading
 from collections.abc import Collection, Mapping, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +82,9 @@ def _is_dotted_name(text: str) -> bool:
     return bool(text) and all(part.isidentifier() and not keyword.iskeyword(part) for part in text.split("."))
 
 
-def _entry_points() -> dict[str, metadata.EntryPoint]:
+def _entry_points() -> dict[str, "metadata.EntryPoint"]:
+    from importlib import metadata   # here: 30 ms of imports that only a user law's lookup needs
+
     return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
 
 
@@ -109,7 +110,7 @@ def _import_module(kind: str, module: str, search_path: Sequence[Path]) -> Any:
                 sys.path.remove(folder)
 
 
-def _load_entry_point(kind: str, entry_point: metadata.EntryPoint) -> Any:
+def _load_entry_point(kind: str, entry_point: "metadata.EntryPoint") -> Any:
     try:
         return entry_point.load()
     except Exception as exc:

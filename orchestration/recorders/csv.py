@@ -6,6 +6,7 @@ run's process feeds it, so the run's loop never waits for the disk or the format
 
 from __future__ import annotations
 
+import os
 import queue
 import struct
 import subprocess
@@ -61,8 +62,11 @@ class TimeseriesCsv:
                 command.append(str(metrics_path))   # the writer marks it if this process dies
             if derive is not None:
                 command += ["--derive", derive.to_json()]
+            # one BLAS thread: the writer's array math is element-wise, and idle BLAS threads
+            # spinning on the run's core would cost the loop more than they ever give
+            env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"} if derive is not None else None
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE if derive is not None else None)
+                                          stdout=subprocess.PIPE if derive is not None else None, env=env)
             _widen_pipe(self._proc.stdin.fileno())
             self._queue = queue.Queue(maxsize=QUEUED_BLOCKS)
             self._pump = threading.Thread(target=self._feed_writer, name=f"csv-pump-{self._proc.pid}", daemon=True)
