@@ -162,7 +162,9 @@ class Recorder:
         n = self._pending
         if n == 0:
             return
-        block = bytes(memoryview(self._block)[:n * self._raw_size])   # a copy: _block is reused
+        block = memoryview(self._block)[:n * self._raw_size]
+        if not self._derive_here:
+            block = bytes(block)   # a copy for the writer: _block is reused
         raw = np.frombuffer(block).reshape(n, self._width)
         rtt = raw[:, RAW_RTT]
         if not np.isnan(rtt).all():
