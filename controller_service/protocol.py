@@ -5,31 +5,43 @@ it, not the other way round). Two planes:
 
 * **Control plane**: JSON documents over a Zenoh queryable at ``{prefix}/{service}/control``
   (open, close, list, health), low rate.
-* **Data plane**: fixed-layout little-endian binary records on per-session keys
-  ``{prefix}/{service}/session/{sid}/{meas|cmd|err}``; the session id is random (128 bits)
-  and part of every data key, so a session's keys cannot be guessed.
+* **Data plane**: fixed-layout little-endian binary records on the keys of the session's
+  *slot*, ``{prefix}/{service}/slot/{n}/{meas|cmd|err}`` (a small integer reused once free, so
+  Zenoh's per-key state stays bounded), each sealed with AES-256-GCM under a key derived from
+  the session id (128 random bits, a capability handed only to the client that opened the
+  session): a client without the id reads only ciphertext and cannot forge a record.
+  :class:`SessionCipher` is the one implementation of the sealing, for the service and the client.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import re
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
+
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 __all__ = [
     "PROTOCOL_VERSION", "KEY_PREFIX", "MEASUREMENT", "COMMAND", "FLAG_RESET",
     "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
     "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
-    "ERROR_CODES", "session_tag", "KNOWN_FLAGS", "SEQ_MODULUS", "seq_follows", "CLIENT_ID_CHARS",
+    "ERROR_CODES", "session_tag", "KNOWN_FLAGS", "SEQ_MODULUS", "seq_follows",
     "SERVICE_ID_CHARS", "is_service_id", "NO_SERVICE_CAUSES", "no_service_message",
+    "NONCE_SIZE", "TAG_SIZE", "SEAL_OVERHEAD", "KEY_INFO", "SealError", "session_key", "SessionCipher",
+    "parse_slot",
 ]
 
-#: Version 2 (2026-12-16): the rules on k, seq and flags, the client liveliness token and the
-#: idle timeout; a version-1 open is refused with ``bad_version`` (docs/protocol.md §1).
-PROTOCOL_VERSION = 2
+#: Version 3 (2026-12-16): slot keys, the client token on the slot, sealed records; a version-1
+#: or -2 open is refused with ``bad_version`` (docs/protocol.md §1).
+PROTOCOL_VERSION = 3
 KEY_PREFIX = "wmr/ctl"
 
 #: Characters of a service id: it is one chunk of every key expression, so no '/', '*', '$'.
@@ -54,9 +66,6 @@ KNOWN_FLAGS = FLAG_RESET
 #: 0 < (b − a) mod 2³² < 2³¹.
 SEQ_MODULUS = 1 << 32
 _SEQ_HALF = 1 << 31
-
-#: Characters of a client id (the last chunk of the client's liveliness token key).
-CLIENT_ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
 
 N_DIAGNOSTICS = 10
 
@@ -88,7 +97,6 @@ ERROR_CODES = {
     "law_error": "the control law raised while stepping",
     "bad_flags": "a measurement sets a flag bit this version does not define",
     "bad_k": "a measurement's step index k breaks the k rules",
-    "bad_seq": "a measurement's seq does not follow the session's previous seq",
 }
 
 
@@ -215,18 +223,35 @@ class ServiceKeys:
     def alive(self) -> str:
         return f"{self.prefix}/{self.service_id}/alive"
 
-    def client(self, client_id: str) -> str:
-        """Key of the liveliness token a client declares before it opens sessions."""
-        return f"{self.prefix}/{self.service_id}/client/{client_id}"
+    @property
+    def slots_meas(self) -> str:
+        """Wildcard over every slot's meas key (the service's catch-all for free slots)."""
+        return f"{self.prefix}/{self.service_id}/slot/*/meas"
 
     @property
-    def clients(self) -> str:
-        """Wildcard over every client token of this service (what the service watches)."""
-        return f"{self.prefix}/{self.service_id}/client/*"
+    def slot_clients(self) -> str:
+        """Wildcard over every slot's client token (what the service watches)."""
+        return f"{self.prefix}/{self.service_id}/slot/*/client"
 
-    def session(self, sid: str) -> "SessionKeys":
-        base = f"{self.prefix}/{self.service_id}/session/{sid}"
-        return SessionKeys(meas=f"{base}/meas", cmd=f"{base}/cmd", err=f"{base}/err")
+    def slot(self, n: int) -> "SessionKeys":
+        """The keys of slot ``n``: the three data keys and the client's liveliness token."""
+        base = f"{self.prefix}/{self.service_id}/slot/{n}"
+        return SessionKeys(meas=f"{base}/meas", cmd=f"{base}/cmd", err=f"{base}/err", client=f"{base}/client")
+
+    def slot_of(self, key: str, leaf: str) -> int | None:
+        """The slot a key ``{prefix}/{id}/slot/{n}/{leaf}`` names, or None for any other key."""
+        head = f"{self.prefix}/{self.service_id}/slot/"
+        if not (key.startswith(head) and key.endswith("/" + leaf)):
+            return None
+        return parse_slot(key[len(head):-len(leaf) - 1])
+
+
+_SLOT_CHUNK = re.compile(r"0|[1-9][0-9]{0,8}")
+
+
+def parse_slot(chunk: str) -> int | None:
+    """A slot number from its key chunk: canonical decimal only (``"07"``, ``"*"`` name no slot)."""
+    return int(chunk) if _SLOT_CHUNK.fullmatch(chunk) else None
 
 
 def session_tag(sid: str) -> str:
@@ -239,11 +264,88 @@ def session_tag(sid: str) -> str:
 
 
 class SessionKeys(NamedTuple):
-    """Data-plane keys of one session."""
+    """Keys of one session's slot: the data keys and the client's liveliness token."""
 
     meas: str
     cmd: str
     err: str
+    client: str
+
+
+# -- sealing (docs/protocol.md §5.4) ---------------------------------------------------------------
+
+NONCE_SIZE = 12
+TAG_SIZE = 16
+#: Bytes a sealed record adds to its plaintext: the nonce in front, the GCM tag behind.
+SEAL_OVERHEAD = NONCE_SIZE + TAG_SIZE
+#: HKDF-SHA256 ``info`` of the session key (no salt; the input key material is the id's 16 bytes).
+KEY_INFO = b"wmr-ctl-v3 session key"
+
+
+class SealError(ValueError):
+    """A record that does not open with the session's key (forged, another session's, or plain)."""
+
+
+def session_key(sid: str) -> bytes:
+    """The 32-byte AES-256-GCM key of session ``sid``: HKDF-SHA256(ikm=bytes.fromhex(sid), salt=none, info=KEY_INFO).
+
+    Raises
+    ------
+    ValueError
+        If ``sid`` is not 32 hex digits.
+    """
+    ikm = bytes.fromhex(sid)
+    if len(ikm) != 16:
+        raise ValueError(f"a session id is 32 hex digits, got {len(sid)} characters")
+    return HKDF(algorithm=hashes.SHA256(), length=32, salt=None, info=KEY_INFO).derive(ikm)
+
+
+class SessionCipher:
+    """Seals and opens one session's records: ``nonce(12) || AES-256-GCM(key, nonce, plaintext, aad)``.
+
+    The associated data is the UTF-8 key expression the record travels on, so a record cannot
+    be moved to another direction (a command replayed as a measurement), slot or service.
+
+    Parameters
+    ----------
+    sid : str
+        The session id (32 hex digits); the key is :func:`session_key` of it.
+    keys : SessionKeys
+        The session's keys, whose meas, cmd and err names are the associated data.
+
+    Notes
+    -----
+    One AESGCM object per session; each seal draws a fresh random 96-bit nonce (``os.urandom``),
+    so no state is shared between the two ends or between retransmissions. With random nonces
+    a key MUST NOT seal more than 2³² records (docs/protocol.md §5.4).
+    """
+
+    def __init__(self, sid: str, keys: SessionKeys) -> None:
+        self._aead = AESGCM(session_key(sid))
+        self._aad = {"meas": keys.meas.encode(), "cmd": keys.cmd.encode(), "err": keys.err.encode()}
+
+    def sealer(self, direction: str) -> Callable[[bytes], bytes]:
+        """A function sealing plaintexts for ``direction`` (``meas``, ``cmd`` or ``err``)."""
+        encrypt, aad, urandom = self._aead.encrypt, self._aad[direction], os.urandom
+
+        def seal(plaintext: bytes) -> bytes:
+            nonce = urandom(NONCE_SIZE)
+            return nonce + encrypt(nonce, plaintext, aad)
+        return seal
+
+    def opener(self, direction: str) -> Callable[[bytes], bytes]:
+        """A function opening records of ``direction``; it raises :class:`SealError` for any record
+        this session's key did not seal for that key."""
+        decrypt, aad = self._aead.decrypt, self._aad[direction]
+
+        def open_(record: bytes) -> bytes:
+            if len(record) < SEAL_OVERHEAD:
+                raise SealError(f"a sealed record is at least {SEAL_OVERHEAD} bytes, got {len(record)}")
+            try:
+                return decrypt(record[:NONCE_SIZE], record[NONCE_SIZE:], aad)
+            except InvalidTag:
+                raise SealError("the record does not open with this session's key") from None
+        return open_
 
 
 #: What :func:`no_service_message` lists as likely causes.

@@ -3,12 +3,13 @@
 ``wmr-controller`` (or ``python -m controller_service``) opens a Zenoh session, declares
 
 * a liveliness token on ``{prefix}/{id}/alive`` (clients watch it to notice a dead service),
-* a liveliness subscriber on ``{prefix}/{id}/client/*``: a session ends when the token of the
-  client that opened it vanishes, or after :data:`DEFAULT_IDLE_TIMEOUT` s without a record,
+* one liveliness subscriber on ``{prefix}/{id}/slot/*/client``: a session ends when the token
+  its client declared on its slot vanishes, or after :data:`DEFAULT_IDLE_TIMEOUT` s without a
+  fresh sealed record; a slot is not given to a new session while a token is on it,
 * a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, close, list, health),
-* per open session, a subscriber on that session's meas key (:meth:`ControlSession.start`),
-* a catch-all subscriber on ``{prefix}/{id}/session/*/meas`` into a ring buffer, scanned every
-  :data:`UNKNOWN_SCAN_PERIOD` s, that answers measurements for sessions that are not open,
+* per open session, a subscriber on its slot's meas key (:meth:`ControlSession.start`),
+* a catch-all subscriber on ``{prefix}/{id}/slot/*/meas`` into a ring buffer, scanned every
+  :data:`UNKNOWN_SCAN_PERIOD` s, that answers measurements on slots with no open session,
 
 and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every document and byte.
 """
@@ -20,7 +21,6 @@ import json
 import logging
 import math
 import os
-import re
 import secrets
 import signal
 import sys
@@ -32,11 +32,10 @@ from typing import Any
 import zenoh
 
 from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
-from .protocol import (CLIENT_ID_CHARS, KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id,
-                       session_tag)
+from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id, session_tag
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
-                      RealtimeSession, build_law, peek_seq)
+                      RealtimeSession, build_law)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
 __all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_SCAN_PERIOD",
@@ -44,13 +43,12 @@ __all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_
 
 log = logging.getLogger("controller_service")
 
-_PLAIN_CHUNK = re.compile(r"[^/*$?#]+")   # one key-expression chunk without wildcards
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
 
 #: How often (s) the catch-all ring is scanned for measurements to sessions that are not open.
 UNKNOWN_SCAN_PERIOD = 0.01
-#: A session closed this recently (s) is not "unknown" yet: the ring still holds measurements
-#: it handled before it closed. Measurements sent to it after close() in this window go unanswered.
+#: A slot freed this recently (s) is neither answered nor given to a new session: the ring still
+#: holds measurements its session handled before it closed, and its client may still be sending.
 CLOSED_GRACE = 0.5
 #: Capacity of the catch-all ring: ~0.5 s of 8 sessions at full lockstep speed. A ring drops the
 #: oldest sample when full (a FIFO would block the Zenoh thread feeding it).
@@ -60,11 +58,9 @@ UNKNOWN_RING = 16384
 DEFAULT_IDLE_TIMEOUT = 5.0
 #: How often (s) sessions are checked against the idle timeout (by the scanner thread).
 IDLE_SCAN_PERIOD = 0.1
-#: How long (s) open waits for a client token it has not seen yet (declared just before the open).
-CLIENT_TOKEN_WAIT = 1.0
 #: The fields each control-plane request may carry; any other is refused (bad_field).
 REQUEST_FIELDS = {
-    "open": frozenset({"op", "version", "client", "controller", "robot", "h", "timing", "period"}),
+    "open": frozenset({"op", "version", "controller", "robot", "h", "timing", "period"}),
     "close": frozenset({"op", "session"}),
     "list": frozenset({"op"}),
     "health": frozenset({"op"}),
@@ -108,27 +104,30 @@ class ControllerService:
         self.service_id = service_id
         self.keys = ServiceKeys(service_id, prefix)
         self._sessions: dict[str, ControlSession] = {}
+        # The slot pool (docs/protocol.md §2): a slot is busy while a session is open on it, while
+        # a client token is on it, and for CLOSED_GRACE s after its session closed; a new session
+        # takes the lowest slot that is none of these, so the keys Zenoh sees stay a bounded set.
+        self._slots: dict[int, ControlSession | None] = {}   # None: reserved by an open under way
+        self._slot_tokens: set[int] = set()
+        self._slot_freed: dict[int, float] = {}   # slot -> time.monotonic() its session closed
+        self._slot_count = 0   # slots ever handed out (0 .. _slot_count - 1)
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._closed = False
         self._unknown_log = ErrorLogLimiter()
-        self._meas_prefix_len = len(f"{prefix}/{service_id}/session/")
-        self._recently_closed: dict[str, float] = {}   # sid -> time.monotonic() of its close
-        self._alive_clients: set[str] = set()   # client ids whose liveliness token is declared
         #: set by main(): the --rt-priority/--cpu privileges the service asked for
         self.privileges: RealtimePrivileges | None = None
         # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
         # every UNKNOWN_SCAN_PERIOD. Routing the data plane itself through this wildcard with a
         # Python callback (as before) cost 0.08-0.15 of the lockstep/ping-pong ratio;
         # docs/protocol.md §9.
-        self._catch_all = session.declare_subscriber(f"{prefix}/{service_id}/session/*/meas",
-                                                     zenoh.handlers.RingChannel(UNKNOWN_RING))
+        self._catch_all = session.declare_subscriber(self.keys.slots_meas, zenoh.handlers.RingChannel(UNKNOWN_RING))
         self._stop_scan = threading.Event()
         self._scanner = threading.Thread(target=self._scan_loop, name="unknown-session-scan", daemon=True)
         self._scanner.start()
         # history: tokens declared before the service started count too
-        self._client_tokens = session.liveliness().declare_subscriber(self.keys.clients, self._on_client_token,
-                                                                      history=True)
+        self._client_tokens = session.liveliness().declare_subscriber(self.keys.slot_clients,
+                                                                      self._on_client_token, history=True)
         self._queryable = session.declare_queryable(self.keys.control, self._on_query)
         self._token = session.liveliness().declare_token(self.keys.alive)
 
@@ -151,72 +150,82 @@ class ControllerService:
         with self._lock:
             idle = [s for s in self._sessions.values() if s.idle_s() > timeout]
             for control_session in idle:
-                del self._sessions[control_session.sid]
+                self._forget(control_session)
         for control_session in idle:
             self._close_session(control_session, "idle")
         return len(idle)
 
     def _on_client_token(self, sample: zenoh.Sample) -> None:
-        client = str(sample.key_expr).rpartition("/")[2]
+        slot = self.keys.slot_of(str(sample.key_expr), "client")
+        if slot is None:
+            return
         if sample.kind != zenoh.SampleKind.DELETE:
             with self._lock:
-                self._alive_clients.add(client)
+                self._slot_tokens.add(slot)
             return
+        # Zenoh sends DELETE only when the last token on the key is gone (measured with 1.10.2),
+        # so the session ends when no token is left on its slot.
         with self._lock:
-            self._alive_clients.discard(client)
-            gone = [s for s in self._sessions.values() if s.client == client]
-            for control_session in gone:
-                del self._sessions[control_session.sid]
-        for control_session in gone:
+            self._slot_tokens.discard(slot)
+            control_session = self._slots.get(slot)
+            if control_session is not None:
+                self._forget(control_session)
+        if control_session is not None:
             self._close_session(control_session, "client_gone")
 
-    def _client_alive(self, client: str) -> bool:
-        """Whether the token of ``client`` is declared: seen by the subscriber, or found by a get."""
-        if client in self._alive_clients:
-            return True
-        # declared just before the open: its declaration may still be on its way to the subscriber
-        key = self.keys.client(client)
-        if not any(reply.ok is not None for reply in self._zenoh.liveliness().get(key, timeout=CLIENT_TOKEN_WAIT)):
-            return False
-        with self._lock:
-            self._alive_clients.add(client)
-        return True
+    def _forget(self, control_session: ControlSession) -> None:
+        """Drop a session from the tables (with ``self._lock`` held); its slot stays busy if a token is on it."""
+        del self._sessions[control_session.sid]
+        del self._slots[control_session.slot]
+
+    def _take_slot(self, now: float) -> int:
+        """Reserve the lowest free slot (no session, no token, not in its grace); with ``self._lock`` held."""
+        for slot in range(self._slot_count):
+            if slot in self._slots or slot in self._slot_tokens:
+                continue
+            freed = self._slot_freed.get(slot)
+            if freed is not None and now - freed <= CLOSED_GRACE:
+                continue
+            self._slot_freed.pop(slot, None)
+            break
+        else:
+            slot = self._slot_count
+            self._slot_count += 1
+        self._slots[slot] = None
+        return slot
 
     def scan_unknown(self) -> int:
-        """Answer every measurement in the catch-all ring whose session is not open; returns how many.
+        """Answer every measurement in the catch-all ring on a slot with no open session; returns how many.
 
         Called by the scanner thread only (a zenoh channel must not be read by two threads).
         """
-        sessions = self._sessions
-        recently_closed = self._recently_closed
+        slots, freed, slot_of = self._slots, self._slot_freed, self.keys.slot_of
         now = time.monotonic()
-        for sid, closed_at in list(recently_closed.items()):
-            if now - closed_at > CLOSED_GRACE:
-                del recently_closed[sid]
-        prefix_len = self._meas_prefix_len
         try_recv = self._catch_all.try_recv
         answered = 0
         while (sample := try_recv()) is not None:
-            key = str(sample.key_expr)
-            sid = key[prefix_len:-5]   # strip ".../session/" and "/meas"
-            # A put on a wildcard key (.../session/*/meas, .../**) names no session: answering
-            # it would put the error on a wildcard err key, into every client's session.
-            if (sid not in sessions and sid not in recently_closed and _PLAIN_CHUNK.fullmatch(sid)
-                    and key == self.keys.session(sid).meas):
-                self._unknown_session(sid, sample.payload.to_bytes())
-                answered += 1
+            # slot_of is None for a put on a wildcard key (.../slot/*/meas, .../**): answering it
+            # would put the error on a wildcard err key, into every client's session. A slot
+            # never handed out is not answered either: the keys the service puts on stay bounded.
+            slot = slot_of(str(sample.key_expr), "meas")
+            if slot is None or slot >= self._slot_count or slot in slots:
+                continue
+            closed_at = freed.get(slot)
+            if closed_at is not None and now - closed_at <= CLOSED_GRACE:
+                continue
+            self._unknown_session(slot)
+            answered += 1
         return answered
 
-    def _unknown_session(self, sid: str, payload: bytes) -> None:
-        doc: dict[str, Any] = {"code": "unknown_session", "message": f"no open session {session_tag(sid)}…",
-                               "field": "session"}
-        seq = peek_seq(payload)
-        if seq is not None:
-            doc["seq"] = seq
+    def _unknown_session(self, slot: int) -> None:
+        # Plaintext: the service holds no key for a slot without a session. It carries nothing
+        # secret (no seq, no tag), and a client MUST treat it as advisory (docs/protocol.md §5.3).
+        doc = {"code": "unknown_session", "message": f"no open session on slot {slot}", "field": "session"}
         if not self._closed:
-            self._zenoh.put(self.keys.session(sid).err, json.dumps(doc), **_ERR_QOS)
+            self._zenoh.put(self.keys.slot(slot).err, json.dumps(doc), **_ERR_QOS)
         if self._unknown_log.should_log():
-            log.warning("measurement for unknown session %s (error #%d)", session_tag(sid), self._unknown_log.count)
+            log.warning("measurement on slot %d, which has no open session (error #%d)", slot,
+                        self._unknown_log.count)
 
     # -- control plane ------------------------------------------------------------------------
 
@@ -264,8 +273,10 @@ class ControllerService:
     def _open(self, request: dict) -> dict:
         version = request.get("version")
         if version != PROTOCOL_VERSION or isinstance(version, bool):
-            hint = ("; version 1 is no longer served: declare a client liveliness token and send its id "
-                    "as client (docs/protocol.md)") if version == 1 else ""
+            hint = (f"; version {version} is no longer served: version 3 drops client, uses the reply's slot "
+                    "keys, declares the liveliness token on keys.client after the reply, and seals every "
+                    "record with AES-256-GCM under the session id's key (docs/protocol.md §1, §5.4)"
+                    ) if version in (1, 2) else ""
             raise ProtocolError("bad_version", f"got {version!r}, expected {PROTOCOL_VERSION}{hint}", "version")
         self._refuse_unknown_fields("open", request)
         controller = request.get("controller")
@@ -284,33 +295,27 @@ class ControllerService:
             raise ProtocolError("bad_field", f"got {period!r}, expected a period in [0.0001, 1] s", "period")
         kind = controller.get("kind")
         law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3), self.laws)
-        client = request.get("client")
-        if not isinstance(client, str) or not 1 <= len(client) <= 64 or not set(client) <= CLIENT_ID_CHARS:
-            raise ProtocolError("bad_field", f"got {client!r}, expected the id of the client's liveliness token "
-                                "(1-64 of A-Z a-z 0-9 - _)", "client")
-        if not self._client_alive(client):
-            raise ProtocolError("bad_field", f"no liveliness token on {self.keys.client(client)}: declare it "
-                                "before open", "client")
         sid = secrets.token_hex(16)
-        keys = self.keys.session(sid)
-        if timing == "realtime":
-            control_session: ControlSession = RealtimeSession(self._zenoh, sid, keys, law, kind, client=client,
-                                                              period=float(period))
-        else:
-            control_session = LockstepSession(self._zenoh, sid, keys, law, kind, client=client)
         with self._lock:
-            # the token may have vanished since the check: then the session must not outlive it
-            registered = client in self._alive_clients
-            if registered:
-                self._sessions[sid] = control_session
-        if not registered:
-            control_session.close()
-            raise ProtocolError("bad_field", f"the liveliness token on {self.keys.client(client)} vanished "
-                                "during open", "client")
+            slot = self._take_slot(time.monotonic())   # reserved (None) until the session is registered
+        keys = self.keys.slot(slot)
+        try:
+            if timing == "realtime":
+                control_session: ControlSession = RealtimeSession(self._zenoh, sid, slot, keys, law, kind,
+                                                                  period=float(period))
+            else:
+                control_session = LockstepSession(self._zenoh, sid, slot, keys, law, kind)
+        except BaseException:
+            with self._lock:
+                del self._slots[slot]
+            raise
+        with self._lock:
+            self._sessions[sid] = control_session
+            self._slots[slot] = control_session
         control_session.start()   # before the reply: the client publishes once it has the keys
-        log.info("session opened session=%s kind=%s timing=%s%s open_sessions=%d", control_session.tag, kind,
-                 timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
-        reply = {"ok": True, "session": sid, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+        log.info("session opened session=%s slot=%d kind=%s timing=%s%s open_sessions=%d", control_session.tag,
+                 slot, kind, timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
+        reply = {"ok": True, "session": sid, "slot": slot, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
         if timing == "realtime":   # what the session's tick thread actually got (docs/realtime.md)
             reply["realtime"] = self.realtime_report(getattr(control_session, "tick_thread_id", None))
         return reply
@@ -327,7 +332,9 @@ class ControllerService:
     def _close(self, request: dict) -> dict:
         sid = request.get("session")
         with self._lock:
-            control_session = self._sessions.pop(sid, None) if isinstance(sid, str) else None
+            control_session = self._sessions.get(sid) if isinstance(sid, str) else None
+            if control_session is not None:
+                self._forget(control_session)
         if control_session is None:
             # the tag only: replies end up in logs, and a full id is a capability
             named = f"{session_tag(sid)}…" if isinstance(sid, str) else repr(sid)
@@ -337,14 +344,16 @@ class ControllerService:
 
     def _close_session(self, control_session: ControlSession, reason: str) -> None:
         if reason != "idle":   # an idle session has no measurement of its own left in the ring
-            self._recently_closed[control_session.sid] = time.monotonic()
+            with self._lock:
+                self._slot_freed[control_session.slot] = time.monotonic()
         idle_s = control_session.idle_s()
         control_session.close()
-        log.info("session closed session=%s reason=%s steps=%d errors=%d idle_s=%.3f", control_session.tag,
-                 reason, control_session.steps, control_session.errors, idle_s)
+        log.info("session closed session=%s slot=%d reason=%s steps=%d errors=%d unauthenticated=%d replays=%d "
+                 "idle_s=%.3f", control_session.tag, control_session.slot, reason, control_session.steps,
+                 control_session.errors, control_session.unauthenticated, control_session.replays, idle_s)
 
     def _list(self, request: dict) -> dict:
-        sessions = [{"tag": s.tag, "kind": s.kind, "timing": s.timing, "steps": s.steps,
+        sessions = [{"tag": s.tag, "slot": s.slot, "kind": s.kind, "timing": s.timing, "steps": s.steps,
                      "idle_s": s.idle_s()} for s in list(self._sessions.values())]
         return {"ok": True, "sessions": sessions}
 
@@ -368,6 +377,7 @@ class ControllerService:
         with self._lock:
             sessions = list(self._sessions.values())
             self._sessions.clear()
+            self._slots.clear()
         for control_session in sessions:
             self._close_session(control_session, "shutdown")
         self._token.undeclare()

@@ -9,8 +9,10 @@ Two timings (``docs/protocol.md`` §6):
   deadlines, on the freshest measurement received, and keeps ros2_control-style timing
   statistics.
 
-Both validate every measurement; a bad one is answered with an error document on the
-session's err key and the session goes on. Each session subscribes to its own meas key
+Both open every record with the session's key first (``protocol.SessionCipher``): a record
+the key did not seal is dropped unanswered and counted, and so is a sealed one whose seq does
+not follow the last one (a replay). Both validate every other measurement; a bad one is
+answered with a sealed error document on the session's err key and the session goes on. Each session subscribes to its own meas key
 (:meth:`ControlSession.start`), so its measurements reach it on its own handler thread and a
 flood on one session queues behind that session only. Nothing here touches another session.
 """
@@ -32,13 +34,13 @@ import zenoh
 
 from .laws import LAWS, ControlLaw, GainError, LawNotAllowedError, make_law
 from .laws.registry import check_diagnostics, law_step_error
-from .protocol import (FLAG_RESET, KNOWN_FLAGS, Measurement, ProtocolError, SessionKeys, decode_measurement,
-                       encode_command, seq_follows, session_tag)
+from .protocol import (FLAG_RESET, KNOWN_FLAGS, Measurement, ProtocolError, SealError, SessionCipher, SessionKeys,
+                       decode_measurement, encode_command, seq_follows, session_tag)
 from .realtime import GC_HOLD
 from .robot import ReferenceSample, RobotGeometry
 
 __all__ = [
-    "TIMINGS", "DEFAULT_PERIOD", "RunningStats", "ErrorLogLimiter", "ControlSession",
+    "TIMINGS", "DEFAULT_PERIOD", "RunningStats", "ErrorLogLimiter", "BurstLogLimiter", "ControlSession",
     "LockstepSession", "RealtimeSession", "field_of_error", "build_law", "peek_seq",
 ]
 
@@ -178,6 +180,26 @@ class ErrorLogLimiter:
         return self.count <= self.first or self.count % self.every == 0
 
 
+class BurstLogLimiter:
+    """Decide which dropped records to log: the first of each burst (after ``quiet`` s without one).
+
+    Dropped records are answered with nothing, so this is their only trace besides the counters.
+    """
+
+    def __init__(self, quiet: float = 1.0) -> None:
+        self.quiet_ns = int(quiet * 1e9)
+        self.count = 0
+        self._last_ns = -self.quiet_ns - 1
+
+    def should_log(self) -> bool:
+        """Count one drop; True when it starts a new burst."""
+        self.count += 1
+        now = time.perf_counter_ns()
+        starts = now - self._last_ns > self.quiet_ns
+        self._last_ns = now
+        return starts
+
+
 def _finite(v: tuple[float, float]) -> tuple[float, float]:
     """A command, or ArithmeticError: a robot must never be sent NaN or an infinite speed."""
     if not (math.isfinite(v[0]) and math.isfinite(v[1])):
@@ -194,15 +216,15 @@ class ControlSession(ABC):
     session : zenoh.Session
         The service's Zenoh session; the publishers are declared on it here, once.
     sid : str
-        Session id (part of every data key).
+        Session id: the capability its records are sealed with (``protocol.session_key``).
+    slot : int
+        The slot whose keys the session uses.
     keys : SessionKeys
-        The session's data keys.
+        The slot's keys.
     law : ControlLaw
         A freshly built law.
     kind : str
         The law's kind, for reports.
-    client : str or None, default None
-        Id of the client liveliness token the session lives on (the service watches it).
 
     Notes
     -----
@@ -211,22 +233,32 @@ class ControlSession(ABC):
 
     timing: ClassVar[str]
 
-    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str, *,
-                 client: str | None = None) -> None:
+    def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw,
+                 kind: str) -> None:
         self.sid = sid
         self.tag = session_tag(sid)
-        self.client = client
+        self.slot = slot
         self.keys = keys
+        cipher = SessionCipher(sid, keys)   # one AESGCM per session, not per record
+        self._open_meas = cipher.opener("meas")
+        self._seal_cmd = cipher.sealer("cmd")
+        self._seal_err = cipher.sealer("err")
+        #: records dropped because they did not open with the key / sealed records that were replays
+        self.unauthenticated = 0
+        self.replays = 0
+        self._drop_log = BurstLogLimiter()
         self.law = law
         self.kind = kind
         self.steps = 0
         self.errors = 0
         self.exec_us = RunningStats()
         self.opened_at = time.monotonic()
-        # perf_counter_ns() of the last record on the meas key (or of the open): the idle clock
+        # perf_counter_ns() of the last fresh sealed record (or of the open): the idle clock. Records
+        # that do not open, and replays, do not reset it: else a stranger could keep a session alive.
         self.last_activity_ns = time.perf_counter_ns()
-        # the k and seq rules (docs/protocol.md §6.1): None until the first accepted measurement
+        # the k rule (docs/protocol.md §6.1): None until the first accepted measurement
         self._next_k: int | None = None
+        # the seq rule: the newest seq of a sealed record (accepted or refused), None until one came
         self._last_seq: int | None = None
         self.closed = False
         self._log_limiter = ErrorLogLimiter()
@@ -256,9 +288,9 @@ class ControlSession(ABC):
             self._measurements = self._zenoh.declare_subscriber(self.keys.meas, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        # A put on a wildcard key (.../session/*/meas) reaches every session's subscriber; only
-        # a measurement sent to this session's exact key, by a client that holds its id, is its
-        # own. docs/deployment.md §6 (session isolation).
+        # A put on a wildcard key (.../slot/*/meas) reaches every session's subscriber; only a
+        # measurement sent to this session's exact key is its own (the seal binds the key the
+        # sealer named, not the one the record travelled on). docs/deployment.md §6.
         if str(sample.key_expr) != self.keys.meas:
             if self._log_limiter.should_log():
                 log.warning("session %s: dropped a measurement sent to %s, not to its own key (#%d)",
@@ -268,6 +300,37 @@ class ControlSession(ABC):
             self.on_measurement(sample.payload.to_bytes())
         except Exception:   # a callback must not die: log and keep serving
             log.exception("session %s: measurement handler failed", self.tag)
+
+    def _open(self, payload: bytes) -> bytes | None:
+        """The plaintext of a sealed measurement, or None (counted, logged once per burst) if it does not open."""
+        try:
+            return self._open_meas(payload)
+        except SealError:
+            self.unauthenticated += 1
+            if self._drop_log.should_log():
+                log.warning("session %s: dropped a measurement not sealed with the session's key "
+                            "(%d unauthenticated so far)", self.tag, self.unauthenticated)
+            return None
+
+    def _fresh(self, seq: int | None) -> bool:
+        """Apply the seq rule to a sealed record: False (dropped, counted) for a replay, else consume seq.
+
+        Every sealed seq is answered at most once, so a captured record sent again changes no
+        state and makes the service send nothing (docs/protocol.md §6.1). A record too short to
+        hold a seq has none to check.
+        """
+        if seq is None:
+            return True
+        last = self._last_seq
+        if last is not None and not seq_follows(seq, last):
+            self.replays += 1
+            if self._drop_log.should_log():
+                log.warning("session %s: dropped a sealed measurement whose seq %d does not follow %d, a replay "
+                            "(%d so far)", self.tag, seq, last, self.replays)
+            return False
+        self._last_seq = seq
+        self.last_activity_ns = time.perf_counter_ns()
+        return True
 
     @classmethod
     def command_qos(cls) -> dict:
@@ -289,19 +352,20 @@ class ControlSession(ABC):
             doc["seq"] = seq
         with self._lock:
             if not self.closed:
-                self._err.put(json.dumps(doc))
+                self._err.put(self._seal_err(json.dumps(doc).encode()))
         if self._log_limiter.should_log():
             log.warning("session %s: %s: %s (seq=%s, error #%d)", self.tag, code, message, seq,
                         self._log_limiter.count)
 
     def report(self) -> dict:
         """Health entry of this session."""
-        return {"kind": self.kind, "timing": self.timing, "steps": self.steps, "errors": self.errors,
+        return {"kind": self.kind, "timing": self.timing, "slot": self.slot, "steps": self.steps,
+                "errors": self.errors, "unauthenticated": self.unauthenticated, "replays": self.replays,
                 "exec_us": self._stats_doc(self.exec_us),
                 "age_s": time.monotonic() - self.opened_at, "idle_s": self.idle_s()}
 
     def idle_s(self) -> float:
-        """Seconds since the last record on the session's meas key (or since the open)."""
+        """Seconds since the last fresh sealed record on the session's meas key (or since the open)."""
         return (time.perf_counter_ns() - self.last_activity_ns) * 1e-9
 
     @staticmethod
@@ -324,11 +388,14 @@ class ControlSession(ABC):
             self._cmd.undeclare()
             self._err.undeclare()
 
-    def _decode(self, payload: bytes) -> Measurement | None:
+    def _decode(self, plaintext: bytes) -> Measurement | None:
+        """The measurement, or None: a refused plaintext is answered (unless it is a replay)."""
         try:
-            return decode_measurement(payload)
+            return decode_measurement(plaintext)
         except ProtocolError as exc:
-            self.report_error(exc.code, str(exc), field=exc.field, seq=peek_seq(payload))
+            seq = peek_seq(plaintext)
+            if self._fresh(seq):
+                self.report_error(exc.code, str(exc), field=exc.field, seq=seq)
             return None
 
     def _breaks_rules(self, measurement: Measurement, *, contiguous: bool) -> bool:
@@ -336,9 +403,12 @@ class ControlSession(ABC):
 
         Called only when the inline check of the hot path failed (and for the first
         measurement). ``contiguous``: lockstep, where k must be the previous k + 1; in real time
-        k must only increase. Returns True when the measurement was refused.
+        k must only increase. Returns True when the measurement was refused (a replay silently).
+        The seq rule comes first: a replay must not be answered, whatever else it breaks.
         """
         flags, k, seq = measurement.flags, measurement.k, measurement.seq
+        if not self._fresh(seq):
+            return True
         if flags & ~KNOWN_FLAGS:
             self.report_error("bad_flags", f"flags = 0x{flags:04x} sets bits outside 0x{KNOWN_FLAGS:04x}",
                               field="flags", seq=seq)
@@ -356,11 +426,6 @@ class ControlSession(ABC):
                 self.report_error("bad_k", f"k = {k}, expected at least {expected} (k must increase) or "
                                   "FLAG_RESET", field="k", seq=seq)
                 return True
-        last = self._last_seq
-        if last is not None and not seq_follows(seq, last):
-            self.report_error("bad_seq", f"seq = {seq} does not follow the previous seq {last}",
-                              field="seq", seq=seq)
-            return True
         return False
 
 
@@ -370,8 +435,11 @@ class LockstepSession(ControlSession):
     timing = "lockstep"
 
     def on_measurement(self, payload: bytes) -> None:
-        started = self.last_activity_ns = time.perf_counter_ns()
-        measurement = self._decode(payload)
+        started = time.perf_counter_ns()
+        plaintext = self._open(payload)
+        if plaintext is None:
+            return
+        measurement = self._decode(plaintext)
         if measurement is None:
             return
         law = self.law
@@ -386,8 +454,10 @@ class LockstepSession(ControlSession):
                     or not 0 < (measurement.seq - self._last_seq) & 0xFFFFFFFF < 0x80000000):
                 if self._breaks_rules(measurement, contiguous=True):
                     return
+            else:   # _breaks_rules consumed seq and reset the idle clock on its way
+                self._last_seq = measurement.seq
+                self.last_activity_ns = started
             self._next_k = k + 1
-            self._last_seq = measurement.seq
             if measurement.flags & FLAG_RESET:
                 law.reset()
             try:
@@ -398,7 +468,7 @@ class LockstepSession(ControlSession):
                 return
             # counted before it is sent: a client that has its command may ask for the count
             self.steps += 1
-            self._cmd.put(command)
+            self._cmd.put(self._seal_cmd(command))
         self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
 
 
@@ -424,9 +494,9 @@ class RealtimeSession(ControlSession):
 
     timing = "realtime"
 
-    def __init__(self, session: zenoh.Session, sid: str, keys: SessionKeys, law: ControlLaw, kind: str, *,
-                 client: str | None = None, period: float = DEFAULT_PERIOD, spin_ns: int = DEFAULT_SPIN_NS) -> None:
-        super().__init__(session, sid, keys, law, kind, client=client)
+    def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw, kind: str,
+                 *, period: float = DEFAULT_PERIOD, spin_ns: int = DEFAULT_SPIN_NS) -> None:
+        super().__init__(session, sid, slot, keys, law, kind)
         self.period = period
         self._period_ns = max(1, round(period * 1e9))
         # at most a fifth of the period, as the master's loop (orchestration/master.py)
@@ -471,12 +541,13 @@ class RealtimeSession(ControlSession):
                     congestion_control=zenoh.CongestionControl.DROP)
 
     def on_measurement(self, payload: bytes) -> None:
-        self.last_activity_ns = time.perf_counter_ns()
-        measurement = self._decode(payload)
+        plaintext = self._open(payload)
+        if plaintext is None:
+            return
+        measurement = self._decode(plaintext)
         if measurement is None or self._breaks_rules(measurement, contiguous=False):
             return
         self._next_k = measurement.k + 1
-        self._last_seq = measurement.seq
         if measurement.flags & FLAG_RESET:
             self._resets_requested += 1
         self._arrivals += 1
@@ -493,6 +564,7 @@ class RealtimeSession(ControlSession):
         period = self._period_ns
         law = self.law
         cmd = self._cmd
+        seal = self._seal_cmd
         stop = self._stop
         t0 = time.perf_counter_ns() + period
         n = 0
@@ -532,7 +604,7 @@ class RealtimeSession(ControlSession):
                 else:
                     with self._lock:
                         if not self.closed:
-                            cmd.put(command)
+                            cmd.put(seal(command))
                     self.steps += 1
             self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
             n += 1

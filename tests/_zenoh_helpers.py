@@ -16,6 +16,7 @@ from collections.abc import Iterator
 
 import zenoh
 
+from controller_service.protocol import SealError, SessionCipher
 from controller_service.robot import RobotGeometry
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerLink, EmbeddedService, ZenohLink
@@ -101,15 +102,52 @@ def control(session: zenoh.Session, service_id: str, payload: bytes | str, timeo
     raise AssertionError("no control-plane reply")
 
 
-class ErrorCollector:
-    """Subscribe to an err key and collect the error documents."""
+def cipher_of(link: ZenohLink) -> SessionCipher:
+    """The sealing of an open link's session (what a client holding the session id can do)."""
+    return SessionCipher(link.sid, link.keys)
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+
+class SealedPublisher:
+    """Puts plaintext records on an open link's meas key, sealed with its session's key."""
+
+    def __init__(self, session: zenoh.Session, link: ZenohLink, **qos) -> None:
+        self._publisher = session.declare_publisher(link.keys.meas, **qos)
+        self._seal = cipher_of(link).sealer("meas")
+
+    def put(self, plaintext: bytes) -> None:
+        self._publisher.put(self._seal(plaintext))
+
+    def put_raw(self, payload: bytes) -> None:
+        """Put a payload as it is (not sealed)."""
+        self._publisher.put(payload)
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+class ErrorCollector:
+    """Subscribe to an err key and collect the error documents.
+
+    With ``link``, documents that open with its session's key go to :attr:`documents` and the
+    others (plaintext, unauthenticated) to :attr:`plaintext`; without, every document is plaintext
+    JSON and goes to :attr:`documents` (an ``unknown_session`` on a slot with no session).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, link: ZenohLink | None = None) -> None:
         self.documents: list[dict] = []
+        self.plaintext: list[dict] = []
+        self._open = cipher_of(link).opener("err") if link is not None else None
         self._subscriber = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.documents.append(json.loads(sample.payload.to_bytes()))
+        payload = sample.payload.to_bytes()
+        if self._open is None:
+            self.documents.append(json.loads(payload))
+            return
+        try:
+            self.documents.append(json.loads(self._open(payload)))
+        except SealError:
+            self.plaintext.append(json.loads(payload))
 
     def wait_for(self, count: int, timeout: float = 5.0) -> list[dict]:
         deadline = time.monotonic() + timeout

@@ -16,13 +16,13 @@ import time
 import pytest
 import zenoh
 
-from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, encode_measurement
+from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, SessionCipher, encode_measurement
 from controller_service.robot import RobotGeometry
 from controller_service.service import CLOSED_GRACE, UNKNOWN_SCAN_PERIOD
 from orchestration.links import InprocLink, LinkError, ZenohLink
 
-from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, bits, closed_loop, control,
-                            plant_step, reference, wait_until)
+from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, SealedPublisher, bits, cipher_of, closed_loop,
+                            control, plant_step, reference, wait_until)
 
 Q = (-2.0, -1.0, math.atan(math.pi), 0.0)
 REF = (0.0, 1.0, 0.0, 0.0, 0.0, math.pi, 0.0, -math.pi ** 3)
@@ -62,11 +62,11 @@ def healthy(zsession, service):
 
 @pytest.fixture()
 def victim(zsession, service, healthy):
-    """An open lockstep session whose meas key the test writes garbage to."""
+    """An open lockstep session whose meas key the test writes garbage to (sealed with its key)."""
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
-        collector = ErrorCollector(zsession, link.keys.err)
-        publisher = zsession.declare_publisher(link.keys.meas)
+        collector = ErrorCollector(zsession, link.keys.err, link)
+        publisher = SealedPublisher(zsession, link)
         yield link, publisher, collector
         publisher.undeclare()
         collector.close()
@@ -107,7 +107,9 @@ def test_malformed_measurement_is_answered_on_the_err_key(victim, name, payload,
     assert document.get("field") == field
     assert document.get("seq") == seq
     assert document["message"]
-    # The session carries on: its next step is answered as if nothing happened.
+    # The session carries on: its next step is answered as if nothing happened. The record used
+    # seq 77 up (§6.1), so the link's counter goes on after it.
+    link._seq = max(link._seq, 77)
     with InprocLink() as solo:
         solo.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
         assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
@@ -124,17 +126,34 @@ def test_an_error_for_the_current_step_raises_link_error(zsession, service, heal
             assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
 
 
-def test_unknown_session_is_answered_on_its_err_key(zsession, service, healthy):
-    sid = secrets.token_hex(16)
-    base = f"wmr/ctl/{service.service_id}/session/{sid}"
+def test_a_measurement_on_a_slot_without_session_gets_a_plaintext_unknown_session(zsession, service, healthy):
+    with ZenohLink(zsession, service.service_id) as link:   # a slot the service has handed out
+        link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        closed_loop(link, 3)
+        keys, slot, seal = link.keys, link.slot, cipher_of(link).sealer("meas")
+    time.sleep(CLOSED_GRACE + 5 * UNKNOWN_SCAN_PERIOD)
+    collector = ErrorCollector(zsession, keys.err)
+    try:
+        # sealed or not, the service holds no key for the slot: the answer carries nothing secret
+        zsession.put(keys.meas, seal(encode_measurement(12, 3, Q, REF)))
+        zsession.put(keys.meas, b"anything")
+        documents = collector.wait_for(2)
+    finally:
+        collector.close()
+    assert documents == [{"code": "unknown_session", "message": f"no open session on slot {slot}",
+                          "field": "session"}] * 2
+
+
+def test_a_slot_never_handed_out_is_not_answered(zsession, service, healthy):
+    # the keys the service puts on stay a bounded set: only slots of its pool are answered
+    base = f"wmr/ctl/{service.service_id}/slot/{10**6}"
     collector = ErrorCollector(zsession, f"{base}/err")
     try:
         zsession.put(f"{base}/meas", encode_measurement(12, 0, Q, REF))
-        documents = collector.wait_for(1)
+        time.sleep(20 * UNKNOWN_SCAN_PERIOD)
     finally:
         collector.close()
-    assert documents == [{"code": "unknown_session", "message": f"no open session {sid[:8]}…", "field": "session",
-                          "seq": 12}]
+    assert collector.documents == []
 
 
 def test_an_open_sessions_measurements_get_no_unknown_session_answer(zsession, service):
@@ -142,11 +161,11 @@ def test_an_open_sessions_measurements_get_no_unknown_session_answer(zsession, s
     # keeps it from answering them. A run of steps followed by several scan periods: silence.
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
-        collector = ErrorCollector(zsession, link.keys.err)
+        collector = ErrorCollector(zsession, link.keys.err, link)
         try:
             closed_loop(link, 200)
             time.sleep(20 * UNKNOWN_SCAN_PERIOD)
-            assert collector.documents == []
+            assert collector.documents == [] and collector.plaintext == []
         finally:
             collector.close()
 
@@ -156,6 +175,7 @@ def test_a_closed_session_is_unknown_once_its_grace_period_has_passed(zsession, 
     link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
     keys = link.keys
     closed_loop(link, 50)
+    seal = cipher_of(link).sealer("meas")
     collector = ErrorCollector(zsession, keys.err)
     try:
         link.close()
@@ -164,21 +184,22 @@ def test_a_closed_session_is_unknown_once_its_grace_period_has_passed(zsession, 
         time.sleep(CLOSED_GRACE / 2)
         assert collector.documents == []
         time.sleep(CLOSED_GRACE / 2 + 5 * UNKNOWN_SCAN_PERIOD)
-        zsession.put(keys.meas, encode_measurement(77, 0, Q, REF))
+        zsession.put(keys.meas, seal(encode_measurement(77, 50, Q, REF)))
         documents = collector.wait_for(1)
     finally:
         collector.close()
-    assert [(d["code"], d.get("seq")) for d in documents] == [("unknown_session", 77)]
+    assert [(d["code"], d.get("seq")) for d in documents] == [("unknown_session", None)]
 
 
-def test_a_flood_of_garbage_is_answered_but_logged_sparingly(zsession, service, victim):
+def test_a_flood_of_sealed_garbage_is_answered_but_logged_sparingly(zsession, service, victim):
     link, _, collector = victim
     # BLOCK so that every packet reaches the service; its error documents may be dropped
     # under the flood (the err publisher is DROP), which is the point of that choice.
-    flood = zsession.declare_publisher(link.keys.meas, congestion_control=zenoh.CongestionControl.BLOCK)
-    for i in range(10_000):
-        flood.put(b"garbage %d" % i)
+    flood = SealedPublisher(zsession, link, congestion_control=zenoh.CongestionControl.BLOCK)
+    for i in range(10_000):   # each with a fresh seq: else all but the first are replays, unanswered
+        flood.put(struct.pack("<BBHI", PROTOCOL_VERSION, MEASUREMENT, 0, i + 1) + b"garbage")
     flood.undeclare()
+    link._seq = 10_000
 
     def errors_counted() -> int:
         return link.request({"op": "health"})["sessions"][link.sid[:8]]["errors"]
@@ -195,13 +216,38 @@ def test_a_flood_of_garbage_is_answered_but_logged_sparingly(zsession, service, 
         assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
 
 
+def test_a_flood_of_unsealed_records_is_dropped_counted_and_logged_once(zsession, service, victim):
+    link, _, collector = victim
+    flood = SealedPublisher(zsession, link, congestion_control=zenoh.CongestionControl.BLOCK)
+    # right layout and key expression, wrong key: sealed under a guessed session id
+    forged = SessionCipher(secrets.token_hex(16), link.keys).sealer("meas")
+    for i in range(5_000):
+        flood.put_raw(encode_measurement(i + 1, i, Q, REF))
+        flood.put_raw(forged(encode_measurement(i + 1, i, Q, REF)))
+    flood.undeclare()
+
+    def report() -> dict:
+        return link.request({"op": "health"})["sessions"][link.sid[:8]]
+
+    assert wait_until(lambda: report()["unauthenticated"] >= 10_000, timeout=30), report()
+    assert (report()["unauthenticated"], report()["errors"], report()["steps"]) == (10_000, 0, 0)
+    time.sleep(0.2)
+    assert collector.documents == [] and collector.plaintext == []   # never answered
+    lines = [line for line in service.log_lines if f"session {link.sid[:8]}:" in line and "not sealed" in line]
+    assert 1 <= len(lines) <= 3   # once per burst
+    with InprocLink() as solo:
+        solo.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
+        assert bits(closed_loop(link, 3)) == bits(closed_loop(solo, 3))
+
+
 def test_reset_flag_on_a_bad_record_does_not_reset(victim):
     link, publisher, collector = victim
     with InprocLink() as solo:
         solo.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
         expected = closed_loop(solo, 6)
     first = closed_loop(link, 3)
-    publisher.put(_with_double(encode_measurement(1, 0, Q, REF, FLAG_RESET), 2, math.nan))
+    publisher.put(_with_double(encode_measurement(link._seq + 1, 0, Q, REF, FLAG_RESET), 2, math.nan))
+    link._seq += 1
     assert collector.wait_for(1)[0]["code"] == "not_finite"
     q = START
     for v1, v2, _ in first:
@@ -212,7 +258,7 @@ def test_reset_flag_on_a_bad_record_does_not_reset(victim):
 
 
 def _open_request(**overrides) -> dict:
-    request = {"op": "open", "version": PROTOCOL_VERSION, "client": "c" * 32, "controller": {"kind": "hc", "gains": None},
+    request = {"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": "hc", "gains": None},
                "robot": {"l": 0.5, "delta": 0.3, "phi_max": 1.45}, "h": 0.001, "timing": "lockstep"}
     request.update(overrides)
     return request
@@ -226,11 +272,10 @@ BAD_CONTROL = [
     ("unknown_op", json.dumps({"op": "explode"}), "bad_request", "op"),
     ("bad_version", json.dumps(_open_request(version=PROTOCOL_VERSION + 1)), "bad_version", "version"),
     ("version_1", json.dumps(_open_request(version=1)), "bad_version", "version"),
+    ("version_2", json.dumps(_open_request(version=2, client="c" * 32)), "bad_version", "version"),
     ("unknown_open_field", json.dumps(_open_request(extra=1)), "bad_field", "extra"),
     ("unknown_list_field", json.dumps({"op": "list", "verbose": True}), "bad_field", "verbose"),
-    ("no_client", json.dumps({k: v for k, v in _open_request().items() if k != "client"}), "bad_field", "client"),
-    ("bad_client_id", json.dumps(_open_request(client="a/b")), "bad_field", "client"),
-    ("client_without_token", json.dumps(_open_request(client="f" * 32)), "bad_field", "client"),
+    ("client_is_gone_in_v3", json.dumps(_open_request(client="c" * 32)), "bad_field", "client"),
     ("no_version", json.dumps({k: v for k, v in _open_request().items() if k != "version"}), "bad_version", "version"),
     ("bad_gain", json.dumps(_open_request(controller={"kind": "hc", "gains": {"beta2": -1.0}})),
      "bad_field", "controller.gains.beta2"),
@@ -292,9 +337,14 @@ RULE_BREAKS = [
     ("k_jump", [_record(1, 0), _record(2, 999_999)], "bad_k", "k"),
     ("k_repeated", [_record(1, 7), _record(2, 7)], "bad_k", "k"),
     ("k_backwards", [_record(1, 7), _record(2, 8), _record(3, 7)], "bad_k", "k"),
-    ("seq_repeated", [_record(5, 0), _record(5, 1)], "bad_seq", "seq"),
-    ("seq_backwards", [_record(5, 0), _record(4, 1)], "bad_seq", "seq"),
-    ("seq_half_the_circle_ahead", [_record(5, 0), _record(5 + 2**31, 1)], "bad_seq", "seq"),
+]
+
+#: §6.1: a sealed record whose seq does not follow the last one is a replay: dropped unanswered
+SEQ_REPLAYS = [
+    ("seq_repeated", [_record(5, 0), _record(5, 1)]),
+    ("seq_backwards", [_record(5, 0), _record(4, 1)]),
+    ("seq_half_the_circle_ahead", [_record(5, 0), _record(5 + 2**31, 1)]),
+    ("after_a_refused_record", [_record(5, 0), _record(6, 99)]),   # k = 99 refused (bad_k), its seq used up
 ]
 
 RULE_KEEPERS = [
@@ -307,10 +357,11 @@ RULE_KEEPERS = [
 
 
 class _Commands:
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, link: ZenohLink) -> None:
         self.seqs: list[int] = []
-        self._subscriber = session.declare_subscriber(key, lambda s: self.seqs.append(
-            struct.unpack_from("<I", s.payload.to_bytes(), 4)[0]))
+        open_cmd = cipher_of(link).opener("cmd")
+        self._subscriber = session.declare_subscriber(link.keys.cmd, lambda s: self.seqs.append(
+            struct.unpack_from("<I", open_cmd(s.payload.to_bytes()), 4)[0]))
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -319,7 +370,7 @@ class _Commands:
 @pytest.mark.parametrize("name, records, code, field", RULE_BREAKS, ids=[case[0] for case in RULE_BREAKS])
 def test_a_measurement_breaking_a_rule_is_refused_and_not_stepped(zsession, victim, name, records, code, field):
     link, publisher, collector = victim
-    commands = _Commands(zsession, link.keys.cmd)
+    commands = _Commands(zsession, link)
     try:
         for record in records[:-1]:
             publisher.put(record)
@@ -336,10 +387,32 @@ def test_a_measurement_breaking_a_rule_is_refused_and_not_stepped(zsession, vict
     assert link.request({"op": "health"})["sessions"][link.sid[:8]]["steps"] == len(records) - 1
 
 
+@pytest.mark.parametrize("name, records", SEQ_REPLAYS, ids=[case[0] for case in SEQ_REPLAYS])
+def test_a_sealed_record_whose_seq_does_not_follow_is_dropped_as_a_replay(zsession, victim, name, records):
+    link, publisher, collector = victim
+    commands = _Commands(zsession, link)
+    try:
+        publisher.put(records[0])
+        assert wait_until(lambda: commands.seqs == [5]), (commands.seqs, collector.documents)
+        refused = name == "after_a_refused_record"
+        if refused:
+            publisher.put(records[1])
+            assert [d["code"] for d in collector.wait_for(1)] == ["bad_k"]
+        publisher.put(records[1] if not refused else _record(6, 1))   # the same seq again
+        health = link.request({"op": "health"})["sessions"]
+        assert wait_until(lambda: link.request({"op": "health"})["sessions"][link.sid[:8]]["replays"] == 1), health
+        time.sleep(0.1)
+        assert commands.seqs == [5] and len(collector.documents) == int(refused)   # nothing more sent
+    finally:
+        commands.close()
+    report = link.request({"op": "health"})["sessions"][link.sid[:8]]
+    assert (report["steps"], report["replays"], report["unauthenticated"]) == (1, 1, 0)
+
+
 @pytest.mark.parametrize("name, records", RULE_KEEPERS, ids=[case[0] for case in RULE_KEEPERS])
 def test_measurements_within_the_rules_are_all_answered(zsession, victim, name, records):
     link, publisher, collector = victim
-    commands = _Commands(zsession, link.keys.cmd)
+    commands = _Commands(zsession, link)
     try:
         for record in records:
             publisher.put(record)

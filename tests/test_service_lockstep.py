@@ -11,7 +11,7 @@ import threading
 import pytest
 import zenoh
 
-from controller_service.protocol import ServiceKeys, encode_measurement
+from controller_service.protocol import ServiceKeys, SessionCipher, encode_measurement
 from controller_service.session import LockstepSession, build_law
 from controller_service.zenoh_config import make_config
 from orchestration.links import InprocLink, LinkError, ZenohLink
@@ -105,7 +105,7 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         assert listing["ok"] is True
         entry = next(item for item in listing["sessions"] if item["tag"] == link.sid[:8])
         idle_s = entry.pop("idle_s")
-        assert entry == {"tag": link.sid[:8], "kind": "ftc", "timing": "lockstep", "steps": 250}
+        assert entry == {"tag": link.sid[:8], "slot": link.slot, "kind": "ftc", "timing": "lockstep", "steps": 250}
         assert 0 <= idle_s < 5.0   # seconds since its last measurement, below the idle timeout
         health = link.request({"op": "health"})
         # the full id drives the session: only its opener has it
@@ -114,6 +114,7 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         assert health["open_sessions"] >= 1
         report = health["sessions"][link.sid[:8]]
         assert report["kind"] == "ftc" and report["steps"] == 250 and report["errors"] == 0
+        assert report["slot"] == link.slot and report["unauthenticated"] == 0 and report["replays"] == 0
         assert report["idle_s"] >= idle_s
         assert 0 < report["exec_us"]["mean"] <= report["exec_us"]["p99"] * 10
         sid = link.sid
@@ -126,12 +127,13 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         assert all(item["tag"] != sid[:8] for item in probe.request({"op": "list"})["sessions"])
 
 
-def test_open_reply_names_the_session_keys(zsession, service):
+def test_open_reply_names_the_session_and_its_slot_keys(zsession, service):
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         assert len(link.sid) == 32 and int(link.sid, 16) >= 0
-        prefix = f"wmr/ctl/{service.service_id}/session/{link.sid}/"
-        assert link.keys.meas == prefix + "meas" and link.keys.cmd == prefix + "cmd" and link.keys.err == prefix + "err"
+        prefix = f"wmr/ctl/{service.service_id}/slot/{link.slot}/"
+        assert link.keys == (prefix + "meas", prefix + "cmd", prefix + "err", prefix + "client")
+        assert link.sid not in "".join(link.keys)   # the capability is in no key
 
 
 def test_step_on_an_unopened_link_is_refused(zsession, service):
@@ -149,7 +151,8 @@ def test_stale_commands_are_discarded(zsession, service):
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         stale = zsession.declare_publisher(link.keys.cmd)
-        stale.put(encode_command(999, 0, (1.0, 2.0), (0.0,) * 10))   # a seq nobody asked for
+        seal = SessionCipher(link.sid, link.keys).sealer("cmd")
+        stale.put(seal(encode_command(999, 0, (1.0, 2.0), (0.0,) * 10)))   # a seq nobody asked for
         result = closed_loop(link, 5)
         stale.undeclare()
     assert bits(result) == bits(inproc_run("hc", None, 5))
@@ -161,13 +164,18 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
     # borrowed"; SIGTERM during a run did exactly that. Close races a tight publishing loop.
     # good records follow the k and seq rules (k and seq go up by one), so each one is stepped
     ref0 = reference(0.0)
-    record = (lambda n: b"\x00" * 7) if bad_payload else (lambda n: encode_measurement(n, n, START, ref0))
+    plain = (lambda n: b"\x00" * 7) if bad_payload else (lambda n: encode_measurement(n, n, START, ref0))
     failures: list[BaseException] = []
     with zenoh.open(make_config(mode="peer")) as zsession:
         for attempt in range(40):
             law, _ = build_law("fc", None, None, H)
             sid = f"{attempt:032x}"
-            control_session = LockstepSession(zsession, sid, ServiceKeys("race").session(sid), law, "fc")
+            keys = ServiceKeys("race").slot(attempt)
+            control_session = LockstepSession(zsession, sid, attempt, keys, law, "fc")
+            seal = SessionCipher(sid, keys).sealer("meas")
+
+            def record(n: int, seal=seal) -> bytes:
+                return seal(plain(n))
             started = threading.Event()
 
             def publish(control_session: LockstepSession = control_session,

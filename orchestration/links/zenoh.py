@@ -8,20 +8,24 @@ hands the sample straight to the waiting thread instead of through a Python call
 It is a ring channel, which never blocks the Zenoh thread that feeds it. ``recv()`` has no
 timeout, so a watchdog thread wakes the waiter with a session-local empty sample on the
 command key when the step timeout passes; the liveliness and error callbacks do the same.
+
+Every record is sealed and opened with the session's key (``protocol.SessionCipher``, the same
+code the service uses): a command or error document that does not open is not the service's
+and is ignored; a plaintext document (``unknown_session`` on a slot whose session ended) is
+only advisory: it is kept in :attr:`ZenohLink.advisories` and named when the step times out.
 """
 
 from __future__ import annotations
 
 import collections
 import json
-import secrets
 import threading
 import time
 from typing import TYPE_CHECKING, Any
 
 from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, Command,
-                                         ProtocolError, ServiceKeys, SessionKeys, decode_command,
-                                         encode_measurement)
+                                         ProtocolError, SEAL_OVERHEAD, SealError, ServiceKeys, SessionCipher, SessionKeys,
+                                         decode_command, encode_measurement)
 from controller_service.robot import RobotGeometry
 
 from .base import ControllerLink, ControllerLost, ControllerTimeout, LinkError, check_timing, error_from_document
@@ -33,6 +37,7 @@ __all__ = ["ZenohLink", "open_zenoh_session", "REALTIME_RING"]
 
 #: Capacity of the real-time command ring (drained every loop step; only the newest counts).
 REALTIME_RING = 64
+SEALED_COMMAND_SIZE = COMMAND_SIZE + SEAL_OVERHEAD
 
 
 
@@ -68,10 +73,13 @@ class ZenohLink(ControllerLink):
         self.step_timeout = float(step_timeout)
         self.open_timeout = float(open_timeout)
         self.sid: str | None = None
+        self.slot: int | None = None
         self.keys: SessionKeys | None = None
-        # the id of this link's liveliness token: the service ends the session when it vanishes
-        self.client_id = secrets.token_hex(16)
+        # the liveliness token on the slot's client key: the service ends the session when it vanishes
         self._client_token = None
+        self._seal_meas = self._open_cmd = self._open_err = None
+        #: plaintext (unauthenticated) documents seen on the err key: advisory only, never raised
+        self.advisories: collections.deque[dict] = collections.deque(maxlen=16)
         self.timing: str | None = None
         self._seq = 0
         self._closed = False
@@ -127,7 +135,7 @@ class ZenohLink(ControllerLink):
             raise LinkError("this link is already open or closed; use a new ZenohLink")
         check_timing(timing)
         request: dict[str, Any] = {
-            "op": "open", "version": PROTOCOL_VERSION, "client": self.client_id,
+            "op": "open", "version": PROTOCOL_VERSION,
             "controller": {"kind": kind, "gains": gains},
             "robot": {"l": geometry.l, "delta": geometry.delta, "phi_max": geometry.phi_max},
             "h": h, "timing": timing,
@@ -137,22 +145,21 @@ class ZenohLink(ControllerLink):
             request["period"] = h if period is None else period
         elif period is not None:
             request["period"] = period
-        # declared before the open, which names it; gone with this process however it dies
-        self._client_token = self._session.liveliness().declare_token(self.service_keys.client(self.client_id))
-        try:
-            reply = self.request(request)
-        except BaseException:
-            self._undeclare_token()
-            raise
+        reply = self.request(request)
         if not reply.get("ok"):
-            self._undeclare_token()
             raise error_from_document(reply.get("error"), "bad_request")
         z = self._z
         self.sid = reply["session"]
+        self.slot = reply["slot"]
         self.keys = SessionKeys(**reply["keys"])
+        cipher = SessionCipher(self.sid, self.keys)
+        self._seal_meas, self._open_cmd, self._open_err = cipher.sealer("meas"), cipher.opener("cmd"), \
+            cipher.opener("err")
         self.timing = timing
         self.service_realtime = reply.get("realtime")
         session = self._session
+        # on the slot, after the reply; gone with this process however it dies (docs/protocol.md §4.6)
+        self._client_token = session.liveliness().declare_token(self.keys.client)
         self._alive_sub = session.liveliness().declare_subscriber(self.service_keys.alive, self._on_liveliness,
                                                                   history=True)
         self._err_sub = session.declare_subscriber(self.keys.err, self._on_error)
@@ -194,8 +201,21 @@ class ZenohLink(ControllerLink):
             self._wake()
 
     def _on_error(self, sample: "zenoh.Sample") -> None:
+        payload = sample.payload.to_bytes()
         try:
-            doc = json.loads(sample.payload.to_bytes())
+            text = self._open_err(payload)
+        except SealError:
+            # Not sealed with this session's key: anyone on the subject may have put it. The
+            # service's own unknown_session on an ended session's slot is plaintext, and advisory.
+            try:
+                doc = json.loads(payload)
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                return
+            if isinstance(doc, dict):
+                self.advisories.append(doc)
+            return
+        try:
+            doc = json.loads(text)
         except (UnicodeDecodeError, json.JSONDecodeError):
             doc = {"code": "bad_request", "message": "malformed error document from the service"}
         if not isinstance(doc, dict):
@@ -247,16 +267,16 @@ class ZenohLink(ControllerLink):
         if self._lost:   # lost between the check above and now: no wake-up would come
             self._waiting_since = 0
             self._raise_pending(None)
-        self._meas_pub.put(encode_measurement(seq, k, q, ref, FLAG_RESET if reset else 0))
-        recv = self._recv
+        self._meas_pub.put(self._seal_meas(encode_measurement(seq, k, q, ref, FLAG_RESET if reset else 0)))
+        recv, open_cmd = self._recv, self._open_cmd
         try:
             while True:
                 payload = recv().payload.to_bytes()
-                if len(payload) == COMMAND_SIZE:
+                if len(payload) == SEALED_COMMAND_SIZE:
                     try:
-                        command = decode_command(payload)
-                    except ProtocolError:
-                        continue   # not a command record
+                        command = decode_command(open_cmd(payload))
+                    except (SealError, ProtocolError):
+                        continue   # not a command of this session's
                     if command.seq == seq:
                         return command.v[0], command.v[1], command.diagnostics
                     continue   # a stale command of an earlier, timed-out step
@@ -268,8 +288,8 @@ class ZenohLink(ControllerLink):
                 if time.perf_counter_ns() - started >= self.step_timeout * 1e9:
                     self._unresponsive = True
                     raise ControllerTimeout(f"no command for seq {seq} (k={k}) within {self.step_timeout:g} s "
-                                            f"from service {self.service_keys.service_id!r}", code="timeout",
-                                            seq=seq)
+                                            f"from service {self.service_keys.service_id!r}"
+                                            f"{self._advisory_note()}", code="timeout", seq=seq)
         finally:
             self._waiting_since = 0
 
@@ -286,7 +306,7 @@ class ZenohLink(ControllerLink):
         self._check_open()
         self._raise_pending(None)
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        self._meas_pub.put(encode_measurement(self._seq, k, q, ref))
+        self._meas_pub.put(self._seal_meas(encode_measurement(self._seq, k, q, ref)))
 
     def latest(self) -> tuple[Command, int] | None:
         """The freshest command and when this link first saw it (``time.perf_counter_ns()``).
@@ -296,15 +316,24 @@ class ZenohLink(ControllerLink):
         """
         try_recv = self._recv_realtime
         if try_recv is not None:
-            newest = None
+            samples = []
             while (sample := try_recv()) is not None:
-                newest = sample
-            if newest is not None:
+                samples.append(sample)
+            for sample in reversed(samples):   # the newest that opens: a forged one must not hide it
                 try:
-                    self._latest = (decode_command(newest.payload.to_bytes()), time.perf_counter_ns())
-                except ProtocolError:
-                    pass   # not a command record; nothing the service sends
+                    self._latest = (decode_command(self._open_cmd(sample.payload.to_bytes())),
+                                    time.perf_counter_ns())
+                    break
+                except (SealError, ProtocolError):
+                    continue   # not a command of this session's: nothing the service sent
         return self._latest
+
+    def _advisory_note(self) -> str:
+        """What the last unauthenticated document said, for a timeout message (it may be forged)."""
+        if not self.advisories:
+            return ""
+        doc = self.advisories[-1]
+        return f"; an unauthenticated document on the err key says {doc.get('code')!r}: {doc.get('message')!r}"
 
     @property
     def lost(self) -> bool:
