@@ -246,7 +246,8 @@ class ControlSession(ABC):
         #: records dropped because they did not open with the key / sealed records that were replays
         self.unauthenticated = 0
         self.replays = 0
-        self._drop_log = BurstLogLimiter()
+        self._unauthenticated_log = BurstLogLimiter()
+        self._replay_log = BurstLogLimiter()
         self.law = law
         self.kind = kind
         self.steps = 0
@@ -307,7 +308,7 @@ class ControlSession(ABC):
             return self._open_meas(payload)
         except SealError:
             self.unauthenticated += 1
-            if self._drop_log.should_log():
+            if self._unauthenticated_log.should_log():
                 log.warning("session %s: dropped a measurement not sealed with the session's key "
                             "(%d unauthenticated so far)", self.tag, self.unauthenticated)
             return None
@@ -324,7 +325,7 @@ class ControlSession(ABC):
         last = self._last_seq
         if last is not None and not seq_follows(seq, last):
             self.replays += 1
-            if self._drop_log.should_log():
+            if self._replay_log.should_log():
                 log.warning("session %s: dropped a sealed measurement whose seq %d does not follow %d, a replay "
                             "(%d so far)", self.tag, seq, last, self.replays)
             return False

@@ -33,7 +33,7 @@ def zsession(service):
 
 @pytest.fixture()
 def client(zsession, service):
-    """A fresh client (its own liveliness token) per test; the token goes at the end."""
+    """A fresh client per test; its sessions' tokens go at the end."""
     c = Client(zsession, service.service_id)
     yield c
-    c.undeclare_token()
+    c.undeclare_tokens()

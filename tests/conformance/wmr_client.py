@@ -1,24 +1,29 @@
-"""A minimal client of the wmr-cosim controller protocol, version 2, written from docs/protocol.md alone.
+"""A minimal client of the wmr-cosim controller protocol, version 3, written from docs/protocol.md alone.
 
-It imports only ``zenoh``, ``struct``, ``json`` and the standard library — nothing of the
-project — so it shows what a client in any language has to do. Section numbers (§) refer to
-``docs/protocol.md``. It is deliberately small: no retries, no threads of its own.
+It imports only ``zenoh``, ``cryptography`` (AES-GCM), ``struct``, ``json``, ``hashlib``/``hmac``
+and the rest of the standard library — nothing of the project — so it shows what a client in
+any language has to do. Section numbers (§) refer to ``docs/protocol.md``. It is deliberately
+small: no retries, no threads of its own.
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import math
+import os
 import queue
-import secrets
 import struct
 import time
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
 
 import zenoh
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
-VERSION = 2                     # §1
+VERSION = 3                     # §1
 PREFIX = "wmr/ctl"              # §2
 MEASUREMENT, COMMAND = 1, 2     # record kinds, byte 1 (§5)
 FLAG_RESET = 0x0001             # §5.1
@@ -26,6 +31,27 @@ RECORD_SIZE = 112
 MEASUREMENT_FORMAT = struct.Struct("<BBHIq4d8d")   # version, kind, flags, seq, k, q[4], ref[8]
 COMMAND_FORMAT = struct.Struct("<BBHIq2d10d")      # version, kind, status, seq, k, v[2], diagnostics[10]
 DIAGNOSTICS = ("x1", "x2", "x3", "x4", "sigma_hat1", "sigma_hat2", "u1", "u2", "u21", "u22")   # §5.2
+KEY_INFO = b"wmr-ctl-v3 session key"   # §5.4
+NONCE_SIZE, TAG_SIZE = 12, 16          # §5.4
+
+
+def session_key(sid: str) -> bytes:
+    """§5.4: HKDF-SHA256 (RFC 5869), no salt (= 32 zero bytes), IKM = the id's 16 bytes, 32 bytes out."""
+    prk = hmac.new(bytes(32), bytes.fromhex(sid), hashlib.sha256).digest()        # extract
+    return hmac.new(prk, KEY_INFO + b"\x01", hashlib.sha256).digest()              # expand: one block
+
+
+def seal(key: bytes, aad: str, plaintext: bytes, nonce: bytes | None = None) -> bytes:
+    """§5.4: nonce (12 random bytes) || AES-256-GCM ciphertext || tag, aad = the record's key expression."""
+    nonce = os.urandom(NONCE_SIZE) if nonce is None else nonce
+    return nonce + AESGCM(key).encrypt(nonce, plaintext, aad.encode())
+
+
+def unseal(key: bytes, aad: str, record: bytes) -> bytes:
+    """The plaintext of a sealed record; ``InvalidTag`` if this key did not seal it for this key expression."""
+    if len(record) < NONCE_SIZE + TAG_SIZE:
+        raise InvalidTag()
+    return AESGCM(key).decrypt(record[:NONCE_SIZE], record[NONCE_SIZE:], aad.encode())
 
 
 def zenoh_config(endpoint: str, *, mode: str = "peer", low_latency: bool = False) -> zenoh.Config:
@@ -99,7 +125,7 @@ class ControlError(Exception):
 
 
 class Client:
-    """One Zenoh session to one controller service, and the client's liveliness token (§3, §4.6).
+    """One Zenoh session to one controller service (§3); its sessions each declare a token on their slot (§4.6).
 
     Parameters
     ----------
@@ -113,19 +139,12 @@ class Client:
         self.zenoh = session
         self.service_id = service_id
         self.base = f"{PREFIX}/{service_id}"
-        self.client_id = secrets.token_hex(16)   # random: §4.6
-        self.token = None
+        self.sessions: list[Session] = []
 
-    def declare_token(self) -> None:
-        """Declare ``{prefix}/{id}/client/{client_id}``; MUST precede open (§4.6)."""
-        if self.token is None:
-            self.token = self.zenoh.liveliness().declare_token(f"{self.base}/client/{self.client_id}")
-
-    def undeclare_token(self) -> None:
-        """Going away: every session opened under this token ends (§4.6)."""
-        if self.token is not None:
-            self.token.undeclare()
-            self.token = None
+    def undeclare_tokens(self) -> None:
+        """Going away: every session whose token goes ends (§4.6)."""
+        for session in self.sessions:
+            session.undeclare_token()
 
     def request(self, document: dict | bytes | str, timeout: float = 5.0) -> dict:
         """Send one control-plane document and return the first ``ok`` reply's JSON (§4.1)."""
@@ -139,16 +158,14 @@ class Client:
     def open(self, kind: str = "hc", *, gains: dict | None = None, robot: dict | None = None,
              h: float | None = None, timing: str | None = None, period: float | None = None,
              **extra) -> "Session":
-        """Declare the token (if needed), send ``open`` and set the session up (§4.2).
+        """Send ``open`` and set the session up: token on the slot, subscribers, publisher (§4.2, §3.3).
 
         Raises
         ------
         ControlError
             For an ``ok: false`` reply.
         """
-        self.declare_token()
-        request: dict = {"op": "open", "version": VERSION, "client": self.client_id,
-                         "controller": {"kind": kind, "gains": gains}}
+        request: dict = {"op": "open", "version": VERSION, "controller": {"kind": kind, "gains": gains}}
         for name, value in (("robot", robot), ("h", h), ("timing", timing), ("period", period)):
             if value is not None:
                 request[name] = value
@@ -156,34 +173,73 @@ class Client:
         reply = self.request(request)
         if not reply.get("ok"):
             raise ControlError(reply["error"])
-        return Session(self, reply)
+        session = Session(self, reply)
+        self.sessions.append(session)
+        return session
 
 
 class Session:
-    """One open session: its data keys, subscribers declared before the first measurement (§4.2)."""
+    """One open session: its slot's keys, its key (§5.4), token and subscribers before the first measurement."""
 
-    def __init__(self, client: Client, reply: dict) -> None:
+    def __init__(self, client: Client, reply: dict, *, declare_token: bool = True) -> None:
         self.client = client
         self.reply = reply
         self.sid: str = reply["session"]
+        self.slot: int = reply["slot"]
         self.keys: dict = reply["keys"]
+        self.key = session_key(self.sid)
         z = client.zenoh
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self.errors: queue.SimpleQueue[ErrorDocument] = queue.SimpleQueue()
+        #: unauthenticated documents on the err key (§5.3: advisory) and records that did not open
+        self.advisories: queue.SimpleQueue[ErrorDocument] = queue.SimpleQueue()
+        self.foreign: list[bytes] = []
+        # §4.6: the token on the slot, after the reply
+        self.token = z.liveliness().declare_token(self.keys["client"]) if declare_token else None
         # §3.3: cmd and err subscribers first, then the publisher, then measurements
         self._subscribers = [
-            z.declare_subscriber(self.keys["cmd"], lambda s: self.commands.put(Command.decode(s.payload.to_bytes()))),
-            z.declare_subscriber(self.keys["err"], lambda s: self.errors.put(ErrorDocument.decode(s.payload.to_bytes()))),
+            z.declare_subscriber(self.keys["cmd"], self._on_command),
+            z.declare_subscriber(self.keys["err"], self._on_error),
         ]
         # §3.2: express, REAL_TIME priority, BLOCK congestion control
         self.publisher = z.declare_publisher(self.keys["meas"], express=True, priority=zenoh.Priority.REAL_TIME,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
         self.seq = 0
 
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        record = sample.payload.to_bytes()
+        try:
+            self.commands.put(Command.decode(unseal(self.key, self.keys["cmd"], record)))
+        except InvalidTag:
+            self.foreign.append(record)   # not the service's: ignored (§5.4)
+
+    def _on_error(self, sample: zenoh.Sample) -> None:
+        record = sample.payload.to_bytes()
+        try:
+            self.errors.put(ErrorDocument.decode(unseal(self.key, self.keys["err"], record)))
+        except InvalidTag:
+            try:
+                self.advisories.put(ErrorDocument.decode(record))   # plaintext: advisory only (§5.3)
+            except (UnicodeDecodeError, ValueError):
+                self.foreign.append(record)
+
+    def undeclare_token(self) -> None:
+        if self.token is not None:
+            self.token.undeclare()
+            self.token = None
+
     # -- sending ----------------------------------------------------------------------------
 
-    def send_raw(self, payload: bytes) -> None:
-        """Put any payload on the meas key (to break rules on purpose)."""
+    def seal(self, plaintext: bytes) -> bytes:
+        """A measurement record sealed for this session's meas key (§5.4)."""
+        return seal(self.key, self.keys["meas"], plaintext)
+
+    def send_raw(self, plaintext: bytes) -> None:
+        """Seal and put any plaintext on the meas key (to break rules on purpose)."""
+        self.publisher.put(self.seal(plaintext))
+
+    def send_unsealed(self, payload: bytes) -> None:
+        """Put a payload as it is (what a client without the session id can do)."""
         self.publisher.put(payload)
 
     def send(self, k: int, q, ref, flags: int = 0, *, seq: int | None = None) -> int:
@@ -191,7 +247,7 @@ class Session:
         if seq is None:
             self.seq = (self.seq + 1) % 2**32
             seq = self.seq
-        self.publisher.put(encode_measurement(seq, k, q, ref, flags))
+        self.publisher.put(self.seal(encode_measurement(seq, k, q, ref, flags)))
         return seq
 
     # -- waiting ----------------------------------------------------------------------------
@@ -220,7 +276,7 @@ class Session:
         return self.answer(self.send(k, q, ref, flags), timeout)
 
     def next_error(self, timeout: float = 5.0) -> ErrorDocument:
-        """The next error document on the err key (TimeoutError if none comes: the record was accepted)."""
+        """The next sealed error document on the err key (TimeoutError if none comes: the record was accepted)."""
         try:
             return self.errors.get(timeout=timeout)
         except queue.Empty:
@@ -229,15 +285,17 @@ class Session:
                                f"({commands} command(s) arrived instead)") from None
 
     def close(self) -> dict:
-        """``close`` (§4.3), then undeclare this session's entities."""
+        """``close`` (§4.3), then undeclare this session's entities and its token."""
         reply = self.client.request({"op": "close", "session": self.sid})
         self.undeclare()
         return reply
 
     def undeclare(self) -> None:
-        for entity in (*self._subscribers, self.publisher):
+        for entity in (*self._subscribers, *([self.publisher] if self.publisher is not None else [])):
             entity.undeclare()
         self._subscribers = []
+        self.publisher = None
+        self.undeclare_token()
 
 
 def reference(t: float) -> tuple[float, ...]:
