@@ -47,7 +47,8 @@ def test_the_gain_table_gives_every_gain_and_its_default(kind):
 
 
 def test_the_conformance_suite_imports_nothing_of_the_project():
-    allowed = set(sys.stdlib_module_names) | {"zenoh", "pytest", "wmr_client", "service_process", "conftest"}
+    allowed = set(sys.stdlib_module_names) | {"zenoh", "cryptography", "pytest", "wmr_client", "service_process",
+                                               "conftest"}
     for path in sorted(CONFORMANCE.glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.Import):
@@ -58,3 +59,19 @@ def test_the_conformance_suite_imports_nothing_of_the_project():
                 continue
             for name in names:
                 assert name.split(".")[0] in allowed, f"{path.name} imports {name}"
+
+
+def test_the_documents_test_vector_is_what_the_service_seals():
+    """§5.4's vector, sealed by the project's own code (the conformance suite checks it with its own HKDF)."""
+    from controller_service.protocol import ServiceKeys, SessionCipher, encode_measurement, session_key
+
+    sealing = section("### 5.4 Sealing")
+    sid, key, nonce = (re.search(rf"{label}\s+`([0-9a-f]+)`", sealing).group(1)
+                       for label in ("Session id", "so key", "with nonce"))
+    blocks = [block.replace("\n", "") for block in re.findall(r"```\n([0-9a-f\n]+)```", sealing)]
+    plaintext = encode_measurement(1, 0, (-2.0, -1.0, 0.5, 0.0), (0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.0, -0.25))
+    assert session_key(sid).hex() == key
+    assert blocks == [plaintext.hex(), blocks[1]] and len(bytes.fromhex(blocks[1])) == 140
+    keys = ServiceKeys("default").slot(0)
+    assert SessionCipher(sid, keys).opener("meas")(bytes.fromhex(blocks[1])) == plaintext
+    assert blocks[1].startswith(nonce)

@@ -16,10 +16,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from cryptography.exceptions import InvalidTag
 
 from service_process import IDLE_TIMEOUT, ServiceProcess
-from wmr_client import (DIAGNOSTICS, FLAG_RESET, MEASUREMENT, PREFIX, VERSION, Client, Command, ControlError,
-                        ErrorDocument, encode_measurement, plant_step, reference, zenoh_config)
+from wmr_client import (DIAGNOSTICS, FLAG_RESET, MEASUREMENT, NONCE_SIZE, PREFIX, VERSION, Client, Command,
+                        ControlError, ErrorDocument, Session, encode_measurement, plant_step, reference, seal,
+                        session_key, unseal, zenoh_config)
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 H = 0.001
@@ -55,13 +57,16 @@ def bits(commands: list[Command]) -> bytes:
 
 # -- §4 control plane -------------------------------------------------------------------------------
 
-def test_open_reply_names_the_session_and_its_keys(client, service):
+def test_open_reply_names_the_session_its_slot_and_the_slot_keys(client, service):
     session = client.open("hc")
     reply = session.reply
     assert reply["ok"] is True and reply["version"] == VERSION
     assert re.fullmatch(r"[0-9a-f]{32}", reply["session"])
-    base = f"{PREFIX}/{service.service_id}/session/{reply['session']}"
-    assert reply["keys"] == {"meas": f"{base}/meas", "cmd": f"{base}/cmd", "err": f"{base}/err"}
+    assert isinstance(reply["slot"], int) and reply["slot"] >= 0
+    base = f"{PREFIX}/{service.service_id}/slot/{reply['slot']}"
+    assert reply["keys"] == {"meas": f"{base}/meas", "cmd": f"{base}/cmd", "err": f"{base}/err",
+                             "client": f"{base}/client"}
+    assert reply["session"] not in json.dumps(reply["keys"])   # §2: the capability is in no key
     assert session.close() == {"ok": True, "session": reply["session"]}
 
 
@@ -73,9 +78,11 @@ def test_list_and_health_show_the_tag_idle_time_and_never_the_full_id(client):
     tag = session.sid[:8]
     entry = next(e for e in listing["sessions"] if e["tag"] == tag)
     assert entry["kind"] == "ftc" and entry["timing"] == "lockstep" and entry["steps"] == 25
+    assert entry["slot"] == session.slot
     assert 0 <= entry["idle_s"] < IDLE_TIMEOUT
     report = health["sessions"][tag]
     assert report["steps"] == 25 and report["errors"] == 0 and report["idle_s"] >= 0 and report["age_s"] > 0
+    assert report["slot"] == session.slot and report["unauthenticated"] == 0 and report["replays"] == 0
     assert health["ok"] and health["service"] and health["open_sessions"] >= 1 and health["uptime_s"] > 0
     assert session.sid not in json.dumps(listing) + json.dumps(health)
     session.close()
@@ -86,6 +93,8 @@ BAD_REQUESTS = [
     ("not_an_object", b"[1]", "bad_request", None),
     ("unknown_op", {"op": "explode"}, "bad_request", "op"),
     ("version_1", {"op": "open", "version": 1}, "bad_version", "version"),
+    ("version_2", {"op": "open", "version": 2, "client": "c" * 32, "controller": {"kind": "hc"}}, "bad_version",
+     "version"),
     ("version_missing", {"op": "open"}, "bad_version", "version"),
     ("unknown_open_field", {"op": "open", "version": VERSION, "extra": 1}, "bad_field", "extra"),
     ("unknown_list_field", {"op": "list", "extra": 1}, "bad_field", "extra"),
@@ -109,11 +118,8 @@ BAD_REQUESTS = [
      "bad_field", "timing"),
     ("period", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "timing": "realtime",
                 "period": 5}, "bad_field", "period"),
-    ("no_client", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}}, "bad_field", "client"),
-    ("client_chars", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "client": "a/b"},
-     "bad_field", "client"),
-    ("client_without_token", {"op": "open", "version": VERSION, "controller": {"kind": "hc"},
-                              "client": "nobody" + secrets.token_hex(8)}, "bad_field", "client"),
+    ("client_is_not_a_v3_member", {"op": "open", "version": VERSION, "controller": {"kind": "hc"},
+                                   "client": secrets.token_hex(16)}, "bad_field", "client"),
     ("close_unknown", {"op": "close", "session": "0" * 32}, "unknown_session", "session"),
 ]
 
@@ -126,9 +132,12 @@ def test_a_bad_request_gets_one_ok_false_reply_naming_code_and_field(client, nam
     assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
 
 
-def test_a_version_1_open_is_told_why(client):
-    reply = client.request({"op": "open", "version": 1, "controller": {"kind": "hc"}})
-    assert reply["error"]["code"] == "bad_version" and "client" in reply["error"]["message"]
+@pytest.mark.parametrize("version", [1, 2])
+def test_an_older_client_is_told_what_version_3_needs(client, version):
+    reply = client.request({"op": "open", "version": version, "controller": {"kind": "hc"}})
+    message = reply["error"]["message"]
+    assert reply["error"]["code"] == "bad_version" and reply["error"]["field"] == "version"
+    assert "slot" in message and "AES-256-GCM" in message and "token" in message
 
 
 # -- §8 laws: gain names and defaults -----------------------------------------------------------------
@@ -195,23 +204,24 @@ def test_measurements_are_answered_in_arrival_order(client):
 
 def test_commands_are_not_stored_for_a_late_subscriber(client, zsession):
     # §3.3: why the cmd subscriber must exist before the first measurement
-    client.declare_token()
-    reply = client.request({"op": "open", "version": VERSION, "client": client.client_id,
-                            "controller": {"kind": "hc"}})
-    keys = reply["keys"]
-    zsession.put(keys["meas"], encode_measurement(1, 0, Q0, reference(0.0)))
+    reply = client.request({"op": "open", "version": VERSION, "controller": {"kind": "hc"}})
+    keys, key = reply["keys"], session_key(reply["session"])
+    token = zsession.liveliness().declare_token(keys["client"])
+    zsession.put(keys["meas"], seal(key, keys["meas"], encode_measurement(1, 0, Q0, reference(0.0))))
     time.sleep(0.3)
     got: list[bytes] = []
     sub = zsession.declare_subscriber(keys["cmd"], lambda s: got.append(s.payload.to_bytes()))
     time.sleep(0.3)
     assert got == []
-    zsession.put(keys["meas"], encode_measurement(2, 1, Q0, reference(H)))   # k = 1: k = 0 was stepped
+    # k = 1: k = 0 was stepped
+    zsession.put(keys["meas"], seal(key, keys["meas"], encode_measurement(2, 1, Q0, reference(H))))
     deadline = time.monotonic() + 5
     while not got and time.monotonic() < deadline:
         time.sleep(0.01)
     sub.undeclare()
-    assert [Command.decode(p).k for p in got] == [1]
+    assert [Command.decode(unseal(key, keys["cmd"], p)).k for p in got] == [1]
     client.request({"op": "close", "session": reply["session"]})
+    token.undeclare()
 
 
 # -- §5, §6.1, §7: every error code ---------------------------------------------------------------------
@@ -243,11 +253,17 @@ def _code_on_session(kind: str, before: list[bytes], payload: bytes):
 
 
 def _unknown_session_on_the_data_plane(client: Client, zsession) -> ErrorDocument:
-    base = f"{client.base}/session/{secrets.token_hex(16)}"
+    # §5.3: a measurement on a slot with no open session (here: one just closed, after the grace
+    # of §4.3) gets a plaintext unknown_session, without seq: the service holds no key for it
+    session = client.open("hc")
+    run(session, 2)
+    keys = session.keys
+    session.close()
+    time.sleep(CLOSED_GRACE + 0.1)
     documents: list[ErrorDocument] = []
-    sub = zsession.declare_subscriber(f"{base}/err", lambda s: documents.append(ErrorDocument.decode(
+    sub = zsession.declare_subscriber(keys["err"], lambda s: documents.append(ErrorDocument.decode(
         s.payload.to_bytes())))
-    zsession.put(f"{base}/meas", _record(seq=12))
+    zsession.put(keys["meas"], seal(session.key, keys["meas"], _record(seq=12, k=2)))
     deadline = time.monotonic() + 5
     while not documents and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -276,8 +292,7 @@ CODE_RECIPES = {
     "law_error": (_code_on_session("hc", [], _record(ref=ZERO_SPEED)), None, 7),
     "bad_flags": (_code_on_session("hc", [], _record(flags=0xFFFE)), "flags", 7),
     "bad_k": (_code_on_session("hc", [], _record(k=-5)), "k", 7),
-    "bad_seq": (_code_on_session("hc", [_record(seq=7)], _record(seq=7, k=1)), "seq", 7),
-    "unknown_session": (_unknown_session_on_the_data_plane, "session", 12),
+    "unknown_session": (_unknown_session_on_the_data_plane, "session", None),
 }
 
 
@@ -295,7 +310,7 @@ def test_every_error_code_is_sent_as_documented(client, zsession, code):
 
 def test_an_error_document_has_no_seq_when_the_record_is_shorter_than_8_bytes(client):
     session = client.open("fc")
-    document = _data_error(session, b"\x02\x01\x00")
+    document = _data_error(session, b"\x03\x01\x00")
     assert (document.code, document.seq) == ("bad_length", None)
     session.close()
 
@@ -304,8 +319,6 @@ K_AND_SEQ_BREAKS = [   # §6.1, lockstep: (records accepted first, the record re
     ("negative_k", [], _record(k=-1, flags=FLAG_RESET), "bad_k"),
     ("k_jump", [_record(seq=1, k=0)], _record(seq=2, k=999_999), "bad_k"),
     ("k_repeated", [_record(seq=1, k=3)], _record(seq=2, k=3), "bad_k"),
-    ("seq_repeated", [_record(seq=1, k=3)], _record(seq=1, k=4), "bad_seq"),
-    ("seq_backwards", [_record(seq=9, k=3)], _record(seq=8, k=4), "bad_seq"),
     ("unknown_flag", [_record(seq=1, k=3)], _record(seq=2, k=4, flags=0x0002), "bad_flags"),
 ]
 
@@ -388,7 +401,7 @@ def test_a_session_ends_when_its_client_token_vanishes(client, zsession, service
     other = Client(zsession, service.service_id)
     try:
         survivor = other.open("hc")   # another client's session is not affected
-        client.undeclare_token()
+        session.undeclare_token()
         deadline = time.monotonic() + CLIENT_GONE_BOUND
         while session.sid[:8] in _open_tags(other):
             assert time.monotonic() < deadline, "the session outlived its client's token"
@@ -398,7 +411,7 @@ def test_a_session_ends_when_its_client_token_vanishes(client, zsession, service
         session.undeclare()
         survivor.close()
     finally:
-        other.undeclare_token()
+        other.undeclare_tokens()
 
 
 def test_an_idle_session_is_closed_after_the_idle_timeout(client, zsession):
@@ -433,13 +446,11 @@ def test_the_service_token_goes_when_the_service_stops():
 # -- smaller rules --------------------------------------------------------------------------------------
 
 def test_numbers_are_json_numbers_and_lockstep_ignores_period(client):
-    # §4.2: version 2.0 is 2; period is only read in real time; absent gains are the defaults
-    client.declare_token()
-    reply = client.request({"op": "open", "version": 2.0, "client": client.client_id,
-                            "controller": {"kind": "fc"}, "period": 99})
+    # §4.2: version 3.0 is 3; period is only read in real time; absent gains are the defaults
+    reply = client.request({"op": "open", "version": 3.0, "controller": {"kind": "fc"}, "period": 99})
     assert reply["ok"] is True, reply
     assert client.request({"op": "close", "session": reply["session"]})["ok"] is True
-    assert client.request({"op": "open", "version": True, "client": client.client_id,
+    assert client.request({"op": "open", "version": True,
                            "controller": {"kind": "fc"}})["error"]["code"] == "bad_version"
 
 
@@ -459,21 +470,21 @@ def test_the_reset_flag_of_a_refused_record_is_not_acted_on(client):
     session.close()
 
 
-def test_one_token_may_stand_for_several_sessions_and_all_end_with_it(client):
+def test_each_session_has_its_own_token_on_its_slot(client):
+    # §4.6: one token per session, on its slot: one going ends that session only
     sessions = [client.open("hc"), client.open("fc")]
+    assert sessions[0].slot != sessions[1].slot
     for session in sessions:
         run(session, 3)
-    client.undeclare_token()
+    sessions[0].undeclare_token()
     deadline = time.monotonic() + CLIENT_GONE_BOUND
-    observer = Client(client.zenoh, client.service_id)
-    try:
-        while {s.sid[:8] for s in sessions} & _open_tags(observer):
-            assert time.monotonic() < deadline, "a session outlived its client's token"
-            time.sleep(0.02)
-    finally:
-        observer.undeclare_token()
-    for session in sessions:
-        session.undeclare()
+    while sessions[0].sid[:8] in _open_tags(client):
+        assert time.monotonic() < deadline, "a session outlived its client's token"
+        time.sleep(0.02)
+    assert sessions[1].sid[:8] in _open_tags(client)
+    run(sessions[1], 2, k0=3)
+    sessions[0].undeclare()
+    sessions[1].close()
 
 
 def test_a_closed_sessions_records_go_unanswered_during_the_grace_period(client, zsession):
@@ -490,3 +501,194 @@ def test_a_closed_sessions_records_go_unanswered_during_the_grace_period(client,
     time.sleep(CLOSED_GRACE + 0.3)
     sub.undeclare()
     assert all(arrived - close_sent >= CLOSED_GRACE for arrived in arrivals), [a - close_sent for a in arrivals]
+
+
+# -- §2, §4.6 slots -------------------------------------------------------------------------------------
+
+def _raw_open(client: Client, kind: str = "hc") -> dict:
+    reply = client.request({"op": "open", "version": VERSION, "controller": {"kind": kind}})
+    assert reply["ok"] is True, reply
+    return reply
+
+
+def test_a_slot_is_reused_lowest_first_but_not_during_its_grace_nor_while_a_token_is_on_it(client, zsession):
+    first, busy = client.open("hc"), client.open("fc")
+    slot = first.slot
+    first.close()   # close, then its token goes (Session.close)
+    during_grace = client.open("hc")
+    assert during_grace.slot not in (slot, busy.slot)
+    time.sleep(CLOSED_GRACE + 0.1)
+    again = client.open("hc")
+    assert again.slot <= slot and again.slot != busy.slot   # the lowest free slot
+    # A client that outlives its session (closed here; idle or gone alike) keeps its token, and
+    # with it its slot: the next session must not inherit a stale token.
+    hung = again.slot
+    assert client.request({"op": "close", "session": again.sid})["ok"] is True
+    time.sleep(CLOSED_GRACE + 0.1)
+    assert _advisory_on(zsession, again, _record(seq=3, k=0)).code == "unknown_session"   # §5.3
+    others = [client.open("hc") for _ in range(3)]
+    assert hung not in {s.slot for s in others}
+    again.undeclare()   # the token goes: the slot is free again
+    time.sleep(0.2)
+    reused = client.open("hc")
+    assert reused.slot <= hung
+    for session in (busy, during_grace, *others, reused):
+        session.close()
+
+
+def test_a_session_whose_client_never_declares_its_token_ends_by_the_idle_timeout(client, zsession):
+    reply = _raw_open(client)
+    tag = reply["session"][:8]
+    assert tag in _open_tags(client)
+    deadline = time.monotonic() + IDLE_TIMEOUT + 2.0
+    while tag in _open_tags(client):
+        assert time.monotonic() < deadline, "a session without a token outlived the idle timeout"
+        time.sleep(0.05)
+
+
+def _advisory_on(zsession, session: Session, plaintext: bytes) -> ErrorDocument:
+    """The plaintext document a sealed measurement on ``session``'s (free) slot is answered with."""
+    documents: list[ErrorDocument] = []
+    sub = zsession.declare_subscriber(session.keys["err"], lambda s: documents.append(ErrorDocument.decode(
+        s.payload.to_bytes())))
+    zsession.put(session.keys["meas"], session.seal(plaintext))
+    deadline = time.monotonic() + 5
+    while not documents and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.undeclare()
+    assert documents, "no unknown_session document"
+    return documents[0]
+
+
+# -- §5.4 sealed records ----------------------------------------------------------------------------------
+
+#: §5.4's test vector, copied from the doc
+VECTOR_SID = "00112233445566778899aabbccddeeff"
+VECTOR_KEY = "0b116d1c63eeda829b8f82523fa31031fc741bcf1a00d439be18d922737534c6"
+VECTOR_AAD = "wmr/ctl/default/slot/0/meas"
+VECTOR_NONCE = "a0a1a2a3a4a5a6a7a8a9aaab"
+VECTOR_PLAINTEXT = ("0301000001000000000000000000000000000000000000c0000000000000f0bf000000000000e03f0000000000000000"
+                    "0000000000000000000000000000f03f000000000000000000000000000000000000000000000000000000000000e03f"
+                    "0000000000000000000000000000d0bf")
+VECTOR_SEALED = ("a0a1a2a3a4a5a6a7a8a9aaab010ba8845ff47cc54db2c29cad1d3504a5d79b6be56afe21f2211ddaf1326b28ba040ea3"
+                 "722c83e77d3209bdfbcae2bf4cc0fbeb3a56ca33fca0851ea6877c86c72f6257d6771df5e383e10d081b82bbc9e70f40"
+                 "5d1c99a3c8bb206e0199521b130b77ee17393c06673ac077fdcf518e02eaee5f289f5e6321ef5aa1206baa75")
+
+
+def test_the_sealing_matches_the_documents_test_vector():
+    key = session_key(VECTOR_SID)
+    assert key.hex() == VECTOR_KEY
+    plaintext = encode_measurement(1, 0, (-2.0, -1.0, 0.5, 0.0), (0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.0, -0.25))
+    assert plaintext.hex() == VECTOR_PLAINTEXT
+    sealed = seal(key, VECTOR_AAD, plaintext, bytes.fromhex(VECTOR_NONCE))
+    assert sealed.hex() == VECTOR_SEALED and len(sealed) == 12 + 112 + 16
+    assert unseal(key, VECTOR_AAD, sealed) == plaintext
+    for aad in ("wmr/ctl/default/slot/0/cmd", "wmr/ctl/default/slot/1/meas", "wmr/ctl/lab/slot/0/meas"):
+        with pytest.raises(InvalidTag):   # the aad binds direction, slot and service
+            unseal(key, aad, sealed)
+    the_doc = DOC.read_text(encoding="utf-8")
+    assert all(value in the_doc.replace("\n", "").replace(" ", "") for value in
+               (VECTOR_SID, VECTOR_KEY, VECTOR_NONCE, VECTOR_PLAINTEXT, VECTOR_SEALED))
+
+
+def test_commands_and_error_documents_are_sealed_with_the_session_key(client, zsession):
+    session = client.open("hc")
+    raw: list[tuple[str, bytes]] = []
+    subs = [zsession.declare_subscriber(session.keys[name], lambda s: raw.append((str(s.key_expr),
+                                                                               s.payload.to_bytes())))
+            for name in ("cmd", "err")]
+    time.sleep(0.2)
+    run(session, 3)
+    assert _data_error(session, _record(seq=100, k=-1)).code == "bad_k"
+    time.sleep(0.2)
+    for sub in subs:
+        sub.undeclare()
+    assert {key for key, _ in raw} == {session.keys["cmd"], session.keys["err"]}
+    other = session_key(secrets.token_hex(16))
+    for key, record in raw:
+        plaintext = unseal(session.key, key, record)
+        assert (plaintext[:2] == bytes([VERSION, 2])) if key.endswith("/cmd") else json.loads(plaintext)["code"] == "bad_k"
+        with pytest.raises(InvalidTag):
+            unseal(other, key, record)
+    assert session.foreign == [] and session.advisories.empty()
+    session.close()
+
+
+@pytest.mark.parametrize("how", ["unsealed", "guessed_key", "sealed_for_cmd", "sealed_for_another_slot", "short"])
+def test_a_measurement_not_sealed_with_the_session_key_for_its_meas_key_is_dropped_and_counted(client, how):
+    session = client.open("hc")
+    run(session, 2)
+    plaintext = _record(seq=session.seq + 1, k=2)
+    other_slot = session.keys["meas"].replace(f"/slot/{session.slot}/", f"/slot/{session.slot + 1}/")
+    payload = {"unsealed": plaintext,
+               "guessed_key": seal(session_key(secrets.token_hex(16)), session.keys["meas"], plaintext),
+               "sealed_for_cmd": seal(session.key, session.keys["cmd"], plaintext),
+               "sealed_for_another_slot": seal(session.key, other_slot, plaintext),
+               "short": b"\x03\x01"}[how]
+    session.send_unsealed(payload)
+    with pytest.raises(TimeoutError):
+        session.next_error(timeout=0.5)   # never answered
+    entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert (entry["unauthenticated"], entry["steps"], entry["errors"]) == (1, 2, 0)
+    assert session.commands.empty() and session.advisories.empty()
+    run(session, 2, k0=2)   # the session goes on as if nothing came
+    session.close()
+
+
+def test_a_wildcard_subscriber_reads_only_ciphertext_it_cannot_open(client, zsession, service):
+    seen: list[tuple[str, bytes]] = []
+    sub = zsession.declare_subscriber(f"{PREFIX}/{service.service_id}/slot/*/cmd",
+                                      lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
+    time.sleep(0.2)
+    session = client.open("fc")
+    commands = run(session, 10)
+    time.sleep(0.2)
+    sub.undeclare()
+    mine = [record for key, record in seen if key == session.keys["cmd"]]
+    assert len(mine) == 10
+    plain = {c.bits() for c in commands}
+    for record in mine:
+        assert all(c.bits()[:16] not in record for c in commands)   # no plaintext v1, v2
+        for guess in (session_key(secrets.token_hex(16)), bytes(32)):
+            with pytest.raises(InvalidTag):
+                unseal(guess, session.keys["cmd"], record)
+        assert Command.decode(unseal(session.key, session.keys["cmd"], record)).bits() in plain
+    session.close()
+
+
+def test_a_replayed_measurement_changes_nothing_and_is_not_answered(client, zsession):
+    session = client.open("hc")
+    captured: list[bytes] = []
+    sub = zsession.declare_subscriber(session.keys["meas"], lambda s: captured.append(s.payload.to_bytes()))
+    time.sleep(0.1)
+    run(session, 5)
+    sub.undeclare()
+    assert len(captured) == 5
+    for record in captured + captured[-1:] * 3:   # every one again, the newest (in flight a moment ago) more
+        session.send_unsealed(record)
+    time.sleep(0.5)
+    entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert (entry["replays"], entry["steps"], entry["errors"], entry["unauthenticated"]) == (8, 5, 0, 0)
+    assert session.commands.empty() and session.errors.empty() and session.advisories.empty()
+    run(session, 2, k0=5)   # the session's state is the real client's
+    session.close()
+
+
+@pytest.mark.parametrize("before, replayed", [
+    ([_record(seq=1, k=3)], _record(seq=1, k=4)),     # seq repeated
+    ([_record(seq=9, k=3)], _record(seq=8, k=4)),     # seq backwards
+    ([_record(seq=5, k=0)], _record(seq=5 + 2**31, k=1)),   # half the circle ahead
+], ids=["seq_repeated", "seq_backwards", "seq_half_the_circle_ahead"])
+def test_a_sealed_record_whose_seq_does_not_follow_is_dropped_as_a_replay(client, before, replayed):
+    # §6.1: indistinguishable from a replay, so unanswered whatever else it carries
+    session = client.open("hc")
+    for record in before:
+        session.send_raw(record)
+        assert isinstance(session.answer(struct.unpack_from("<I", record, 4)[0]), Command)
+    session.send_raw(replayed)
+    with pytest.raises(TimeoutError):
+        session.next_error(timeout=0.5)
+    entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert (entry["steps"], entry["replays"], entry["errors"]) == (len(before), 1, 0)
+    assert session.commands.empty()
+    session.close()
