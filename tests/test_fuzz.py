@@ -4,9 +4,12 @@ Two campaigns against one service subprocess, each with a healthy lockstep sessi
 meanwhile in another thread (its results must stay bit-identical to a solo in-process run):
 
 * 10,000 data-plane payloads (random lengths and bytes; right-length records with random
-  bytes; valid headers carrying NaN, ±inf, huge finite values such as 1e308) to a session's
-  meas key and to random unknown session keys: every one is answered (a command or an error
-  document; ``unknown_session`` for the unknown keys) and the service's own counters agree;
+  bytes; valid headers carrying NaN, ±inf, huge finite values such as 1e308), most sealed with
+  the session's key, some not, to a session's meas key, to a slot without session and to random
+  keys under ``slot/``: each is answered exactly as docs/protocol.md §5.3/§6.1 say (a command or
+  a sealed error document; nothing for an unsealed record or a replay; a plaintext
+  ``unknown_session`` on the free slot; nothing on a key that names no slot of the pool), and
+  the service's own counters (steps, errors, unauthenticated, replays) agree;
 * 1,000 malformed control-plane documents (random JSON, wrong types, missing fields, unknown
   ops, deep nesting, huge numbers, non-UTF-8 bytes): each gets an ``ok: false`` reply with a
   known error code, and no session is opened by any of them.
@@ -29,7 +32,9 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from controller_service.protocol import (ERROR_CODES, FLAG_RESET, MEASUREMENT_SIZE, PROTOCOL_VERSION,
-                                         encode_measurement)
+                                         SessionCipher, SessionKeys, encode_measurement, seq_follows)
+from controller_service.service import CLOSED_GRACE
+from controller_service.session import peek_seq
 from orchestration.links import InprocLink, ZenohLink, open_zenoh_session
 
 from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop
@@ -142,7 +147,7 @@ _SPECIAL = [math.nan, -math.nan, math.inf, -math.inf, 1e308, -1e308, 1.797693134
 _doubles = st.one_of(st.sampled_from(_SPECIAL), st.floats(allow_nan=True, allow_infinity=True),
                      st.floats(-10.0, 10.0))
 # flags and k mostly within the rules (a reset allows any k >= 0), so many records reach the law;
-# the rest break the flags, k or seq rules (bad_flags, bad_k, bad_seq)
+# the rest break the flags or k rules (bad_flags, bad_k), or the seq rule (replays, unanswered)
 _valid_header_records = st.builds(
     lambda flags, seq, k, numbers: _MEAS.pack(PROTOCOL_VERSION, 1, flags, seq, k, *numbers),
     st.sampled_from([0, FLAG_RESET, FLAG_RESET, FLAG_RESET, 0xFFFF]), st.integers(0, 2**32 - 1),
@@ -157,9 +162,14 @@ _payloads = st.one_of(
     _valid_header_records.map(lambda b: b[:-1]),                             # one byte short
 )
 _SID_CHARS = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_."
-_unknown_sids = st.one_of(st.text("0123456789abcdef", min_size=32, max_size=32),
-                          st.text(_SID_CHARS, min_size=1, max_size=40))
-_targets = st.one_of(st.none(), st.none(), st.none(), _unknown_sids)   # None: the fuzzed session
+# a chunk under slot/ that names no slot (an "x" first: never a canonical slot number), or a
+# slot number far beyond the pool: neither is answered
+_no_slots = st.one_of(st.text(_SID_CHARS, min_size=0, max_size=39).map(lambda t: "x" + t),
+                      st.integers(10**6, 10**9).map(str))
+#: targets: None = the fuzzed session, sealed (three in five); UNSEALED = the session, unsealed;
+#: SPARE = the slot without session; any other string = a key under slot/ naming no slot
+UNSEALED, SPARE = "<unsealed>", "<spare>"
+_targets = st.one_of(st.none(), st.none(), st.none(), st.just(UNSEALED), st.just(SPARE), _no_slots)
 
 
 def random_payload(rng: random.Random) -> bytes:
@@ -179,78 +189,110 @@ def random_payload(rng: random.Random) -> bytes:
 
 
 def random_target(rng: random.Random) -> str | None:
-    """None (the fuzzed session) three times in four, else a random unknown session id."""
-    if rng.random() < 0.75:
+    """The kinds of ``_targets``, from a seeded generator."""
+    draw = rng.random()
+    if draw < 0.6:
         return None
-    if rng.random() < 0.5:
-        return "%032x" % rng.getrandbits(128)
-    return "".join(rng.choice(_SID_CHARS) for _ in range(rng.randrange(1, 41)))
+    if draw < 0.7:
+        return UNSEALED
+    if draw < 0.85:
+        return SPARE
+    if draw < 0.93:
+        return str(rng.randrange(10**6, 10**9))
+    return "x" + "".join(rng.choice(_SID_CHARS) for _ in range(rng.randrange(0, 40)))
 
 
 class DataPlaneCampaign:
-    """Send payloads to one lockstep session's meas key or unknown sessions, and count the answers."""
+    """Send payloads to one lockstep session's meas key, a free slot or no slot, and count the answers.
+
+    The seq rule decides which sealed records are answered (a replay is not), so the campaign
+    keeps the newest sealed seq as the service does (one publisher: the service sees the
+    records in the order they were put).
+    """
 
     def __init__(self, session, service_id: str) -> None:
         self.session = session
         self.service_id = service_id
         self.link = ZenohLink(session, service_id, step_timeout=5.0)
         self.link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+        cipher = SessionCipher(self.link.sid, self.link.keys)
+        self._seal, open_cmd, open_err = cipher.sealer("meas"), cipher.opener("cmd"), cipher.opener("err")
+        self._open_cmd, self._open_err = open_cmd, open_err
+        # a slot without session that no new session takes: a (hung) client's token stays on it
+        spare = self.link.request({"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": "fc"}})
+        self.spare = SessionKeys(**spare["keys"])
+        self._spare_token = session.liveliness().declare_token(self.spare.client)
+        assert self.link.request({"op": "close", "session": spare["session"]})["ok"]
+        time.sleep(CLOSED_GRACE + 0.1)
         self.counter = Counter()
-        self.sent_session = 0
-        self.sent_unknown = 0
-        prefix = f"wmr/ctl/{service_id}/session/"
+        self.expected = 0            # payloads that must get exactly one answer
+        self.sent = {"sealed": 0, "unsealed": 0, "replays": 0, "spare": 0, "no_slot": 0}
+        self.last_sealed_seq: int | None = None   # the service's seq rule, kept on this side
         keys = self.link.keys
-        self.last_stepped_seq: int | None = None   # seq of the last record the session accepted
         self._subs = [
             session.declare_subscriber(keys.cmd, self._on_command),
-            session.declare_subscriber(f"{prefix}*/err", self._on_error),
+            session.declare_subscriber(f"wmr/ctl/{service_id}/slot/*/err", self._on_error),
         ]
         self._err_key = keys.err
 
-    def _accepted(self, seq: int) -> None:
-        # commands and error documents come on two subscribers' threads, in either order: keep
-        # the newest seq the session accepted (32-bit serial order, as the rule compares them)
-        last = self.last_stepped_seq
-        if last is None or 0 < (seq - last) & 0xFFFFFFFF < 0x80000000:
-            self.last_stepped_seq = seq
-
     def _on_command(self, sample) -> None:
-        self._accepted(struct.unpack_from("<I", sample.payload.to_bytes(), 4)[0])
+        self._open_cmd(sample.payload.to_bytes())   # raises (and fails the count) if not sealed
         self.counter.add("cmd")
 
     def _on_error(self, sample) -> None:
-        doc = json.loads(sample.payload.to_bytes())
-        if str(sample.key_expr) == self._err_key:
-            if doc.get("code") == "law_error":   # accepted by the rules, then the law failed
-                self._accepted(doc["seq"])
-            self.counter.add("session_err", doc.get("code"))
-        elif doc.get("code") == "unknown_session":
-            self.counter.add("unknown_err", doc.get("code"))
+        key = str(sample.key_expr)
+        if key == self._err_key:
+            self.counter.add("session_err", json.loads(self._open_err(sample.payload.to_bytes())).get("code"))
+        elif key == self.spare.err:
+            self.counter.add("unknown_err", json.loads(sample.payload.to_bytes()).get("code"))
         else:
-            self.counter.add("other_err", doc.get("code"))
+            self.counter.add("other_err", key)
 
     @property
     def answered(self) -> int:
         c = self.counter
         return c["cmd"] + c["session_err"] + c["unknown_err"]
 
-    def send(self, payload: bytes, unknown_sid: str | None) -> None:
+    def _answers(self, plaintext: bytes) -> bool:
+        """Whether the service answers this sealed plaintext (docs/protocol.md §6.1, rule 1)."""
+        seq = peek_seq(plaintext)
+        if seq is None:
+            return True
+        if self.last_sealed_seq is not None and not seq_follows(seq, self.last_sealed_seq):
+            return False
+        self.last_sealed_seq = seq
+        return True
+
+    def send(self, payload: bytes, target: str | None) -> None:
         # a bounded window of unanswered payloads, so the DROP-QoS error documents are not dropped
-        poll(lambda: self.sent_session + self.sent_unknown - self.answered < WINDOW, 10.0,
-             "answers to the payloads in flight")
-        if unknown_sid is None:
+        poll(lambda: self.expected - self.answered < WINDOW, 10.0, "answers to the payloads in flight")
+        if target is None:
+            self.session.put(self.link.keys.meas, self._seal(payload))
+            answered = self._answers(payload)
+            self.sent["sealed" if answered else "replays"] += 1
+            self.expected += answered
+        elif target == UNSEALED:
             self.session.put(self.link.keys.meas, payload)
-            self.sent_session += 1
+            self.sent["unsealed"] += 1
+        elif target == SPARE:
+            self.session.put(self.spare.meas, payload)
+            self.sent["spare"] += 1
+            self.expected += 1
         else:
-            self.session.put(f"wmr/ctl/{self.service_id}/session/{unknown_sid}/meas", payload)
-            self.sent_unknown += 1
+            self.session.put(f"wmr/ctl/{self.service_id}/slot/{target}/meas", payload)
+            self.sent["no_slot"] += 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.sent.values())
 
     def drain(self) -> None:
-        poll(lambda: self.answered >= self.sent_session + self.sent_unknown, 10.0, "answers to every payload")
+        poll(lambda: self.answered >= self.expected, 10.0, "answers to every payload")
 
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+        self._spare_token.undeclare()
         self.link.close()
 
 
@@ -259,12 +301,13 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
     try:
         # warm-up: allocations that happen once (key caches, pools) before the RSS baseline
         for i in range(500):
-            campaign.send(bytes([i % 256]) * (i % 130), None if i % 3 else f"warmup{i}")
+            campaign.send(bytes([i % 256]) * (i % 130), (None, UNSEALED, SPARE, f"xwarmup{i}")[i % 4])
         campaign.drain()
         rss_before = rss_kb(service.pid)
         healthy = HealthySession(service.endpoint, service.service_id)
         healthy.start()
-        warm_session, warm_unknown = campaign.sent_session, campaign.sent_unknown
+        warm = dict(campaign.sent)
+        warm_total = campaign.total
         warm_cmd = campaign.counter["cmd"]
 
         # Hypothesis draws are slow (~1.5 ms per payload here), so it makes the first N_HYPOTHESIS
@@ -279,38 +322,40 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
         started = time.monotonic()
         send_batch()
         rng = random.Random(20261214)
-        for _ in range(N_DATA - (campaign.sent_session + campaign.sent_unknown - warm_session - warm_unknown)):
+        for _ in range(N_DATA - (campaign.total - warm_total)):
             campaign.send(random_payload(rng), random_target(rng))
         campaign.drain()
+        time.sleep(0.2)   # anything answered that should not be has arrived by now
         elapsed = time.monotonic() - started
         healthy.finish()
         assert service.process.poll() is None, "the service died:\n" + service.output()
         rss_after = rss_kb(service.pid)
         c = campaign.counter
-        sent_session = campaign.sent_session - warm_session
-        sent_unknown = campaign.sent_unknown - warm_unknown
-        print(f"data plane: {sent_session} payloads to the session, {sent_unknown} to unknown sessions in "
-              f"{elapsed:.1f} s; commands {c['cmd'] - warm_cmd}, error codes {c.codes}; "
-              f"RSS {rss_before} -> {rss_after} kB; healthy episodes {len(healthy.episodes)}")
-        assert sent_session + sent_unknown == N_DATA
-        assert sent_unknown > 1000 and sent_session > 5000
-        # exactly one answer per payload: a command or an error document, each on its own key
-        assert c["cmd"] + c["session_err"] == campaign.sent_session
-        assert c["unknown_err"] == campaign.sent_unknown
+        sent = {name: count - warm[name] for name, count in campaign.sent.items()}
+        print(f"data plane: {sent} payloads in {elapsed:.1f} s; commands {c['cmd'] - warm_cmd}, error codes "
+              f"{c.codes}; RSS {rss_before} -> {rss_after} kB; healthy episodes {len(healthy.episodes)}")
+        assert sum(sent.values()) == N_DATA
+        assert sent["sealed"] > 2500 and sent["replays"] > 300 and sent["unsealed"] > 500
+        assert sent["spare"] > 800 and sent["no_slot"] > 300
+        # exactly one answer per answerable payload: a command or an error document, each on its own key
+        assert c["cmd"] + c["session_err"] == campaign.sent["sealed"]
+        assert c["unknown_err"] == campaign.sent["spare"] == c.codes["unknown_session"]
         assert c["other_err"] == 0
         assert set(c.codes) <= set(ERROR_CODES)
         assert c.codes.get("not_finite", 0) > 100 and c.codes.get("bad_length", 0) > 100
         # huge-but-finite values within the rules are stepped, not refused (a command or law_error)
         assert c["cmd"] - warm_cmd + c.codes.get("law_error", 0) > 50
-        assert all(c.codes.get(code, 0) > 10 for code in ("bad_flags", "bad_k", "bad_seq")), c.codes
-        # the service's own counters agree: every payload stepped the law or was counted as an error
+        assert all(c.codes.get(code, 0) > 10 for code in ("bad_flags", "bad_k")), c.codes
+        # the service's own counters agree: every sealed payload stepped the law, was counted as
+        # an error or as a replay; every unsealed one as unauthenticated
         entry = _health(session, service.service_id)["sessions"][campaign.link.sid[:8]]
-        assert entry["steps"] + entry["errors"] == campaign.sent_session
+        assert entry["steps"] + entry["errors"] == campaign.sent["sealed"]
         assert entry["steps"] == c["cmd"]
+        assert (entry["replays"], entry["unauthenticated"]) == (campaign.sent["replays"], campaign.sent["unsealed"])
         assert rss_after - rss_before < RSS_LIMIT_KB
         # and the fuzzed session itself still answers a valid measurement (law reset) after all that
         commands = c["cmd"]
-        next_seq = (campaign.last_stepped_seq + 1) & 0xFFFFFFFF   # seq must follow the last accepted one
+        next_seq = (campaign.last_sealed_seq + 1) & 0xFFFFFFFF   # seq must follow the last sealed one
         campaign.send(encode_measurement(next_seq, 0, (0.0, 0.0, 0.0, 0.0),
                                          (0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0), FLAG_RESET), None)
         poll(lambda: c["cmd"] == commands + 1, 5.0, "a command for a valid measurement")
@@ -320,7 +365,7 @@ def test_data_plane_fuzz_every_payload_is_answered_and_the_service_keeps_serving
 
 # -- control plane ------------------------------------------------------------------------------
 
-_VALID_OPEN = {"op": "open", "version": PROTOCOL_VERSION, "client": "fuzz", "controller": {"kind": "hc", "gains": {"beta2": 700.0}},
+_VALID_OPEN = {"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": "hc", "gains": {"beta2": 700.0}},
                "robot": {"l": 0.5, "delta": 0.3, "phi_max": 1.45}, "h": 0.001, "timing": "lockstep"}
 _json_leaves = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
                          st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=20))
