@@ -23,7 +23,7 @@ import zenoh
 from _deployment import (ROOT, SERVICE_ID, deployed_service, installed_config, make_pki,
                          plant_config)
 from _zenoh_helpers import reference, wait_until
-from controller_service.protocol import encode_measurement, session_tag
+from controller_service.protocol import SessionCipher, encode_measurement, session_tag
 from controller_service.robot import RobotGeometry
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerTimeout, ZenohLink, open_zenoh_session
@@ -137,16 +137,17 @@ def test_a_client_outside_the_rules_cannot_open_a_session(lab_and_outsider):
 @pytest.mark.parametrize("key", ["exact", "wildcard"])
 def test_a_client_outside_the_rules_cannot_publish_into_a_lab_session(lab_and_outsider, key):
     lab, outsider, link = lab_and_outsider
-    # The worst case: the outsider even holds the session id.
-    target = link.keys.meas if key == "exact" else f"wmr/ctl/{SERVICE_ID}/session/*/meas"
+    # The worst case: the outsider even holds the session id (and seals with its key).
+    target = link.keys.meas if key == "exact" else f"wmr/ctl/{SERVICE_ID}/slot/*/meas"
+    seal = SessionCipher(link.sid, link.keys).sealer("meas")
     before = _steps(lab, link.sid)
     replies = []
     sub = outsider.declare_subscriber(f"wmr/ctl/{SERVICE_ID}/**", replies.append, allowed_origin=REMOTE)
     for seq in range(1, 21):
-        outsider.put(target, encode_measurement(link._seq + seq, 5 + seq, START, reference(0.0)))
+        outsider.put(target, seal(encode_measurement(link._seq + seq, 5 + seq, START, reference(0.0))))
     # The lab's own client, publishing the same way, is served: the check above can fail. Its
     # record continues the session (protocol §6.1): k one more than the last, seq after the last.
-    lab.put(link.keys.meas, encode_measurement(before + 1, before, START, reference(0.0)))
+    lab.put(link.keys.meas, seal(encode_measurement(before + 1, before, START, reference(0.0))))
     assert wait_until(lambda: _steps(lab, link.sid) == before + 1, timeout=5.0)
     time.sleep(0.3)
     assert _steps(lab, link.sid) == before + 1
