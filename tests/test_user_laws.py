@@ -403,10 +403,15 @@ def test_an_exception_in_a_user_law_is_a_law_error_in_real_time_too(allowed_serv
     service, session = allowed_service
     with ZenohLink(session, service.service_id) as link:
         link.open(kind=law_dir["raising"], gains=None, geometry=GEOMETRY, h=H, timing="realtime", period=0.002)
+        # The law raises from k = 5 on. k stops at 5 (each tick steps the law again on it), and the
+        # next publish() raises the first error it got; repeating k = 5 instead would race a bad_k
+        # against the tick's law_error when a loaded machine delays the tick.
         with pytest.raises(LinkError, match=r"raised at step k=5: RuntimeError: lost the map") as caught:
-            for k in range(400):   # the law raises from k = 5 on; publish() raises the error it got
-                link.publish(min(k, 5), (0.0, 0.0, 0.0, 0.0), (k * H, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            for k in range(6):
+                link.publish(k, (0.0, 0.0, 0.0, 0.0), (k * H, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
                 time.sleep(0.005)
+            time.sleep(0.3)
+            link.publish(6, (0.0, 0.0, 0.0, 0.0), (6 * H, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         assert caught.value.code == "law_error"
 
 
