@@ -2,14 +2,16 @@
 
 Measured in one run, so the figures are comparable:
 
-* ``pingpong_rtt_us``: a bare Zenoh ping-pong of 112-byte payloads between this process and an
+* ``pingpong_rtt_us``: a bare Zenoh ping-pong of 140-byte payloads (a sealed record's size,
+  docs/protocol.md §5.4) between this process and an
   echo process (``python -m benchmarks.bench_zenoh --echo ENDPOINT``), with the same QoS and
   handler mode as the data plane: the floor any lockstep round trip sits on;
   ``pingpong_direct_rtt_us`` the same with the echo's callback on the Zenoh receive thread;
 * ``querier_rtt_us``: the same exchange as a declared querier's ``get`` answered by a
   queryable (the alternative to publisher/subscriber the data plane did not take);
 * ``lockstep_rtt_us`` / ``lockstep_steps_per_s``: lockstep round trips through
-  :class:`orchestration.links.ZenohLink` and the service (HC law, 112-byte records both ways),
+  :class:`orchestration.links.ZenohLink` and the service (HC law, 112-byte records sealed into
+  140 bytes both ways),
   and their ratio to the ping-pong, measured in interleaved rounds (:func:`round_trips`);
 * ``realtime_miss_rate`` / ``realtime_p99_period_error_us``: a real-time session at 1 kHz
   (30 s, 5 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
@@ -42,7 +44,7 @@ if __package__ in (None, ""):   # run as a script: make the repository importabl
 
 import zenoh
 
-from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, session_tag
+from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, SEAL_OVERHEAD, session_tag
 from controller_service.robot import RobotGeometry
 from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
@@ -126,7 +128,7 @@ def _pingpong(session, ping_key: str, pong_key: str) -> Callable[[int], None]:
     publisher = session.declare_publisher(ping_key, **_DATA_QOS)
     # The same waiting primitive as ZenohLink.step: recv() on a channel.
     subscriber = session.declare_subscriber(pong_key, zenoh.handlers.FifoChannel(256))
-    payload = bytes(MEASUREMENT_SIZE)
+    payload = bytes(MEASUREMENT_SIZE + SEAL_OVERHEAD)
     deadline = time.monotonic() + 5.0
     while subscriber.try_recv() is None:   # wait until the echo's routes are in place
         publisher.put(payload)
@@ -149,7 +151,7 @@ def _querier_rtt_us(session, n: int) -> float:
     """Mean round trip in µs of a declared querier's ``get`` answered by the echo's queryable."""
     querier = session.declare_querier(QUERY_KEY, timeout=2.0, express=True, priority=zenoh.Priority.REAL_TIME,
                                       congestion_control=zenoh.CongestionControl.BLOCK)
-    payload = bytes(MEASUREMENT_SIZE)
+    payload = bytes(MEASUREMENT_SIZE + SEAL_OVERHEAD)
     for repeat in (min(500, n), n):
         started = time.perf_counter_ns()
         for _ in range(repeat):
@@ -304,8 +306,9 @@ def run(quick: bool = False) -> dict:
     """
     n = 3000 if quick else 20000
     rt_seconds = 5.0 if quick else 30.0
+    sizes = [MEASUREMENT_SIZE + SEAL_OVERHEAD, COMMAND_SIZE + SEAL_OVERHEAD]   # on the wire, sealed
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
-                     "cpus": os.cpu_count(), "payload_bytes": [MEASUREMENT_SIZE, COMMAND_SIZE]}
+                     "cpus": os.cpu_count(), "payload_bytes": sizes}
     with _echo_and_service() as (echo_session, session, service):
         trips = round_trips(echo_session, session, service.service_id, n, rounds=5 if quick else 10)
         results["pingpong_rtt_us"] = trips["pingpong"]

@@ -12,9 +12,9 @@ Two timings (``docs/protocol.md`` §6):
 Both open every record with the session's key first (``protocol.SessionCipher``): a record
 the key did not seal is dropped unanswered and counted, and so is a sealed one whose seq does
 not follow the last one (a replay). Both validate every other measurement; a bad one is
-answered with a sealed error document on the session's err key and the session goes on. Each session subscribes to its own meas key
-(:meth:`ControlSession.start`), so its measurements reach it on its own handler thread and a
-flood on one session queues behind that session only. Nothing here touches another session.
+answered with a sealed error document on the session's err key and the session goes on. Each
+session subscribes to its own meas key (:meth:`ControlSession.start`), so its measurements
+reach it on its own handler thread and a flood on one session queues behind that session only. Nothing here touches another session.
 """
 
 from __future__ import annotations
@@ -455,7 +455,7 @@ class LockstepSession(ControlSession):
                     or not 0 < (measurement.seq - self._last_seq) & 0xFFFFFFFF < 0x80000000):
                 if self._breaks_rules(measurement, contiguous=True):
                     return
-            else:   # _breaks_rules consumed seq and reset the idle clock on its way
+            else:   # the fast path does what _breaks_rules does for a record it accepts
                 self._last_seq = measurement.seq
                 self.last_activity_ns = started
             self._next_k = k + 1

@@ -58,7 +58,7 @@ def test_sigterm_during_a_run_closes_sessions_and_exits_0():
         links = [ZenohLink(session, service.service_id, step_timeout=0.5) for _ in range(2)]
         for link in links:
             link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
-        sids = [link.sid for link in links]
+        sessions = [(link.sid, link.slot) for link in links]
         outcome: dict = {}
 
         def drive() -> None:
@@ -83,8 +83,8 @@ def test_sigterm_during_a_run_closes_sessions_and_exits_0():
     # The driver noticed: the service's token vanished (or its last step timed out).
     assert isinstance(outcome["error"], (ControllerLost, ControllerTimeout))
     log = service.output()
-    for sid in sids:
-        assert f"session closed session={sid[:8]} reason=shutdown" in log
+    for sid, slot in sessions:
+        assert f"session closed session={sid[:8]} slot={slot} reason=shutdown" in log
     assert "received SIGTERM" in log and "wmr-controller stopped" in log
 
 

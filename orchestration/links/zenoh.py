@@ -23,8 +23,8 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, Command,
-                                         ProtocolError, SEAL_OVERHEAD, SealError, ServiceKeys, SessionCipher, SessionKeys,
+from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, SEAL_OVERHEAD,
+                                         Command, ProtocolError, SealError, ServiceKeys, SessionCipher, SessionKeys,
                                          decode_command, encode_measurement)
 from controller_service.robot import RobotGeometry
 
@@ -37,6 +37,7 @@ __all__ = ["ZenohLink", "open_zenoh_session", "REALTIME_RING"]
 
 #: Capacity of the real-time command ring (drained every loop step; only the newest counts).
 REALTIME_RING = 64
+#: A command on the wire: the 112-byte record, sealed (docs/protocol.md §5.4).
 SEALED_COMMAND_SIZE = COMMAND_SIZE + SEAL_OVERHEAD
 
 
@@ -152,9 +153,10 @@ class ZenohLink(ControllerLink):
         self.sid = reply["session"]
         self.slot = reply["slot"]
         self.keys = SessionKeys(**reply["keys"])
-        cipher = SessionCipher(self.sid, self.keys)
-        self._seal_meas, self._open_cmd, self._open_err = cipher.sealer("meas"), cipher.opener("cmd"), \
-            cipher.opener("err")
+        cipher = SessionCipher(self.sid, self.keys)   # once per session: the hot path only calls it
+        self._seal_meas = cipher.sealer("meas")
+        self._open_cmd = cipher.opener("cmd")
+        self._open_err = cipher.opener("err")
         self.timing = timing
         self.service_realtime = reply.get("realtime")
         session = self._session
