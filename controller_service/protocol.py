@@ -15,6 +15,7 @@ it, not the other way round). Two planes:
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import re
@@ -35,7 +36,8 @@ __all__ = [
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
     "ERROR_CODES", "session_tag", "KNOWN_FLAGS", "SEQ_MODULUS", "seq_follows",
     "SERVICE_ID_CHARS", "is_service_id", "NO_SERVICE_CAUSES", "no_service_message",
-    "NONCE_SIZE", "TAG_SIZE", "SEAL_OVERHEAD", "KEY_INFO", "SealError", "session_key", "SessionCipher",
+    "NONCE_SIZE", "TAG_SIZE", "SEAL_OVERHEAD", "KEY_INFO", "NONCE_BATCH", "SealError", "session_key",
+    "SessionCipher",
     "parse_slot",
 ]
 
@@ -280,6 +282,9 @@ TAG_SIZE = 16
 SEAL_OVERHEAD = NONCE_SIZE + TAG_SIZE
 #: HKDF-SHA256 ``info`` of the session key (no salt; the input key material is the id's 16 bytes).
 KEY_INFO = b"wmr-ctl-v3 session key"
+#: Nonces drawn from ``os.urandom`` at once: os.urandom releases the GIL, and a release per record
+#: handed the GIL to another thread on the hot path (measured: +65 µs per lockstep step).
+NONCE_BATCH = 256
 
 
 class SealError(ValueError):
@@ -315,9 +320,13 @@ class SessionCipher:
 
     Notes
     -----
-    One AESGCM object per session; each seal draws a fresh random 96-bit nonce (``os.urandom``),
-    so no state is shared between the two ends or between retransmissions. With random nonces
-    a key MUST NOT seal more than 2³² records (docs/protocol.md §5.4).
+    One AESGCM object per session; each seal takes a fresh random 96-bit nonce, so no state is
+    shared between the two ends or between retransmissions. The nonces come from ``os.urandom``
+    in batches of :data:`NONCE_BATCH` (one GIL release per batch, not per record), handed out by
+    an atomic ``deque.popleft``, so threads sharing a sealer never get the same one. With random
+    nonces a key MUST NOT seal more than 2³² records (docs/protocol.md §5.4). A cipher must not
+    be used on both sides of a ``fork`` (the copies would hand out the same nonces); a Zenoh
+    session cannot be either.
     """
 
     def __init__(self, sid: str, keys: SessionKeys) -> None:
@@ -327,9 +336,16 @@ class SessionCipher:
     def sealer(self, direction: str) -> Callable[[bytes], bytes]:
         """A function sealing plaintexts for ``direction`` (``meas``, ``cmd`` or ``err``)."""
         encrypt, aad, urandom = self._aead.encrypt, self._aad[direction], os.urandom
+        nonces: collections.deque[bytes] = collections.deque()
+        take = nonces.popleft
 
         def seal(plaintext: bytes) -> bytes:
-            nonce = urandom(NONCE_SIZE)
+            try:
+                nonce = take()
+            except IndexError:
+                block = urandom(NONCE_SIZE * NONCE_BATCH)
+                nonces.extend(block[i:i + NONCE_SIZE] for i in range(0, len(block), NONCE_SIZE))
+                nonce = take()
             return nonce + encrypt(nonce, plaintext, aad)
         return seal
 
