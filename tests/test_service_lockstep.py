@@ -166,6 +166,7 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
     ref0 = reference(0.0)
     plain = (lambda n: b"\x00" * 7) if bad_payload else (lambda n: encode_measurement(n, n, START, ref0))
     failures: list[BaseException] = []
+    handled = 0   # over all attempts: a close may win the race before one record in a given attempt
     with zenoh.open(make_config(mode="peer")) as zsession:
         for attempt in range(40):
             law, _ = build_law("fc", None, None, H)
@@ -195,6 +196,7 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
             control_session.close()
             thread.join(timeout=5)
             assert not thread.is_alive()
+            handled += control_session.errors if bad_payload else control_session.steps
     assert failures == []
-    assert control_session.errors > 0 if bad_payload else control_session.steps > 0
+    assert handled > 0
 
