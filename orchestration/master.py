@@ -386,7 +386,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     from .links import ControllerLost, ControllerTimeout, LinkError
 
     if out_dir is not None:
-        out_dir = Path(out_dir)
+        out_dir = Path(out_dir).absolute()   # the files of a run never depend on a later cwd
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
     realtime = scenario.mode == "realtime"

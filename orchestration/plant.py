@@ -21,6 +21,7 @@ import os
 import pathlib
 import shutil
 import tempfile
+import threading
 import weakref
 import zipfile
 from typing import Any, Callable
@@ -107,6 +108,23 @@ def fmi2_callbacks(on_message: Callable[[int, bytes], None]) -> tuple[fmi2.fmi2C
 def release_fmi2_callbacks(key: int) -> None:
     """Stop routing messages to the handler registered under ``key`` (unknown keys are ignored)."""
     _FMI2_HANDLERS.pop(key, None)
+
+
+#: fmpy loads an FMU's library with os.chdir into its folder and back, the process's working
+#: directory: two threads loading at once (wmr-cosim reproduce runs six) could leave the process
+#: in one FMU's folder for good (the second saves the first's folder as the one to return to),
+#: and a relative --out then pointed elsewhere. Loads take turns, and the directory is put back.
+_LOAD_LOCK = threading.Lock()
+
+
+def _load_slave(slave_class, kwargs: dict):
+    """``slave_class(**kwargs)`` (fmpy's FMU2Slave / FMU3Slave), one thread at a time, cwd kept."""
+    with _LOAD_LOCK:
+        cwd = os.getcwd()
+        try:
+            return slave_class(**kwargs)
+        finally:
+            os.chdir(cwd)
 
 
 class PlantError(RuntimeError):
@@ -300,7 +318,7 @@ class FmuPlant:
         )
         try:
             if self.fmi == 2:
-                self._fmu = fmi2.FMU2Slave(**common)
+                self._fmu = _load_slave(fmi2.FMU2Slave, common)
                 self._instantiate_fmi2()
                 fmu = self._fmu
                 self._set = fmu.fmi2SetReal
@@ -310,7 +328,7 @@ class FmuPlant:
                 fmu.enterInitializationMode()
                 fmu.exitInitializationMode()
             else:
-                self._fmu = fmi3.FMU3Slave(**common)
+                self._fmu = _load_slave(fmi3.FMU3Slave, common)
                 self._fmu.instantiate(logMessage=self._on_fmi3_message)
                 fmu = self._fmu
                 set64, get64 = fmu.fmi3SetFloat64, fmu.fmi3GetFloat64

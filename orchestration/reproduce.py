@@ -127,7 +127,9 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     keep_series : bool, default False
         Keep each run's rows in memory (``RunResult.series``, ~7 MB a run).
     """
-    out_dir = Path(out_dir)
+    # absolute before the runs start: fmpy changes the process's working directory for a moment
+    # while it loads an FMU (orchestration.plant._load_slave), and the six runs load theirs at once
+    out_dir = Path(out_dir).absolute()
     scenarios = dict(scenarios) if scenarios is not None else paper_scenarios(overrides)
     out_dir.mkdir(parents=True, exist_ok=True)
     meter = _Progress(sum(s.n_steps for s in scenarios.values()), len(scenarios)) if progress else None

@@ -173,3 +173,40 @@ def test_explicit_fmu_path_and_cached_extraction(fmi):
     with FmuPlant(fmu_path=path) as plant:
         assert plant.fmi == fmi
         assert plant.step(1.0, 0.0)[:2] != DEFAULT_STATE[:2]
+
+
+def test_plants_loaded_by_many_threads_at_once_leave_the_working_directory_alone(tmp_path, monkeypatch):
+    """fmpy chdirs into an FMU's folder while it loads the library: two threads at once could
+    leave the process there for good (seen as a `make reproduce` whose relative --out vanished)."""
+    import os
+    import sys
+    import threading
+
+    monkeypatch.chdir(tmp_path)
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)   # threads switch at almost every bytecode: the race shows at once
+    seen: set[str] = set()
+    errors: list[BaseException] = []
+
+    def load(fmi: int) -> None:
+        try:
+            for _ in range(10):
+                with FmuPlant(fmi=fmi, step=1e-3):
+                    pass
+        except BaseException as exc:  # noqa: BLE001 - reported by the assert below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=load, args=(2 if i % 2 else 3,)) for i in range(8)]
+    for thread in threads:
+        thread.start()
+    try:
+        while any(thread.is_alive() for thread in threads):
+            seen.add(os.getcwd())
+        for thread in threads:
+            thread.join()
+    finally:
+        sys.setswitchinterval(switch_interval)
+    assert not errors
+    assert os.getcwd() == str(tmp_path)
+    # a load changes it only while it holds the lock, and puts it back
+    assert len(seen) <= 3, seen
