@@ -566,17 +566,14 @@ class Waypoints(Reference):
         super().check_feasible(duration, geometry, step)
 
 
-_VECTORIZED_SAMPLES: dict[type, Any] = {}
 #: ReferenceSample from a tuple without its Python-level __new__ (half the cost a sample)
 _new_reference_sample = functools.partial(tuple.__new__, ReferenceSample)
 
 
+@functools.cache
 def _vectorized_sample(cls: type[Reference]):
     """``cls.sample`` over arrays of t (built once per class)."""
-    vectorized = _VECTORIZED_SAMPLES.get(cls)
-    if vectorized is None:
-        vectorized = _VECTORIZED_SAMPLES[cls] = elementwise(cls.sample)
-    return vectorized
+    return elementwise(cls.sample)
 
 
 REFERENCE_KINDS: dict[str, type[Reference]] = {

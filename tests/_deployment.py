@@ -28,6 +28,18 @@ SERVICE_ID = "lab"
 CONTROLLER_NAME = "controller.lab.example"
 
 
+def stop_process(process: subprocess.Popen, timeout: float = 10.0) -> int:
+    """SIGTERM a service subprocess, wait up to ``timeout`` s, SIGKILL if needed; its exit code."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
 def make_certs(kind: str, directory: Path, *args: str) -> None:
     """Run ``deploy/make-certs.sh KIND DIR ARGS`` (the commands of docs/deployment.md §2)."""
     subprocess.run(["bash", str(MAKE_CERTS), kind, str(directory), *args], check=True, capture_output=True,
@@ -180,14 +192,7 @@ class DeployedService:
         return self
 
     def stop(self) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(10)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        return self.process.returncode
+        return stop_process(self.process)
 
     def log(self) -> str:
         return "\n".join(self.lines)

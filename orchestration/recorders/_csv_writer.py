@@ -83,7 +83,9 @@ def main(argv: list[str]) -> int:
     deriver = None
     if "--derive" in argv:
         at = argv.index("--derive")
-        from orchestration.derive import BlockDeriver, DeriveParameters   # numpy: only in this mode
+        import numpy as np   # only in this mode: the plain writer must start fast
+
+        from orchestration.derive import BlockDeriver, DeriveParameters
 
         deriver = BlockDeriver(DeriveParameters.from_json(argv[at + 1]))
         argv = argv[:at] + argv[at + 2:]
@@ -105,8 +107,6 @@ def main(argv: list[str]) -> int:
                 continue
             block = memoryview(data)[:whole]
             if deriver is not None:
-                import numpy as np
-
                 block = deriver.derive(np.frombuffer(block, dtype="<f8").reshape(-1, ncols))
                 out.write(format_rows(block, deriver.ncols))
             else:
