@@ -13,7 +13,7 @@ import numpy as np
 
 from .observers import COLUMNS
 
-__all__ = ["run_figures", "compare_errors_figure", "l2_figure", "paths_figure", "rows_to_columns"]
+__all__ = ["warm_up", "run_figures", "compare_errors_figure", "l2_figure", "paths_figure", "rows_to_columns"]
 
 _ERRORS = (("e_x", "$e_x$ [m]"), ("e_y", "$e_y$ [m]"), ("e_theta", r"$e_\theta$ [rad]"),
            ("e_phi", r"$e_\phi$ [rad]"))
@@ -30,14 +30,44 @@ def _pyplot():
     return plt
 
 
+def warm_up() -> None:
+    """Draw a throwaway figure: imports, fonts and mathtext loaded before the first real one.
+
+    For drawing processes started ahead of the figures they will draw (a third of a second
+    of the first figure's time otherwise).
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(2, 1))
+    ax.plot([1.0, 2.0], [1.0, 10.0])
+    ax.set_yscale("log")
+    ax.set_ylabel(r"$e_\theta$ [rad]")
+    fig.canvas.draw()
+    plt.close(fig)
+
+
 def rows_to_columns(rows: Sequence[tuple], columns: Sequence[str] = COLUMNS) -> dict[str, np.ndarray]:
     """Turn recorded rows into named numpy columns (only the first ``len(columns)`` fields)."""
     data = np.array([row[: len(columns)] for row in rows], dtype=float) if rows else np.empty((0, len(columns)))
     return {name: data[:, i] for i, name in enumerate(columns)}
 
 
+#: Margins of every figure in inches (left, right, top, bottom, between panels). Fixed instead
+#: of ``tight_layout``, which draws a figure once more only to measure it: half a figure's
+#: drawing time (0.37 against 0.19 s for the L2 figure). The left margin holds a y label and
+#: tick labels of up to seven characters (``−0.0025``).
+_MARGINS_IN = {"left": 0.95, "right": 0.2, "top": 0.4, "bottom": 0.55, "between": 0.25}
+
+
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+    width, height = fig.get_size_inches()
+    m = _MARGINS_IN
+    rows, cols = fig.axes[0].get_subplotspec().get_gridspec().get_geometry()
+    panel_w = (width - m["left"] - m["right"] - (cols - 1) * m["left"]) / cols
+    panel_h = (height - m["top"] - m["bottom"] - (rows - 1) * m["between"]) / rows
+    # wspace/hspace are fractions of the mean panel size; beside each other, a panel needs room
+    # for the y labels of the next one: the left margin
+    fig.subplots_adjust(left=m["left"] / width, right=1 - m["right"] / width, top=1 - m["top"] / height,
+                        bottom=m["bottom"] / height, wspace=m["left"] / panel_w, hspace=m["between"] / panel_h)
     fig.savefig(path, dpi=110)
     _pyplot().close(fig)
     return path

@@ -17,7 +17,7 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPool
 from pathlib import Path
 from typing import Any
 
-from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures
+from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures, warm_up
 from .master import RunResult, run_scenario
 from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
@@ -164,9 +164,17 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     return results
 
 
-def _figure_pool() -> ProcessPoolExecutor:
-    """Two drawing processes, spawned (this process runs Zenoh's threads: no fork)."""
-    return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn"))
+def _figure_pool(workers: int = 2) -> ProcessPoolExecutor:
+    """Drawing processes, spawned (this process runs Zenoh's threads: no fork), started now.
+
+    Each starts by drawing a throwaway figure (:func:`figures.warm_up`): its second of imports
+    and font loading then runs while the runs go on, which leave a quarter of the CPU idle
+    waiting on each other's messages, instead of when the six runs' figures are due at once.
+    """
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    for _ in range(workers):   # a process is spawned per submitted job while none is idle
+        pool.submit(warm_up)
+    return pool
 
 
 def _paper_figures(results: Mapping[tuple[str, str], RunResult], fig_dir: Path, gamma: float,
