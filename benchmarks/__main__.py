@@ -42,7 +42,8 @@ TABLE = [
     ("rt_idle_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     ("rt_load_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     ("rt_load_rt_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
-    ("reproduce_wall_s", None, "<= 30 s (20 s runs)", lambda v, r: v <= 30.0),
+    # against the same six sessions' round trips alone (bench_cosim.reproduce_messaging_floor_s)
+    ("reproduce_wall_s", "reproduce_messaging_floor_s", "<= 30 s (20 s runs)", lambda v, r: v <= 30.0),
     ("rss_mb_20s", None, "<= 200 MB", lambda v, r: v <= 200.0),
     ("rss_growth_mb_long", None, "<= 20 MB", lambda v, r: v <= 20.0),
     ("sessions_4_vs_1", None, ">= 1.5", lambda v, r: v >= 1.5),

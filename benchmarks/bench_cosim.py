@@ -166,6 +166,51 @@ def reproduce_wall_s(duration: float | None) -> float:
         return time.perf_counter() - t0
 
 
+def reproduce_messaging_floor_s(duration: float) -> float:
+    """The reproduction's messages alone: its six sessions' lockstep round trips, nothing else.
+
+    The six paper runs' laws on one embedded service, driven as ``reproduce`` drives them (one
+    thread, ``send`` / ``receive`` round robin, one client Zenoh session), for as many steps
+    as the runs have, with one fixed measurement per session instead of a plant, reference,
+    noise and recorder: the wall time a reproduction would take if the orchestrator's own work
+    cost nothing. Service start-up and figures are not in it.
+    """
+    from controller_service.zenoh_config import make_config
+    from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
+    from orchestration.reproduce import paper_scenarios
+
+    scenarios = paper_scenarios({"simulation.duration": duration})
+    with EmbeddedService() as service, \
+            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
+        links, records = [], []
+        for (kind, _), scenario in scenarios.items():
+            link = ZenohLink(session, service.service_id)
+            link.open(kind=kind, gains=scenario.gains, geometry=scenario.geometry, h=scenario.step)
+            reference = _paper_reference(scenario)
+            links.append(link)
+            records.append((scenario.initial_state(), reference.sample(0.0)))
+        n_steps = next(iter(scenarios.values())).n_steps
+        t0 = time.perf_counter()
+        for link, (q, ref) in zip(links, records):
+            link.send(0, q, ref)
+        for k in range(1, n_steps + 1):
+            for link, (q, ref) in zip(links, records):
+                link.receive()
+                if k < n_steps:
+                    link.send(k, q, ref)
+        wall = time.perf_counter() - t0
+        for link in links:
+            link.close()
+    return wall
+
+
+def _paper_reference(scenario):
+    from orchestration.references import make_reference
+
+    params = {k: v for k, v in scenario.data["reference"].items() if k != "kind"}
+    return make_reference(scenario.data["reference"].get("kind", "sinusoid"), params, base_dir=scenario.base_dir)
+
+
 _MEMORY_PROBE = r"""
 import json, resource, sys, tempfile
 from orchestration.links import InprocLink
@@ -209,6 +254,7 @@ def run(quick: bool = False) -> dict:
     results.update(cosim_vs_lockstep(3 if quick else 7, 1.0 if quick else 3.0))
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
     results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)
+    results["reproduce_messaging_floor_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0)
     results["reproduce_duration_s"] = 2.0 if quick else 20.0
     short = memory(20.0)
     results["rss_mb_20s"] = short["peak_mb"]

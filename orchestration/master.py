@@ -12,6 +12,7 @@ t_k = k·h is computed, never accumulated.
 
 from __future__ import annotations
 
+import collections
 import datetime as _dt
 import math
 import struct
@@ -31,7 +32,7 @@ from .recorders.csv import TimeseriesCsv
 from .references import make_reference
 from .scenario import Scenario
 
-__all__ = ["RunResult", "Recorder", "run_scenario", "lockstep_loop", "realtime_loop", "sleep_until_ns",
+__all__ = ["RunResult", "Recorder", "Run", "run_scenario", "run_to_end", "run_lockstep_together", "lockstep_steps", "lockstep_loop", "realtime_loop", "sleep_until_ns",
            "RunStopped", "STATUS_EXIT_CODES"]
 
 LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
@@ -212,12 +213,17 @@ def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000) -> int:
     return now
 
 
-def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder,
-                  progress: Callable[[int], None] | None = None) -> None:
-    """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
+def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, recorder: Recorder,
+                   progress: Callable[[int], None] | None = None):
+    """Lockstep as a generator: yields each step's measurement ``(k, q̂, r)`` to the caller, is
+    sent the controller's answer ``(v1, v2, diagnostics, rtt_ns)``, and steps the plant with it.
+
+    Whoever drives it owns the link: :func:`lockstep_loop` for one run, :func:`run_lockstep_together`
+    for several runs interleaved on one thread.
+    """
     out = plant.outputs()
-    perf, isfinite = time.perf_counter_ns, math.isfinite
-    apply_noise, link_step, record, plant_step = noise.apply, link.step, recorder.record, plant.step
+    isfinite = math.isfinite
+    apply_noise, record, plant_step = noise.apply, recorder.record, plant.step
     d_ext = d_step.d_ext if d_step is not None else None
     progress_every = max(1, n_steps // 100)
     # the reference is open loop: drawn a block ahead (array math), indexed per step
@@ -227,15 +233,28 @@ def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             if not (isfinite(q[0]) and isfinite(q[1])):
                 raise RunStopped("diverged", f"plant state is not finite at step {k}: {q}")
             qm = apply_noise(k, q)
-            t0 = perf()
-            v1, v2, diag = link_step(k, qm, ref)
-            rtt = perf() - t0
+            v1, v2, diag, rtt = yield k, qm, ref
             if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:     # NaN or ±inf: the law has blown up
                 raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
             record(k, q, qm, ref, v1, v2, d, diag, rtt)
             out = plant_step(v1, v2, d_ext(k) if d_ext is not None else None)
             if progress is not None and k % progress_every == 0:
                 progress(k)
+
+
+def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder,
+                  progress: Callable[[int], None] | None = None) -> None:
+    """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
+    steps = lockstep_steps(n_steps, h, plant, reference, noise, d_step, recorder, progress)
+    perf, link_step, answer = time.perf_counter_ns, link.step, steps.send
+    try:
+        k, qm, ref = next(steps)
+        while True:
+            t0 = perf()
+            v1, v2, diag = link_step(k, qm, ref)
+            k, qm, ref = answer((v1, v2, diag, perf() - t0))
+    except StopIteration:
+        pass
 
 
 def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder, *,
@@ -383,109 +402,259 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
         Which controller service answers (``orchestration.links.connection``), recorded as the
         ``service`` block of metrics.json; None for the in-process link.
     """
-    from .links import ControllerLost, ControllerTimeout, LinkError
+    return run_to_end(Run(scenario, out_dir, link, link_name=link_name, plant_factory=plant_factory,
+                          progress=progress, on_crash=on_crash, keep_series=keep_series, service=service))
 
-    if out_dir is not None:
-        out_dir = Path(out_dir).absolute()   # the files of a run never depend on a later cwd
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
-    realtime = scenario.mode == "realtime"
-    base = {
-        "controller": scenario.controller_kind,
-        "scenario": scenario.name,
-        "scenario_file": scenario.source,
-        "seed": scenario.seed,
-        "mode": scenario.mode,
-        "link": link_name,
-        "service": service,
-        "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-    }
-    metrics_path = out_dir / "metrics.json" if out_dir is not None else None
-    if metrics_path is not None:
-        write_json_atomic(metrics_path, {**base, "status": "running", "steps": 0})
 
-    # Real time: a block every 0.1 s (at least 100 rows). Deriving a block costs ~0.2 ms + ~2 µs
-    # a row here, inside one step: 1000 rows made every 1000th step 1.7 ms late (up to 9 ms),
-    # 100 rows fit in the slack of a 1 ms period.
-    recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
-                        **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
-    reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
-                               {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
-                               base_dir=scenario.base_dir)
-    noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
-    d_step = _disturbance_input(scenario)
-    faulty = None
-    if faults_active(scenario.data["faults"]):
-        link = faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed, on_crash=on_crash)
-        noise = faulty.measurement_injector(noise)
-    status, message = "ok", ""
-    plant = None
-    privileges_report = None
-    t_wall = time.perf_counter()
+def run_to_end(run: "Run") -> RunResult:
+    """Start a built :class:`Run`, run its whole time algorithm on this thread, and finish it."""
     try:
-        plant = (plant_factory or _plant_for)(scenario)
+        run.start()
+        run.loop()
+    except RUN_ENDINGS as exc:
+        run.stopped(exc)
+    except BaseException:
+        run.close_roles()
+        raise
+    return run.finish()
+
+
+#: What ends a run with a status of its own instead of propagating (Run.stopped).
+RUN_ENDINGS = (Exception, KeyboardInterrupt)
+
+
+class Run:
+    """One run from its first file to its metrics: :func:`run_scenario` in parts.
+
+    ``Run(...)`` writes ``scenario.toml`` and a ``running`` metrics.json and builds the roles;
+    :meth:`start` builds the plant and opens the link; then either :meth:`loop` runs the whole
+    time algorithm, or a caller drives :meth:`lockstep_steps` (several runs on one thread,
+    :func:`run_lockstep_together`); :meth:`stopped` records why a run ended early and
+    :meth:`finish` closes the roles and writes the final metrics.json. Parameters as
+    :func:`run_scenario`.
+    """
+
+    def __init__(self, scenario: Scenario, out_dir: str | Path | None, link, *, link_name: str = "inproc",
+                 plant_factory: Callable[[Scenario], Any] | None = None,
+                 progress: Callable[[int], None] | None = None,
+                 on_crash: Callable[[], None] | None = None, keep_series: bool = False,
+                 service: dict | None = None) -> None:
+        if out_dir is not None:
+            out_dir = Path(out_dir).absolute()   # the files of a run never depend on a later cwd
+            out_dir.mkdir(parents=True, exist_ok=True)
+            (out_dir / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
+        self.scenario, self.out_dir, self.progress = scenario, out_dir, progress
+        self._plant_factory = plant_factory or _plant_for
+        self.realtime = realtime = scenario.mode == "realtime"
+        self.base = {
+            "controller": scenario.controller_kind,
+            "scenario": scenario.name,
+            "scenario_file": scenario.source,
+            "seed": scenario.seed,
+            "mode": scenario.mode,
+            "link": link_name,
+            "service": service,
+            "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        self.metrics_path = out_dir / "metrics.json" if out_dir is not None else None
+        if self.metrics_path is not None:
+            write_json_atomic(self.metrics_path, {**self.base, "status": "running", "steps": 0})
+        # Real time: a block every 0.1 s (at least 100 rows). Deriving a block costs ~0.2 ms + ~2 µs
+        # a row here, inside one step: 1000 rows made every 1000th step 1.7 ms late (up to 9 ms),
+        # 100 rows fit in the slack of a 1 ms period.
+        self.recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
+                                 **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
+        self.reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
+                                        {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
+                                        base_dir=scenario.base_dir)
+        self.noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
+        self.d_step = _disturbance_input(scenario)
+        self.faulty = None
+        if faults_active(scenario.data["faults"]):
+            link = self.faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed,
+                                            on_crash=on_crash)
+            self.noise = self.faulty.measurement_injector(self.noise)
+        self.link = link
+        self.status, self.message = "ok", ""
+        self.plant = None
+        self.privileges_report = None
+        self._t_wall = time.perf_counter()
+        self._wall_s: float | None = None
+
+    def start(self) -> None:
+        """Build the plant and open the link; the run's wall clock starts here."""
+        scenario = self.scenario
+        self.plant = self._plant_factory(scenario)
         scenario.law_class()   # a user law is imported from the scenario's folder in this process too
-        link.open(kind=scenario.controller_kind, gains=scenario.gains, geometry=scenario.geometry,
-                  h=scenario.step, timing=scenario.mode)
-        t_wall = time.perf_counter()
-        if realtime:
+        self.link.open(kind=scenario.controller_kind, gains=scenario.gains, geometry=scenario.geometry,
+                       h=scenario.step, timing=scenario.mode)
+        self._t_wall = time.perf_counter()
+
+    def loop(self) -> None:
+        """The whole time algorithm on this thread: real time or lockstep over :attr:`link`."""
+        scenario, recorder = self.scenario, self.recorder
+        if self.realtime:
             rt = scenario.data["realtime"]
             # after link.open(): the threads that carry the loop's messages exist by now
-            _warm_recorder(scenario, plant, reference)
+            _warm_recorder(scenario, self.plant, self.reference)
             writer = getattr(recorder.csv, "writer_pid", None)
             with RealtimePrivileges(scenario.realtime_settings(), helper_pids=[writer] if writer else ()) as privileges:
-                privileges_report = privileges.report()
-                realtime_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
-                              watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
-                              startup_grace_s=scenario.data["link"]["step_timeout"], progress=progress)
+                self.privileges_report = privileges.report()
+                realtime_loop(scenario.n_steps, scenario.step, self.plant, self.link, self.reference, self.noise,
+                              self.d_step, recorder, watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
+                              startup_grace_s=scenario.data["link"]["step_timeout"], progress=self.progress)
         else:
-            lockstep_loop(scenario.n_steps, scenario.step, plant, link, reference, noise, d_step, recorder,
-                          progress=progress)
-    except RunStopped as exc:
-        status, message = exc.status, str(exc)
-    except ControllerLost as exc:
-        status, message = "controller_lost", str(exc)
-    except ControllerTimeout as exc:
-        status, message = "controller_timeout", str(exc)
-    except LinkError as exc:   # a law that raised is law_error on every link
-        status, message = "law_error" if exc.code == "law_error" else "controller_error", str(exc)
-    except KeyboardInterrupt:
-        status, message = "interrupted", "interrupted by the user (SIGINT)"
-    except Exception as exc:  # a plant or law failure must still leave a readable run behind
-        status, message = "error", f"{type(exc).__name__}: {exc}"
-    finally:
-        wall_s = time.perf_counter() - t_wall
+            lockstep_loop(scenario.n_steps, scenario.step, self.plant, self.link, self.reference, self.noise,
+                          self.d_step, recorder, progress=self.progress)
+
+    def lockstep_steps(self):
+        """The lockstep loop as a generator (:func:`lockstep_steps`), for a caller that owns the link."""
+        return lockstep_steps(self.scenario.n_steps, self.scenario.step, self.plant, self.reference, self.noise,
+                              self.d_step, self.recorder, self.progress)
+
+    def stopped(self, exc: BaseException) -> None:
+        """Record why the run ended before its last step (the status of metrics.json)."""
+        self.status, self.message = _status_of(exc)
+
+    def close_roles(self) -> None:
+        """Close the recorder, then the link, then the plant, whatever fails on the way."""
+        if self._wall_s is not None:
+            return
+        self._wall_s = time.perf_counter() - self._t_wall
         try:
-            recorder.close()
+            self.recorder.close()
         except OSError as exc:   # the CSV writer died: the rows it wrote stay on disk
-            if status == "ok":
-                status, message = "error", (f"{exc}; the metrics cover only the steps derived before it failed "
-                                            "(none when the writer derived them)")
+            if self.status == "ok":
+                self.status, self.message = "error", (f"{exc}; the metrics cover only the steps derived before "
+                                                      "it failed (none when the writer derived them)")
         finally:
             try:
-                link.close()
+                self.link.close()
             finally:
-                if plant is not None:
-                    plant.close()
-    document = {
-        **base,
-        "status": status,
-        "message": message,
-        "steps": recorder.steps,
-        "duration_s": recorder.steps * scenario.step,
-        **recorder.tracking.summary(),
-        "l2": recorder.l2.summary(scenario.data["metrics"]["gamma"]) if recorder.l2 is not None else None,
-        "metrics_parameters": dict(scenario.data["metrics"]),
-        "timing": recorder.timing.summary(wall_s, recorder.steps),
-        "faults": faulty.summary() if faulty is not None else None,
-        "model": model_document(scenario),
-        "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-    }
-    if realtime:   # what the loop and the service actually got (docs/realtime.md)
-        document["timing"]["realtime"] = privileges_report
-        document["timing"]["service_realtime"] = getattr(getattr(link, "link", link), "service_realtime", None)
-    if metrics_path is not None:
-        write_json_atomic(metrics_path, document)
-    series = recorder.series[:recorder.steps] if recorder.series is not None else None
-    return RunResult(status=status, metrics=document, out_dir=out_dir, figure_rows=recorder.figures.rows,
-                     columns=recorder.columns, series=series)
+                if self.plant is not None:
+                    self.plant.close()
+
+    def finish(self) -> RunResult:
+        """Close the roles and write the final metrics.json; the run's result."""
+        self.close_roles()
+        scenario, recorder, link = self.scenario, self.recorder, self.link
+        document = {
+            **self.base,
+            "status": self.status,
+            "message": self.message,
+            "steps": recorder.steps,
+            "duration_s": recorder.steps * scenario.step,
+            **recorder.tracking.summary(),
+            "l2": recorder.l2.summary(scenario.data["metrics"]["gamma"]) if recorder.l2 is not None else None,
+            "metrics_parameters": dict(scenario.data["metrics"]),
+            "timing": recorder.timing.summary(self._wall_s, recorder.steps),
+            "faults": self.faulty.summary() if self.faulty is not None else None,
+            "model": model_document(scenario),
+            "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        if self.realtime:   # what the loop and the service actually got (docs/realtime.md)
+            document["timing"]["realtime"] = self.privileges_report
+            document["timing"]["service_realtime"] = getattr(getattr(link, "link", link), "service_realtime", None)
+        if self.metrics_path is not None:
+            write_json_atomic(self.metrics_path, document)
+        series = recorder.series[:recorder.steps] if recorder.series is not None else None
+        return RunResult(status=self.status, metrics=document, out_dir=self.out_dir,
+                         figure_rows=recorder.figures.rows, columns=recorder.columns, series=series)
+
+
+def _status_of(exc: BaseException) -> tuple[str, str]:
+    """The status and message of metrics.json for what ended a run early."""
+    from .links import ControllerLost, ControllerTimeout, LinkError
+
+    if isinstance(exc, RunStopped):
+        return exc.status, str(exc)
+    if isinstance(exc, ControllerLost):
+        return "controller_lost", str(exc)
+    if isinstance(exc, ControllerTimeout):
+        return "controller_timeout", str(exc)
+    if isinstance(exc, LinkError):   # a law that raised is law_error on every link
+        return ("law_error" if exc.code == "law_error" else "controller_error"), str(exc)
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted", "interrupted by the user (SIGINT)"
+    # a plant or law failure must still leave a readable run behind
+    return "error", f"{type(exc).__name__}: {exc}"
+
+
+def run_lockstep_together(runs, on_finished: Callable[[Run, RunResult], None] | None = None) -> list[RunResult]:
+    """Drive several lockstep :class:`Run` objects on this one thread, interleaved step by step.
+
+    Each run's measurement goes out with ``link.send`` and the loop turns to the next run
+    while the controller computes; the answers are taken back with ``link.receive`` in the
+    order the measurements went out. One thread instead of one per run: on a 2-core VM the
+    threads' wake-ups and hand-offs of the GIL, not their Python work, bounded six concurrent
+    Zenoh runs (docs/performance.md, "Several runs on one thread"). The links must overlap
+    steps (``link.overlaps_steps``: ``send`` returns before the answer exists).
+
+    Each run ends on its own (its status as :func:`run_scenario` would give it); the others go
+    on. A KeyboardInterrupt ends every run still going with status ``interrupted``.
+
+    Parameters
+    ----------
+    runs : sequence of Run
+        Built, not started, lockstep runs.
+    on_finished : callable, optional
+        Called with ``(run, result)`` as each run ends (e.g. to draw its figures at once).
+
+    Returns
+    -------
+    list of RunResult
+        In the order of ``runs``.
+    """
+    for index, run in enumerate(runs):
+        if run.realtime or not getattr(run.link, "overlaps_steps", False):
+            raise ValueError(f"run {index} ({run.scenario.name!r}): run_lockstep_together needs lockstep runs "
+                             "over links that overlap steps; use run_scenario")
+    results: dict[int, RunResult] = {}
+    generators: dict[int, Any] = {}
+    sent_at: dict[int, int] = {}
+    perf = time.perf_counter_ns
+
+    def end(index: int, exc: BaseException | None) -> None:
+        run = runs[index]
+        if exc is not None:
+            run.stopped(exc)
+        results[index] = result = run.finish()
+        if on_finished is not None:
+            on_finished(run, result)
+
+    def first(index: int) -> tuple:
+        run = runs[index]
+        run.start()
+        generators[index] = steps = run.lockstep_steps()
+        return next(steps)
+
+    def following(index: int) -> tuple:
+        v1, v2, diag = runs[index].link.receive()
+        return generators[index].send((v1, v2, diag, perf() - sent_at[index]))
+
+    def advance(index: int, next_measurement: Callable[[int], tuple]) -> bool:
+        """Send the run's next measurement; False when the run ended instead (done or failed)."""
+        try:
+            k, qm, ref = next_measurement(index)
+            sent_at[index] = perf()
+            runs[index].link.send(k, qm, ref)
+        except StopIteration:
+            end(index, None)
+        except Exception as exc:   # this run's end; a KeyboardInterrupt ends them all, below
+            end(index, exc)
+        else:
+            return True
+        return False
+
+    going: collections.deque[int] = collections.deque()
+    try:
+        going.extend(index for index in range(len(runs)) if advance(index, first))
+        while going:
+            index = going.popleft()
+            if advance(index, following):
+                going.append(index)
+    except KeyboardInterrupt as exc:
+        for index in range(len(runs)):
+            if index not in results:
+                end(index, exc)
+    return [results[i] for i in range(len(runs))]

@@ -1,6 +1,8 @@
 """The paper reproduction: HC, FTC and FC in cases C1 and C2, Table I, the claims, Figs. 3–5.
 
-The six runs go to the controller as parallel sessions (one thread and one link each). The
+The six runs go to the controller as concurrent sessions (one link each), driven by one thread
+that steps one run's plant while the controller computes another's command
+(``master.run_lockstep_together``; links that cannot overlap steps get a thread each). The
 scenarios are ``scenarios/paper_c1.toml`` and ``scenarios/paper_c2.toml`` with only
 ``controller.kind`` changed, so ``wmr-cosim run scenarios/paper_c2.toml --set controller.kind=fc``
 reproduces any one row alone.
@@ -18,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures, warm_up
-from .master import RunResult, run_scenario
+from .master import Run, RunResult, run_lockstep_together, run_to_end
 from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
 
@@ -116,7 +118,8 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     overrides : mapping, optional
         Scenario overrides applied to all six (e.g. a shorter ``simulation.duration`` for tests).
     workers : int, default 6
-        Runs in parallel.
+        Threads for runs whose links cannot share one (``overlaps_steps`` false: in-process,
+        ROS 2, fault-injecting links; real-time runs).
     progress : bool, default True
         Show the progress line on stderr.
     service : dict, optional
@@ -140,20 +143,33 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     with _figure_pool() as drawing:
         figures = []
 
-        def one(key: tuple[str, str]) -> RunResult:
-            kind, case = key
-            name = f"{kind}_{case}"
-            callback = (lambda k: meter.update(name, k)) if meter is not None else None
-            result = run_scenario(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
-                                  progress=callback, service=service, keep_series=keep_series)
+        def finished(name: str, result: RunResult) -> None:
             if meter is not None:
                 meter.finish(name, result.metrics["steps"])
+            kind, case = name.split("_")
             figures.append(drawing.submit(run_figures, result.figure_rows, result.out_dir / "figures",
                                           title=f"{kind.upper()} {case.upper()}", gamma=gamma))
-            return result
 
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            results = dict(zip(scenarios, pool.map(one, scenarios)))
+        def run_of(key: tuple[str, str]) -> Run:
+            name = "_".join(key)
+            callback = (lambda k: meter.update(name, k)) if meter is not None else None
+            return Run(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
+                       progress=callback, service=service, keep_series=keep_series)
+
+        runs = [run_of(key) for key in scenarios]
+        if all(getattr(run.link, "overlaps_steps", False) and not run.realtime for run in runs):
+            # one thread for all six: the controller computes one run's step while this thread
+            # steps the others' plants (docs/performance.md, "Several runs on one thread")
+            done = run_lockstep_together(runs, on_finished=lambda run, result: finished(run.out_dir.name, result))
+        else:
+            def one(run: Run) -> RunResult:
+                result = run_to_end(run)
+                finished(run.out_dir.name, result)
+                return result
+
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                done = list(pool.map(one, runs))
+        results = dict(zip(scenarios, done))
         if meter is not None:
             meter.line.close()
         write_table1(results, out_dir)

@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 KEYS = ("fmu_step_us", "fmu_bare_step_us", "hc_step_us", "inproc_steps_per_s", "lockstep_steps_per_s",
         "pingpong_rtt_us", "lockstep_vs_pingpong", "realtime_miss_rate", "realtime_p99_lateness_us",
-        "pacing_floor_p99_us", "reproduce_wall_s", "rss_mb_20s", "rss_growth_mb_long",
+        "pacing_floor_p99_us", "reproduce_wall_s", "reproduce_messaging_floor_s", "rss_mb_20s", "rss_growth_mb_long",
         "lowlatency_pingpong_rtt_us", "lowlatency_lockstep_steps_per_s", "lowlatency_lockstep_vs_pingpong",
         "rt_idle_miss_rate", "rt_idle_p99_lateness_us", "rt_idle_floor_p99_us", "rt_load_miss_rate",
         "rt_load_rt_miss_rate", "rt_load_rt_p99_lateness_us", "rt_load_rt_max_rate_hz")

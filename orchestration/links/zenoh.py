@@ -83,6 +83,7 @@ class ZenohLink(ControllerLink):
         self.advisories: collections.deque[dict] = collections.deque(maxlen=16)
         self.timing: str | None = None
         self._seq = 0
+        self._sent_k = 0
         self._closed = False
         self._lost = False
         self._unresponsive = False
@@ -96,9 +97,10 @@ class ZenohLink(ControllerLink):
         self._recv_realtime = None
         #: the service's real-time privileges, from its open reply (None if it sent none)
         self.service_realtime: dict | None = None
-        # perf_counter_ns() when step() started waiting, 0 when it is not waiting; read by the watchdog.
+        # perf_counter_ns() when the measurement now awaiting its command was sent, else 0; read by the watchdog.
         self._waiting_since = 0
         self._wake_pending = False
+        self._receiving = False   # a thread is inside receive()'s recv(): close() lets it leave first
         self._watchdog: threading.Thread | None = None
         self._watchdog_stop = threading.Event()
 
@@ -257,20 +259,43 @@ class ZenohLink(ControllerLink):
         if self._meas_pub is None or self._closed:
             raise LinkError("the link is not open")
 
+    overlaps_steps = True
+
     def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
+        self.send(k, q, ref, reset=reset)
+        return self.receive()
+
+    def send(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> None:
+        """Put measurement k and return at once; :meth:`receive` waits for its command."""
         if self._recv is None or self._closed:
             raise LinkError("the link is not open for lockstep")
         if self._lost:
             self._raise_pending(None)
         seq = self._seq = (self._seq + 1) & 0xFFFFFFFF
-        started = time.perf_counter_ns()
+        self._sent_k = k
         self._wake_pending = False
-        self._waiting_since = started
+        self._waiting_since = time.perf_counter_ns()   # the watchdog's step timeout counts from here
         if self._lost:   # lost between the check above and now: no wake-up would come
             self._waiting_since = 0
             self._raise_pending(None)
         self._meas_pub.put(self._seal_meas(encode_measurement(seq, k, q, ref, FLAG_RESET if reset else 0)))
-        recv, open_cmd = self._recv, self._open_cmd
+
+    def receive(self) -> tuple[float, float, tuple]:
+        """The command for the measurement :meth:`send` put last (v1, v2, diagnostics).
+
+        Raises
+        ------
+        ControllerTimeout
+            If it did not come within ``step_timeout`` of the send.
+        ControllerLost, LinkError
+            For a service that vanished, an error document about this measurement, or a link
+            closed meanwhile.
+        """
+        started = self._waiting_since
+        if not started:
+            raise LinkError("receive() without a measurement sent")
+        seq, recv, open_cmd = self._seq, self._recv, self._open_cmd
+        self._receiving = True
         try:
             while True:
                 payload = recv().payload.to_bytes()
@@ -289,11 +314,13 @@ class ZenohLink(ControllerLink):
                     raise LinkError("the link was closed while waiting")
                 if time.perf_counter_ns() - started >= self.step_timeout * 1e9:
                     self._unresponsive = True
-                    raise ControllerTimeout(f"no command for seq {seq} (k={k}) within {self.step_timeout:g} s "
-                                            f"from service {self.service_keys.service_id!r}"
-                                            f"{self._advisory_note()}", code="timeout", seq=seq)
+                    raise ControllerTimeout(f"no command for seq {seq} (k={self._sent_k}) within "
+                                            f"{self.step_timeout:g} s from service "
+                                            f"{self.service_keys.service_id!r}{self._advisory_note()}",
+                                            code="timeout", seq=seq)
         finally:
             self._waiting_since = 0
+            self._receiving = False
 
     def publish(self, k: int, q: tuple, ref: tuple) -> None:
         """Send a measurement without waiting; raises pending errors of earlier ones.
@@ -359,7 +386,7 @@ class ZenohLink(ControllerLink):
         # Undeclaring the subscriber while that step is still inside its recv() would raise
         # "Already borrowed": let it leave first (it was woken above).
         deadline = time.monotonic() + 1.0
-        while self._waiting_since and time.monotonic() < deadline:
+        while self._receiving and time.monotonic() < deadline:
             time.sleep(0.001)
         for entity in (self._meas_pub, self._cmd_sub, self._err_sub, self._alive_sub):
             if entity is not None:
