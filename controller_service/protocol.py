@@ -227,7 +227,7 @@ class ServiceKeys:
 
     @property
     def slots_meas(self) -> str:
-        """Wildcard over every slot's meas key (the service's catch-all for free slots)."""
+        """Wildcard over every slot's meas key (what the service's dispatcher subscribes to)."""
         return f"{self.prefix}/{self.service_id}/slot/*/meas"
 
     @property

@@ -7,9 +7,10 @@
   its client declared on its slot vanishes, or after :data:`DEFAULT_IDLE_TIMEOUT` s without a
   fresh sealed record; a slot is not given to a new session while a token is on it,
 * a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, close, list, health),
-* per open session, a subscriber on its slot's meas key (:meth:`ControlSession.start`),
-* a catch-all subscriber on ``{prefix}/{id}/slot/*/meas`` into a ring buffer, scanned every
-  :data:`UNKNOWN_SCAN_PERIOD` s, that answers measurements on slots with no open session,
+* one subscriber on ``{prefix}/{id}/slot/*/meas`` into a ring buffer (:data:`DISPATCH_RING`),
+  read by one dispatcher thread that hands each measurement to the lockstep session open on
+  its slot, or answers it with ``unknown_session`` if the slot has none
+  (:meth:`ControllerService.dispatch`); a real-time session subscribes to its own meas key,
 
 and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every document and byte.
 """
@@ -38,25 +39,27 @@ from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, 
                       RealtimeSession, build_law)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
-__all__ = ["ControllerService", "build_parser", "main", "error_reply", "UNKNOWN_SCAN_PERIOD",
-           "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
+__all__ = ["ControllerService", "build_parser", "main", "error_reply", "DISPATCH_RING", "CLOSED_GRACE",
+           "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
 
 log = logging.getLogger("controller_service")
 
 _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
 
-#: How often (s) the catch-all ring is scanned for measurements to sessions that are not open.
-UNKNOWN_SCAN_PERIOD = 0.01
-#: A slot freed this recently (s) is neither answered nor given to a new session: the ring still
-#: holds measurements its session handled before it closed, and its client may still be sending.
+#: A slot freed this recently (s) is neither answered nor given to a new session: measurements
+#: its client sent before it closed may still be on their way (or in the ring), and the client
+#: may still be sending.
 CLOSED_GRACE = 0.5
-#: Capacity of the catch-all ring: ~0.5 s of 8 sessions at full lockstep speed. A ring drops the
-#: oldest sample when full (a FIFO would block the Zenoh thread feeding it).
-UNKNOWN_RING = 16384
+#: Capacity of the ring every measurement waits in for the dispatcher thread: ~1 s of 8
+#: lockstep sessions at full speed, or a 10,000-record flood with room to spare. A ring, not a
+#: FIFO: a full FIFO would block the Zenoh receive thread feeding it (and with it every record
+#: on that link); a full ring drops its oldest record instead, whichever session it was for,
+#: and that session's client times out on the step (docs/protocol.md §9).
+DISPATCH_RING = 16384
 #: A session without a record on its meas key for this long (s) is closed: the orchestrator's
 #: step timeout (0.5 s) plus a margin for a client that is slow but alive. ``--idle-timeout``.
 DEFAULT_IDLE_TIMEOUT = 5.0
-#: How often (s) sessions are checked against the idle timeout (by the scanner thread).
+#: How often (s) sessions are checked against the idle timeout (by the idle-check thread).
 IDLE_SCAN_PERIOD = 0.1
 #: The fields each control-plane request may carry; any other is refused (bad_field).
 REQUEST_FIELDS = {
@@ -108,6 +111,12 @@ class ControllerService:
         # a client token is on it, and for CLOSED_GRACE s after its session closed; a new session
         # takes the lowest slot that is none of these, so the keys Zenoh sees stay a bounded set.
         self._slots: dict[int, ControlSession | None] = {}   # None: reserved by an open under way
+        # What the dispatcher looks a sample's key up in, without the lock (a dict read is atomic
+        # under the GIL): the exact meas key of every open lockstep session, and of every slot
+        # handed out. A key in neither (a wildcard key such as .../slot/*/meas, a slot chunk
+        # like 07, a slot out of the pool) reaches no session and is not answered.
+        self._lockstep: dict[str, LockstepSession] = {}
+        self._meas_slots: dict[str, int] = {}
         self._slot_tokens: set[int] = set()
         self._slot_freed: dict[int, float] = {}   # slot -> time.monotonic() its session closed
         self._slot_count = 0   # slots ever handed out (0 .. _slot_count - 1)
@@ -115,16 +124,22 @@ class ControllerService:
         self._started = time.monotonic()
         self._closed = False
         self._unknown_log = ErrorLogLimiter()
+        self._dispatch_failures = ErrorLogLimiter()
+        self._no_slot_log = ErrorLogLimiter()
         #: set by main(): the --rt-priority/--cpu privileges the service asked for
         self.privileges: RealtimePrivileges | None = None
-        # Every measurement also lands here, but nothing wakes for it: a thread scans the ring
-        # every UNKNOWN_SCAN_PERIOD. Routing the data plane itself through this wildcard with a
-        # Python callback (as before) cost 0.08-0.15 of the lockstep/ping-pong ratio;
-        # docs/protocol.md §9.
-        self._catch_all = session.declare_subscriber(self.keys.slots_meas, zenoh.handlers.RingChannel(UNKNOWN_RING))
-        self._stop_scan = threading.Event()
-        self._scanner = threading.Thread(target=self._scan_loop, name="unknown-session-scan", daemon=True)
-        self._scanner.start()
+        # Every measurement lands in one ring, read by one thread with a blocking recv(): the
+        # Zenoh thread hands a sample straight to it, and N lockstep sessions cost one Python
+        # thread instead of N handing the GIL to each other (docs/protocol.md §9).
+        self._measurements = session.declare_subscriber(self.keys.slots_meas,
+                                                        zenoh.handlers.RingChannel(DISPATCH_RING))
+        self._dispatching = True
+        self._dispatcher = threading.Thread(target=self._dispatch_loop, name="lockstep-dispatch", daemon=True)
+        self._dispatcher.start()
+        self._stop_idle_check = threading.Event()
+        self._idle_checker = threading.Thread(target=self._idle_check_loop, name="session-idle-check",
+                                              daemon=True)
+        self._idle_checker.start()
         # history: tokens declared before the service started count too
         self._client_tokens = session.liveliness().declare_subscriber(self.keys.slot_clients,
                                                                       self._on_client_token, history=True)
@@ -133,16 +148,42 @@ class ControllerService:
 
     # -- data plane ---------------------------------------------------------------------------
 
-    def _scan_loop(self) -> None:
-        next_idle_check = time.monotonic() + IDLE_SCAN_PERIOD
-        while not self._stop_scan.wait(UNKNOWN_SCAN_PERIOD):
+    def _dispatch_loop(self) -> None:
+        recv, dispatch = self._measurements.recv, self.dispatch
+        while True:
             try:
-                self.scan_unknown()
-                if time.monotonic() >= next_idle_check:
-                    next_idle_check = time.monotonic() + IDLE_SCAN_PERIOD
-                    self.close_idle()
-            except Exception:   # the scanner must not die: log and keep scanning
-                log.exception("unknown-session scan failed")
+                sample = recv()
+            except zenoh.ZError:   # the channel is closed: the Zenoh session was closed under the service
+                return
+            if not self._dispatching:   # close() woke this thread (_wake_dispatcher)
+                return
+            try:
+                dispatch(sample)
+            except Exception:   # one bad sample must not stop every session: log (sparingly) and go on
+                if self._dispatch_failures.should_log():
+                    log.exception("dispatching a measurement on %s failed (#%d)", sample.key_expr,
+                                  self._dispatch_failures.count)
+
+    def _wake_dispatcher(self) -> None:
+        """Stop the dispatcher thread, which waits in recv() without a timeout, and wait for it to end."""
+        self._dispatching = False
+        # An empty sample on a key the wildcard matches but that names no slot, delivered to
+        # this process only. Undeclaring the subscriber instead, while recv() waits on it,
+        # raises "Already borrowed" and wakes nothing.
+        try:
+            self._zenoh.put(f"{self.keys.prefix}/{self.service_id}/slot/wake/meas", b"",
+                            allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except zenoh.ZError:
+            pass   # the Zenoh session is closed: recv() has raised already
+        if self._dispatcher is not threading.current_thread():
+            self._dispatcher.join(timeout=2.0)
+
+    def _idle_check_loop(self) -> None:
+        while not self._stop_idle_check.wait(IDLE_SCAN_PERIOD):
+            try:
+                self.close_idle()
+            except Exception:   # the check must not die: log and keep checking
+                log.exception("idle-session check failed")
 
     def close_idle(self) -> int:
         """Close every session idle for longer than ``idle_timeout``; returns how many."""
@@ -150,7 +191,7 @@ class ControllerService:
         with self._lock:
             idle = [s for s in self._sessions.values() if s.idle_s() > timeout]
             for control_session in idle:
-                self._forget(control_session)
+                self._forget(control_session, "idle")
         for control_session in idle:
             self._close_session(control_session, "idle")
         return len(idle)
@@ -169,14 +210,22 @@ class ControllerService:
             self._slot_tokens.discard(slot)
             control_session = self._slots.get(slot)
             if control_session is not None:
-                self._forget(control_session)
+                self._forget(control_session, "client_gone")
         if control_session is not None:
             self._close_session(control_session, "client_gone")
 
-    def _forget(self, control_session: ControlSession) -> None:
-        """Drop a session from the tables (with ``self._lock`` held); its slot stays busy if a token is on it."""
+    def _forget(self, control_session: ControlSession, reason: str) -> None:
+        """Drop a session from the tables (with ``self._lock`` held); its slot stays busy if a token is on it.
+
+        The slot's grace (:data:`CLOSED_GRACE`) starts here, in the same critical section, so the
+        dispatcher never sees the slot without a session and not yet in its grace. An idle
+        session gets none: it has no measurement of its own on the way.
+        """
         del self._sessions[control_session.sid]
         del self._slots[control_session.slot]
+        self._lockstep.pop(control_session.keys.meas, None)
+        if reason != "idle":
+            self._slot_freed[control_session.slot] = time.monotonic()
 
     def _take_slot(self, now: float) -> int:
         """Reserve the lowest free slot (no session, no token, not in its grace); with ``self._lock`` held."""
@@ -191,31 +240,46 @@ class ControllerService:
         else:
             slot = self._slot_count
             self._slot_count += 1
+            self._meas_slots[self.keys.slot(slot).meas] = slot
         self._slots[slot] = None
         return slot
 
-    def scan_unknown(self) -> int:
-        """Answer every measurement in the catch-all ring on a slot with no open session; returns how many.
+    def dispatch(self, sample: zenoh.Sample) -> bool:
+        """Hand one measurement to the lockstep session on its key, or answer it; returns True if answered.
 
-        Called by the scanner thread only (a zenoh channel must not be read by two threads).
+        The dispatcher thread calls this for every sample on ``{prefix}/{id}/slot/*/meas``. A
+        sample on the exact meas key of an open lockstep session goes to that session
+        (:meth:`ControlSession.on_sample`). Any other is answered with a plaintext
+        ``unknown_session`` on its slot's err key, except a sample on
+
+        * a key that names no slot of the pool: a wildcard key (``.../slot/*/meas``: answering
+          it would put the error on a wildcard err key, into every client's session), or a
+          slot never handed out (the keys the service puts on stay a bounded set);
+        * a slot that has a session (a real-time one drains its own ring) or one being opened;
+        * a slot within :data:`CLOSED_GRACE` of its session's close.
         """
-        slots, freed, slot_of = self._slots, self._slot_freed, self.keys.slot_of
-        now = time.monotonic()
-        try_recv = self._catch_all.try_recv
-        answered = 0
-        while (sample := try_recv()) is not None:
-            # slot_of is None for a put on a wildcard key (.../slot/*/meas, .../**): answering it
-            # would put the error on a wildcard err key, into every client's session. A slot
-            # never handed out is not answered either: the keys the service puts on stay bounded.
-            slot = slot_of(str(sample.key_expr), "meas")
-            if slot is None or slot >= self._slot_count or slot in slots:
-                continue
-            closed_at = freed.get(slot)
-            if closed_at is not None and now - closed_at <= CLOSED_GRACE:
-                continue
-            self._unknown_session(slot)
-            answered += 1
-        return answered
+        key = str(sample.key_expr)
+        control_session = self._lockstep.get(key)
+        if control_session is not None:   # the hot path: one dict lookup
+            control_session.on_sample(sample)
+            return False
+        slot = self._meas_slots.get(key)
+        if slot is None:
+            if self._no_slot_log.should_log():
+                log.warning("dropped a measurement sent to %r, which is no slot's meas key (#%d)", key,
+                            self._no_slot_log.count)
+            return False
+        # A real-time session's measurements come here too (1 kHz): turned away without the lock.
+        if slot in self._slots or self._closed:
+            return False
+        with self._lock:   # rare (no session on the slot): read the tables as one
+            if slot in self._slots:
+                return False
+            closed_at = self._slot_freed.get(slot)
+            if closed_at is not None and time.monotonic() - closed_at <= CLOSED_GRACE:
+                return False
+        self._unknown_session(slot)
+        return True
 
     def _unknown_session(self, slot: int) -> None:
         # Plaintext: the service holds no key for a slot without a session. It carries nothing
@@ -312,6 +376,8 @@ class ControllerService:
         with self._lock:
             self._sessions[sid] = control_session
             self._slots[slot] = control_session
+            if isinstance(control_session, LockstepSession):
+                self._lockstep[keys.meas] = control_session
         control_session.start()   # before the reply: the client publishes once it has the keys
         log.info("session opened session=%s slot=%d kind=%s timing=%s%s open_sessions=%d", control_session.tag,
                  slot, kind, timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
@@ -334,7 +400,7 @@ class ControllerService:
         with self._lock:
             control_session = self._sessions.get(sid) if isinstance(sid, str) else None
             if control_session is not None:
-                self._forget(control_session)
+                self._forget(control_session, "client")
         if control_session is None:
             # the tag only: replies end up in logs, and a full id is a capability
             named = f"{session_tag(sid)}…" if isinstance(sid, str) else repr(sid)
@@ -343,9 +409,7 @@ class ControllerService:
         return {"ok": True, "session": sid}
 
     def _close_session(self, control_session: ControlSession, reason: str) -> None:
-        if reason != "idle":   # an idle session has no measurement of its own left in the ring
-            with self._lock:
-                self._slot_freed[control_session.slot] = time.monotonic()
+        """Close a session already dropped from the tables (:meth:`_forget`) and log its statistics."""
         idle_s = control_session.idle_s()
         control_session.close()
         log.info("session closed session=%s slot=%d reason=%s steps=%d errors=%d unauthenticated=%d replays=%d "
@@ -378,15 +442,23 @@ class ControllerService:
             sessions = list(self._sessions.values())
             self._sessions.clear()
             self._slots.clear()
+            self._lockstep.clear()
         for control_session in sessions:
             self._close_session(control_session, "shutdown")
         self._token.undeclare()
         self._queryable.undeclare()
         self._client_tokens.undeclare()
-        self._stop_scan.set()
-        if self._scanner is not threading.current_thread():
-            self._scanner.join(timeout=2.0)
-        self._catch_all.undeclare()
+        self._stop_idle_check.set()
+        if self._idle_checker is not threading.current_thread():
+            self._idle_checker.join(timeout=2.0)
+        self._wake_dispatcher()
+        if self._dispatcher.is_alive():
+            # Still inside a session's handler (a put blocked on a congested link): undeclaring
+            # now would raise "Already borrowed"; closing the Zenoh session undeclares it.
+            log.warning("the measurement dispatcher did not stop within 2 s; its subscriber is left to the "
+                        "Zenoh session's close")
+        else:
+            self._measurements.undeclare()
 
     def __enter__(self) -> "ControllerService":
         return self

@@ -2,9 +2,10 @@
 
 Two timings (``docs/protocol.md`` §6):
 
-* :class:`LockstepSession` steps the law once per measurement, in its subscriber's callback,
-  and answers with one command carrying the measurement's ``seq``. It is deterministic:
-  the same measurements give bit-identical commands to the same law run in-process.
+* :class:`LockstepSession` steps the law once per measurement, on the service's dispatcher
+  thread (``ControllerService.dispatch``: one thread for every lockstep session), and answers
+  with one command carrying the measurement's ``seq``. It is deterministic: the same
+  measurements give bit-identical commands to the same law run in-process.
 * :class:`RealtimeSession` runs the law on its own thread at a fixed period on absolute
   deadlines, on the freshest measurement received, and keeps ros2_control-style timing
   statistics.
@@ -12,9 +13,11 @@ Two timings (``docs/protocol.md`` §6):
 Both open every record with the session's key first (``protocol.SessionCipher``): a record
 the key did not seal is dropped unanswered and counted, and so is a sealed one whose seq does
 not follow the last one (a replay). Both validate every other measurement; a bad one is
-answered with a sealed error document on the session's err key and the session goes on. Each
-session subscribes to its own meas key (:meth:`ControlSession.start`), so its measurements
-reach it on its own handler thread and a flood on one session queues behind that session only. Nothing here touches another session.
+answered with a sealed error document on the session's err key and the session goes on.
+Nothing here touches another session; but every lockstep session's measurements wait in one
+ring for one thread, so a flood on one session delays the others by the time its records take
+(docs/protocol.md §9). A real-time session subscribes to its own meas key
+(:meth:`RealtimeSession.start`).
 """
 
 from __future__ import annotations
@@ -274,24 +277,25 @@ class ControlSession(ABC):
         self._close_lock = threading.Lock()
 
     def start(self) -> None:
-        """Subscribe to the session's meas key; measurements are handled from then on.
+        """Begin taking measurements; idempotent.
 
-        Not in ``__init__``: a measurement may arrive as soon as the subscriber exists, and a
-        subclass must be fully built by then. The exact key (not a wildcard routed by a
-        lookup) is also the cheaper path per sample; docs/performance.md.
+        A lockstep session has nothing to do here: it declares no subscriber of its own, the
+        service's dispatcher thread hands it the samples on its exact meas key
+        (``ControllerService.dispatch``), so N sessions cost the service one Python thread, not
+        N (docs/protocol.md §9). :class:`RealtimeSession` subscribes to its meas key here, not in
+        ``__init__``: a measurement may arrive as soon as the subscriber exists, and the
+        subclass must be fully built by then.
         """
-        with self._close_lock:
-            if self._started or self.closed:
-                return
-            self._started = True
-            # zenoh-python's default handler: the callback runs on a Python thread of its own
-            # (one per subscriber), not on the Zenoh receive thread; docs/protocol.md §9.
-            self._measurements = self._zenoh.declare_subscriber(self.keys.meas, self._on_sample)
+        self._started = True
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        # A put on a wildcard key (.../slot/*/meas) reaches every session's subscriber; only a
-        # measurement sent to this session's exact key is its own (the seal binds the key the
-        # sealer named, not the one the record travelled on). docs/deployment.md §6.
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Handle one sample from the session's meas key; never raises (a failure is logged).
+
+        Called by the service's dispatcher thread (lockstep) or the session's tick thread (real time).
+        """
+        # A put on a wildcard key (.../slot/*/meas) matches every slot's key; only a measurement
+        # sent to this session's exact key is its own (the seal binds the key the sealer named,
+        # not the one the record travelled on). docs/deployment.md §6.
         if str(sample.key_expr) != self.keys.meas:
             if self._log_limiter.should_log():
                 log.warning("session %s: dropped a measurement sent to %s, not to its own key (#%d)",
@@ -299,7 +303,7 @@ class ControlSession(ABC):
             return
         try:
             self.on_measurement(sample.payload.to_bytes())
-        except Exception:   # a callback must not die: log and keep serving
+        except Exception:   # the thread calling must not die: log and keep serving
             log.exception("session %s: measurement handler failed", self.tag)
 
     def _open(self, payload: bytes) -> bytes | None:
@@ -341,7 +345,7 @@ class ControlSession(ABC):
 
     @abstractmethod
     def on_measurement(self, payload: bytes) -> None:
-        """Handle one measurement record (called from the session's subscriber)."""
+        """Handle one measurement record (called by :meth:`on_sample`)."""
 
     def report_error(self, code: str, message: str, *, field: str | None = None, seq: int | None = None) -> None:
         """Publish an error document on the err key and log it (rate-limited)."""
@@ -431,7 +435,7 @@ class ControlSession(ABC):
 
 
 class LockstepSession(ControlSession):
-    """One command per measurement, same ``seq``, computed in the subscriber callback."""
+    """One command per measurement, same ``seq``, computed on the service's dispatcher thread."""
 
     timing = "lockstep"
 
@@ -586,7 +590,7 @@ class RealtimeSession(ControlSession):
             try_recv = self._try_recv
             if try_recv is not None:
                 while (sample := try_recv()) is not None:
-                    self._on_sample(sample)
+                    self.on_sample(sample)
             latest = self._latest
             if latest is not None:
                 measurement, arrival = latest

@@ -18,13 +18,16 @@ import zenoh
 
 from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, SessionCipher, encode_measurement
 from controller_service.robot import RobotGeometry
-from controller_service.service import CLOSED_GRACE, UNKNOWN_SCAN_PERIOD
+from controller_service.service import CLOSED_GRACE
 from orchestration.links import InprocLink, LinkError, ZenohLink
 
 from _zenoh_helpers import (GEOMETRY, H, START, ErrorCollector, SealedPublisher, bits, cipher_of, closed_loop,
                             control, plant_step, reference, wait_until)
 
 Q = (-2.0, -1.0, math.atan(math.pi), 0.0)
+#: How long (s) to wait for an answer that must not come: the service answers a measurement as
+#: its dispatcher takes it, so this is a generous bound, not a period to outwait.
+SILENCE_S = 0.2
 REF = (0.0, 1.0, 0.0, 0.0, 0.0, math.pi, 0.0, -math.pi ** 3)
 
 
@@ -131,7 +134,7 @@ def test_a_measurement_on_a_slot_without_session_gets_a_plaintext_unknown_sessio
         link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
         closed_loop(link, 3)
         keys, slot, seal = link.keys, link.slot, cipher_of(link).sealer("meas")
-    time.sleep(CLOSED_GRACE + 5 * UNKNOWN_SCAN_PERIOD)
+    time.sleep(CLOSED_GRACE + 0.05)
     collector = ErrorCollector(zsession, keys.err)
     try:
         # sealed or not, the service holds no key for the slot: the answer carries nothing secret
@@ -150,21 +153,21 @@ def test_a_slot_never_handed_out_is_not_answered(zsession, service, healthy):
     collector = ErrorCollector(zsession, f"{base}/err")
     try:
         zsession.put(f"{base}/meas", encode_measurement(12, 0, Q, REF))
-        time.sleep(20 * UNKNOWN_SCAN_PERIOD)
+        time.sleep(SILENCE_S)
     finally:
         collector.close()
     assert collector.documents == []
 
 
 def test_an_open_sessions_measurements_get_no_unknown_session_answer(zsession, service):
-    # Every measurement also lands in the service's catch-all ring; only the scanner's lookup
-    # keeps it from answering them. A run of steps followed by several scan periods: silence.
+    # Every measurement goes through the service's dispatcher, which answers those of slots
+    # without a session; only its lookup hands these to their session instead. Silence.
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)
         collector = ErrorCollector(zsession, link.keys.err, link)
         try:
             closed_loop(link, 200)
-            time.sleep(20 * UNKNOWN_SCAN_PERIOD)
+            time.sleep(SILENCE_S)
             assert collector.documents == [] and collector.plaintext == []
         finally:
             collector.close()
@@ -179,11 +182,12 @@ def test_a_closed_session_is_unknown_once_its_grace_period_has_passed(zsession, 
     collector = ErrorCollector(zsession, keys.err)
     try:
         link.close()
-        # The measurements it handled before closing are still in the ring for a moment: they
-        # must not come back as unknown_session.
+        # Measurements its client sent before closing may still be on their way: they must not
+        # come back as unknown_session, and neither does one sent within the grace period.
+        zsession.put(keys.meas, seal(encode_measurement(76, 50, Q, REF)))
         time.sleep(CLOSED_GRACE / 2)
         assert collector.documents == []
-        time.sleep(CLOSED_GRACE / 2 + 5 * UNKNOWN_SCAN_PERIOD)
+        time.sleep(CLOSED_GRACE / 2 + 0.05)
         zsession.put(keys.meas, seal(encode_measurement(77, 50, Q, REF)))
         documents = collector.wait_for(1)
     finally:

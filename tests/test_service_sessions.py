@@ -4,8 +4,8 @@ docs/protocol.md §4.6: a session ends on ``close``, when the liveliness token i
 on the session's slot vanishes (its process died, it undeclared the token, the network parted
 for longer than the Zenoh lease), or after ``--idle-timeout`` s without a fresh sealed record on
 its meas key. These tests watch the service from outside: its ``list``/``health`` replies, its
-log, its threads and RSS (``/proc/PID/status``), and its per-slot subscribers in the Zenoh admin
-space (``@/<zid>/peer/subscriber/<key>``, enabled for these services by a ``--config`` file).
+log, its threads and RSS (``/proc/PID/status``), and its subscribers in the Zenoh admin space
+(``@/<zid>/peer/subscriber/<key>``, enabled for these services by a ``--config`` file).
 """
 
 from __future__ import annotations
@@ -84,16 +84,16 @@ def admin_config(tmp_path_factory):
     return str(path)
 
 
-def slot_subscribers(session: zenoh.Session, service_id: str) -> set[int]:
-    """The slots with a subscriber on their exact meas key, as the Zenoh admin space lists them."""
-    slots = set()
-    pattern = re.compile(rf"/subscriber/wmr/ctl/{re.escape(service_id)}/slot/([0-9]+)/meas$")
+def meas_subscribers(session: zenoh.Session, service_id: str) -> set[str]:
+    """The slot chunks (``0``, ``*``) of the subscribers on meas keys, as the Zenoh admin space lists them."""
+    chunks = set()
+    pattern = re.compile(rf"/subscriber/wmr/ctl/{re.escape(service_id)}/slot/([^/]+)/meas$")
     for reply in session.get("@/**", timeout=2.0):
         if reply.ok is not None:
             match = pattern.search(str(reply.ok.key_expr))
             if match:
-                slots.add(int(match.group(1)))
-    return slots
+                chunks.add(match.group(1))
+    return chunks
 
 
 def open_tags(session: zenoh.Session, service_id: str) -> set[str]:
@@ -135,7 +135,33 @@ class RawClient:
             commands.undeclare()
 
 
-def test_sigkilled_client_frees_its_session_subscriber_and_threads(admin_config):
+def test_lockstep_sessions_share_one_dispatcher_thread(admin_config):
+    # N lockstep sessions cost the service no thread and no subscriber of their own: its one
+    # subscriber on slot/*/meas feeds one dispatcher thread (docs/protocol.md §9).
+    with running_service(extra_args=["--config", admin_config]) as service, \
+            open_zenoh_session(client_config(service.endpoint)) as session:
+        with ZenohLink(session, service.service_id) as link:   # warm-up: pools that grow on first use
+            link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+            closed_loop(link, 20)
+        assert wait_until(lambda: not open_tags(session, service.service_id))
+        python_before = python_threads(service.pid)
+        links = [ZenohLink(session, service.service_id) for _ in range(4)]
+        try:
+            for link in links:
+                link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
+            for k in range(20):   # all four open and stepping, in turns
+                for link in links:
+                    link.step(k, START, reference(k * H))
+            health = links[0].request({"op": "health"})
+            assert [health["sessions"][link.sid[:8]]["steps"] for link in links] == [20] * 4
+            assert python_threads(service.pid) == python_before   # was python_before + 4: a thread each
+            assert meas_subscribers(session, service.service_id) == {"*"}
+        finally:
+            for link in links:
+                link.close()
+
+
+def test_sigkilled_client_frees_its_session(admin_config):
     with running_service(extra_args=["--config", admin_config, "--idle-timeout", "60"]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
         # warm-up: thread pools that grow on first use, then the baseline
@@ -171,8 +197,9 @@ def test_sigkilled_client_frees_its_session_subscriber_and_threads(admin_config)
             health = ZenohLink(session, service.service_id)
             assert wait_until(lambda: health.request({"op": "health"})["sessions"].get(tag, {}).get("steps", 0) > 100)
             slot = next(e["slot"] for e in health.request({"op": "list"})["sessions"] if e["tag"] == tag)
-            assert slot in slot_subscribers(session, service.service_id)
             threads_during = proc_status(service.pid, "Threads")
+            # a lockstep session has no Python thread of its own: the dispatcher serves it
+            assert python_threads(service.pid) == python_before
             client.send_signal(signal.SIGKILL)
             killed_at = time.monotonic()
             client.wait()
@@ -182,16 +209,13 @@ def test_sigkilled_client_frees_its_session_subscriber_and_threads(admin_config)
                 client.wait()
         assert wait_until(lambda: tag not in open_tags(session, service.service_id), timeout=10, interval=0.01)
         freed_after = time.monotonic() - killed_at
-        # the session's own thread (its subscriber's handler) goes with the session
-        assert wait_until(lambda: python_threads(service.pid) <= python_before, timeout=CLIENT_GONE_BOUND_S)
-        assert slot not in slot_subscribers(session, service.service_id)
+        assert python_threads(service.pid) == python_before
         assert wait_until(lambda: f"session closed session={tag} slot={slot} reason=client_gone" in service.output())
-        # Zenoh's runtime grew pool threads (rx-N, net-N, acc-N) for the client's transport;
+        # Zenoh's runtime may grow pool threads (rx-N, net-N, acc-N) for the client's transport;
         # it keeps idle ones ~10 s, then the total is back too
         assert wait_until(lambda: proc_status(service.pid, "Threads") <= threads_before, timeout=ZENOH_POOL_IDLE_S)
         print(f"session freed {freed_after * 1e3:.0f} ms after SIGKILL; threads {threads_before} -> "
               f"{threads_during} -> {proc_status(service.pid, 'Threads')} (Python {python_before})")
-        assert threads_during > threads_before   # the session really had a thread of its own
         assert freed_after < CLIENT_GONE_BOUND_S
 
 
@@ -208,7 +232,7 @@ def test_an_idle_session_is_closed_after_the_idle_timeout_and_then_unknown(admin
                          if e["tag"] == tag)
             assert 0 <= entry["idle_s"] < 1.5
             assert wait_until(lambda: tag not in open_tags(session, service.service_id), timeout=10)
-            assert slot not in slot_subscribers(session, service.service_id)
+            assert meas_subscribers(session, service.service_id) == {"*"}   # the dispatcher's only
             line = next(line for line in service.log_lines
                         if f"session closed session={tag} slot={slot} reason=idle" in line)
             idle_s = float(re.search(r"idle_s=([0-9.]+)", line).group(1))
@@ -307,7 +331,7 @@ def test_a_thousand_abandoned_sessions_leave_rss_and_threads_flat(admin_config):
         # a bounded key set: the measured phase reused the warm-up's slots (give or take the
         # cycle rate of a shared machine, which sets how many hung tokens are held at once)
         assert len(slots) <= 1.5 * len(warm_slots) + 20, (len(slots), len(warm_slots))
-        assert not slot_subscribers(session, service.service_id)
+        assert meas_subscribers(session, service.service_id) == {"*"}   # the dispatcher's only
         assert rss_after - rss_before < RSS_GROWTH_LIMIT_KB
         assert service.process.poll() is None
 

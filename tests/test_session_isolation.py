@@ -76,14 +76,14 @@ def test_a_guessed_session_id_drives_nothing(service, zsession, intruder, victim
 
 def test_a_measurement_on_a_wildcard_key_drives_no_session(service, zsession, intruder, victim):
     def dropped() -> bool:
-        return any("not to its own key" in line for line in service.log_lines)
+        return any("which is no slot's meas key" in line for line in service.log_lines)
 
     # The service must not answer them either: an unknown_session error put on the wildcard
     # err key would reach every session's client.
     errors = ErrorCollector(zsession, victim.keys.err, victim)
-    # Even sealed with the right key (the worst case): the exact-key check drops them. Until the
-    # service's log shows the session's subscriber got (and dropped) them: the intruder's
-    # session may learn of that subscriber a moment after it was declared.
+    # Even sealed with the right key (the worst case): the service's dispatcher hands a session
+    # only what came on its exact key, and drops these. Until the service's log shows it got
+    # (and dropped) them.
     seal = SessionCipher(victim.sid, victim.keys).sealer("meas")
     for ahead in range(1, 201):
         intruder.put(f"wmr/ctl/{service.service_id}/slot/*/meas", seal(_measurement(victim, ahead)))
