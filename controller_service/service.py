@@ -10,7 +10,10 @@
 * one subscriber on ``{prefix}/{id}/slot/*/meas`` into a ring buffer (:data:`DISPATCH_RING`),
   read by one dispatcher thread that hands each measurement to the lockstep session open on
   its slot, or answers it with ``unknown_session`` if the slot has none
-  (:meth:`ControllerService.dispatch`); a real-time session subscribes to its own meas key,
+  (:meth:`ControllerService.dispatch`), and serves a backlog in rounds, one record per
+  session; a real-time session subscribes to its own meas key and drains it on its tick thread,
+* a thread that closes sessions idle for longer than the idle timeout, every
+  :data:`IDLE_SCAN_PERIOD` s,
 
 and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every document and byte.
 """
@@ -18,6 +21,7 @@ and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every documen
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
 import math
@@ -27,7 +31,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import zenoh
@@ -39,8 +43,8 @@ from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, 
                       RealtimeSession, build_law)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
-__all__ = ["ControllerService", "build_parser", "main", "error_reply", "DISPATCH_RING", "CLOSED_GRACE",
-           "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
+__all__ = ["ControllerService", "build_parser", "main", "error_reply", "DISPATCH_RING", "DISPATCH_BACKLOG",
+           "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
 
 log = logging.getLogger("controller_service")
 
@@ -50,12 +54,16 @@ _ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.
 #: its client sent before it closed may still be on their way (or in the ring), and the client
 #: may still be sending.
 CLOSED_GRACE = 0.5
-#: Capacity of the ring every measurement waits in for the dispatcher thread: ~1 s of 8
-#: lockstep sessions at full speed, or a 10,000-record flood with room to spare. A ring, not a
+#: Capacity of the ring every measurement waits in for the dispatcher thread. A ring, not a
 #: FIFO: a full FIFO would block the Zenoh receive thread feeding it (and with it every record
 #: on that link); a full ring drops its oldest record instead, whichever session it was for,
-#: and that session's client times out on the step (docs/protocol.md §9).
+#: and a lockstep client whose record was dropped times out on the step (docs/protocol.md §9).
 DISPATCH_RING = 16384
+#: At most this many samples taken out of the ring wait in the dispatcher, where a backlog is
+#: served in rounds, one record per session; past it, new samples wait in the ring. So records
+#: are dropped only with more than DISPATCH_BACKLOG + DISPATCH_RING of them waiting: ~0.8 s of
+#: sealed garbage at the dispatcher's pace (~24 µs a record).
+DISPATCH_BACKLOG = 16384
 #: A session without a record on its meas key for this long (s) is closed: the orchestrator's
 #: step timeout (0.5 s) plus a margin for a client that is slow but alive. ``--idle-timeout``.
 DEFAULT_IDLE_TIMEOUT = 5.0
@@ -149,20 +157,68 @@ class ControllerService:
     # -- data plane ---------------------------------------------------------------------------
 
     def _dispatch_loop(self) -> None:
-        recv, dispatch = self._measurements.recv, self.dispatch
+        subscriber = self._measurements
+        recv, try_recv, dispatch = subscriber.recv, subscriber.try_recv, self._dispatch_logged
         while True:
             try:
                 sample = recv()
             except zenoh.ZError:   # the channel is closed: the Zenoh session was closed under the service
                 return
-            if not self._dispatching:   # close() woke this thread (_wake_dispatcher)
-                return
-            try:
+            following = try_recv()
+            if following is None:   # the common case: nothing else is waiting
+                if not self._dispatching:   # close() woke this thread (_wake_dispatcher)
+                    return
                 dispatch(sample)
-            except Exception:   # one bad sample must not stop every session: log (sparingly) and go on
-                if self._dispatch_failures.should_log():
-                    log.exception("dispatching a measurement on %s failed (#%d)", sample.key_expr,
-                                  self._dispatch_failures.count)
+                continue
+            batch = [sample, following]
+            while len(batch) < DISPATCH_BACKLOG and (arrived := try_recv()) is not None:
+                batch.append(arrived)
+            # Up to two records per open lockstep session (each has one in flight, and a stale one
+            # after a timeout) and a few others: in arrival order. More is a backlog, most likely
+            # a flood on one session: served in rounds instead (0.7 µs more per sample).
+            if len(batch) > 2 * len(self._lockstep) + 8:
+                if not self._serve_backlog(batch, try_recv):
+                    return
+                continue
+            for sample in batch:
+                if not self._dispatching:
+                    return
+                dispatch(sample)
+
+    def _serve_backlog(self, batch: list[zenoh.Sample], try_recv: Callable[[], zenoh.Sample | None]) -> bool:
+        """Serve a backlog in rounds, one sample per lane, until it is gone; False once close() stops the dispatcher.
+
+        A lane per open lockstep session and one (None) for every other key: a flood on one
+        session, or on keys of no session, costs each other session one record's time per
+        round, not the whole flood. What arrives meanwhile joins its lane; past
+        :data:`DISPATCH_BACKLOG` samples it waits in the ring.
+        """
+        lockstep, dispatch = self._lockstep, self._dispatch_logged
+        lanes: dict[LockstepSession | None, collections.deque] = {}
+        for sample in batch:
+            lanes.setdefault(lockstep.get(str(sample.key_expr)), collections.deque()).append(sample)
+        waiting = len(batch)
+        while waiting:
+            for lane_of, lane in list(lanes.items()):
+                if not self._dispatching:
+                    return False
+                dispatch(lane.popleft())
+                waiting -= 1
+                if not lane:
+                    del lanes[lane_of]
+            while waiting < DISPATCH_BACKLOG and (arrived := try_recv()) is not None:
+                lanes.setdefault(lockstep.get(str(arrived.key_expr)), collections.deque()).append(arrived)
+                waiting += 1
+        return True
+
+    def _dispatch_logged(self, sample: zenoh.Sample) -> None:
+        """:meth:`dispatch`, logging (sparingly) what it raises: one bad sample must not stop every session."""
+        try:
+            self.dispatch(sample)
+        except Exception:
+            if self._dispatch_failures.should_log():
+                log.exception("dispatching a measurement on %s failed (#%d)", sample.key_expr,
+                              self._dispatch_failures.count)
 
     def _wake_dispatcher(self) -> None:
         """Stop the dispatcher thread, which waits in recv() without a timeout, and wait for it to end."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import secrets
+import struct
 import threading
 import time
 
@@ -21,7 +22,7 @@ import pytest
 import zenoh
 
 from controller_service.laws import LAWS
-from controller_service.protocol import FLAG_RESET, SessionCipher, encode_measurement
+from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, SessionCipher, encode_measurement
 from controller_service.service import CLOSED_GRACE, ControllerService
 from controller_service.session import LockstepSession
 from controller_service.zenoh_config import make_config
@@ -30,6 +31,24 @@ from orchestration.links import InprocLink, ZenohLink, free_loopback_port, open_
 from _zenoh_helpers import GEOMETRY, H, START, bits, client_config, closed_loop, reference, wait_until
 
 DISPATCHER = "lockstep-dispatch"
+
+
+#: set by the test: until then a Stalls law's first step blocks (and with it the dispatcher)
+STALL = threading.Event()
+#: set by a Stalls law when its first step has begun
+STALLED = threading.Event()
+
+
+class Stalls(LAWS["hc"]):
+    """The HC law, whose first step waits for :data:`STALL`: the dispatcher is busy meanwhile."""
+
+    kind = "stalls"
+
+    def step(self, k, q, ref):
+        if k == 0:
+            STALLED.set()
+            STALL.wait(10.0)
+        return super().step(k, q, ref)
 
 
 class ResetFails(LAWS["hc"]):
@@ -50,7 +69,7 @@ def inproc():
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     with zenoh.open(make_config(mode="peer", listen=[endpoint])) as service_session:
         service = ControllerService(service_session, f"dispatch-{secrets.token_hex(4)}",
-                                    laws={**LAWS, ResetFails.kind: ResetFails})
+                                    laws={**LAWS, ResetFails.kind: ResetFails, Stalls.kind: Stalls})
         try:
             with open_zenoh_session(client_config(endpoint)) as client:
                 yield service, service_session, client
@@ -117,6 +136,55 @@ def test_an_unknown_session_is_answered_before_a_later_measurement_is_stepped(in
     # Not held for a scan (the scanner before the dispatcher answered every 10 ms): the
     # advisory for the earlier measurement was put before the command for the later one.
     assert order == [gone_keys.err, healthy.keys.cmd]
+
+
+def test_a_backlog_on_one_session_is_served_in_rounds_not_ahead_of_another_session(inproc):
+    service, service_session, client = inproc
+    seen = service_session.declare_subscriber(f"{service.keys.prefix}/{service.service_id}/slot/*/*",
+                                              zenoh.handlers.RingChannel(4096))
+    STALL.clear()
+    STALLED.clear()
+    try:
+        flooded = _open(client, service, kind=Stalls.kind)
+        healthy = _open(client, service)
+        seal_flooded = SessionCipher(flooded.sid, flooded.keys).sealer("meas")
+        seal_healthy = SessionCipher(healthy.sid, healthy.keys).sealer("meas")
+        flood = client.declare_publisher(flooded.keys.meas, congestion_control=zenoh.CongestionControl.BLOCK)
+        # the first record stalls the dispatcher in the law; what comes next waits in the ring
+        flood.put(seal_flooded(encode_measurement(1, 0, START, reference(0.0))))
+        assert STALLED.wait(10.0)
+        for seq in range(2, 202):   # sealed garbage, answered with one bad_length each
+            flood.put(seal_flooded(struct.pack("<BBHI", PROTOCOL_VERSION, MEASUREMENT, 0, seq) + b"garbage"))
+            if seq == 100:   # the healthy session's record, in the middle of the flood
+                client.put(healthy.keys.meas, seal_healthy(encode_measurement(1, 0, START, reference(0.0))),
+                           priority=zenoh.Priority.DATA)
+        flood.undeclare()
+        puts: list[str] = []
+        arrived = 0
+
+        def take() -> None:
+            nonlocal arrived
+            while (sample := seen.try_recv()) is not None:
+                key = str(sample.key_expr)
+                if key.endswith("/meas"):
+                    arrived += 1
+                else:
+                    puts.append(key)
+
+        # every record is at the service (and so in the dispatcher's ring) before it goes on
+        assert wait_until(lambda: take() or arrived == 202, timeout=10), arrived
+        STALL.set()
+        assert wait_until(lambda: take() or len(puts) == 202, timeout=10), len(puts)
+    finally:
+        STALL.set()
+        seen.undeclare()
+    assert puts[0] == flooded.keys.cmd   # the stalled step's command
+    # In arrival order the healthy record would be answered after 98 flood records; in rounds
+    # (one record per session) it is the first or second thing the backlog gets.
+    assert healthy.keys.cmd in puts[1:3], puts.index(healthy.keys.cmd)
+    assert puts.count(flooded.keys.err) == 200
+    healthy.close()
+    flooded.close()
 
 
 def test_dispatch_hands_a_sample_to_its_session_or_answers_it_by_the_rules(inproc):
