@@ -168,7 +168,10 @@ class ControllerService:
             if following is None:   # the common case: nothing else is waiting
                 if not self._dispatching:   # close() woke this thread (_wake_dispatcher)
                     return
-                dispatch(sample)
+                try:   # not _dispatch_logged: one Python call less on the hot path
+                    self.dispatch(sample)
+                except Exception:
+                    self._log_dispatch_failure(sample)
                 continue
             batch = [sample, following]
             while len(batch) < DISPATCH_BACKLOG and (arrived := try_recv()) is not None:
@@ -216,9 +219,13 @@ class ControllerService:
         try:
             self.dispatch(sample)
         except Exception:
-            if self._dispatch_failures.should_log():
-                log.exception("dispatching a measurement on %s failed (#%d)", sample.key_expr,
-                              self._dispatch_failures.count)
+            self._log_dispatch_failure(sample)
+
+    def _log_dispatch_failure(self, sample: zenoh.Sample) -> None:
+        """Log the exception being handled, for the first few failures and then every 1000th."""
+        if self._dispatch_failures.should_log():
+            log.exception("dispatching a measurement on %s failed (#%d)", sample.key_expr,
+                          self._dispatch_failures.count)
 
     def _wake_dispatcher(self) -> None:
         """Stop the dispatcher thread, which waits in recv() without a timeout, and wait for it to end."""
