@@ -324,7 +324,7 @@ class ControllerService:
         key = str(sample.key_expr)
         control_session = self._lockstep.get(key)
         if control_session is not None:   # the hot path: one dict lookup
-            control_session.on_sample(sample)
+            control_session.on_sample(sample, key)
             return False
         slot = self._meas_slots.get(key)
         if slot is None:

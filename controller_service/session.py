@@ -288,15 +288,16 @@ class ControlSession(ABC):
         """
         self._started = True
 
-    def on_sample(self, sample: zenoh.Sample) -> None:
+    def on_sample(self, sample: zenoh.Sample, key: str | None = None) -> None:
         """Handle one sample from the session's meas key; never raises (a failure is logged).
 
-        Called by the service's dispatcher thread (lockstep) or the session's tick thread (real time).
+        Called by the service's dispatcher thread (lockstep) or the session's tick thread (real
+        time). ``key``: ``str(sample.key_expr)``, if the caller has it already (0.3 µs).
         """
         # A put on a wildcard key (.../slot/*/meas) matches every slot's key; only a measurement
         # sent to this session's exact key is its own (the seal binds the key the sealer named,
         # not the one the record travelled on). docs/deployment.md §6.
-        if str(sample.key_expr) != self.keys.meas:
+        if (str(sample.key_expr) if key is None else key) != self.keys.meas:
             if self._log_limiter.should_log():
                 log.warning("session %s: dropped a measurement sent to %s, not to its own key (#%d)",
                             self.tag, sample.key_expr, self._log_limiter.count)

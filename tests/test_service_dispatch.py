@@ -241,10 +241,10 @@ def test_an_exception_out_of_dispatch_is_logged_and_the_next_sample_served(inpro
     victim_key = victim.keys.meas
     original = LockstepSession.on_sample
 
-    def on_sample(session: LockstepSession, sample: zenoh.Sample) -> None:
+    def on_sample(session: LockstepSession, sample: zenoh.Sample, key: str | None = None) -> None:
         if session.keys.meas == victim_key:
             raise RuntimeError("a handler that raises past its own guard")
-        original(session, sample)
+        original(session, sample, key)
 
     try:
         monkeypatch.setattr(LockstepSession, "on_sample", on_sample)
