@@ -461,9 +461,12 @@ def test_control_plane_fuzz_every_malformed_document_gets_an_error(service, sess
         ask(b'{"op":' * min(n, 100_000) + b"1" + b"}" * min(n, 100_000))
     for payload in (b"9" * 20_000, b"\xff", b'{"op": ["open"]}', _dumps(_mutated(("h",), -1.0))):
         ask(payload)
-    rss_before = rss_kb(service.pid)
+    # and the healthy session's first episode: the data path's one-time allocations (a thread's
+    # malloc arena among them) land before the baseline, not in the campaign
     healthy = HealthySession(service.endpoint, service.service_id)
     healthy.start()
+    poll(lambda: len(healthy.episodes) >= 1, 30.0, "the healthy session's first episode")
+    rss_before = rss_kb(service.pid)
     warm = len(replies)
 
     @settings(max_examples=N_CONTROL, derandomize=True, database=None, deadline=None,
