@@ -164,18 +164,19 @@ class ControllerService:
                 sample = recv()
             except zenoh.ZError:   # the channel is closed: the Zenoh session was closed under the service
                 return
-            following = try_recv()
-            if following is None:   # the common case: nothing else is waiting
-                if not self._dispatching:   # close() woke this thread (_wake_dispatcher)
-                    return
-                try:   # not _dispatch_logged: one Python call less on the hot path
-                    self.dispatch(sample)
-                except Exception:
-                    self._log_dispatch_failure(sample)
-                continue
-            batch = [sample, following]
+            if not self._dispatching:   # close() woke this thread (_wake_dispatcher)
+                return
+            try:   # not _dispatch_logged: one Python call less on the hot path
+                self.dispatch(sample)
+            except Exception:
+                self._log_dispatch_failure(sample)
+            # Only now, with the command on its way, look for more: a try_recv() before the
+            # dispatch cost the round trip a few µs on an idle VM.
+            batch = []
             while len(batch) < DISPATCH_BACKLOG and (arrived := try_recv()) is not None:
                 batch.append(arrived)
+            if not batch:   # the common case: nothing else is waiting
+                continue
             # Up to two records per open lockstep session (each has one in flight, and a stale one
             # after a timeout) and a few others: in arrival order. More is a backlog, most likely
             # a flood on one session: served in rounds instead (0.7 µs more per sample).
