@@ -587,7 +587,7 @@ def run_lockstep_together(runs, on_finished: Callable[[Run, RunResult], None] | 
     while the controller computes; the answers are taken back with ``link.receive`` in the
     order the measurements went out. One thread instead of one per run: on a 2-core VM the
     threads' wake-ups and hand-offs of the GIL, not their Python work, bounded six concurrent
-    Zenoh runs (docs/performance.md, "Several runs on one thread"). The links must overlap
+    Zenoh runs (docs/performance.md, "The reproduction, third round"). The links must overlap
     steps (``link.overlaps_steps``: ``send`` returns before the answer exists).
 
     Each run ends on its own (its status as :func:`run_scenario` would give it); the others go

@@ -156,10 +156,18 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
             return Run(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
                        progress=callback, service=service, keep_series=keep_series)
 
-        runs = [run_of(key) for key in scenarios]
+        runs: list[Run] = []
+        try:
+            for key in scenarios:
+                runs.append(run_of(key))
+        except Exception as exc:   # the runs built so far end with their files saying why
+            for run in runs:
+                run.stopped(RuntimeError(f"not started: another run could not be set up: {exc}"))
+                run.finish()
+            raise
         if all(getattr(run.link, "overlaps_steps", False) and not run.realtime for run in runs):
             # one thread for all six: the controller computes one run's step while this thread
-            # steps the others' plants (docs/performance.md, "Several runs on one thread")
+            # steps the others' plants (docs/performance.md, "The reproduction, third round")
             done = run_lockstep_together(runs, on_finished=lambda run, result: finished(run.out_dir.name, result))
         else:
             def one(run: Run) -> RunResult:

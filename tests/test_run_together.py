@@ -179,3 +179,44 @@ def test_a_zenoh_link_receives_only_after_a_send(service, zsession):
         assert math.isfinite(v1) and math.isfinite(v2)
         with pytest.raises(LinkError, match="without a measurement sent"):
             link.receive()   # one answer per measurement
+
+
+def test_a_reproduction_whose_third_link_cannot_be_made_leaves_the_first_two_saying_why(tmp_path):
+    from orchestration.reproduce import reproduce
+
+    made: list = []
+
+    def link_factory():
+        if len(made) == 2:
+            raise RuntimeError("no third link")
+        made.append(OverlappingLink(len(made), []))
+        return made[-1]
+
+    with pytest.raises(RuntimeError, match="no third link"):
+        reproduce(tmp_path, link_factory, link_name="inproc", overrides={"simulation.duration": 0.01},
+                  progress=False)
+    written = sorted((tmp_path / "runs").glob("*/metrics.json"))
+    assert len(written) == 2
+    for path in written:
+        metrics = json.loads(path.read_text())
+        assert metrics["status"] == "error" and "not started" in metrics["message"]
+        assert "no third link" in metrics["message"]
+
+
+def test_a_reproduction_over_links_that_overlap_steps_runs_them_on_one_thread(tmp_path):
+    import threading
+
+    from orchestration import reproduce as paper
+
+    threads: set[int] = set()
+
+    class Recording(OverlappingLink):
+        def receive(self):
+            threads.add(threading.get_ident())
+            return super().receive()
+
+    results = paper.reproduce(tmp_path, lambda: Recording(0, []), link_name="inproc",
+                              overrides={"simulation.duration": 0.05}, progress=False)
+    assert threads == {threading.get_ident()} and len(results) == 6
+    assert all(r.status == "ok" and r.metrics["steps"] == 50 for r in results.values())
+    assert (tmp_path / "table1.md").is_file() and (tmp_path / "figures" / "fig5_l2_gain.png").is_file()
