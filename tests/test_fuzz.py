@@ -461,19 +461,22 @@ def test_control_plane_fuzz_every_malformed_document_gets_an_error(service, sess
         ask(b'{"op":' * min(n, 100_000) + b"1" + b"}" * min(n, 100_000))
     for payload in (b"9" * 20_000, b"\xff", b'{"op": ["open"]}', _dumps(_mutated(("h",), -1.0))):
         ask(payload)
-    # and the healthy session's first episode: the data path's one-time allocations (a thread's
-    # malloc arena among them) land before the baseline, not in the campaign
     healthy = HealthySession(service.endpoint, service.service_id)
     healthy.start()
-    poll(lambda: len(healthy.episodes) >= 1, 30.0, "the healthy session's first episode")
-    rss_before = rss_kb(service.pid)
     warm = len(replies)
+    # The baseline is taken after the campaign's first quarter: a one-time step of ~20 MB (the
+    # deep documents' stack, a thread's malloc arena) sometimes lands inside the campaign
+    # despite the warm-up (3 of ~12 runs with the lockstep dispatcher, under load); a leak per
+    # document still shows over the other three quarters (10 kB a document would be 7.5 MB).
+    baseline: list[int] = []
 
     @settings(max_examples=N_CONTROL, derandomize=True, database=None, deadline=None,
               phases=[Phase.generate], suppress_health_check=list(HealthCheck))
     @given(payload=_documents)
     def ask_one(payload: bytes) -> None:
         ask(payload)
+        if not baseline and len(replies) - warm >= N_CONTROL // 4:
+            baseline.append(rss_kb(service.pid))
 
     started = time.monotonic()
     ask_one()
@@ -481,12 +484,13 @@ def test_control_plane_fuzz_every_malformed_document_gets_an_error(service, sess
     healthy.finish()
     assert service.process.poll() is None, "the service died:\n" + service.output()
     rss_after = rss_kb(service.pid)
+    rss_before = baseline[0]
     codes: dict[str, int] = {}
     for reply in replies:
         code = reply.get("error", {}).get("code") if isinstance(reply.get("error"), dict) else None
         codes[code] = codes.get(code, 0) + 1
     print(f"control plane: {len(replies) - warm} documents in {elapsed:.1f} s, error codes {codes}, "
-          f"RSS {rss_before} -> {rss_after} kB, healthy episodes {len(healthy.episodes)}")
+          f"RSS {rss_before} -> {rss_after} kB over the last three quarters, healthy episodes {len(healthy.episodes)}")
     assert not unanswered, f"{len(unanswered)} documents got no reply, e.g. {unanswered[:3]}"
     assert len(replies) - warm >= N_CONTROL * 0.95
     wrong = [r for r in replies if r.get("ok") is not False or not isinstance(r.get("error"), dict)
@@ -497,4 +501,4 @@ def test_control_plane_fuzz_every_malformed_document_gets_an_error(service, sess
     assert codes.get("bad_request", 0) > 100 and codes.get("bad_field", 0) > 100
     # nothing was opened by a malformed open (the healthy session has closed its own)
     assert _health(session, service.service_id)["open_sessions"] == open_before
-    assert rss_after - rss_before < RSS_LIMIT_KB
+    assert rss_after - rss_before < RSS_LIMIT_KB * 3 // 4
