@@ -186,9 +186,8 @@ def reproduce_messaging_floor_s(duration: float) -> float:
         for (kind, _), scenario in scenarios.items():
             link = ZenohLink(session, service.service_id)
             link.open(kind=kind, gains=scenario.gains, geometry=scenario.geometry, h=scenario.step)
-            reference = _paper_reference(scenario)
             links.append(link)
-            records.append((scenario.initial_state(), reference.sample(0.0)))
+            records.append((scenario.initial_state(), scenario.reference().sample(0.0)))
         n_steps = next(iter(scenarios.values())).n_steps
         t0 = time.perf_counter()
         for link, (q, ref) in zip(links, records):
@@ -202,13 +201,6 @@ def reproduce_messaging_floor_s(duration: float) -> float:
         for link in links:
             link.close()
     return wall
-
-
-def _paper_reference(scenario):
-    from orchestration.references import make_reference
-
-    params = {k: v for k, v in scenario.data["reference"].items() if k != "kind"}
-    return make_reference(scenario.data["reference"].get("kind", "sinusoid"), params, base_dir=scenario.base_dir)
 
 
 _MEMORY_PROBE = r"""

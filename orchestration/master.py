@@ -29,11 +29,12 @@ from .injectors import DisturbanceStep, SampledDisturbance, make_noise
 from .metrics import TimingStats
 from .observers import FigureBuffer, write_json_atomic
 from .recorders.csv import TimeseriesCsv
-from .references import make_reference
 from .scenario import Scenario
 
-__all__ = ["RunResult", "Recorder", "Run", "run_scenario", "run_to_end", "run_lockstep_together", "lockstep_steps", "lockstep_loop", "realtime_loop", "sleep_until_ns",
-           "RunStopped", "STATUS_EXIT_CODES"]
+__all__ = [
+    "RunResult", "Recorder", "Run", "run_scenario", "run_to_end", "run_lockstep_together",
+    "lockstep_steps", "lockstep_loop", "realtime_loop", "sleep_until_ns", "RunStopped",
+    "STATUS_EXIT_CODES"]
 
 LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
 #: A lockstep run of at least this many steps has its blocks derived by the CSV writer process
@@ -464,9 +465,7 @@ class Run:
         # 100 rows fit in the slack of a 1 ms period.
         self.recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
                                  **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
-        self.reference = make_reference(scenario.data["reference"].get("kind", "sinusoid"),
-                                        {k: v for k, v in scenario.data["reference"].items() if k != "kind"},
-                                        base_dir=scenario.base_dir)
+        self.reference = scenario.reference()
         self.noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
         self.d_step = _disturbance_input(scenario)
         self.faulty = None

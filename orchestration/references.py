@@ -44,6 +44,7 @@ __all__ = [
     "FigureEight",
     "Waypoints",
     "make_reference",
+    "reference_from_table",
     "REFERENCE_KINDS",
     "SPEED_FLOOR_RELATIVE",
     "WAYPOINT_HEADER",
@@ -585,6 +586,12 @@ def _keyword_names(cls: type[Reference]) -> tuple[str, ...]:
     """Keyword-only parameter names of an analytic reference's constructor."""
     return tuple(name for name, parameter in inspect.signature(cls.__init__).parameters.items()
                  if parameter.kind is inspect.Parameter.KEYWORD_ONLY)
+
+
+def reference_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None) -> Reference:
+    """The reference a scenario's ``[reference]`` table describes (``kind`` defaults to ``sinusoid``)."""
+    return make_reference(table.get("kind", "sinusoid"), {k: v for k, v in table.items() if k != "kind"},
+                          base_dir=base_dir)
 
 
 def make_reference(kind: str, params: Mapping[str, Any], *, base_dir: Path | None = None) -> Reference:

@@ -143,10 +143,12 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     with _figure_pool() as drawing:
         figures = []
 
-        def finished(name: str, result: RunResult) -> None:
+        keys: dict[Run, tuple[str, str]] = {}
+
+        def finished(run: Run, result: RunResult) -> None:
+            kind, case = keys[run]
             if meter is not None:
-                meter.finish(name, result.metrics["steps"])
-            kind, case = name.split("_")
+                meter.finish(f"{kind}_{case}", result.metrics["steps"])
             figures.append(drawing.submit(run_figures, result.figure_rows, result.out_dir / "figures",
                                           title=f"{kind.upper()} {case.upper()}", gamma=gamma))
 
@@ -160,6 +162,7 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         try:
             for key in scenarios:
                 runs.append(run_of(key))
+                keys[runs[-1]] = key
         except Exception as exc:   # the runs built so far end with their files saying why
             for run in runs:
                 run.stopped(RuntimeError(f"not started: another run could not be set up: {exc}"))
@@ -168,11 +171,11 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         if all(getattr(run.link, "overlaps_steps", False) and not run.realtime for run in runs):
             # one thread for all six: the controller computes one run's step while this thread
             # steps the others' plants (docs/performance.md, "The reproduction, third round")
-            done = run_lockstep_together(runs, on_finished=lambda run, result: finished(run.out_dir.name, result))
+            done = run_lockstep_together(runs, on_finished=finished)
         else:
             def one(run: Run) -> RunResult:
                 result = run_to_end(run)
-                finished(run.out_dir.name, result)
+                finished(run, result)
                 return result
 
             with ThreadPoolExecutor(max_workers=workers) as pool:

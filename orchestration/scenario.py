@@ -173,6 +173,12 @@ class Scenario:
         r = self.data["robot"]
         return RobotGeometry(l=r["l"], delta=r["delta"], phi_max=r["phi_max"])
 
+    def reference(self):
+        """The reference trajectory of the ``[reference]`` table (a new object each call)."""
+        from .references import reference_from_table
+
+        return reference_from_table(self.data["reference"], base_dir=self.base_dir)
+
     def initial_state(self) -> tuple[float, float, float, float]:
         r = self.data["robot"]
         return (r["x0"], r["y0"], r["theta0"], r["phi0"])
@@ -565,11 +571,9 @@ def _validate_noise(data: dict, source: str) -> None:
 
 def _check_ftc_reference(data: dict, source: str, base_dir: Path) -> None:
     """FTC's chained form takes x as its independent variable: it needs ẋ_d > 0 throughout."""
-    from .references import make_reference
+    from .references import reference_from_table
 
-    ref = data["reference"]
-    reference = make_reference(ref.get("kind", "sinusoid"), {k: v for k, v in ref.items() if k != "kind"},
-                               base_dir=base_dir)
+    reference = reference_from_table(data["reference"], base_dir=base_dir)
     sim = data["simulation"]
     n = int(round(sim["duration"] / sim["step"]))
     for k in range(0, n + 1, max(1, n // 2000)):

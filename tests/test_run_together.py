@@ -171,10 +171,7 @@ def test_a_zenoh_link_receives_only_after_a_send(service, zsession):
         link.open(kind="hc", gains=scenario.gains, geometry=scenario.geometry, h=scenario.step)
         with pytest.raises(LinkError, match="receive\\(\\) without a measurement sent"):
             link.receive()
-        from orchestration.references import make_reference
-
-        reference = make_reference("sinusoid", {k: v for k, v in scenario.data["reference"].items() if k != "kind"})
-        link.send(0, scenario.initial_state(), reference.sample(0.0))
+        link.send(0, scenario.initial_state(), scenario.reference().sample(0.0))
         v1, v2, _ = link.receive()
         assert math.isfinite(v1) and math.isfinite(v2)
         with pytest.raises(LinkError, match="without a measurement sent"):

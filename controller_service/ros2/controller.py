@@ -313,14 +313,11 @@ def _law_setup(args: argparse.Namespace, parser: argparse.ArgumentParser, h: flo
     kind, gains, reference = args.law or "hc", None, None
     if args.scenario is not None:
         # The reference math lives in orchestration.references; it is not copied here.
-        from orchestration.references import make_reference
         from orchestration.scenario import ScenarioError, load_scenario
 
         try:
             scenario = load_scenario(args.scenario)
-            ref = scenario.data["reference"]
-            reference = make_reference(ref.get("kind", "sinusoid"), {k: v for k, v in ref.items() if k != "kind"},
-                                       base_dir=scenario.base_dir)
+            reference = scenario.reference()
         except (ScenarioError, ValueError) as exc:
             print(f"wmr-controller: {exc}", file=sys.stderr)
             raise SystemExit(2) from None

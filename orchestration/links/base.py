@@ -53,13 +53,15 @@ def error_from_document(error: Any, default_code: str) -> LinkError:
 class ControllerLink(ABC):
     """One control session. Context manager (close on exit).
 
-    Lockstep use: :meth:`open`, then :meth:`step` per control step, or :meth:`send` and
-    :meth:`receive` (its two halves). Real-time use: :meth:`open` with ``timing="realtime"``,
+    Lockstep use: :meth:`open`, then :meth:`step` per control step; a link whose
+    :attr:`overlaps_steps` is true also offers its two halves, ``send(k, q, ref, *, reset=False)``
+    and ``receive() -> (v1, v2, diagnostics)``. Real-time use: :meth:`open` with ``timing="realtime"``,
     then :meth:`publish` measurements and read the freshest command with :meth:`latest`.
     """
 
-    #: True when :meth:`send` returns before the answer exists (the controller computes
-    #: elsewhere), so one thread can drive several runs (``master.run_lockstep_together``).
+    #: True when the link has ``send`` and ``receive`` and ``send`` returns before the answer
+    #: exists (the controller computes elsewhere), so one thread can drive several runs
+    #: (``master.run_lockstep_together``).
     overlaps_steps = False
 
     @abstractmethod
@@ -76,15 +78,6 @@ class ControllerLink(ABC):
     @abstractmethod
     def step(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> tuple[float, float, tuple]:
         """One lockstep round trip: the command (v1, v2) for step k and the law's diagnostics."""
-
-    def send(self, k: int, q: tuple, ref: tuple, *, reset: bool = False) -> None:
-        """The first half of :meth:`step`: hand measurement k over. Default: kept for :meth:`receive`."""
-        self._sent = (k, q, ref, reset)
-
-    def receive(self) -> tuple[float, float, tuple]:
-        """The second half of :meth:`step`: the answer to the last :meth:`send`. Default: :meth:`step` now."""
-        k, q, ref, reset = self._sent
-        return self.step(k, q, ref, reset=reset)
 
     @abstractmethod
     def publish(self, k: int, q: tuple, ref: tuple) -> None:
