@@ -44,6 +44,8 @@ TABLE = [
     ("rt_load_rt_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     # against the same six sessions' round trips alone (bench_cosim.reproduce_messaging_floor_s)
     ("reproduce_wall_s", "reproduce_messaging_floor_s", "<= 30 s (20 s runs)", lambda v, r: v <= 30.0),
+    # the same six sessions as one lockstep group against one record per session and step
+    ("reproduce_messaging_floor_s", "reproduce_messaging_no_group_s", "(group / no group)", None),
     ("rss_mb_20s", None, "<= 200 MB", lambda v, r: v <= 200.0),
     ("rss_growth_mb_long", None, "<= 20 MB", lambda v, r: v <= 20.0),
     ("sessions_4_vs_1", None, ">= 1.5", lambda v, r: v >= 1.5),

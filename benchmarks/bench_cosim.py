@@ -7,6 +7,7 @@ Memory and the reproduction run in subprocesses so that each figure is that of a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import statistics
 import subprocess
@@ -166,25 +167,33 @@ def reproduce_wall_s(duration: float | None) -> float:
         return time.perf_counter() - t0
 
 
-def reproduce_messaging_floor_s(duration: float) -> float:
+def reproduce_messaging_floor_s(duration: float, *, group: bool = True) -> float:
     """The reproduction's messages alone: its six sessions' lockstep round trips, nothing else.
 
     The six paper runs' laws on one embedded service, driven as ``reproduce`` drives them (one
-    thread, ``send`` / ``receive`` round robin, one client Zenoh session), for as many steps
-    as the runs have, with one fixed measurement per session instead of a plant, reference,
-    noise and recorder: the wall time a reproduction would take if the orchestrator's own work
-    cost nothing. Service start-up and figures are not in it.
+    thread, ``send`` / ``receive`` round robin, one client Zenoh session, the six links in one
+    lockstep group unless ``group`` is false), for as many steps as the runs have, with one
+    fixed measurement per session instead of a plant, reference, noise and recorder: the wall
+    time a reproduction would take if the orchestrator's own work cost nothing. Service
+    start-up and figures are not in it.
     """
     from controller_service.zenoh_config import make_config
     from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
+    from orchestration.links.zenoh import ZenohLockstepGroup
     from orchestration.reproduce import paper_scenarios
 
     scenarios = paper_scenarios({"simulation.duration": duration})
     with EmbeddedService() as service, \
-            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session:
+            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session, \
+            contextlib.ExitStack() as stack:
+        if group:
+            lockstep_group = stack.enter_context(ZenohLockstepGroup(session, service.service_id))
+            new_link = lockstep_group.link
+        else:
+            new_link = lambda: ZenohLink(session, service.service_id)   # noqa: E731
         links, records = [], []
         for (kind, _), scenario in scenarios.items():
-            link = ZenohLink(session, service.service_id)
+            link = new_link()
             link.open(kind=kind, gains=scenario.gains, geometry=scenario.geometry, h=scenario.step)
             links.append(link)
             records.append((scenario.initial_state(), scenario.reference().sample(0.0)))
@@ -247,6 +256,7 @@ def run(quick: bool = False) -> dict:
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
     results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)
     results["reproduce_messaging_floor_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0)
+    results["reproduce_messaging_no_group_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0, group=False)
     results["reproduce_duration_s"] = 2.0 if quick else 20.0
     short = memory(20.0)
     results["rss_mb_20s"] = short["peak_mb"]

@@ -38,7 +38,8 @@ __all__ = [
     "SERVICE_ID_CHARS", "is_service_id", "NO_SERVICE_CAUSES", "no_service_message",
     "NONCE_SIZE", "TAG_SIZE", "SEAL_OVERHEAD", "KEY_INFO", "NONCE_BATCH", "SealError", "session_key",
     "SessionCipher",
-    "parse_slot",
+    "parse_slot", "SEALED_MEASUREMENT_SIZE", "SEALED_COMMAND_SIZE", "FRAME_MAGIC", "FRAME_HEADER_SIZE",
+    "FRAME_MAX_ENTRIES", "encode_frame", "decode_frame",
 ]
 
 #: Version 3 (2026-12-16): slot keys, the client token on the slot, sealed records; a version-1
@@ -365,6 +366,55 @@ class SessionCipher:
 
 
 #: What :func:`no_service_message` lists as likely causes.
+#: A measurement and a command as they travel: the 112-byte record, sealed.
+SEALED_MEASUREMENT_SIZE = MEASUREMENT_SIZE + SEAL_OVERHEAD
+SEALED_COMMAND_SIZE = COMMAND_SIZE + SEAL_OVERHEAD
+
+# -- group frames (docs/protocol.md §5.5) ----------------------------------------------------------
+
+#: A group frame: ``b"WG"``, the protocol version (u8), the entry count (u8), then that many
+#: entries of a slot (u32, little-endian) and one sealed record of that slot's session, each
+#: sealed exactly as it would be on the slot's own key.
+FRAME_MAGIC = b"WG"
+_FRAME_HEADER = struct.Struct("<2sBB")
+_FRAME_SLOT = struct.Struct("<I")
+FRAME_HEADER_SIZE = _FRAME_HEADER.size   # 4
+FRAME_MAX_ENTRIES = 255
+
+
+def encode_frame(entries) -> bytes:
+    """Pack ``(slot, sealed record)`` pairs into one group frame (at most ``FRAME_MAX_ENTRIES``)."""
+    if not 0 < len(entries) <= FRAME_MAX_ENTRIES:
+        raise ValueError(f"a frame holds 1 to {FRAME_MAX_ENTRIES} entries, got {len(entries)}")
+    pack = _FRAME_SLOT.pack
+    return b"".join([_FRAME_HEADER.pack(FRAME_MAGIC, PROTOCOL_VERSION, len(entries)),
+                     *(pack(slot) + record for slot, record in entries)])
+
+
+def decode_frame(payload: bytes, record_size: int) -> list[tuple[int, bytes]]:
+    """The ``(slot, sealed record)`` pairs of a group frame whose records are ``record_size`` bytes.
+
+    Raises
+    ------
+    ProtocolError
+        ``bad_length`` if the length is not that of a header and its count of entries,
+        ``bad_version`` for another magic or version.
+    """
+    if len(payload) < FRAME_HEADER_SIZE:
+        raise ProtocolError("bad_length", f"a group frame is at least {FRAME_HEADER_SIZE} bytes, got {len(payload)}")
+    magic, version, count = _FRAME_HEADER.unpack_from(payload)
+    if magic != FRAME_MAGIC or version != PROTOCOL_VERSION:
+        raise ProtocolError("bad_version", f"expected a version {PROTOCOL_VERSION} group frame ({FRAME_MAGIC!r}), "
+                            f"got magic {magic!r} version {version}")
+    stride = _FRAME_SLOT.size + record_size
+    if count == 0 or len(payload) != FRAME_HEADER_SIZE + count * stride:
+        raise ProtocolError("bad_length", f"a frame of {count} entries of {record_size}-byte records is "
+                            f"{FRAME_HEADER_SIZE + count * stride} bytes, got {len(payload)}")
+    unpack = _FRAME_SLOT.unpack_from
+    return [(unpack(payload, at)[0], payload[at + 4:at + stride])
+            for at in range(FRAME_HEADER_SIZE, len(payload), stride)]
+
+
 NO_SERVICE_CAUSES = ("the service is not running, a wrong endpoint, or its TLS certificate or credentials "
                      "were refused")
 

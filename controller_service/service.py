@@ -39,7 +39,7 @@ import zenoh
 from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
 from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id, session_tag
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
-from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepSession,
+from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepGroup, LockstepSession,
                       RealtimeSession, build_law)
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
@@ -71,7 +71,8 @@ DEFAULT_IDLE_TIMEOUT = 5.0
 IDLE_SCAN_PERIOD = 0.1
 #: The fields each control-plane request may carry; any other is refused (bad_field).
 REQUEST_FIELDS = {
-    "open": frozenset({"op", "version", "controller", "robot", "h", "timing", "period"}),
+    "open": frozenset({"op", "version", "controller", "robot", "h", "timing", "period", "group"}),
+    "open_group": frozenset({"op", "version"}),
     "close": frozenset({"op", "session"}),
     "list": frozenset({"op"}),
     "health": frozenset({"op"}),
@@ -123,7 +124,7 @@ class ControllerService:
         # under the GIL): the exact meas key of every open lockstep session, and of every slot
         # handed out. A key in neither (a wildcard key such as .../slot/*/meas, a slot chunk
         # like 07, a slot out of the pool) reaches no session and is not answered.
-        self._lockstep: dict[str, LockstepSession] = {}
+        self._lockstep: dict[str, LockstepSession | LockstepGroup] = {}
         self._meas_slots: dict[str, int] = {}
         self._slot_tokens: set[int] = set()
         self._slot_freed: dict[int, float] = {}   # slot -> time.monotonic() its session closed
@@ -377,10 +378,11 @@ class ControllerService:
         if not isinstance(request, dict):
             return error_reply("bad_request", f"expected a JSON object, got {type(request).__name__}")
         op = request.get("op")
-        handlers = {"open": self._open, "close": self._close, "list": self._list, "health": self._health}
+        handlers = {"open": self._open, "open_group": self._open_group, "close": self._close, "list": self._list,
+                    "health": self._health}
         handler = handlers.get(op) if isinstance(op, str) else None   # a list or object op is unhashable
         if handler is None:
-            return error_reply("bad_request", f"got {op!r}, expected one of open, close, list, health", "op")
+            return error_reply("bad_request", f"got {op!r}, expected one of {', '.join(handlers)}", "op")
         if self._closed:
             return error_reply("bad_request", "the service is shutting down")
         try:
@@ -398,7 +400,8 @@ class ControllerService:
                 raise ProtocolError("bad_field", f"unknown field of {op}, expected one of {', '.join(sorted(known))}",
                                     name)
 
-    def _open(self, request: dict) -> dict:
+    @staticmethod
+    def _check_version(request: dict) -> None:
         version = request.get("version")
         if version != PROTOCOL_VERSION or isinstance(version, bool):
             hint = (f"; version {version} is no longer served: version 3 drops client, uses the reply's slot "
@@ -406,6 +409,9 @@ class ControllerService:
                     "record with AES-256-GCM under the session id's key (docs/protocol.md §1, §5.4)"
                     ) if version in (1, 2) else ""
             raise ProtocolError("bad_version", f"got {version!r}, expected {PROTOCOL_VERSION}{hint}", "version")
+
+    def _open(self, request: dict) -> dict:
+        self._check_version(request)
         self._refuse_unknown_fields("open", request)
         controller = request.get("controller")
         if not isinstance(controller, dict):
@@ -421,6 +427,7 @@ class ControllerService:
         if timing == "realtime" and (isinstance(period, bool) or not isinstance(period, (int, float))
                                      or not math.isfinite(period) or not 1e-4 <= period <= 1.0):
             raise ProtocolError("bad_field", f"got {period!r}, expected a period in [0.0001, 1] s", "period")
+        group = self._group_of(request.get("group"), timing)
         kind = controller.get("kind")
         law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3), self.laws)
         sid = secrets.token_hex(16)
@@ -432,7 +439,7 @@ class ControllerService:
                 control_session: ControlSession = RealtimeSession(self._zenoh, sid, slot, keys, law, kind,
                                                                   period=float(period))
             else:
-                control_session = LockstepSession(self._zenoh, sid, slot, keys, law, kind)
+                control_session = LockstepSession(self._zenoh, sid, slot, keys, law, kind, group=group)
         except BaseException:
             with self._lock:
                 del self._slots[slot]
@@ -449,6 +456,39 @@ class ControllerService:
         if timing == "realtime":   # what the session's tick thread actually got (docs/realtime.md)
             reply["realtime"] = self.realtime_report(getattr(control_session, "tick_thread_id", None))
         return reply
+
+    def _group_of(self, group_sid: Any, timing: str) -> LockstepGroup | None:
+        """The open group an ``open`` names in ``group`` (its id: a capability), or None if it names none."""
+        if group_sid is None:
+            return None
+        if timing != "lockstep":
+            raise ProtocolError("bad_field", f"a group steps lockstep sessions only, got timing {timing!r}", "group")
+        group = self._sessions.get(group_sid) if isinstance(group_sid, str) else None
+        if not isinstance(group, LockstepGroup):
+            named = f"{session_tag(group_sid)}…" if isinstance(group_sid, str) else repr(group_sid)
+            raise ProtocolError("unknown_session", f"no open group {named}", "group")
+        return group
+
+    def _open_group(self, request: dict) -> dict:
+        """Open a group (docs/protocol.md §5.5): a slot whose frames carry records of its member sessions."""
+        self._check_version(request)
+        sid = secrets.token_hex(16)
+        with self._lock:
+            slot = self._take_slot(time.monotonic())
+        keys = self.keys.slot(slot)
+        try:
+            group = LockstepGroup(self._zenoh, sid, slot, keys, self._slots.get)
+        except BaseException:
+            with self._lock:
+                del self._slots[slot]
+            raise
+        with self._lock:
+            self._sessions[sid] = group
+            self._slots[slot] = group
+            self._lockstep[keys.meas] = group
+        group.start()
+        log.info("group opened session=%s slot=%d open_sessions=%d", group.tag, slot, len(self._sessions))
+        return {"ok": True, "session": sid, "slot": slot, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
 
     def realtime_report(self, thread_id: int | None = None) -> dict:
         """The service's real-time privileges: asked for (``--rt-priority``), had, refused."""

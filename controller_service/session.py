@@ -30,21 +30,22 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from array import array
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import zenoh
 
 from .laws import LAWS, ControlLaw, GainError, LawNotAllowedError, make_law
 from .laws.registry import check_diagnostics, law_step_error
-from .protocol import (FLAG_RESET, KNOWN_FLAGS, Measurement, ProtocolError, SealError, SessionCipher, SessionKeys,
-                       decode_measurement, encode_command, seq_follows, session_tag)
+from .protocol import (FLAG_RESET, KNOWN_FLAGS, SEALED_MEASUREMENT_SIZE, Measurement, ProtocolError, SealError,
+                       SessionCipher, SessionKeys, decode_frame, decode_measurement, encode_command, encode_frame,
+                       seq_follows, session_tag)
 from .realtime import GC_HOLD
 from .robot import ReferenceSample, RobotGeometry
 
 __all__ = [
     "TIMINGS", "DEFAULT_PERIOD", "RunningStats", "ErrorLogLimiter", "BurstLogLimiter", "ControlSession",
-    "LockstepSession", "RealtimeSession", "field_of_error", "build_law", "peek_seq",
+    "LockstepSession", "LockstepGroup", "RealtimeSession", "field_of_error", "build_law", "peek_seq",
 ]
 
 log = logging.getLogger("controller_service.session")
@@ -440,26 +441,44 @@ class LockstepSession(ControlSession):
 
     timing = "lockstep"
 
+    def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw,
+                 kind: str, *, group: "LockstepGroup | None" = None) -> None:
+        super().__init__(session, sid, slot, keys, law, kind)
+        #: the group whose frames may carry this session's measurements (docs/protocol.md §5.5)
+        self.group = group
+
     def on_measurement(self, payload: bytes) -> None:
+        command = self.command_for(payload)
+        if command is not None:
+            with self._lock:
+                if not self.closed:
+                    self._cmd.put(command)
+
+    def command_for(self, payload: bytes) -> bytes | None:
+        """The sealed command answering one sealed measurement, or None (refused, reported, or closed).
+
+        :meth:`on_measurement` puts it on the session's cmd key; a :class:`LockstepGroup` puts
+        it in the frame answering the frame it came in.
+        """
         started = time.perf_counter_ns()
         plaintext = self._open(payload)
         if plaintext is None:
-            return
+            return None
         measurement = self._decode(plaintext)
         if measurement is None:
-            return
+            return None
         law = self.law
         # Measurements of one session normally arrive one at a time; the lock keeps the law's
         # state consistent if a misbehaving client sends concurrently, and close() out.
         with self._lock:
             if self.closed:
-                return
+                return None
             # the rules in three integer tests; the slow path only runs when one fails
             k = measurement.k
             if (k != self._next_k or measurement.flags & ~KNOWN_FLAGS
                     or not 0 < (measurement.seq - self._last_seq) & 0xFFFFFFFF < 0x80000000):
                 if self._breaks_rules(measurement, contiguous=True):
-                    return
+                    return None
             else:   # the fast path does what _breaks_rules does for a record it accepts
                 self._last_seq = measurement.seq
                 self.last_activity_ns = started
@@ -471,10 +490,70 @@ class LockstepSession(ControlSession):
                 command = encode_command(measurement.seq, measurement.k, v, check_diagnostics(law.diagnostics))
             except Exception as exc:   # a user law may raise anything
                 self.report_error("law_error", law_step_error(self.kind, measurement.k, exc), seq=measurement.seq)
-                return
+                return None
             # counted before it is sent: a client that has its command may ask for the count
             self.steps += 1
-            self._cmd.put(self._seal_cmd(command))
+            sealed = self._seal_cmd(command)
+        self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
+        return sealed
+
+
+class LockstepGroup(ControlSession):
+    """Several lockstep sessions of one client, stepped together: one frame each way per round.
+
+    A client that steps N lockstep sessions on one thread (``wmr-cosim reproduce``) puts their
+    N sealed measurements in one frame on the group's meas key instead of N puts, and gets
+    their N sealed commands back in one frame on the group's cmd key (docs/protocol.md §5.5):
+    the per-message cost of Zenoh, paid N times a step before, is paid once. Each entry is
+    handled exactly as the same record on its session's own key (its seal, its rules, its
+    errors on its own err key) and is answered only if its slot's session was opened into
+    this group, so a frame can move no other client's record. The group has no law.
+
+    Parameters
+    ----------
+    member : callable
+        The open session on a slot, or None (the service's slot table).
+    """
+
+    timing = "group"
+
+    def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys,
+                 member: "Callable[[int], ControlSession | None]") -> None:
+        super().__init__(session, sid, slot, keys, None, "group")
+        self._member = member
+        #: entries that named a slot with no session of this group, and frames that did not parse
+        self.strays = 0
+        self.bad_frames = 0
+        self._stray_log = BurstLogLimiter()
+
+    def on_measurement(self, payload: bytes) -> None:
+        started = time.perf_counter_ns()
+        try:
+            entries = decode_frame(payload, SEALED_MEASUREMENT_SIZE)
+        except ProtocolError as exc:
+            self.bad_frames += 1
+            if self._stray_log.should_log():
+                log.warning("group %s: dropped a frame: %s (%d so far)", self.tag, exc, self.bad_frames)
+            return
+        member, answers = self._member, []
+        for slot, record in entries:
+            session = member(slot)
+            if not (isinstance(session, LockstepSession) and session.group is self):
+                self.strays += 1
+                if self._stray_log.should_log():
+                    log.warning("group %s: dropped an entry for slot %d, which has no session of this group "
+                                "(%d so far)", self.tag, slot, self.strays)
+                continue
+            command = session.command_for(record)
+            if command is not None:
+                answers.append((slot, command))
+        if not answers:
+            return
+        self.last_activity_ns = started   # a fresh sealed record of a member came: the group is in use
+        with self._lock:
+            if not self.closed:
+                self.steps += 1
+                self._cmd.put(encode_frame(answers))
         self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
 
 

@@ -10,7 +10,9 @@ reproduces any one row alone.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import logging
 import math
 import multiprocessing
 import threading
@@ -20,12 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures, warm_up
+from .links.base import LinkError
 from .master import Run, RunResult, run_lockstep_together, run_to_end
 from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
 
 __all__ = ["PAPER_TABLE1", "CONTROLLERS", "CASES", "scenario_path", "paper_scenarios", "reproduce", "table1_rows",
            "claims"]
+
+log = logging.getLogger("orchestration.reproduce")
 
 CONTROLLERS = ("hc", "ftc", "fc")
 CASES = ("c1", "c2")
@@ -104,7 +109,7 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
               overrides: Mapping[str, Any] | None = None, workers: int = 6,
               progress: bool = True, service: dict | None = None,
               scenarios: Mapping[tuple[str, str], Scenario] | None = None,
-              keep_series: bool = False) -> dict[tuple[str, str], RunResult]:
+              keep_series: bool = False, group: Callable[[], Any] | None = None) -> dict[tuple[str, str], RunResult]:
     """Run the six paper runs into ``out_dir`` and write the table, claims and figures.
 
     Parameters
@@ -129,6 +134,11 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         caller); default: ``paper_scenarios(overrides)``.
     keep_series : bool, default False
         Keep each run's rows in memory (``RunResult.series``, ~7 MB a run).
+    group : callable, optional
+        Returns a new, unopened ``ZenohLockstepGroup`` (``Controller.group``). If the six runs
+        are lockstep, their links are opened into one group, so each step crosses the network
+        as one frame each way instead of six records (docs/protocol.md §5.5); a service that
+        has no groups gets the links of ``link_factory``.
     """
     # absolute before the runs start: fmpy changes the process's working directory for a moment
     # while it loads an FMU (orchestration.plant._load_slave), and the six runs load theirs at once
@@ -138,6 +148,30 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     meter = _Progress(sum(s.n_steps for s in scenarios.values()), len(scenarios)) if progress else None
 
     gamma = next(iter(scenarios.values())).data["metrics"]["gamma"]
+    with contextlib.ExitStack() as stack:
+        if group is not None and all(s.mode == "lockstep" for s in scenarios.values()):
+            link_factory = _group_links(stack, group) or link_factory
+        return _reproduce(out_dir, scenarios, link_factory, link_name=link_name, workers=workers, meter=meter,
+                          service=service, keep_series=keep_series, gamma=gamma)
+
+
+def _group_links(stack: contextlib.ExitStack, group: Callable[[], Any]) -> Callable[[], Any] | None:
+    """The link factory of a lockstep group opened on ``stack``, or None if the service has no groups."""
+    opened = group()
+    try:
+        opened.open()
+    except LinkError as exc:
+        if exc.code != "bad_request":
+            raise
+        log.info("the controller service has no lockstep groups (%s): one record per run and step", exc)
+        return None
+    stack.callback(opened.close)   # after the runs' links: run_lockstep_together closes them
+    return opened.link
+
+
+def _reproduce(out_dir: Path, scenarios: Mapping[tuple[str, str], Scenario], link_factory: Callable[[], Any], *,
+               link_name: str, workers: int, meter: "_Progress | None", service: dict | None, keep_series: bool,
+               gamma: float) -> dict[tuple[str, str], RunResult]:
     # Drawing is a third of a reproduction's time and needs no controller: each run's figures
     # are drawn in worker processes as soon as it ends, while the other runs go on.
     with _figure_pool() as drawing:

@@ -317,7 +317,7 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
             log(controller.describe())
         raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
                               progress=progress, service=controller.service, scenarios=scenarios,
-                              keep_series=True)
+                              keep_series=True, group=controller.group)
     return {key: _result(result, scenarios[key]) for key, result in raw.items()}
 
 

@@ -32,7 +32,7 @@ from controller_service.protocol import is_service_id, no_service_message
 from .base import ControllerLink, ControllerTimeout, LinkError
 from .embedded import EmbeddedService
 from .inproc import InprocLink
-from .zenoh import ZenohLink
+from .zenoh import ZenohLink, ZenohLockstepGroup
 from ..scenario import ScenarioError
 
 if TYPE_CHECKING:
@@ -151,6 +151,9 @@ class Controller:
         over ROS 2.
     kill : callable or None
         Kills the embedded service (the ``controller_crash_time`` fault); None otherwise.
+    group : callable or None
+        Over Zenoh: returns a new, unopened :class:`~orchestration.links.zenoh.ZenohLockstepGroup`
+        on the same session and service, for lockstep links stepped by one thread; None otherwise.
     description : str
         One line saying which controller answers, for the command's output.
     """
@@ -159,6 +162,7 @@ class Controller:
     link: str
     service: dict | None = None
     kill: Callable[[], None] | None = None
+    group: Callable[[], ZenohLockstepGroup] | None = None
     description: str = ""
 
     def describe(self) -> str:
@@ -388,4 +392,7 @@ def open_controller(options: ControllerOptions, *, step_timeout: float) -> Itera
         def factory() -> ZenohLink:
             return ZenohLink(session, service_id, step_timeout=step_timeout, open_timeout=timeout)
 
-        yield Controller(factory=factory, link="zenoh", service=described, kill=kill)
+        def group() -> ZenohLockstepGroup:
+            return ZenohLockstepGroup(session, service_id, step_timeout=step_timeout, open_timeout=timeout)
+
+        yield Controller(factory=factory, link="zenoh", service=described, kill=kill, group=group)

@@ -23,9 +23,10 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from controller_service.protocol import (COMMAND_SIZE, FLAG_RESET, KEY_PREFIX, PROTOCOL_VERSION, SEAL_OVERHEAD,
-                                         Command, ProtocolError, SealError, ServiceKeys, SessionCipher, SessionKeys,
-                                         decode_command, encode_measurement)
+from controller_service.protocol import (FLAG_RESET, FRAME_MAX_ENTRIES, KEY_PREFIX, PROTOCOL_VERSION,
+                                         SEALED_COMMAND_SIZE, Command, ProtocolError, SealError, ServiceKeys,
+                                         SessionCipher, SessionKeys, decode_command, decode_frame, encode_frame,
+                                         encode_measurement)
 from controller_service.robot import RobotGeometry
 
 from .base import ControllerLink, ControllerLost, ControllerTimeout, LinkError, check_timing, error_from_document
@@ -33,13 +34,31 @@ from .base import ControllerLink, ControllerLost, ControllerTimeout, LinkError, 
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["ZenohLink", "open_zenoh_session", "REALTIME_RING"]
+__all__ = ["ZenohLink", "ZenohLockstepGroup", "open_zenoh_session", "REALTIME_RING"]
 
 #: Capacity of the real-time command ring (drained every loop step; only the newest counts).
 REALTIME_RING = 64
-#: A command on the wire: the 112-byte record, sealed (docs/protocol.md §5.4).
-SEALED_COMMAND_SIZE = COMMAND_SIZE + SEAL_OVERHEAD
 
+
+
+def _control(session: "zenoh.Session", service_keys: ServiceKeys, request: dict, timeout: float) -> dict | None:
+    """The service's reply to one control-plane document, or None if none came within ``timeout``."""
+    replies = session.get(service_keys.control, payload=json.dumps(request), timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            try:
+                return json.loads(reply.ok.payload.to_bytes())
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise LinkError(f"malformed control-plane reply: {exc}", code="bad_request") from None
+    return None
+
+
+def _request(session: "zenoh.Session", service_keys: ServiceKeys, request: dict, timeout: float) -> dict:
+    reply = _control(session, service_keys, request, timeout)
+    if reply is None:
+        raise ControllerTimeout(f"no controller service answered on {service_keys.control} "
+                                f"within {timeout:g} s", code="no_service")
+    return reply
 
 
 class ZenohLink(ControllerLink):
@@ -58,6 +77,12 @@ class ZenohLink(ControllerLink):
         Seconds :meth:`open` waits for the control-plane reply.
     prefix : str
         Key prefix (``KEY_PREFIX``).
+    group : ZenohLockstepGroup, optional
+        Open the session into this group: :meth:`send` hands the sealed measurement to the
+        group, which puts the staged records of all its links in one frame when one of them
+        waits (:meth:`receive`), and the commands come back in one frame (docs/protocol.md
+        §5.5). Lockstep only; every link of a group is used from one thread. Same numbers as
+        without a group.
 
     Notes
     -----
@@ -65,8 +90,11 @@ class ZenohLink(ControllerLink):
     """
 
     def __init__(self, session: "zenoh.Session", service_id: str = "default", *, step_timeout: float = 0.5,
-                 open_timeout: float = 5.0, prefix: str = KEY_PREFIX) -> None:
+                 open_timeout: float = 5.0, prefix: str = KEY_PREFIX,
+                 group: "ZenohLockstepGroup | None" = None) -> None:
         import zenoh  # the in-process link must not need zenoh
+
+        self._group = group
 
         self._z = zenoh
         self._session = session
@@ -107,14 +135,7 @@ class ZenohLink(ControllerLink):
     # -- control plane ------------------------------------------------------------------------
 
     def _control(self, request: dict, timeout: float) -> dict | None:
-        replies = self._session.get(self.service_keys.control, payload=json.dumps(request), timeout=timeout)
-        for reply in replies:
-            if reply.ok is not None:
-                try:
-                    return json.loads(reply.ok.payload.to_bytes())
-                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    raise LinkError(f"malformed control-plane reply: {exc}", code="bad_request") from None
-        return None
+        return _control(self._session, self.service_keys, request, timeout)
 
     def request(self, request: dict, timeout: float | None = None) -> dict:
         """Send a control-plane document to the service and return its reply (``list``, ``health``).
@@ -124,12 +145,8 @@ class ZenohLink(ControllerLink):
         ControllerTimeout
             If no service answered within ``timeout`` (default ``open_timeout``).
         """
-        timeout = self.open_timeout if timeout is None else timeout
-        reply = self._control(request, timeout)
-        if reply is None:
-            raise ControllerTimeout(f"no controller service answered on {self.service_keys.control} "
-                                    f"within {timeout:g} s", code="no_service")
-        return reply
+        return _request(self._session, self.service_keys, request,
+                        self.open_timeout if timeout is None else timeout)
 
     def open(self, *, kind: str, gains: dict | None, geometry: RobotGeometry, h: float,
              timing: str = "lockstep", period: float | None = None) -> None:
@@ -148,6 +165,11 @@ class ZenohLink(ControllerLink):
             request["period"] = h if period is None else period
         elif period is not None:
             request["period"] = period
+        group = self._group
+        if group is not None:
+            if timing != "lockstep":
+                raise LinkError(f"a group steps lockstep sessions only, got timing {timing!r}")
+            request["group"] = group.sid
         reply = self.request(request)
         if not reply.get("ok"):
             raise error_from_document(reply.get("error"), "bad_request")
@@ -167,6 +189,13 @@ class ZenohLink(ControllerLink):
         self._alive_sub = session.liveliness().declare_subscriber(self.service_keys.alive, self._on_liveliness,
                                                                   history=True)
         self._err_sub = session.declare_subscriber(self.keys.err, self._on_error)
+        if group is not None:
+            # commands come in the group's frames: no subscriber or publisher of its own
+            self._recv = group.next_record
+            self._watchdog = threading.Thread(target=self._watch, name=f"link-watchdog-{self.sid[:8]}",
+                                              daemon=True)
+            self._watchdog.start()
+            return
         if timing == "lockstep":
             # A ring channel never blocks the Zenoh thread feeding it (a FIFO does when full).
             self._cmd_sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(256))
@@ -191,6 +220,10 @@ class ZenohLink(ControllerLink):
         cannot fill the channel with wake-ups. ``closing``: close() wakes after marking the
         link closed, so the woken step cannot miss it.
         """
+        if self._group is not None:
+            if self._waiting_since and (closing or not self._closed):
+                self._group.wake()
+            return
         if (self._waiting_since and not self._wake_pending and self.timing == "lockstep"
                 and (closing or not self._closed)):
             self._wake_pending = True
@@ -256,6 +289,8 @@ class ZenohLink(ControllerLink):
     # -- data plane ---------------------------------------------------------------------------
 
     def _check_open(self) -> None:
+        if self._group is not None:
+            raise LinkError("a link of a group is lockstep: publish() is for real time")
         if self._meas_pub is None or self._closed:
             raise LinkError("the link is not open")
 
@@ -278,7 +313,11 @@ class ZenohLink(ControllerLink):
         if self._lost:   # lost between the check above and now: no wake-up would come
             self._waiting_since = 0
             self._raise_pending(None)
-        self._meas_pub.put(self._seal_meas(encode_measurement(seq, k, q, ref, FLAG_RESET if reset else 0)))
+        record = self._seal_meas(encode_measurement(seq, k, q, ref, FLAG_RESET if reset else 0))
+        if self._group is not None:
+            self._group.stage(self.slot, record)
+        else:
+            self._meas_pub.put(record)
 
     def receive(self) -> tuple[float, float, tuple]:
         """The command for the measurement :meth:`send` put last (v1, v2, diagnostics).
@@ -295,11 +334,13 @@ class ZenohLink(ControllerLink):
         if not started:
             raise LinkError("receive() without a measurement sent")
         seq, recv, open_cmd = self._seq, self._recv, self._open_cmd
+        slot = self.slot if self._group is not None else None   # recv(self): the group's next_record
         self._receiving = True
         try:
             while True:
-                payload = recv().payload.to_bytes()
-                if len(payload) == SEALED_COMMAND_SIZE:
+                # a link of a group: its command from the group's frames (None: woken, or not yet in)
+                payload = recv().payload.to_bytes() if slot is None else recv(self)
+                if payload is not None and len(payload) == SEALED_COMMAND_SIZE:
                     try:
                         command = decode_command(open_cmd(payload))
                     except (SealError, ProtocolError):
@@ -396,6 +437,8 @@ class ZenohLink(ControllerLink):
                     pass   # the Zenoh session was closed first: already undeclared
         self._meas_pub = self._cmd_sub = self._err_sub = self._alive_sub = None
         self._recv = self._recv_realtime = None
+        if self._group is not None and self.slot is not None:
+            self._group.forget(self.slot)
         self._undeclare_token()   # after the close request: else the service closes it as client_gone
 
     def _undeclare_token(self) -> None:
@@ -405,6 +448,185 @@ class ZenohLink(ControllerLink):
                 token.undeclare()
             except self._z.ZError:
                 pass   # the Zenoh session was closed first: the token is gone with it
+
+
+class ZenohLockstepGroup:
+    """Lockstep links to one service, stepped by one thread: one frame each way per round.
+
+    ``wmr-cosim reproduce`` steps six sessions on one thread (``master.run_lockstep_together``):
+    each step, every link sends, then every link waits. As a group, the sends only stage their
+    sealed records; the first wait puts them all in one frame on the group's meas key, and the
+    service answers with one frame of commands on the group's cmd key, which the waits share
+    out (docs/protocol.md §5.5). Zenoh's cost per message, which dominates a lockstep round
+    trip, is paid once per round instead of once per link. Each record is sealed by its own
+    session and handled by the service as if it came on the session's own key; errors still
+    come on each session's err key. The numbers are those of the same links without a group.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open Zenoh session reaching the service (the group never closes it).
+    service_id : str, default "default"
+        The service instance.
+    step_timeout, open_timeout : float
+        Of the links :meth:`link` makes (as :class:`ZenohLink`); ``open_timeout`` also bounds
+        the group's own open.
+    frame_size : int, optional
+        Put a frame as soon as this many records are staged (else when a link waits). Default:
+        half the group's links, rounded up: two frames a round, so the service computes one
+        while this thread steps the plants of the other (the reproduction's runs: 13.9 s against
+        15.8 s with one frame a round and ~17 s without a group, docs/performance.md).
+    prefix : str
+        Key prefix (``KEY_PREFIX``).
+
+    Raises
+    ------
+    LinkError
+        From :meth:`open`, with code ``bad_request`` if the service has no groups (it answers
+        ``open_group`` as an unknown op): use the links without a group.
+
+    Examples
+    --------
+    >>> with ZenohLockstepGroup(session, "default") as group:   # doctest: +SKIP
+    ...     links = [group.link() for _ in range(6)]
+    """
+
+    def __init__(self, session: "zenoh.Session", service_id: str = "default", *, step_timeout: float = 0.5,
+                 open_timeout: float = 5.0, prefix: str = KEY_PREFIX, frame_size: int | None = None) -> None:
+        import zenoh
+
+        if frame_size is not None and not (isinstance(frame_size, int) and 1 <= frame_size <= FRAME_MAX_ENTRIES):
+            raise ValueError(f"frame_size: got {frame_size!r}, expected an integer in [1, {FRAME_MAX_ENTRIES}]")
+        self._z = zenoh
+        self.frame_size = frame_size
+        self._frame_size = frame_size or FRAME_MAX_ENTRIES   # the default follows the links joined
+        self._members = 0
+        self._session = session
+        self.service_keys = ServiceKeys(service_id, prefix)
+        self.step_timeout = float(step_timeout)
+        self.open_timeout = float(open_timeout)
+        self.sid: str | None = None
+        self.slot: int | None = None
+        self.keys: SessionKeys | None = None
+        self._staged: list[tuple[int, bytes]] = []
+        self._mailbox: dict[int, bytes] = {}   # slot -> its sealed command, from a frame, not yet taken
+        self._wake_pending = False
+        self._closed = False
+        self._pub = self._sub = self._recv = self._token = None
+
+    def open(self) -> "ZenohLockstepGroup":
+        """Open the group on the service; returns self."""
+        if self.sid is not None or self._closed:
+            raise LinkError("this group is already open or closed; use a new ZenohLockstepGroup")
+        reply = _request(self._session, self.service_keys, {"op": "open_group", "version": PROTOCOL_VERSION},
+                         self.open_timeout)
+        if not reply.get("ok"):
+            raise error_from_document(reply.get("error"), "bad_request")
+        z, session = self._z, self._session
+        self.sid, self.slot, self.keys = reply["session"], reply["slot"], SessionKeys(**reply["keys"])
+        self._token = session.liveliness().declare_token(self.keys.client)
+        self._sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(256))
+        self._recv = self._sub.recv
+        self._pub = session.declare_publisher(self.keys.meas, express=True, priority=z.Priority.REAL_TIME,
+                                              congestion_control=z.CongestionControl.BLOCK)
+        return self
+
+    def link(self) -> ZenohLink:
+        """A new link whose session :meth:`ZenohLink.open` opens into this group."""
+        if self.sid is None or self._closed:
+            raise LinkError("the group is not open")
+        self._members += 1
+        if self.frame_size is None:
+            self._frame_size = min(FRAME_MAX_ENTRIES, (self._members + 1) // 2)
+        return ZenohLink(self._session, self.service_keys.service_id, step_timeout=self.step_timeout,
+                         open_timeout=self.open_timeout, prefix=self.service_keys.prefix, group=self)
+
+    # -- called by the group's links, on their one thread ----------------------------------------
+
+    def stage(self, slot: int, record: bytes) -> None:
+        """Keep a link's sealed measurement for the next frame."""
+        self._staged.append((slot, record))
+        if len(self._staged) >= self._frame_size:
+            self.flush()
+
+    def flush(self) -> None:
+        """Put the staged records, one frame per ``FRAME_MAX_ENTRIES``."""
+        staged = self._staged
+        if staged and self._pub is not None:
+            self._staged = []
+            for at in range(0, len(staged), FRAME_MAX_ENTRIES):
+                self._pub.put(encode_frame(staged[at:at + FRAME_MAX_ENTRIES]))
+
+    def next_record(self, link: ZenohLink) -> bytes | None:
+        """The next sealed command for ``link``'s slot, or None for the link to look why it has none.
+
+        From a frame that came already; else, after putting the staged records, from the next
+        frame, which waits. None at once if the link has something to raise (an error document,
+        a lost service, a close, its step timeout passed): a wake-up meant for one link may be
+        taken by another one's wait, so each looks before it waits.
+        """
+        record = self._mailbox.pop(link.slot, None)
+        if record is not None:
+            return record
+        since = link._waiting_since
+        if (link._errors or link._lost or link._closed or self._closed
+                or (since and time.perf_counter_ns() - since >= link.step_timeout * 1e9)):
+            return None
+        self.flush()
+        payload = self._recv().payload.to_bytes()
+        if not payload:   # a wake-up (wake())
+            self._wake_pending = False
+            return None
+        try:
+            entries = decode_frame(payload, SEALED_COMMAND_SIZE)
+        except ProtocolError:
+            return None   # not the service's: it answers a frame with a frame
+        mailbox = self._mailbox
+        for slot, record in entries:
+            mailbox[slot] = record
+        return mailbox.pop(link.slot, None)
+
+    def wake(self) -> None:
+        """Wake the link waiting in :meth:`next_record` (at most one wake-up pending)."""
+        if not self._wake_pending and self._sub is not None:
+            self._wake_pending = True
+            try:
+                self._session.put(self.keys.cmd, b"", allowed_destination=self._z.Locality.SESSION_LOCAL)
+            except self._z.ZError:
+                pass   # the Zenoh session is closing; nobody is left to wake
+
+    def forget(self, slot: int) -> None:
+        """Drop what a closed link's slot has in the mailbox."""
+        self._mailbox.pop(slot, None)
+
+    # -- lifetime ---------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the group on the service (best effort) and undeclare its entities; idempotent.
+
+        Close the links first: a link of a closed group can no longer step.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        if self.sid is not None and not self._session.is_closed():
+            try:
+                _control(self._session, self.service_keys, {"op": "close", "session": self.sid}, 0.5)
+            except (LinkError, self._z.ZError):
+                pass   # best effort: the service closes it when the token goes
+        for entity in (self._pub, self._sub, self._token):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except self._z.ZError:
+                    pass   # the Zenoh session was closed first
+        self._pub = self._sub = self._recv = self._token = None
+
+    def __enter__(self) -> "ZenohLockstepGroup":
+        return self.open() if self.sid is None else self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
 
 
 def open_zenoh_session(config: "zenoh.Config") -> "zenoh.Session":
