@@ -190,26 +190,24 @@ class ZenohLink(ControllerLink):
                                                                   history=True)
         self._err_sub = session.declare_subscriber(self.keys.err, self._on_error)
         if group is not None:
-            # commands come in the group's frames: no subscriber or publisher of its own
-            self._recv = group.next_record
-            self._watchdog = threading.Thread(target=self._watch, name=f"link-watchdog-{self.sid[:8]}",
-                                              daemon=True)
-            self._watchdog.start()
-            return
-        if timing == "lockstep":
+            self._recv = group.next_record   # commands come in the group's frames
+        elif timing == "lockstep":
             # A ring channel never blocks the Zenoh thread feeding it (a FIFO does when full).
             self._cmd_sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(256))
             self._recv = self._cmd_sub.recv
-            self._watchdog = threading.Thread(target=self._watch, name=f"link-watchdog-{self.sid[:8]}",
-                                              daemon=True)
-            self._watchdog.start()
         else:
             # Drained by latest() on the loop's thread: no Python callback thread competes with
             # the loop for the GIL, and a loop that stalled finds the commands that came meanwhile.
             self._cmd_sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(REALTIME_RING))
             self._recv_realtime = self._cmd_sub.try_recv
-        self._meas_pub = session.declare_publisher(self.keys.meas, express=True, priority=z.Priority.REAL_TIME,
-                                                   congestion_control=z.CongestionControl.BLOCK)
+        if timing == "lockstep":
+            self._watchdog = threading.Thread(target=self._watch, name=f"link-watchdog-{self.sid[:8]}",
+                                              daemon=True)
+            self._watchdog.start()
+        if group is None:   # a group's links put their measurements in its frames
+            self._meas_pub = session.declare_publisher(self.keys.meas, express=True,
+                                                       priority=z.Priority.REAL_TIME,
+                                                       congestion_control=z.CongestionControl.BLOCK)
 
     # -- wake-ups -----------------------------------------------------------------------------
 
