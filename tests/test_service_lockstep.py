@@ -166,7 +166,7 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
     ref0 = reference(0.0)
     plain = (lambda n: b"\x00" * 7) if bad_payload else (lambda n: encode_measurement(n, n, START, ref0))
     failures: list[BaseException] = []
-    handled = 0   # over all attempts: a close may win the race before one record in a given attempt
+    handled = 0   # over all attempts: at least the first record of each
     with zenoh.open(make_config(mode="peer")) as zsession:
         for attempt in range(40):
             law, _ = build_law("fc", None, None, H)
@@ -182,8 +182,12 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
             def publish(control_session: LockstepSession = control_session,
                         started: threading.Event = started) -> None:
                 try:
-                    started.set()
-                    n = 0
+                    # one record handled before close() is let go: the race is with the ones after
+                    try:
+                        control_session.on_measurement(record(0))
+                    finally:
+                        started.set()
+                    n = 1
                     while not control_session.closed:
                         control_session.on_measurement(record(n))
                         n += 1
@@ -198,5 +202,5 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
             assert not thread.is_alive()
             handled += control_session.errors if bad_payload else control_session.steps
     assert failures == []
-    assert handled > 0
+    assert handled >= 40
 
