@@ -6,12 +6,14 @@
 * one liveliness subscriber on ``{prefix}/{id}/slot/*/client``: a session ends when the token
   its client declared on its slot vanishes, or after :data:`DEFAULT_IDLE_TIMEOUT` s without a
   fresh sealed record; a slot is not given to a new session while a token is on it,
-* a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, close, list, health),
+* a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, open_group, close,
+  list, health),
 * one subscriber on ``{prefix}/{id}/slot/*/meas`` into a ring buffer (:data:`DISPATCH_RING`),
   read by one dispatcher thread that hands each measurement to the lockstep session open on
   its slot, or answers it with ``unknown_session`` if the slot has none
-  (:meth:`ControllerService.dispatch`), and serves a backlog in rounds, one record per
-  session; a real-time session subscribes to its own meas key and drains it on its tick thread,
+  (:meth:`ControllerService.dispatch`), or a frame of several sessions' records to their
+  group (``session.LockstepGroup``, docs/protocol.md §5.5), and serves a backlog in rounds,
+  one record per session; a real-time session subscribes to its own meas key and drains it on its tick thread,
 * a thread that closes sessions idle for longer than the idle timeout, every
   :data:`IDLE_SCAN_PERIOD` s,
 
@@ -37,7 +39,8 @@ from typing import Any
 import zenoh
 
 from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
-from .protocol import KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, is_service_id, session_tag
+from .protocol import (KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, SessionKeys, is_service_id,
+                       session_tag)
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepGroup, LockstepSession,
                       RealtimeSession, build_law)
@@ -430,26 +433,14 @@ class ControllerService:
         group = self._group_of(request.get("group"), timing)
         kind = controller.get("kind")
         law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3), self.laws)
-        sid = secrets.token_hex(16)
-        with self._lock:
-            slot = self._take_slot(time.monotonic())   # reserved (None) until the session is registered
-        keys = self.keys.slot(slot)
-        try:
+
+        def make(sid: str, slot: int, keys: SessionKeys) -> ControlSession:
             if timing == "realtime":
-                control_session: ControlSession = RealtimeSession(self._zenoh, sid, slot, keys, law, kind,
-                                                                  period=float(period))
-            else:
-                control_session = LockstepSession(self._zenoh, sid, slot, keys, law, kind, group=group)
-        except BaseException:
-            with self._lock:
-                del self._slots[slot]
-            raise
-        with self._lock:
-            self._sessions[sid] = control_session
-            self._slots[slot] = control_session
-            if isinstance(control_session, LockstepSession):
-                self._lockstep[keys.meas] = control_session
-        control_session.start()   # before the reply: the client publishes once it has the keys
+                return RealtimeSession(self._zenoh, sid, slot, keys, law, kind, period=float(period))
+            return LockstepSession(self._zenoh, sid, slot, keys, law, kind, group=group)
+
+        control_session = self._new_session(make)
+        sid, slot, keys = control_session.sid, control_session.slot, control_session.keys
         log.info("session opened session=%s slot=%d kind=%s timing=%s%s open_sessions=%d", control_session.tag,
                  slot, kind, timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
         reply = {"ok": True, "session": sid, "slot": slot, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
@@ -472,23 +463,35 @@ class ControllerService:
     def _open_group(self, request: dict) -> dict:
         """Open a group (docs/protocol.md §5.5): a slot whose frames carry records of its member sessions."""
         self._check_version(request)
+        group = self._new_session(lambda sid, slot, keys: LockstepGroup(self._zenoh, sid, slot, keys,
+                                                                        self._slots.get))
+        log.info("group opened session=%s slot=%d open_sessions=%d", group.tag, group.slot, len(self._sessions))
+        return {"ok": True, "session": group.sid, "slot": group.slot, "keys": group.keys._asdict(),
+                "version": PROTOCOL_VERSION}
+
+    def _new_session(self, make: Callable[[str, int, SessionKeys], ControlSession]) -> ControlSession:
+        """A session ``make(sid, slot, keys)`` builds on a fresh id and the lowest free slot, registered and started.
+
+        Started before the reply: the client publishes once it has the keys. A lockstep session
+        or group is routed by the dispatcher from here on.
+        """
         sid = secrets.token_hex(16)
         with self._lock:
-            slot = self._take_slot(time.monotonic())
+            slot = self._take_slot(time.monotonic())   # reserved (None) until the session is registered
         keys = self.keys.slot(slot)
         try:
-            group = LockstepGroup(self._zenoh, sid, slot, keys, self._slots.get)
+            control_session = make(sid, slot, keys)
         except BaseException:
             with self._lock:
                 del self._slots[slot]
             raise
         with self._lock:
-            self._sessions[sid] = group
-            self._slots[slot] = group
-            self._lockstep[keys.meas] = group
-        group.start()
-        log.info("group opened session=%s slot=%d open_sessions=%d", group.tag, slot, len(self._sessions))
-        return {"ok": True, "session": sid, "slot": slot, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
+            self._sessions[sid] = control_session
+            self._slots[slot] = control_session
+            if isinstance(control_session, (LockstepSession, LockstepGroup)):
+                self._lockstep[keys.meas] = control_session
+        control_session.start()
+        return control_session
 
     def realtime_report(self, thread_id: int | None = None) -> dict:
         """The service's real-time privileges: asked for (``--rt-priority``), had, refused."""

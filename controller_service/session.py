@@ -10,6 +10,10 @@ Two timings (``docs/protocol.md`` §6):
   deadlines, on the freshest measurement received, and keeps ros2_control-style timing
   statistics.
 
+A :class:`LockstepGroup` has no law: a frame on its meas key carries several lockstep sessions'
+measurements, each handed to its session (:meth:`LockstepSession.command_for`), and their
+commands go back in one frame (docs/protocol.md §5.5).
+
 Both open every record with the session's key first (``protocol.SessionCipher``): a record
 the key did not seal is dropped unanswered and counted, and so is a sealed one whose seq does
 not follow the last one (a replay). Both validate every other measurement; a bad one is
