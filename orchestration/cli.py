@@ -117,7 +117,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     out = Path(args.out)
     results = wmr_cosim.reproduce(out, overrides=apply_overrides(args.set), progress=not args.quiet,
-                                  **_controller_arguments(args))
+                                  keep_series=False, **_controller_arguments(args))
     print((out / "table1.md").read_text(encoding="utf-8"))
     print((out / "claims.md").read_text(encoding="utf-8"))
     print(out)

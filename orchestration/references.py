@@ -88,6 +88,12 @@ def _format_phi(phi: float, phi_max: float) -> str:
     return repr(phi)
 
 
+#: Analytic references :meth:`Reference.check_feasible` found feasible, by (type, parameters,
+#: duration, step, geometry), at most ``_FEASIBLE_KEPT`` of them.
+_FEASIBLE: set[tuple] = set()
+_FEASIBLE_KEPT = 256
+
+
 class Reference(ABC):
     """A reference trajectory in flat outputs, sampled at any time t.
 
@@ -159,6 +165,13 @@ class Reference(ABC):
             raise TrajectoryError(f"reference: duration {duration!r} s is negative")
         if step <= 0.0:
             raise TrajectoryError(f"reference: check step {step!r} s must be > 0")
+        # The reproduction checks each of its two references three times (one per controller):
+        # an analytic reference (numbers for parameters) found feasible is not checked again.
+        parameters = self.parameters()
+        known = ((type(self), tuple(sorted(parameters.items())), duration, step, geometry)
+                 if all(isinstance(v, (int, float)) for v in parameters.values()) else None)
+        if known is not None and known in _FEASIBLE:
+            return
         # k*step rather than accumulating, so the grid is exactly the master's t_k.
         count = int(math.floor(duration / step + 1e-9)) + 1
         times = [k * step for k in range(count)]
@@ -184,6 +197,8 @@ class Reference(ABC):
                 raise TrajectoryError(
                     f"reference: steering phi_d = {_format_phi(phi, geometry.phi_max)} rad at t = {t:.3f} s "
                     f"exceeds robot.phi_max = {geometry.phi_max:g}{self._steering_peak(times, samples, geometry)}")
+        if known is not None and len(_FEASIBLE) < _FEASIBLE_KEPT:
+            _FEASIBLE.add(known)
 
     def _steering_peak(self, times: list[float], samples: list[ReferenceSample], geometry: RobotGeometry) -> str:
         """Describe the largest |φ_d| on the grid, so the user sees how far over the limit it goes."""

@@ -28,7 +28,7 @@ from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
 
 __all__ = ["PAPER_TABLE1", "CONTROLLERS", "CASES", "scenario_path", "paper_scenarios", "reproduce", "table1_rows",
-           "claims"]
+           "claims", "figure_pool"]
 
 log = logging.getLogger("orchestration.reproduce")
 
@@ -109,7 +109,8 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
               overrides: Mapping[str, Any] | None = None, workers: int = 6,
               progress: bool = True, service: dict | None = None,
               scenarios: Mapping[tuple[str, str], Scenario] | None = None,
-              keep_series: bool = False, group: Callable[[], Any] | None = None) -> dict[tuple[str, str], RunResult]:
+              keep_series: bool = False, group: Callable[[], Any] | None = None,
+              drawing: Executor | None = None) -> dict[tuple[str, str], RunResult]:
     """Run the six paper runs into ``out_dir`` and write the table, claims and figures.
 
     Parameters
@@ -139,6 +140,9 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
         are lockstep, their links are opened into one group, so each step crosses the network
         as one frame each way instead of six records (docs/protocol.md §5.5); a service that
         has no groups gets the links of ``link_factory``.
+    drawing : Executor, optional
+        Where the figures are drawn (:func:`figure_pool`, started by the caller so that its
+        processes' imports overlap the caller's own set-up); default: a pool of this call's.
     """
     # absolute before the runs start: fmpy changes the process's working directory for a moment
     # while it loads an FMU (orchestration.plant._load_slave), and the six runs load theirs at once
@@ -151,8 +155,10 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
     with contextlib.ExitStack() as stack:
         if group is not None and all(s.mode == "lockstep" for s in scenarios.values()):
             link_factory = _group_links(stack, group) or link_factory
+        if drawing is None:
+            drawing = stack.enter_context(figure_pool())
         return _reproduce(out_dir, scenarios, link_factory, link_name=link_name, workers=workers, meter=meter,
-                          service=service, keep_series=keep_series, gamma=gamma)
+                          service=service, keep_series=keep_series, gamma=gamma, drawing=drawing)
 
 
 def _group_links(stack: contextlib.ExitStack, group: Callable[[], Any]) -> Callable[[], Any] | None:
@@ -171,61 +177,60 @@ def _group_links(stack: contextlib.ExitStack, group: Callable[[], Any]) -> Calla
 
 def _reproduce(out_dir: Path, scenarios: Mapping[tuple[str, str], Scenario], link_factory: Callable[[], Any], *,
                link_name: str, workers: int, meter: "_Progress | None", service: dict | None, keep_series: bool,
-               gamma: float) -> dict[tuple[str, str], RunResult]:
+               gamma: float, drawing: Executor) -> dict[tuple[str, str], RunResult]:
     # Drawing is a third of a reproduction's time and needs no controller: each run's figures
     # are drawn in worker processes as soon as it ends, while the other runs go on.
-    with _figure_pool() as drawing:
-        figures = []
+    figures = []
 
-        keys: dict[Run, tuple[str, str]] = {}
+    keys: dict[Run, tuple[str, str]] = {}
 
-        def finished(run: Run, result: RunResult) -> None:
-            kind, case = keys[run]
-            if meter is not None:
-                meter.finish(f"{kind}_{case}", result.metrics["steps"])
-            figures.append(drawing.submit(run_figures, result.figure_rows, result.out_dir / "figures",
-                                          title=f"{kind.upper()} {case.upper()}", gamma=gamma))
-
-        def run_of(key: tuple[str, str]) -> Run:
-            name = "_".join(key)
-            callback = (lambda k: meter.update(name, k)) if meter is not None else None
-            return Run(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
-                       progress=callback, service=service, keep_series=keep_series)
-
-        runs: list[Run] = []
-        try:
-            for key in scenarios:
-                runs.append(run_of(key))
-                keys[runs[-1]] = key
-        except Exception as exc:   # the runs built so far end with their files saying why
-            for run in runs:
-                run.stopped(RuntimeError(f"not started: another run could not be set up: {exc}"))
-                run.finish()
-            raise
-        if all(getattr(run.link, "overlaps_steps", False) and not run.realtime for run in runs):
-            # one thread for all six: the controller computes one run's step while this thread
-            # steps the others' plants (docs/performance.md, "The reproduction, third round")
-            done = run_lockstep_together(runs, on_finished=finished)
-        else:
-            def one(run: Run) -> RunResult:
-                result = run_to_end(run)
-                finished(run, result)
-                return result
-
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                done = list(pool.map(one, runs))
-        results = dict(zip(scenarios, done))
+    def finished(run: Run, result: RunResult) -> None:
+        kind, case = keys[run]
         if meter is not None:
-            meter.line.close()
-        write_table1(results, out_dir)
-        (out_dir / "claims.md").write_text(claims_markdown(results, gamma), encoding="utf-8")
-        figures += _paper_figures(results, out_dir / "figures", gamma, drawing)
-        for figure in figures:
-            figure.result()   # a figure that failed raises here
+            meter.finish(f"{kind}_{case}", result.metrics["steps"])
+        figures.append(drawing.submit(run_figures, result.figure_rows, result.out_dir / "figures",
+                                      title=f"{kind.upper()} {case.upper()}", gamma=gamma))
+
+    def run_of(key: tuple[str, str]) -> Run:
+        name = "_".join(key)
+        callback = (lambda k: meter.update(name, k)) if meter is not None else None
+        return Run(scenarios[key], out_dir / "runs" / name, link_factory(), link_name=link_name,
+                   progress=callback, service=service, keep_series=keep_series)
+
+    runs: list[Run] = []
+    try:
+        for key in scenarios:
+            runs.append(run_of(key))
+            keys[runs[-1]] = key
+    except Exception as exc:   # the runs built so far end with their files saying why
+        for run in runs:
+            run.stopped(RuntimeError(f"not started: another run could not be set up: {exc}"))
+            run.finish()
+        raise
+    if all(getattr(run.link, "overlaps_steps", False) and not run.realtime for run in runs):
+        # one thread for all six: the controller computes one run's step while this thread
+        # steps the others' plants (docs/performance.md, "The reproduction, third round")
+        done = run_lockstep_together(runs, on_finished=finished)
+    else:
+        def one(run: Run) -> RunResult:
+            result = run_to_end(run)
+            finished(run, result)
+            return result
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            done = list(pool.map(one, runs))
+    results = dict(zip(scenarios, done))
+    if meter is not None:
+        meter.line.close()
+    write_table1(results, out_dir)
+    (out_dir / "claims.md").write_text(claims_markdown(results, gamma), encoding="utf-8")
+    figures += _paper_figures(results, out_dir / "figures", gamma, drawing)
+    for figure in figures:
+        figure.result()   # a figure that failed raises here
     return results
 
 
-def _figure_pool(workers: int = 2) -> ProcessPoolExecutor:
+def figure_pool(workers: int = 2) -> ProcessPoolExecutor:
     """Drawing processes, spawned (this process runs Zenoh's threads: no fork), started now.
 
     Each starts by drawing a throwaway figure (:func:`figures.warm_up`): its second of imports

@@ -291,6 +291,22 @@ def test_check_feasible_refuses_a_stop() -> None:
         Circle(omega=0.0).check_feasible(2.0, GEOMETRY)
 
 
+def test_a_feasible_analytic_reference_is_checked_once_and_a_refused_one_every_time(monkeypatch) -> None:
+    sampled = []
+    sample = Sinusoid.sample
+    monkeypatch.setattr(Sinusoid, "sample", lambda self, t: sampled.append(t) or sample(self, t))
+    Sinusoid(amplitude=0.618034).check_feasible(3.0, GEOMETRY)
+    assert len(sampled) == 3001
+    Sinusoid(amplitude=0.618034).check_feasible(3.0, GEOMETRY)   # the same reference, duration, step, robot
+    assert len(sampled) == 3001
+    Sinusoid(amplitude=0.618034).check_feasible(3.0, RobotGeometry(l=0.6))   # another robot: checked
+    Sinusoid(amplitude=0.618034).check_feasible(4.0, GEOMETRY)                # a longer run: checked
+    assert len(sampled) == 3001 + 3001 + 4001
+    for _ in range(2):   # refused each time, never remembered
+        with pytest.raises(TrajectoryError, match=r"exceeds robot\.phi_max"):
+            Sinusoid(amplitude=2.0).check_feasible(1.0, GEOMETRY)
+
+
 def test_check_feasible_grid_includes_duration() -> None:
     # A duration off the step grid is still checked up to its end and does not fail.
     Circle().check_feasible(1.2345, GEOMETRY, step=0.01)

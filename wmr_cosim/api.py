@@ -272,7 +272,7 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
               zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
               low_latency: bool = False, step_timeout: float | None = None,
               control_timeout: float = DEFAULT_CONTROL_TIMEOUT, progress: bool = False,
-              log: Callable[[str], None] | None = None) -> dict[tuple[str, str], RunResult]:
+              log: Callable[[str], None] | None = None, keep_series: bool = True) -> dict[tuple[str, str], RunResult]:
     """Reproduce the paper: HC, FTC and FC in cases C1 and C2, Table I, the claims, Figs. 3–5.
 
     Writes ``table1.md``, ``table1.csv``, ``claims.md``, ``figures/`` and ``runs/<kind>_<case>/``
@@ -293,6 +293,9 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
         Show a progress line on stderr.
     log : callable, optional
         Called with one line saying which controller answered.
+    keep_series : bool, default True
+        Keep each run's rows in memory (``result["e_y"]``, ~7 MB a run); False (as
+        ``wmr-cosim reproduce``): the CSV writer processes derive the rows on the other core.
 
     Returns
     -------
@@ -308,16 +311,18 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
 
     if link == "ros2":
         raise ControllerOptionError("--link", link, "inproc or zenoh (the paper's runs are lockstep)")
-    scenarios = paper.paper_scenarios(overrides)   # all six validated before anything starts
-    if step_timeout is None:
-        step_timeout = scenarios[("hc", "c1")].data["link"]["step_timeout"]
     options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout)
-    with open_controller(options, step_timeout=step_timeout) as controller:
-        if log is not None:
-            log(controller.describe())
-        raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
-                              progress=progress, service=controller.service, scenarios=scenarios,
-                              keep_series=True, group=controller.group)
+    # the drawing processes first: their second of imports overlaps the checks and the service's start
+    with paper.figure_pool() as drawing:
+        scenarios = paper.paper_scenarios(overrides)   # all six validated before anything starts
+        if step_timeout is None:
+            step_timeout = scenarios[("hc", "c1")].data["link"]["step_timeout"]
+        with open_controller(options, step_timeout=step_timeout) as controller:
+            if log is not None:
+                log(controller.describe())
+            raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
+                                  progress=progress, service=controller.service, scenarios=scenarios,
+                                  keep_series=keep_series, group=controller.group, drawing=drawing)
     return {key: _result(result, scenarios[key]) for key, result in raw.items()}
 
 
