@@ -21,6 +21,7 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPool
 from pathlib import Path
 from typing import Any
 
+from .faults import faults_active
 from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures, warm_up
 from .links.base import LinkError
 from .master import Run, RunResult, run_lockstep_together, run_to_end
@@ -153,7 +154,10 @@ def reproduce(out_dir: str | Path, link_factory: Callable[[], Any], *, link_name
 
     gamma = next(iter(scenarios.values())).data["metrics"]["gamma"]
     with contextlib.ExitStack() as stack:
-        if group is not None and all(s.mode == "lockstep" for s in scenarios.values()):
+        # a group's links are stepped by one thread: only where run_lockstep_together drives
+        # all six (lockstep, no fault-injecting link, which gets a thread of its own)
+        if group is not None and all(s.mode == "lockstep" and not faults_active(s.data["faults"])
+                                     for s in scenarios.values()):
             link_factory = _group_links(stack, group) or link_factory
         if drawing is None:
             drawing = stack.enter_context(figure_pool())
@@ -352,9 +356,14 @@ def claims(results: Mapping[tuple[str, str], RunResult], gamma: float) -> list[t
         for ch in ("channel1", "channel2"):
             entry = l2[ch]
             out.append((f"{case.upper()}: HC's ∫zᵀz ≤ γ²∫wᵀw on {ch} (γ = {gamma:g}, Fig. 5)", bool(entry["holds"]),
-                        f"∫zᵀz = {entry['int_zz']:.4g}, γ²∫wᵀw = {entry['gamma_sq_int_ww']:.4g}, "
-                        f"ratio ∫zᵀz/∫wᵀw = {entry['ratio']:.4g} (γ² = {gamma * gamma:g})"))
+                        f"∫zᵀz = {_g4(entry['int_zz'])}, γ²∫wᵀw = {_g4(entry['gamma_sq_int_ww'])}, "
+                        f"ratio ∫zᵀz/∫wᵀw = {_g4(entry['ratio'])} (γ² = {gamma * gamma:g})"))
     return out
+
+
+def _g4(value: float | None) -> str:
+    """Four significant digits; "n/a" where there is no number (a ratio over ∫wᵀw = 0)."""
+    return "n/a" if value is None else f"{value:.4g}"
 
 
 def _values(values: Mapping[str, float]) -> str:

@@ -269,6 +269,17 @@ def test_a_reproduction_steps_its_runs_as_one_group(tmp_path, monkeypatch):
     assert max(frames) == 3        # two frames a step: half the group each
 
 
+def test_a_reproduction_with_faults_uses_no_group(tmp_path, monkeypatch):
+    import wmr_cosim
+
+    frames = []
+    monkeypatch.setattr(ZenohLockstepGroup, "open", lambda self: frames.append("opened") or self)
+    results = wmr_cosim.reproduce(tmp_path, overrides={"simulation.duration": 0.05, "faults.command_delay": 0.002},
+                                  link="zenoh")
+    assert {r.metrics["status"] for r in results.values()} == {"ok"}
+    assert frames == []   # fault-injecting links get a thread each: no group, whose links share one
+
+
 def test_a_service_without_groups_gets_one_link_per_run(tmp_path):
     from orchestration.reproduce import _group_links
     import contextlib
