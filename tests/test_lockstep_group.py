@@ -129,7 +129,15 @@ def test_links_of_a_group_give_the_numbers_of_links_alone_in_one_frame_each_way(
         with ZenohLockstepGroup(client, service.service_id, step_timeout=5.0, frame_size=3) as group:
             links = _members(group, kinds)
             together = _together(links, 40)
-            frames = [(str(s.key_expr), len(s.payload.to_bytes())) for s in iter(seen.try_recv, None)]
+            frames = []
+
+            def all_seen() -> bool:
+                # the service's put reaches its own session's subscriber, and this one, after the
+                # client may already have the frame it carried: take what came until all did
+                frames.extend((str(s.key_expr), len(s.payload.to_bytes())) for s in iter(seen.try_recv, None))
+                return len(frames) >= 80
+
+            assert wait_until(all_seen, timeout=5), frames[-4:]
             group_session = service._sessions[group.sid]
             assert isinstance(group_session, LockstepGroup)
             assert group_session.steps == 40 and group_session.strays == 0
@@ -156,7 +164,9 @@ def test_the_default_frame_is_half_the_group(inproc):
         with ZenohLockstepGroup(client, service.service_id, step_timeout=5.0) as group:
             links = _members(group, ["hc"] * 5)
             _together(links, 4)
-            sizes = [len(s.payload.to_bytes()) for s in iter(seen.try_recv, None)]
+            sizes = []
+            assert wait_until(lambda: sizes.extend(len(s.payload.to_bytes()) for s in iter(seen.try_recv, None))
+                              or len(sizes) >= 8, timeout=5), sizes
             for link in links:
                 link.close()
     finally:
@@ -243,7 +253,7 @@ def test_an_open_into_no_group_or_in_real_time_is_refused(inproc):
     assert nowhere.request({"op": "open_group", "version": 2})["error"]["code"] == "bad_version"
 
 
-@pytest.mark.parametrize("frame_size", [0, 256, 2.0])
+@pytest.mark.parametrize("frame_size", [0, 256, 2.0, True])
 def test_a_frame_size_out_of_range_is_refused(frame_size):
     with pytest.raises(ValueError, match=r"frame_size: got .*, expected an integer in \[1, 255\]"):
         ZenohLockstepGroup(None, frame_size=frame_size)

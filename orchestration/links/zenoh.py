@@ -493,7 +493,8 @@ class ZenohLockstepGroup:
                  open_timeout: float = 5.0, prefix: str = KEY_PREFIX, frame_size: int | None = None) -> None:
         import zenoh
 
-        if frame_size is not None and not (isinstance(frame_size, int) and 1 <= frame_size <= FRAME_MAX_ENTRIES):
+        if frame_size is not None and (isinstance(frame_size, bool) or not isinstance(frame_size, int)
+                                       or not 1 <= frame_size <= FRAME_MAX_ENTRIES):
             raise ValueError(f"frame_size: got {frame_size!r}, expected an integer in [1, {FRAME_MAX_ENTRIES}]")
         self._z = zenoh
         self.frame_size = frame_size
