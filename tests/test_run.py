@@ -180,7 +180,10 @@ def test_realtime_run_is_paced_and_records_its_timing(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "realtime" and m["status"] == "ok" and m["steps"] == 2000
     timing = m["timing"]
-    assert timing["wall_s"] == pytest.approx(2.0, rel=0.2)          # paced to the wall clock
+    # paced to the wall clock: a run that is not paced takes ~0.1 s for its 2,000 steps. Not an
+    # upper bound near 2 s: on a loaded 2-core machine the run's start-up and a late tick made it
+    # 2.43 and 2.88 s in two fresh-clone CI runs; 3x catches a loop that no longer keeps time.
+    assert 2.0 * 0.95 <= timing["wall_s"] <= 3 * 2.0
     assert timing["rtt_us"] is None                                  # no round trips in real time
     for key in ("lateness_us", "cmd_age_us"):
         assert set(timing[key]) == {"p50", "p99", "max", "mean"}
