@@ -44,7 +44,7 @@ if __package__ in (None, ""):   # run as a script: make the repository importabl
 
 import zenoh
 
-from controller_service.protocol import COMMAND_SIZE, MEASUREMENT_SIZE, SEAL_OVERHEAD, session_tag
+from controller_service.protocol import SEALED_COMMAND_SIZE, SEALED_MEASUREMENT_SIZE, session_tag
 from controller_service.robot import RobotGeometry
 from controller_service.session import DEFAULT_SPIN_NS
 from controller_service.zenoh_config import make_config
@@ -128,7 +128,7 @@ def _pingpong(session, ping_key: str, pong_key: str) -> Callable[[int], None]:
     publisher = session.declare_publisher(ping_key, **_DATA_QOS)
     # The same waiting primitive as ZenohLink.step: recv() on a channel.
     subscriber = session.declare_subscriber(pong_key, zenoh.handlers.FifoChannel(256))
-    payload = bytes(MEASUREMENT_SIZE + SEAL_OVERHEAD)
+    payload = bytes(SEALED_MEASUREMENT_SIZE)
     deadline = time.monotonic() + 5.0
     while subscriber.try_recv() is None:   # wait until the echo's routes are in place
         publisher.put(payload)
@@ -151,7 +151,7 @@ def _querier_rtt_us(session, n: int) -> float:
     """Mean round trip in µs of a declared querier's ``get`` answered by the echo's queryable."""
     querier = session.declare_querier(QUERY_KEY, timeout=2.0, express=True, priority=zenoh.Priority.REAL_TIME,
                                       congestion_control=zenoh.CongestionControl.BLOCK)
-    payload = bytes(MEASUREMENT_SIZE + SEAL_OVERHEAD)
+    payload = bytes(SEALED_MEASUREMENT_SIZE)
     for repeat in (min(500, n), n):
         started = time.perf_counter_ns()
         for _ in range(repeat):
@@ -306,7 +306,7 @@ def run(quick: bool = False) -> dict:
     """
     n = 3000 if quick else 20000
     rt_seconds = 5.0 if quick else 30.0
-    sizes = [MEASUREMENT_SIZE + SEAL_OVERHEAD, COMMAND_SIZE + SEAL_OVERHEAD]   # on the wire, sealed
+    sizes = [SEALED_MEASUREMENT_SIZE, SEALED_COMMAND_SIZE]   # on the wire, sealed
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
                      "cpus": os.cpu_count(), "payload_bytes": sizes}
     with _echo_and_service() as (echo_session, session, service):

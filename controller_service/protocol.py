@@ -365,7 +365,6 @@ class SessionCipher:
         return open_
 
 
-#: What :func:`no_service_message` lists as likely causes.
 #: A measurement and a command as they travel: the 112-byte record, sealed.
 SEALED_MEASUREMENT_SIZE = MEASUREMENT_SIZE + SEAL_OVERHEAD
 SEALED_COMMAND_SIZE = COMMAND_SIZE + SEAL_OVERHEAD
@@ -415,6 +414,7 @@ def decode_frame(payload: bytes, record_size: int) -> list[tuple[int, bytes]]:
             for at in range(FRAME_HEADER_SIZE, len(payload), stride)]
 
 
+#: What :func:`no_service_message` lists as likely causes.
 NO_SERVICE_CAUSES = ("the service is not running, a wrong endpoint, or its TLS certificate or credentials "
                      "were refused")
 

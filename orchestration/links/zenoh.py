@@ -79,8 +79,8 @@ class ZenohLink(ControllerLink):
         Key prefix (``KEY_PREFIX``).
     group : ZenohLockstepGroup, optional
         Open the session into this group: :meth:`send` hands the sealed measurement to the
-        group, which puts the staged records of all its links in one frame when one of them
-        waits (:meth:`receive`), and the commands come back in one frame (docs/protocol.md
+        group, which puts the staged records of its links in frames (see its ``frame_size``),
+        and :meth:`receive` takes the command from the frames that come back (docs/protocol.md
         §5.5). Lockstep only; every link of a group is used from one thread. Same numbers as
         without a group.
 
@@ -95,7 +95,6 @@ class ZenohLink(ControllerLink):
         import zenoh  # the in-process link must not need zenoh
 
         self._group = group
-
         self._z = zenoh
         self._session = session
         self.service_keys = ServiceKeys(service_id, prefix)
@@ -332,12 +331,12 @@ class ZenohLink(ControllerLink):
         if not started:
             raise LinkError("receive() without a measurement sent")
         seq, recv, open_cmd = self._seq, self._recv, self._open_cmd
-        slot = self.slot if self._group is not None else None   # recv(self): the group's next_record
+        grouped = self._group is not None   # recv is then the group's next_record
         self._receiving = True
         try:
             while True:
                 # a link of a group: its command from the group's frames (None: woken, or not yet in)
-                payload = recv().payload.to_bytes() if slot is None else recv(self)
+                payload = recv(self) if grouped else recv().payload.to_bytes()
                 if payload is not None and len(payload) == SEALED_COMMAND_SIZE:
                     try:
                         command = decode_command(open_cmd(payload))
@@ -449,14 +448,14 @@ class ZenohLink(ControllerLink):
 
 
 class ZenohLockstepGroup:
-    """Lockstep links to one service, stepped by one thread: one frame each way per round.
+    """Lockstep links to one service, stepped by one thread: their records in frames each way.
 
     ``wmr-cosim reproduce`` steps six sessions on one thread (``master.run_lockstep_together``):
     each step, every link sends, then every link waits. As a group, the sends only stage their
-    sealed records; the first wait puts them all in one frame on the group's meas key, and the
-    service answers with one frame of commands on the group's cmd key, which the waits share
-    out (docs/protocol.md §5.5). Zenoh's cost per message, which dominates a lockstep round
-    trip, is paid once per round instead of once per link. Each record is sealed by its own
+    sealed records, which go in a frame on the group's meas key once ``frame_size`` are staged
+    or a link waits; the service answers each frame with one frame of commands on the group's
+    cmd key, which the waits share out (docs/protocol.md §5.5). Zenoh's cost per message,
+    which dominates a lockstep round trip, is paid once per frame instead of once per link. Each record is sealed by its own
     session and handled by the service as if it came on the session's own key; errors still
     come on each session's err key. The numbers are those of the same links without a group.
 
@@ -472,8 +471,8 @@ class ZenohLockstepGroup:
     frame_size : int, optional
         Put a frame as soon as this many records are staged (else when a link waits). Default:
         half the group's links, rounded up: two frames a round, so the service computes one
-        while this thread steps the plants of the other (the reproduction's runs: 13.9 s against
-        15.8 s with one frame a round and ~17 s without a group, docs/performance.md).
+        while this thread steps the plants of the other (the reproduction: 14.8–15.1 s against
+        14.8–15.6 s with one frame a round and 16.1–16.6 s with three, docs/performance.md).
     prefix : str
         Key prefix (``KEY_PREFIX``).
 
