@@ -13,12 +13,16 @@ import numpy as np
 
 from .observers import COLUMNS
 
-__all__ = ["warm_up", "run_figures", "compare_errors_figure", "l2_figure", "paths_figure", "rows_to_columns"]
+__all__ = ["keep_figures", "run_figures", "compare_errors_figure", "l2_figure", "paths_figure",
+           "rows_to_columns"]
 
 _ERRORS = (("e_x", "$e_x$ [m]"), ("e_y", "$e_y$ [m]"), ("e_theta", r"$e_\theta$ [rad]"),
            ("e_phi", r"$e_\phi$ [rad]"))
 _COMMANDS = (("v1", "$v_1$ [m/s]"), ("v2", "$v_2$ [rad/s]"))
 _COLORS = {"hc": "tab:blue", "ftc": "tab:orange", "fc": "tab:green"}
+
+#: Figures kept for the next one of their kind, by kind (:func:`keep_figures`); None: none kept.
+_kept: dict[tuple, tuple] | None = None
 
 
 def _pyplot():
@@ -30,19 +34,20 @@ def _pyplot():
     return plt
 
 
-def warm_up() -> None:
-    """Draw a throwaway figure: imports, fonts and mathtext loaded before the first real one.
+def keep_figures() -> None:
+    """Make this a drawing process: matplotlib imported now, and each figure kept for the next.
 
-    For drawing processes started ahead of the figures they will draw (a third of a second
-    of the first figure's time otherwise).
+    Creating the axes' ticks and laying out their labels is most of a figure's cost; a kept
+    figure given the next figure's lines keeps its ticks and its text layouts, and draws the
+    same pixels as a new one (tests/test_figures.py) in about half the time. For processes
+    that draw many runs' figures (the reproduction's drawing pool, which calls this as they
+    start, so that their imports run while the runs go on); off by default, since each kept
+    figure holds its memory for the life of the process.
     """
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(2, 1))
-    ax.plot([1.0, 2.0], [1.0, 10.0])
-    ax.set_yscale("log")
-    ax.set_ylabel(r"$e_\theta$ [rad]")
-    fig.canvas.draw()
-    plt.close(fig)
+    global _kept
+    _pyplot()
+    if _kept is None:
+        _kept = {}
 
 
 def rows_to_columns(rows: Sequence[tuple], columns: Sequence[str] = COLUMNS) -> dict[str, np.ndarray]:
@@ -58,7 +63,9 @@ def rows_to_columns(rows: Sequence[tuple], columns: Sequence[str] = COLUMNS) -> 
 _MARGINS_IN = {"left": 0.95, "right": 0.2, "top": 0.4, "bottom": 0.55, "between": 0.25}
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: str | Path) -> Path:
+    """Lay out ``fig`` with fixed margins and write it to ``path``; close it unless it is kept
+    (:func:`keep_figures`)."""
     width, height = fig.get_size_inches()
     m = _MARGINS_IN
     rows, cols = fig.axes[0].get_subplotspec().get_gridspec().get_geometry()
@@ -68,21 +75,49 @@ def _save(fig, path: Path) -> Path:
     # for the y labels of the next one: the left margin
     fig.subplots_adjust(left=m["left"] / width, right=1 - m["right"] / width, top=1 - m["top"] / height,
                         bottom=m["bottom"] / height, wspace=m["left"] / panel_w, hspace=m["between"] / panel_h)
+    path = Path(path)
     fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
+    if _kept is None:
+        _pyplot().close(fig)
     return path
+
+
+def _figure(kind: tuple, make, data) -> tuple:
+    """``(figure, axes, lines)`` of ``kind``: the one kept from the last figure of that kind with
+    its lines given ``data`` (their (x, y) in order) and its axes rescaled, else ``make()``'s.
+
+    A figure is kept only after :func:`keep_figures`; ``kind`` holds everything ``make`` builds
+    from the data other than the lines' points (panels, line styles, scales): what differs from
+    figure to figure besides those (titles, labels, legends) is set by the caller each time.
+    """
+    if _kept is None:
+        return make()
+    if kind not in _kept:
+        _kept[kind] = make()
+        return _kept[kind]
+    fig, axes, lines = _kept[kind]
+    for line, (x, y) in zip(lines, data, strict=True):
+        line.set_data(x, y)
+    for ax in axes:
+        ax.relim()
+        ax.autoscale_view()
+    return fig, axes, lines
 
 
 def _stacked(c: Mapping[str, np.ndarray], signals, title: str, path: Path, *, height: float) -> Path:
     """One run's signals over time, one panel each, sharing the time axis."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(len(signals), 1, figsize=(8, height), sharex=True)
-    for ax, (name, label) in zip(axes, signals):
-        ax.plot(c["time"], c[name], lw=0.8)
-        ax.set_ylabel(label)
-        ax.grid(True, alpha=0.3)
-    axes[0].set_title(title)
-    axes[-1].set_xlabel("t [s]")
+    def make():
+        fig, axes = _pyplot().subplots(len(signals), 1, figsize=(8, height), sharex=True)
+        lines = []
+        for ax, (name, label) in zip(axes, signals):
+            lines += ax.plot(c["time"], c[name], lw=0.8)
+            ax.set_ylabel(label)
+            ax.grid(True, alpha=0.3)
+        axes[-1].set_xlabel("t [s]")
+        return fig, axes, lines
+
+    fig, axes, _ = _figure(("stacked", signals, height), make, [(c["time"], c[name]) for name, _ in signals])
+    axes[0].set_title(title, y=1.0)   # y given: matplotlib need not lay out the ticks to place it
     return _save(fig, path)
 
 
@@ -103,60 +138,89 @@ def run_figures(rows: Sequence[tuple], out_dir: str | Path, *, title: str, gamma
 
 def compare_errors_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *, title: str) -> Path:
     """The paper's Fig. 3 / Fig. 4: the four errors of several controllers, overlaid."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
-    for label, c in runs.items():
-        for ax, (name, _) in zip(axes, _ERRORS):
-            ax.plot(c["time"], c[name], lw=0.8, label=label.upper(), color=_COLORS.get(label))
-    for ax, (_, ylabel) in zip(axes, _ERRORS):
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="upper right", ncol=len(runs))
-    axes[0].set_title(title)
-    axes[-1].set_xlabel("t [s]")
-    return _save(fig, Path(path))
+    def make():
+        fig, axes = _pyplot().subplots(4, 1, figsize=(8, 9), sharex=True)
+        lines = [ax.plot(c["time"], c[name], lw=0.8, label=label.upper(), color=_COLORS.get(label))[0]
+                 for label, c in runs.items() for ax, (name, _) in zip(axes, _ERRORS)]
+        for ax, (_, ylabel) in zip(axes, _ERRORS):
+            ax.set_ylabel(ylabel)
+            ax.grid(True, alpha=0.3)
+        axes[0].legend(loc="upper right", ncol=len(runs))
+        axes[-1].set_xlabel("t [s]")
+        return fig, axes, lines
+
+    fig, axes, _ = _figure(("compare", tuple(runs)), make,
+                           [(c["time"], c[name]) for c in runs.values() for name, _ in _ERRORS])
+    axes[0].set_title(title, y=1.0)
+    return _save(fig, path)
 
 
 def l2_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *, gamma: float) -> Path:
     """The paper's Fig. 5: ∫ zᵀz against γ² ∫ wᵀw, per channel."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    positive = [False] * len(axes)
-    for label, c in runs.items():
-        for ch, ax in enumerate(axes, start=1):
-            zz, ww = c[f"l2_zz{ch}"], gamma ** 2 * c[f"l2_ww{ch}"]
-            line, = ax.plot(c["time"], zz, lw=1.0, label=rf"$\int z_{ch}^T z_{ch}$ {label}")
-            ax.plot(c["time"], ww, lw=1.0, ls="--", color=line.get_color(),
-                    label=rf"$\gamma^2 \int w_{ch}^T w_{ch}$ {label}")
-            positive[ch - 1] |= bool(np.any(zz > 0) or np.any(ww > 0))   # NaN > 0 is False
-    for ch, ax in enumerate(axes, start=1):
-        if positive[ch - 1]:
-            ax.set_yscale("log")
-        else:
-            # A log axis of nothing but zeros and NaN (e.g. a real-time run whose commands all
-            # came late) makes matplotlib warn; draw it linear and say so on the figure instead.
-            ax.text(0.5, 0.5, "no positive values: linear scale", transform=ax.transAxes,
-                    ha="center", va="center", fontsize=8, color="0.4")
-        ax.set_xlabel("t [s]")
-        ax.set_title(f"L2 gain, channel {ch} (γ = {gamma:g})")
-        ax.grid(True, alpha=0.3, which="both")
+    channels = (1, 2)
+    curves = {(label, ch): (c["time"], c[f"l2_zz{ch}"], gamma ** 2 * c[f"l2_ww{ch}"])
+              for label, c in runs.items() for ch in channels}
+    positive = tuple(any(bool(np.any(zz > 0) or np.any(ww > 0))   # NaN > 0 is False
+                         for (_, of), (_, zz, ww) in curves.items() if of == ch) for ch in channels)
+
+    def make():
+        fig, axes = _pyplot().subplots(1, len(channels), figsize=(10, 4))
+        lines = []
+        for (_, ch), (t, zz, ww) in curves.items():
+            ax = axes[channels.index(ch)]
+            zz_line, = ax.plot(t, zz, lw=1.0)
+            lines += [zz_line, *ax.plot(t, ww, lw=1.0, ls="--", color=zz_line.get_color())]
+        for ax, log in zip(axes, positive):
+            if log:
+                ax.set_yscale("log")
+                # no minor ticks: a hundred of them over the decades, each made and laid out, were
+                # a third of the figure's time; the decades' grid is enough to read Fig. 5 by
+                ax.yaxis.set_minor_locator(_null_locator())
+            else:
+                # A log axis of nothing but zeros and NaN (e.g. a real-time run whose commands all
+                # came late) makes matplotlib warn; draw it linear and say so on the figure instead.
+                ax.text(0.5, 0.5, "no positive values: linear scale", transform=ax.transAxes,
+                        ha="center", va="center", fontsize=8, color="0.4")
+            ax.set_xlabel("t [s]")
+            ax.grid(True, alpha=0.3)
+        return fig, axes, lines
+
+    fig, axes, lines = _figure(("l2", len(runs), positive), make,
+                               [(t, y) for t, zz, ww in curves.values() for y in (zz, ww)])
+    for (label, ch), zz_line, ww_line in zip(curves, lines[::2], lines[1::2]):
+        zz_line.set_label(rf"$\int z_{ch}^T z_{ch}$ {label}")
+        ww_line.set_label(rf"$\gamma^2 \int w_{ch}^T w_{ch}$ {label}")
+    for ax, ch in zip(axes, channels):
+        ax.set_title(f"L2 gain, channel {ch} (γ = {gamma:g})", y=1.0)
         ax.legend(fontsize=7)
-    return _save(fig, Path(path))
+    return _save(fig, path)
 
 
 def paths_figure(runs: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, *, title: str) -> Path:
     """x–y paths of one or more runs against the reference."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 5))
     first = next(iter(runs.values()))
-    ax.plot(first["x_d"], first["y_d"], "k--", lw=1.0, label="reference")
-    for label, c in runs.items():
-        ax.plot(c["x"], c["y"], lw=0.9, label=label.upper() if label in _COLORS else label,
-                color=_COLORS.get(label))
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(title)
-    ax.axis("equal")
-    ax.grid(True, alpha=0.3)
+    colors = tuple(_COLORS.get(label) for label in runs)
+
+    def make():
+        fig, ax = _pyplot().subplots(figsize=(8, 5))
+        lines = ax.plot(first["x_d"], first["y_d"], "k--", lw=1.0, label="reference")
+        lines += [ax.plot(c["x"], c["y"], lw=0.9, color=color)[0] for c, color in zip(runs.values(), colors)]
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.axis("equal")
+        ax.grid(True, alpha=0.3)
+        return fig, [ax], lines
+
+    fig, (ax,), lines = _figure(("paths", colors), make,
+                                [(first["x_d"], first["y_d"]), *((c["x"], c["y"]) for c in runs.values())])
+    for line, label in zip(lines[1:], runs):
+        line.set_label(label.upper() if label in _COLORS else label)
+    ax.set_title(title, y=1.0)
     ax.legend()
-    return _save(fig, Path(path))
+    return _save(fig, path)
+
+
+def _null_locator():
+    from matplotlib.ticker import NullLocator
+
+    return NullLocator()

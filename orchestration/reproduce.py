@@ -10,11 +10,14 @@ reproduces any one row alone.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import csv
 import logging
 import math
 import multiprocessing
+import os
+import sys
 import threading
 from collections.abc import Callable, Mapping
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -22,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .faults import faults_active
-from .figures import compare_errors_figure, l2_figure, paths_figure, rows_to_columns, run_figures, warm_up
+from .figures import compare_errors_figure, keep_figures, l2_figure, paths_figure, rows_to_columns, run_figures
 from .links.base import LinkError
 from .master import Run, RunResult, run_lockstep_together, run_to_end
 from .progress import ProgressLine
@@ -237,14 +240,30 @@ def _reproduce(out_dir: Path, scenarios: Mapping[tuple[str, str], Scenario], lin
 def figure_pool(workers: int = 2) -> ProcessPoolExecutor:
     """Drawing processes, spawned (this process runs Zenoh's threads: no fork), started now.
 
-    Each starts by drawing a throwaway figure (:func:`figures.warm_up`): its second of imports
-    and font loading then runs while the runs go on, which leave a quarter of the CPU idle
-    waiting on each other's messages, instead of when the six runs' figures are due at once.
+    Each imports matplotlib as it starts, so that its second of imports runs while the runs
+    go on instead of when the six runs' figures are due at once, and draws each figure into
+    the one it drew last of that kind (:func:`figures.keep_figures`), in half the time.
     """
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_drawing_process)
     for _ in range(workers):   # a process is spawned per submitted job while none is idle
-        pool.submit(warm_up)
+        pool.submit(os.getpid)
     return pool
+
+
+def _drawing_process() -> None:
+    """How a drawing process starts: matplotlib imported, figures kept, no teardown at exit."""
+    keep_figures()
+    # Tearing down matplotlib's objects as the interpreter exits took 0.2-0.25 s at the end of
+    # every reproduction (pool.shutdown waits for it); what a drawing process writes is closed
+    # when its job returns, and its pool is shut down only after every job returned.
+    atexit.register(_exit_now)
+
+
+def _exit_now() -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _paper_figures(results: Mapping[tuple[str, str], RunResult], fig_dir: Path, gamma: float,

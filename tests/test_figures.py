@@ -46,9 +46,9 @@ def y_scales(monkeypatch):
     scales: dict[str, list[str]] = {}
     save = figures._save
 
-    def recording_save(fig, path):
+    def recording_save(fig, path, **kwargs):
         scales[path.name] = [ax.get_yscale() for ax in fig.axes]
-        return save(fig, path)
+        return save(fig, path, **kwargs)
 
     monkeypatch.setattr(figures, "_save", recording_save)
     return scales
@@ -70,12 +70,103 @@ def test_a_panel_with_nothing_positive_says_why_it_is_linear(tmp_path, monkeypat
     texts: list[str] = []
     save = figures._save
 
-    def recording_save(fig, path):
+    def recording_save(fig, path, **kwargs):
         texts.extend(t.get_text() for ax in fig.axes for t in ax.texts)
-        return save(fig, path)
+        return save(fig, path, **kwargs)
 
     monkeypatch.setattr(figures, "_save", recording_save)
     columns = figures.rows_to_columns(_rows(lambda k: 0.0))
     columns["l2_zz1"] = np.linspace(0.0, 1.0, len(columns["time"]))   # channel 1 positive, channel 2 not
     figures.l2_figure({"hc": columns}, tmp_path / "l2.png", gamma=5.0)
     assert texts == ["no positive values: linear scale"]
+
+
+def _made_up_run(seed: int, n: int = 2001) -> list[tuple]:
+    """Rows of a made-up run whose signals have their own scale (so their ticks differ)."""
+    rng = np.random.default_rng(seed)
+    data = {name: np.cumsum(rng.normal(size=n)) * 10.0 ** rng.integers(-4, 2) for name in COLUMNS}
+    data["time"] = np.arange(n) * (1e-2 * (1 + seed % 3))
+    return [tuple(row) for row in np.column_stack([data[name] for name in COLUMNS])]
+
+
+def _pixels(path) -> np.ndarray:
+    import matplotlib.image
+
+    return matplotlib.image.imread(path)
+
+
+@pytest.fixture
+def kept_figures(monkeypatch):
+    """Figures kept as in a drawing process of the reproduction, for this test only."""
+    monkeypatch.setattr(figures, "_kept", None)
+    figures.keep_figures()
+    yield
+    for fig, _, _ in figures._kept.values():
+        figures._pyplot().close(fig)
+
+
+def _paper_figures(out_dir, runs: dict) -> list:
+    """The reproduction's figures of one case (Fig. 3, the paths, Fig. 5) into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    columns = {label: figures.rows_to_columns(rows) for label, rows in runs.items()}
+    return [figures.compare_errors_figure(columns, out_dir / "fig3.png", title="Fig. 3"),
+            figures.paths_figure(columns, out_dir / "paths.png", title="x–y paths"),
+            figures.l2_figure({"C1": columns["hc"], "C2": columns["ftc"]}, out_dir / "fig5.png", gamma=5.0)]
+
+
+def _all_figures(out_dir, seed: int, title: str) -> list:
+    runs = {label: _made_up_run(seed + i) for i, label in enumerate(("hc", "ftc", "fc"))}
+    runs["hc"][5] = tuple(math.nan for _ in COLUMNS)   # a hole in every line
+    for rows in runs.values():   # L2 integrals grow from zero, as a run's do
+        for k, row in enumerate(rows):
+            rows[k] = tuple(abs(v) * k if name.startswith("l2_") else v for name, v in zip(COLUMNS, row))
+    return (figures.run_figures(runs["hc"], out_dir / "run", title=title, gamma=5.0)
+            + _paper_figures(out_dir / "paper", runs))
+
+
+def test_a_kept_figure_draws_the_pixels_of_a_new_one(tmp_path, kept_figures):
+    """Every figure drawn into the kept figure of another run equals the one drawn anew."""
+    first = _all_figures(tmp_path / "first", 1, "HC C1")
+    kept = _all_figures(tmp_path / "kept", 10, "HC C2")
+    kinds = set(figures._kept)
+    saved, figures._kept = figures._kept, None
+    try:
+        new = _all_figures(tmp_path / "new", 10, "HC C2")
+    finally:
+        figures._kept = saved
+    # each drawn into the one the first made: run errors, commands, path, L2; Fig. 3, paths, Fig. 5
+    assert len(kinds) == 7 and len(kept) == 7
+    assert [p.name for p in kept] == [p.name for p in new]
+    for a, b, c in zip(kept, new, first):
+        assert np.array_equal(_pixels(a), _pixels(b)), a.name
+        assert not np.array_equal(_pixels(a), _pixels(c)), a.name   # the data did change
+
+
+def test_figures_are_closed_unless_kept(tmp_path, monkeypatch):
+    plt = figures._pyplot()
+    monkeypatch.setattr(figures, "_kept", None)
+    before = len(plt.get_fignums())
+    figures.run_figures(_made_up_run(3), tmp_path, title="HC C1", gamma=5.0)
+    assert len(plt.get_fignums()) == before
+    figures.keep_figures()
+    figures.run_figures(_made_up_run(3), tmp_path, title="HC C1", gamma=5.0)
+    figures.run_figures(_made_up_run(4), tmp_path, title="HC C2", gamma=5.0)
+    assert len(plt.get_fignums()) == before + 4   # errors, commands, path, L2
+    for fig, _, _ in figures._kept.values():
+        plt.close(fig)
+
+
+def test_the_drawing_pool_writes_the_figures_drawn_here(tmp_path, monkeypatch):
+    """The reproduction's drawing processes keep figures and skip the interpreter's teardown at
+    exit: what they drew is whole on disk once the pool is shut down, and the same pixels."""
+    from orchestration.reproduce import figure_pool
+
+    runs = [_made_up_run(seed) for seed in (5, 6, 7)]
+    with figure_pool(workers=1) as pool:   # one process: the second and third reuse the first
+        futures = [pool.submit(figures.run_figures, rows, tmp_path / "pool" / str(i), title=f"run {i}", gamma=5.0)
+                   for i, rows in enumerate(runs)]
+    monkeypatch.setattr(figures, "_kept", None)
+    for i, (future, rows) in enumerate(zip(futures, runs)):
+        here = figures.run_figures(rows, tmp_path / "here" / str(i), title=f"run {i}", gamma=5.0)
+        for a, b in zip(future.result(), here, strict=True):
+            assert np.array_equal(_pixels(a), _pixels(b)), a
