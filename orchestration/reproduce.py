@@ -345,7 +345,11 @@ def claims(results: Mapping[tuple[str, str], RunResult], gamma: float) -> list[t
         return min(values, key=values.get), values
 
     def degradation(kind):
-        ratios = [iae(kind, "c2", c) / iae(kind, "c1", c) for c in ("y", "theta", "phi")]
+        # NaN where a sum is 0 or not finite (a run that failed at its first step sums nothing):
+        # the claim then does not hold and its numbers say n/a
+        ratios = [_ratio(iae(kind, "c2", c), iae(kind, "c1", c)) for c in ("y", "theta", "phi")]
+        if not all(r > 0 and math.isfinite(r) for r in ratios):
+            return math.nan, ratios
         return math.exp(sum(math.log(r) for r in ratios) / 3), ratios
 
     out = []
@@ -357,10 +361,10 @@ def claims(results: Mapping[tuple[str, str], RunResult], gamma: float) -> list[t
     for kind in ("ftc", "fc"):
         g, ratios = degradation(kind)
         out.append((f"C2: {kind.upper()} degrades strongly (C2/C1 IAE of e_y, e_theta, e_phi ≥ {STRONG_DEGRADATION:g}×)",
-                    g >= STRONG_DEGRADATION, f"geometric mean {g:.3g}× (" + ", ".join(f"{r:.3g}×" for r in ratios) + ")"))
+                    g >= STRONG_DEGRADATION, f"geometric mean {_sig(g, 3)}× (" + ", ".join(f"{_sig(r, 3)}×" for r in ratios) + ")"))
     g, ratios = degradation("hc")
     out.append((f"C2: HC stays close to C1 (C2/C1 IAE of e_y, e_theta, e_phi ≤ {STAYS_CLOSE:g}×)",
-                g <= STAYS_CLOSE, f"geometric mean {g:.3g}× (" + ", ".join(f"{r:.3g}×" for r in ratios) + ")"))
+                g <= STAYS_CLOSE, f"geometric mean {_sig(g, 3)}× (" + ", ".join(f"{_sig(r, 3)}×" for r in ratios) + ")"))
     best, values = lowest("c2", "x")
     out.append(("C2: FTC still has the lowest IAE of e_x", best == "ftc", _values(values)))
     for c in ("y", "theta", "phi"):
@@ -375,14 +379,22 @@ def claims(results: Mapping[tuple[str, str], RunResult], gamma: float) -> list[t
         for ch in ("channel1", "channel2"):
             entry = l2[ch]
             out.append((f"{case.upper()}: HC's ∫zᵀz ≤ γ²∫wᵀw on {ch} (γ = {gamma:g}, Fig. 5)", bool(entry["holds"]),
-                        f"∫zᵀz = {_g4(entry['int_zz'])}, γ²∫wᵀw = {_g4(entry['gamma_sq_int_ww'])}, "
-                        f"ratio ∫zᵀz/∫wᵀw = {_g4(entry['ratio'])} (γ² = {gamma * gamma:g})"))
+                        f"∫zᵀz = {_sig(entry['int_zz'], 4)}, γ²∫wᵀw = {_sig(entry['gamma_sq_int_ww'], 4)}, "
+                        f"ratio ∫zᵀz/∫wᵀw = {_sig(entry['ratio'], 4)} (γ² = {gamma * gamma:g})"))
     return out
 
 
-def _g4(value: float | None) -> str:
-    """Four significant digits; "n/a" where there is no number (a ratio over ∫wᵀw = 0)."""
-    return "n/a" if value is None else f"{value:.4g}"
+def _ratio(numerator: float, denominator: float) -> float:
+    """numerator / denominator, NaN where the denominator is 0 or either is not finite."""
+    if denominator == 0 or not (math.isfinite(numerator) and math.isfinite(denominator)):
+        return math.nan
+    return numerator / denominator
+
+
+def _sig(value: float | None, digits: int) -> str:
+    """``digits`` significant digits; "n/a" where there is no number (a ratio over ∫wᵀw = 0, a
+    C2/C1 ratio over a sum of 0)."""
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}g}"
 
 
 def _values(values: Mapping[str, float]) -> str:
@@ -393,11 +405,15 @@ def claims_markdown(results: Mapping[tuple[str, str], RunResult], gamma: float) 
     items = claims(results, gamma)
     held = sum(1 for _, ok, _ in items if ok)
     lines = ["# The paper's claims, checked against this reproduction", "",
-             f"{held} of {len(items)} hold. Numbers are sample sums (paper units), smallest first.", "",
-             "| claim | verdict | numbers |", "|---|---|---|"]
+             f"{held} of {len(items)} hold. Numbers are sample sums (paper units), smallest first.", ""]
+    failed = [f"{kind}_{case} ({r.status}, {r.metrics['steps']} steps)"
+              for (kind, case), r in results.items() if r.status != "ok"]
+    if failed:
+        # before the table: a verdict on a run that stopped early says nothing about its controller
+        lines += [f"**{len(failed)} of {len(results)} runs did not end ok:** " + ", ".join(failed)
+                  + ". Their sums cover only the steps they ran; the verdicts on them are not the paper's "
+                    "claims checked.", ""]
+    lines += ["| claim | verdict | numbers |", "|---|---|---|"]
     for text, ok, numbers in items:
         lines.append(f"| {text} | {'holds' if ok else 'does not hold'} | {numbers} |")
-    statuses = {f"{k}_{c}": r.status for (k, c), r in results.items() if r.status != "ok"}
-    if statuses:
-        lines += ["", "Runs that did not end ok: " + ", ".join(f"{n} ({s})" for n, s in statuses.items())]
     return "\n".join(lines) + "\n"

@@ -171,6 +171,25 @@ def test_reproduce_on_shortened_runs_writes_table_claims_and_figures(tmp_path):
     assert "reproduce" in proc.stderr          # the progress display
 
 
+def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says_why(tmp_path):
+    # a step timeout no round trip meets: every run ends controller_timeout at its first step,
+    # with sums of nothing (C2/C1 ratios 0/0, seen when a profiler paused the processes)
+    out = tmp_path / "rep"
+    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "reproduce", "--out", str(out),
+                           "--step-timeout", "1e-6", "--set", "simulation.duration=0.05", "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0, proc.stdout
+    assert "Traceback" not in proc.stderr, proc.stderr
+    table = (out / "table1.md").read_text()
+    for run in ("HC C1", "HC C2", "FTC C1", "FTC C2", "FC C1", "FC C2"):
+        assert f"| {run} | controller_timeout |" in table
+    claims = (out / "claims.md").read_text()
+    assert "**6 of 6 runs did not end ok:** hc_c1 (controller_timeout, 0 steps)" in claims
+    assert claims.index("did not end ok") < claims.index("| claim | verdict |")
+    assert "| C2: HC stays close to C1 (C2/C1 IAE of e_y, e_theta, e_phi ≤ 2×) | does not hold | " \
+           "geometric mean n/a× (n/a×, n/a×, n/a×) |" in claims
+
+
 def test_realtime_run_is_paced_and_records_its_timing(tmp_path):
     out = tmp_path / "rt"
     # a generous watchdog: this test checks the pacing and the records, not the machine's jitter
