@@ -175,16 +175,20 @@ def reproduce_messaging_floor_s(duration: float, *, group: bool = True) -> float
     lockstep group unless ``group`` is false), for as many steps as the runs have, with one
     fixed measurement per session instead of a plant, reference, noise and recorder: the wall
     time a reproduction would take if the orchestrator's own work cost nothing. Service
-    start-up and figures are not in it.
+    start-up and figures are not in it. The transport is the one ``reproduce``'s embedded
+    service gets (``connection.embedded_low_latency``).
     """
     from controller_service.zenoh_config import make_config
     from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
+    from orchestration.links.connection import ControllerOptions, embedded_low_latency
     from orchestration.links.zenoh import ZenohLockstepGroup
     from orchestration.reproduce import paper_scenarios
 
     scenarios = paper_scenarios({"simulation.duration": duration})
-    with EmbeddedService() as service, \
-            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session, \
+    low_latency = embedded_low_latency(ControllerOptions(link="zenoh"), lockstep=True)
+    with EmbeddedService(extra_args=["--low-latency"] if low_latency else ()) as service, \
+            open_zenoh_session(make_config(mode="peer", connect=[service.endpoint],
+                                           low_latency=low_latency)) as session, \
             contextlib.ExitStack() as stack:
         if group:
             lockstep_group = stack.enter_context(ZenohLockstepGroup(session, service.service_id))

@@ -61,9 +61,10 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--control-timeout", type=float, default=DEFAULT_CONTROL_TIMEOUT, metavar="S",
                        help=f"seconds to wait for the service's control-plane answer "
                             f"(default: {DEFAULT_CONTROL_TIMEOUT:g})")
-    group.add_argument("--zenoh-low-latency", action="store_true",
+    group.add_argument("--zenoh-low-latency", action=argparse.BooleanOptionalAction, default=None,
                        help="Zenoh's low-latency transport (the embedded service gets it too; a service "
-                            "reached with --connect must run with --low-latency)")
+                            "reached with --connect must run with --low-latency). Default: on for an "
+                            "embedded service of lockstep runs without --zenoh-config, else off")
     group.add_argument("--step-timeout", type=float, default=None, metavar="S",
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
 

@@ -105,9 +105,28 @@ def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(embe
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", mode="realtime",
                            overrides={"simulation.duration": 0.2, "realtime.watchdog": 0.5, "realtime.cpu": [0]})
     assert result.status == "ok" and started[-1].extra_args == ("--cpu", "0")
+    assert result.metrics["service"]["low_latency"] is False   # real time: the ordinary transport
     wmr_cosim.run(ROOT / "examples" / "laws" / "lookahead.toml", link="zenoh", overrides={"simulation.duration": 0.1})
     kind = wmr_cosim.load_scenario(ROOT / "examples" / "laws" / "lookahead.toml").controller_kind
-    assert started[-1].extra_args[:2] == ("--allow-law", kind)
+    assert started[-1].extra_args[:3] == ("--low-latency", "--allow-law", kind)   # lockstep
+
+
+@pytest.mark.parametrize("options, expected", [
+    ({}, True),                      # lockstep on a private loopback pair: the low-latency transport
+    ({"low_latency": False}, False),
+    ({"low_latency": True}, True),
+    ({"zenoh_config": "file"}, False),   # the user's settings (TLS, QoS) are left as they are
+])
+def test_a_lockstep_embedded_service_is_on_the_low_latency_transport_unless_told_or_configured(
+        embedded_started, tmp_path, options, expected):
+    if options.get("zenoh_config") == "file":
+        config = tmp_path / "local.json5"
+        config.write_text('{ mode: "peer" }')
+        options = {"zenoh_config": config}
+    result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", overrides={"simulation.duration": 0.05},
+                           **options)
+    assert result.status == "ok" and result.metrics["service"]["low_latency"] is expected
+    assert ("--low-latency" in embedded_started[-1].extra_args) is expected
 
 
 def test_a_realtime_run_has_its_timing_columns():

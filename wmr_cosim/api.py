@@ -122,7 +122,7 @@ def as_scenario(scenario: ScenarioLike, overrides: Mapping[str, Any] | None = No
 
 
 def _controller_options(link: str | None, connect: Sequence[str], service_id: str | None,
-                        zenoh_config: str | os.PathLike | None, zenoh_mode: str | None, low_latency: bool,
+                        zenoh_config: str | os.PathLike | None, zenoh_mode: str | None, low_latency: bool | None,
                         control_timeout: float, embedded_args: Sequence[str] = (), ros2_namespace: str = "/",
                         ros2_domain: int = 0) -> ControllerOptions:
     if isinstance(connect, str):   # one endpoint given as a string, not a list of characters
@@ -153,7 +153,7 @@ def _embedded_service_arguments(scenario: Scenario) -> list[str]:
 def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
         link: str | None = None, mode: str | None = None, seed: int | None = None, connect: Sequence[str] = (),
         service_id: str | None = None, zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
-        low_latency: bool = False, figures: bool = True, step_timeout: float | None = None,
+        low_latency: bool | None = None, figures: bool = True, step_timeout: float | None = None,
         control_timeout: float = DEFAULT_CONTROL_TIMEOUT, keep_series: bool = True, record: str | None = None,
         ros2_namespace: str = "/", ros2_domain: int = 0, progress: Callable[[int], None] | None = None,
         log: Callable[[str], None] | None = None) -> RunResult:
@@ -188,8 +188,10 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         Zenoh JSON5 configuration of this side (TLS, authentication, endpoints).
     zenoh_mode : {"peer", "client"} or None, default None
         Session mode; None keeps the configuration's (``peer``).
-    low_latency : bool, default False
-        Zenoh's low-latency transport (a deployed service must use it too).
+    low_latency : bool or None, default None
+        Zenoh's low-latency transport (a deployed service must use it too). None: on for an
+        embedded service of a lockstep run without ``zenoh_config``, else off
+        (``ControllerOptions``); the ``service`` block of metrics.json says which.
     figures : bool, default True
         Draw the figures into ``out/figures`` (only with ``out``).
     step_timeout : float or None, default None
@@ -245,7 +247,7 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
                                   _embedded_service_arguments(scenario), ros2_namespace, ros2_domain)
     if step_timeout is None:
         step_timeout = scenario.data["link"]["step_timeout"]
-    with open_controller(options, step_timeout=step_timeout) as controller:
+    with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep") as controller:
         if log is not None:
             log(controller.describe())
         raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
@@ -270,7 +272,7 @@ def _result(raw, scenario: Scenario) -> RunResult:
 def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mapping[str, Any] | None = None,
               link: str | None = None, connect: Sequence[str] = (), service_id: str | None = None,
               zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
-              low_latency: bool = False, step_timeout: float | None = None,
+              low_latency: bool | None = None, step_timeout: float | None = None,
               control_timeout: float = DEFAULT_CONTROL_TIMEOUT, progress: bool = False,
               log: Callable[[str], None] | None = None, keep_series: bool = True) -> dict[tuple[str, str], RunResult]:
     """Reproduce the paper: HC, FTC and FC in cases C1 and C2, Table I, the claims, Figs. 3–5.
@@ -317,7 +319,8 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
         scenarios = paper.paper_scenarios(overrides)   # all six validated before anything starts
         if step_timeout is None:
             step_timeout = scenarios[("hc", "c1")].data["link"]["step_timeout"]
-        with open_controller(options, step_timeout=step_timeout) as controller:
+        lockstep = all(s.mode == "lockstep" for s in scenarios.values())
+        with open_controller(options, step_timeout=step_timeout, lockstep=lockstep) as controller:
             if log is not None:
                 log(controller.describe())
             raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,

@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     import zenoh
 
 __all__ = ["LINKS", "ROS2_DEFAULT_ROUTER", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService",
-           "ControllerOptions", "Controller", "open_controller", "describe_service"]
+           "ControllerOptions", "Controller", "open_controller", "describe_service", "embedded_low_latency"]
 
 #: The controller links a run can use.
 LINKS = ("inproc", "zenoh", "ros2")
@@ -107,9 +107,13 @@ class ControllerOptions:
         A Zenoh JSON5 configuration (TLS, authentication, endpoints) for this side's session.
     zenoh_mode : {"peer", "client"} or None, default None
         Session mode; None keeps the configuration file's (Zenoh's default: ``peer``).
-    low_latency : bool, default False
+    low_latency : bool or None, default None
         Zenoh's low-latency transport (the embedded service gets it too; a deployed one must
-        run ``wmr-controller --low-latency``).
+        run ``wmr-controller --low-latency``). None: on for an embedded service of lockstep
+        runs when no ``zenoh_config`` is given (a private loopback pair of this command, whose
+        messages are all small and share the link with nothing: QoS priorities and
+        fragmentation, which the low-latency transport lacks, buy it nothing), off otherwise
+        (:func:`embedded_low_latency`).
     control_timeout : float, default DEFAULT_CONTROL_TIMEOUT
         Seconds to wait for the service's control-plane answers.
     ros2_namespace : str, default "/"
@@ -123,7 +127,7 @@ class ControllerOptions:
     service_id: str | None = None
     zenoh_config: str | Path | None = None
     zenoh_mode: str | None = None
-    low_latency: bool = False
+    low_latency: bool | None = None
     control_timeout: float = DEFAULT_CONTROL_TIMEOUT
     ros2_namespace: str = "/"
     ros2_domain: int = 0
@@ -178,6 +182,20 @@ def describe_service(service: dict | None) -> str:
     extra = f"; config {service['config_file']}" if service.get("config_file") else ""
     kind = "embedded" if service["embedded"] else "deployed"
     return f"controller: {kind} service {service['id']!r} answered on {where} ({service['mode']}{extra})"
+
+
+def embedded_low_latency(options: ControllerOptions, *, lockstep: bool) -> bool:
+    """Whether an embedded service and this side use Zenoh's low-latency transport.
+
+    As asked; else on for lockstep runs unless a Zenoh configuration file is given (its
+    settings, e.g. TLS or QoS, are the user's). Lockstep is bound by round trips, and the six
+    sessions of ``wmr-cosim reproduce`` ran 7–10 % faster on it; real-time runs keep the
+    ordinary transport, on which their targets were measured (docs/performance.md, "sixth
+    round").
+    """
+    if options.low_latency is not None:
+        return bool(options.low_latency)
+    return lockstep and options.zenoh_config is None
 
 
 def _plan(options: ControllerOptions) -> tuple[str, bool]:
@@ -329,7 +347,7 @@ def _ros2_controller(options: ControllerOptions) -> Iterator[Controller]:
 
 
 @contextlib.contextmanager
-def open_controller(options: ControllerOptions, *, step_timeout: float) -> Iterator[Controller]:
+def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep: bool = False) -> Iterator[Controller]:
     """Reach the controller the options name, for the duration of a command.
 
     Owns the embedded service (if one is started) and the Zenoh session; both are closed on
@@ -341,6 +359,9 @@ def open_controller(options: ControllerOptions, *, step_timeout: float) -> Itera
         Which controller (see the class for the rule).
     step_timeout : float
         Seconds a lockstep step waits for its command.
+    lockstep : bool, default False
+        Whether every run of the command is lockstep (the embedded service's transport then
+        defaults to low-latency, :func:`embedded_low_latency`).
 
     Raises
     ------
@@ -367,15 +388,17 @@ def open_controller(options: ControllerOptions, *, step_timeout: float) -> Itera
             probe = _make_config(mode=options.zenoh_mode, connect=options.connect, config_file=options.zenoh_config,
                                  scouting=True)
             # nothing names an endpoint: scouting is the only way to find the named service
+            low_latency = bool(options.low_latency)
             conf = _make_config(mode=options.zenoh_mode, connect=options.connect, config_file=options.zenoh_config,
-                                low_latency=options.low_latency, scouting=not configured_endpoints(probe))
+                                low_latency=low_latency, scouting=not configured_endpoints(probe))
         else:
-            extra = ("--low-latency",) if options.low_latency else ()
+            low_latency = embedded_low_latency(options, lockstep=lockstep)
+            extra = ("--low-latency",) if low_latency else ()
             service = stack.enter_context(EmbeddedService(extra_args=(*extra, *options.embedded_args)))
             service_id = service.service_id
             mode = options.zenoh_mode or (None if options.zenoh_config is not None else "peer")
             conf = _make_config(mode=mode, connect=[service.endpoint], config_file=options.zenoh_config,
-                                low_latency=options.low_latency)
+                                low_latency=low_latency)
             kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
         endpoints = configured_endpoints(conf)
         session, health = _open_and_ask(conf, service_id, endpoints, timeout)
@@ -385,6 +408,7 @@ def open_controller(options: ControllerOptions, *, step_timeout: float) -> Itera
             "embedded": not deployed,
             "endpoints": endpoints,
             "mode": configured_mode(conf),
+            "low_latency": low_latency,
             "config_file": str(options.zenoh_config) if options.zenoh_config is not None else None,
             "uptime_s": health.get("uptime_s") if health.get("ok") else None,
         }
