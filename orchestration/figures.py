@@ -14,7 +14,7 @@ import numpy as np
 from .observers import COLUMNS
 
 __all__ = ["keep_figures", "run_figures", "compare_errors_figure", "l2_figure", "paths_figure",
-           "rows_to_columns"]
+           "rows_to_columns", "write_png"]
 
 _ERRORS = (("e_x", "$e_x$ [m]"), ("e_y", "$e_y$ [m]"), ("e_theta", r"$e_\theta$ [rad]"),
            ("e_phi", r"$e_\phi$ [rad]"))
@@ -75,10 +75,31 @@ def _save(fig, path: str | Path) -> Path:
     # for the y labels of the next one: the left margin
     fig.subplots_adjust(left=m["left"] / width, right=1 - m["right"] / width, top=1 - m["top"] / height,
                         bottom=m["bottom"] / height, wspace=m["left"] / panel_w, hspace=m["between"] / panel_h)
-    path = Path(path)
-    fig.savefig(path, dpi=110)
+    path = write_png(fig, path, dpi=110)
     if _kept is None:
         _pyplot().close(fig)
+    return path
+
+
+def write_png(fig, path: str | Path, *, dpi: float) -> Path:
+    """Draw ``fig`` at ``dpi`` and write it to ``path`` as an RGB PNG; returns the path.
+
+    The pixels of ``fig.savefig(path, dpi=dpi)`` without its alpha channel, which is opaque
+    everywhere on these figures' white face (tests/test_figures.py), at zlib level 3 instead of
+    6: about the same file size (+1 %), and 35 instead of 58 ms of encoding for an 880 × 880
+    figure, of ~200 ms for a kept one (docs/performance.md, "sixth round").
+    """
+    import matplotlib
+    from PIL import Image, PngImagePlugin
+
+    path = Path(path)
+    fig.set_dpi(dpi)
+    fig.canvas.draw()
+    # convert() drops the alpha in 2 ms; a strided [..., :3] view cost 11 ms to hand to PIL
+    rgb = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+    rgb.save(path, format="png", compress_level=3, pnginfo=info, dpi=(dpi, dpi))
     return path
 
 

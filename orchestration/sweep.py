@@ -753,8 +753,10 @@ def _tick(value: Any) -> str:
 
 
 def _save(fig, path: Path, plt) -> Path:
+    from .figures import write_png
+
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    write_png(fig, path, dpi=90)
     plt.close(fig)
     return path
 

@@ -170,3 +170,27 @@ def test_the_drawing_pool_writes_the_figures_drawn_here(tmp_path, monkeypatch):
         here = figures.run_figures(rows, tmp_path / "here" / str(i), title=f"run {i}", gamma=5.0)
         for a, b in zip(future.result(), here, strict=True):
             assert np.array_equal(_pixels(a), _pixels(b)), a
+
+
+def test_write_png_writes_the_pixels_savefig_writes_without_their_opaque_alpha(tmp_path, kept_figures, monkeypatch):
+    """Every kind of figure, written as RGB: savefig's RGBA pixels with an alpha of 1 everywhere,
+    so dropping it loses nothing. (Kept figures stay open, to be saved again here.)"""
+    from PIL import Image
+
+    written = []
+    write_png = figures.write_png
+
+    def recording_write_png(fig, path, **kwargs):
+        written.append((fig, write_png(fig, path, **kwargs)))
+        return written[-1][1]
+
+    monkeypatch.setattr(figures, "write_png", recording_write_png)
+    _all_figures(tmp_path / "rgb", 2, "HC C1")
+    assert len(written) == 7 and len({id(fig) for fig, _ in written}) == 7
+    for fig, path in written:
+        fig.savefig(tmp_path / "savefig.png", dpi=110)
+        rgba = _pixels(tmp_path / "savefig.png")
+        with Image.open(path) as image:
+            assert image.mode == "RGB" and image.info["dpi"] == pytest.approx((110, 110), abs=0.01), path.name   # pixels per metre
+        assert rgba.shape[2] == 4 and np.all(rgba[..., 3] == 1.0), path.name
+        assert np.array_equal(_pixels(path), rgba[..., :3]), path.name
