@@ -99,7 +99,7 @@ def test_a_deployed_service_reached_through_a_config_file_runs_and_metrics_name_
     block = metrics["service"]
     assert {k: v for k, v in block.items() if k != "uptime_s"} == {
         "id": service.service_id, "embedded": False, "endpoints": [service.endpoint], "mode": mode,
-        "config_file": str(config)}
+        "low_latency": False, "config_file": str(config)}   # a deployed service: the ordinary transport
     assert block["uptime_s"] > 0                       # the service's own answer to `health`
     assert stdout[0] == (f"controller: deployed service {service.service_id!r} answered on {service.endpoint} "
                          f"({mode}; config {config})")
