@@ -121,7 +121,11 @@ def test_with_nothing_naming_a_service_the_embedded_one_runs_and_says_so(tmp_pat
     assert block["id"] == embedded.service_id and block["embedded"] is True
     assert block["endpoints"] == [embedded.endpoint] and embedded.endpoint.startswith("tcp/127.0.0.1:")
     assert block["config_file"] == (argv[1] if argv else None)
-    assert stdout[0].startswith(f"controller: embedded service {embedded.service_id!r} answered on {embedded.endpoint}")
+    # lockstep on the low-latency transport unless a config file is given (docs/protocol.md §9)
+    assert block["low_latency"] is (config_text is None)
+    transport = ", low-latency" if config_text is None else f"; config {argv[1]}"
+    assert stdout[0] == (f"controller: embedded service {embedded.service_id!r} answered on {embedded.endpoint} "
+                         f"(peer{transport})")
     assert stdout[-1] == str(out)
 
 

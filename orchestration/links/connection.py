@@ -179,7 +179,8 @@ def describe_service(service: dict | None) -> str:
     if service is None:
         return "controller: in process (no service)"
     where = ", ".join(service["endpoints"]) or "scouting"
-    extra = f"; config {service['config_file']}" if service.get("config_file") else ""
+    extra = ", low-latency" if service.get("low_latency") else ""
+    extra += f"; config {service['config_file']}" if service.get("config_file") else ""
     kind = "embedded" if service["embedded"] else "deployed"
     return f"controller: {kind} service {service['id']!r} answered on {where} ({service['mode']}{extra})"
 
@@ -387,8 +388,8 @@ def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep
             service_id = options.service_id or "default"
             probe = _make_config(mode=options.zenoh_mode, connect=options.connect, config_file=options.zenoh_config,
                                  scouting=True)
-            # nothing names an endpoint: scouting is the only way to find the named service
             low_latency = bool(options.low_latency)
+            # nothing names an endpoint: scouting is the only way to find the named service
             conf = _make_config(mode=options.zenoh_mode, connect=options.connect, config_file=options.zenoh_config,
                                 low_latency=low_latency, scouting=not configured_endpoints(probe))
         else:
