@@ -102,13 +102,17 @@ def cyclictest(priority: int, period_us: int, seconds: float) -> dict | None:
 
 
 def pacing_floor_at(priority: int, seconds: float, period: float = 1e-3) -> dict:
-    """The bare Python pacing loop (``bench_zenoh.pacing_floor``) with this thread at ``priority``."""
+    """The bare Python pacing loop (``bench_zenoh.pacing_floor``) with this thread at ``priority``,
+    spinning as long before each deadline as the master's loop does at that policy."""
     from benchmarks.bench_zenoh import pacing_floor
     from controller_service.realtime import RealtimePrivileges, RealtimeSettings
+    from orchestration.master import spin_margin_ns
 
     with RealtimePrivileges(RealtimeSettings(priority=priority)) as privileges:
-        floor = pacing_floor(seconds, period)
-        floor["policy"] = privileges.report()["policy"]
+        policy = privileges.report()["policy"]
+        spin_ns = spin_margin_ns(round(period * 1e9), fifo=policy == "SCHED_FIFO")
+        floor = pacing_floor(seconds, period, spin_ns=spin_ns)
+        floor["policy"], floor["spin_us"] = policy, spin_ns / 1000
     return floor
 
 

@@ -214,6 +214,22 @@ def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000) -> int:
     return now
 
 
+def spin_margin_ns(period_ns: int, *, fifo: bool) -> int:
+    """How long before each deadline the real-time loop stops sleeping and spins.
+
+    Under SCHED_FIFO a fifth of the period, at most 200 µs: a loop that spins through the whole
+    period (200 µs at 5 kHz) would starve its own message threads, which share its priority.
+    At normal priority four fifths: the loop keeps its vCPU from halting, and on the VMs this
+    bench runs on a wake-up from a halt was the floor (cyclictest p99 158–1,802 µs idle
+    against 27–49 µs with the vCPUs kept busy; misses of an idle ``paper_c1`` 3–26 → 0–3 in
+    10,000, docs/performance.md "sixth round"). The normal scheduler still preempts the spin
+    for any other thread, and the sleep in each period leaves the GIL free.
+    """
+    if fifo:
+        return min(200_000, period_ns // 5)
+    return period_ns * 4 // 5
+
+
 def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, recorder: Recorder,
                    progress: Callable[[int], None] | None = None):
     """Lockstep as a generator: yields each step's measurement ``(k, q̂, r)`` to the caller, is
@@ -259,7 +275,7 @@ def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
 
 
 def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder, *,
-                  watchdog_s: float, on_stale: str, startup_grace_s: float,
+                  watchdog_s: float, on_stale: str, startup_grace_s: float, spin_ns: int | None = None,
                   progress: Callable[[int], None] | None = None) -> None:
     """Real time: the plant paced to the wall clock on absolute deadlines t0 + k·h.
 
@@ -267,7 +283,8 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     A command older than ``watchdog_s`` is stale: with ``on_stale == "stop"`` the plant gets
     v = 0 (safe stop) and the run ends with status ``controller_stale``; with ``"hold"`` the
     last command is held and the step is counted. Before the first command the plant holds
-    v = 0 for at most ``startup_grace_s``.
+    v = 0 for at most ``startup_grace_s``. Each wait sleeps until ``spin_ns`` before the
+    deadline and spins the rest (default: :func:`spin_margin_ns` at SCHED_FIFO).
     """
     period_ns = int(round(h * 1e9))
     watchdog_ns = int(watchdog_s * 1e9)
@@ -279,9 +296,8 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     out = plant.outputs()
     t_start = time.perf_counter_ns() + 2 * period_ns
     last_seq = None
-    # spin at most a fifth of the period: a loop that spins through the whole period (200 µs at
-    # 5 kHz) would starve its own message threads when they share its SCHED_FIFO priority
-    spin_ns = min(200_000, period_ns // 5)
+    if spin_ns is None:
+        spin_ns = spin_margin_ns(period_ns, fifo=True)
     for k in range(n_steps):
         deadline = t_start + k * period_ns
         now = sleep_until_ns(deadline, spin_ns)
@@ -498,10 +514,13 @@ class Run:
             _warm_recorder(scenario, self.plant, self.reference)
             writer = getattr(recorder.csv, "writer_pid", None)
             with RealtimePrivileges(scenario.realtime_settings(), helper_pids=[writer] if writer else ()) as privileges:
-                self.privileges_report = privileges.report()
+                self.privileges_report = report = privileges.report()
+                spin_ns = spin_margin_ns(int(round(scenario.step * 1e9)), fifo=report["policy"] == "SCHED_FIFO")
+                report["spin_us"] = spin_ns / 1000   # the timing block says how the loop waited
                 realtime_loop(scenario.n_steps, scenario.step, self.plant, self.link, self.reference, self.noise,
                               self.d_step, recorder, watchdog_s=rt["watchdog"], on_stale=rt["on_stale"],
-                              startup_grace_s=scenario.data["link"]["step_timeout"], progress=self.progress)
+                              startup_grace_s=scenario.data["link"]["step_timeout"], spin_ns=spin_ns,
+                              progress=self.progress)
         else:
             lockstep_loop(scenario.n_steps, scenario.step, self.plant, self.link, self.reference, self.noise,
                           self.d_step, recorder, progress=self.progress)

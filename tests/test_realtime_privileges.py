@@ -205,6 +205,7 @@ def test_a_run_with_rt_priority_reports_fifo_on_both_sides(tmp_path, privileged)
         assert (got["policy"], got["priority"], got["cpus"]) == ("SCHED_FIFO", 70, [0, 1]), got
         assert set(got["threads"]) == {"SCHED_FIFO 70"}, got["threads"]   # message threads too
         assert got["memory_locked"] and got["gc_enabled"] is False and got["problems"] == []
+    assert ours["spin_us"] == 200.0   # SCHED_FIFO: the message threads at its priority need the core
 
 
 def test_a_run_as_shipped_reports_normal_priority(tmp_path):
@@ -219,6 +220,7 @@ def test_a_run_as_shipped_reports_normal_priority(tmp_path):
         assert got["gc_enabled"] is False         # the collector stays out of a real-time loop anyway
     for got in (ours, service):
         assert got["memory_locked"] is False and got["problems"] == []
+    assert ours["spin_us"] == 800.0   # normal priority: spin 4/5 of the 1 ms period (spin_margin_ns)
 
 
 def test_without_the_privilege_a_run_says_so_once_and_runs_at_normal_priority(tmp_path):
@@ -276,3 +278,14 @@ def test_wmr_controller_takes_the_options_and_reports_them_in_health(privileged)
     assert (got["policy"], got["priority"], got["cpus"]) == ("SCHED_FIFO", 60, [0])
     assert set(got["threads"]) == {"SCHED_FIFO 60"}, got["threads"]
     assert got["memory_locked"] is False and got["problems"] == []
+
+
+@pytest.mark.parametrize("period_us, fifo, spin_us", [
+    (1000, False, 800), (500, False, 400), (200, False, 160),   # normal priority: 4/5 of the period
+    (1000, True, 200), (500, True, 100), (200, True, 40),       # SCHED_FIFO: 1/5, at most 200 µs
+    (20_000, True, 200), (20_000, False, 16_000),
+])
+def test_the_loop_spins_longer_at_normal_priority_than_under_sched_fifo(period_us, fifo, spin_us):
+    from orchestration.master import spin_margin_ns
+
+    assert spin_margin_ns(period_us * 1000, fifo=fifo) == spin_us * 1000
