@@ -1,4 +1,4 @@
-"""Tests of orchestration.references: exact derivatives, flatness, feasibility, input errors."""
+"""Tests of controller_service.references: exact derivatives, flatness, feasibility, input errors."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from controller_service.robot import ReferenceSample, RobotGeometry, flat_state
-from orchestration.references import (
+from controller_service.references import (
     REFERENCE_KINDS,
     Circle,
     FigureEight,

@@ -149,6 +149,25 @@ def test_ros2_controller_command_line_errors(capsys, argv, match):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("table", "match"), [
+    ("[robot]\nl = -0.5\n", "robot.l: got -0.5, expected a number > 0"),
+    ("[robot]\nwheels = 4\n", "robot.wheels: got 4, expected a known key"),
+    ("[reference]\nkind = \"spiral\"\n", "reference.kind: got 'spiral', expected one of"),
+    ("[reference]\nkind = \"circle\"\nradius = \"big\"\n", "reference.radius: got 'big', expected a number"),
+    ("[controller]\ngains = 3\n", "controller.gains: got 3, expected a table"),
+])
+def test_ros2_controller_refuses_a_bad_scenario_naming_file_and_key(tmp_path, capsys, table, match):
+    """The node reads the scenario's [robot], [reference] and [controller] with the bench's checks."""
+    from controller_service.service import main as controller_main
+
+    scenario = tmp_path / "node.toml"
+    scenario.write_text(table + "[noise]\nkind = \"not checked by the node\"\n", encoding="utf-8")
+    with pytest.raises(SystemExit) as exc:
+        controller_main(["--ros2", "--scenario", str(scenario), "--listen", f"tcp/127.0.0.1:{free_loopback_port()}"])
+    assert exc.value.code == 2
+    assert f"{scenario}: {match}" in capsys.readouterr().err
+
+
 def test_bench_refuses_a_bad_ros2_domain(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cosim(["run", SCENARIO, "--link", "ros2", "--ros2-domain", "-1", "--out", str(tmp_path)])

@@ -25,7 +25,7 @@ from controller_service.ros2.graph import Ros2Node, graph_tokens
 from controller_service.ros2.wire import Qos, WireError, endpoint_token, node_token, parse_token, topic_key
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerTimeout, LinkError, free_loopback_port
-from orchestration.references import make_reference
+from controller_service.references import make_reference
 from orchestration.links.ros2 import Ros2RobotLink
 
 GEOMETRY = RobotGeometry()

@@ -19,7 +19,7 @@ from orchestration.cli import main as cli_main
 from orchestration.links import InprocLink
 from orchestration.master import run_scenario
 from orchestration.observers import COLUMNS, read_timeseries
-from orchestration.references import Sinusoid
+from controller_service.references import Sinusoid
 from orchestration.scenario import load_scenario
 
 from _plant_rk4 import closed_loop, rk4_step

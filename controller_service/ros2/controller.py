@@ -30,6 +30,7 @@ from typing import Any
 
 from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
 from ..robot import ReferenceSample, RobotGeometry
+from ..scenario_tables import ScenarioError, load_controller_tables
 from ..session import DEFAULT_SPIN_NS
 from ..zenoh_config import ZenohConfigError, add_zenoh_arguments, make_config
 from . import messages
@@ -152,7 +153,7 @@ class Ros2Controller:
                         "set --joint-name", self.joint_sub.topic, self.joint_name, list(msg.name))
 
     def _on_path(self, msg: Any, _attachment: Any, _arrival: int) -> None:
-        from orchestration.references import TrajectoryError, Waypoints
+        from ..references import TrajectoryError, Waypoints
 
         points = [(messages.stamp_ns(p.header.stamp) * 1e-9, p.pose.position.x, p.pose.position.y) for p in msg.poses]
         try:
@@ -312,18 +313,15 @@ def _law_setup(args: argparse.Namespace, parser: argparse.ArgumentParser, h: flo
     """(law, geometry, reference) from the options and the scenario file."""
     kind, gains, reference = args.law or "hc", None, None
     if args.scenario is not None:
-        # The reference math lives in orchestration.references; it is not copied here.
-        from orchestration.scenario import ScenarioError, load_scenario
-
         try:
-            scenario = load_scenario(args.scenario)
-            reference = scenario.reference()
-        except (ScenarioError, ValueError) as exc:
+            tables = load_controller_tables(args.scenario)
+            reference = tables.reference()
+        except ScenarioError as exc:
             print(f"wmr-controller: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
-        kind = args.law or scenario.controller_kind
-        gains = scenario.gains if args.law in (None, scenario.controller_kind) else None
-        geometry = scenario.geometry
+        kind = args.law or tables.kind
+        gains = tables.gains if args.law in (None, tables.kind) else None
+        geometry = tables.geometry
     else:   # --path-topic alone: the default robot and gains
         geometry = RobotGeometry()
     try:

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from controller_service.robot import ReferenceSample, RobotGeometry, elementwise, flat_state
+from .robot import ReferenceSample, RobotGeometry, elementwise, flat_state
 
 if TYPE_CHECKING:
     from scipy.interpolate import BSpline
