@@ -106,7 +106,7 @@ def pacing_floor_at(priority: int, seconds: float, period: float = 1e-3) -> dict
     spinning as long before each deadline as the master's loop does at that policy."""
     from benchmarks.bench_zenoh import pacing_floor
     from controller_service.realtime import RealtimePrivileges, RealtimeSettings
-    from orchestration.master import spin_margin_ns
+    from controller_service.pacing import spin_margin_ns
 
     with RealtimePrivileges(RealtimeSettings(priority=priority)) as privileges:
         policy = privileges.report()["policy"]

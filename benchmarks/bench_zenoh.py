@@ -46,7 +46,7 @@ import zenoh
 
 from controller_service.protocol import SEALED_COMMAND_SIZE, SEALED_MEASUREMENT_SIZE, session_tag
 from controller_service.robot import RobotGeometry
-from controller_service.session import DEFAULT_SPIN_NS
+from controller_service.pacing import Ticker
 from controller_service.zenoh_config import make_config
 from orchestration.links import EmbeddedService, ZenohLink, free_loopback_port, open_zenoh_session
 
@@ -240,29 +240,18 @@ def sessions_scaling(session, service_id: str, n_per_session: int, counts=(1, 2,
     return results
 
 
-def pacing_floor(seconds: float, period: float = 1e-3, spin_ns: int = DEFAULT_SPIN_NS) -> dict:
-    """A bare absolute-deadline loop with the service's sleep-then-spin: period error in µs."""
-    period_ns = round(period * 1e9)
+def pacing_floor(seconds: float, period: float = 1e-3, spin_ns: int | None = None) -> dict:
+    """A bare absolute-deadline loop paced as every paced loop of the project is: period error in µs.
+
+    ``spin_ns``: default ``pacing.spin_margin_ns`` for this thread's scheduling policy.
+    """
+    ticker = Ticker(round(period * 1e9), spin_ns=spin_ns)
     errors = array("d")
-    t0 = time.perf_counter_ns() + period_ns
-    n = 0
-    overruns = 0
     ticks = round(seconds / period)
     while len(errors) < ticks:
-        deadline = t0 + n * period_ns
-        remaining = deadline - time.perf_counter_ns()
-        if remaining > spin_ns:
-            time.sleep((remaining - spin_ns) * 1e-9)
-        while time.perf_counter_ns() < deadline:
-            pass
-        late = time.perf_counter_ns() - deadline
-        if late > period_ns:
-            missed = late // period_ns
-            n += missed
-            overruns += missed
-            late -= missed * period_ns
+        _n, _woke, late = ticker.wait()
         errors.append(late / 1000.0)
-        n += 1
+    overruns = ticker.overruns
     return {"p99_us": _percentile(errors, 99.0), "mean_us": sum(errors) / len(errors), "overruns": overruns,
             "miss_rate": overruns / (overruns + len(errors))}
 

@@ -44,6 +44,7 @@ from .laws.registry import check_diagnostics, law_step_error
 from .protocol import (FLAG_RESET, KNOWN_FLAGS, SEALED_MEASUREMENT_SIZE, Measurement, ProtocolError, SealError,
                        SessionCipher, SessionKeys, decode_frame, decode_measurement, encode_command, encode_frame,
                        seq_follows, session_tag)
+from .pacing import Ticker
 from .realtime import GC_HOLD
 from .robot import ReferenceSample, RobotGeometry
 
@@ -57,9 +58,6 @@ log = logging.getLogger("controller_service.session")
 TIMINGS = ("lockstep", "realtime")
 #: Default real-time period in s (1 kHz).
 DEFAULT_PERIOD = 1e-3
-#: Sleep until this long before a deadline, then spin: time.sleep overshoots by ~60–80 µs here,
-#: so 150 µs leaves a short spin (cheap on CPU) that absorbs the overshoot.
-DEFAULT_SPIN_NS = 150_000
 
 #: Capacity of a real-time session's measurement ring, drained by its tick thread every tick.
 MEASUREMENT_RING = 64
@@ -569,8 +567,9 @@ class RealtimeSession(ControlSession):
     period : float, default 1e-3
         Tick period in s. Deadlines are absolute, ``t0 + n·period``; a tick woken more than a
         whole period late skips the missed ticks (counted in ``overruns``) instead of catching up.
-    spin_ns : int
-        Sleep until this long before a deadline, then spin.
+    spin_ns : int, optional
+        Spin this long before each deadline; default ``pacing.spin_margin_ns`` for the tick
+        thread's scheduling policy.
 
     Notes
     -----
@@ -584,12 +583,11 @@ class RealtimeSession(ControlSession):
     timing = "realtime"
 
     def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw, kind: str,
-                 *, period: float = DEFAULT_PERIOD, spin_ns: int = DEFAULT_SPIN_NS) -> None:
+                 *, period: float = DEFAULT_PERIOD, spin_ns: int | None = None) -> None:
         super().__init__(session, sid, slot, keys, law, kind)
         self.period = period
         self._period_ns = max(1, round(period * 1e9))
-        # at most a fifth of the period, as the master's loop (orchestration/master.py)
-        self._spin_ns = min(spin_ns, self._period_ns // 5)
+        self._spin_ns = spin_ns
         self.ticks = 0
         self.overruns = 0
         self.no_new_measurement = 0
@@ -642,33 +640,17 @@ class RealtimeSession(ControlSession):
         self._arrivals += 1
         self._latest = (measurement, self._arrivals)
 
-    def _sleep_until(self, deadline_ns: int) -> None:
-        remaining = deadline_ns - time.perf_counter_ns()
-        if remaining > self._spin_ns:
-            time.sleep((remaining - self._spin_ns) * 1e-9)
-        while time.perf_counter_ns() < deadline_ns:
-            pass
-
     def _run(self) -> None:
-        period = self._period_ns
+        ticker = Ticker(self._period_ns, spin_ns=self._spin_ns)   # built here: the spin follows this thread's policy
         law = self.law
         cmd = self._cmd
         seal = self._seal_cmd
         stop = self._stop
-        t0 = time.perf_counter_ns() + period
-        n = 0
         last_arrival = 0
         resets_applied = 0
         while not stop.is_set():
-            deadline = t0 + n * period
-            self._sleep_until(deadline)
-            woke = time.perf_counter_ns()
-            late = woke - deadline
-            if late > period:
-                missed = late // period
-                n += missed
-                self.overruns += missed
-                late -= missed * period
+            n, woke, late = ticker.wait()
+            self.overruns = ticker.overruns
             self.period_error_us.add(late / 1000.0)
             self.ticks += 1
             try_recv = self._try_recv
@@ -696,7 +678,6 @@ class RealtimeSession(ControlSession):
                             cmd.put(seal(command))
                     self.steps += 1
             self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
-            n += 1
 
     def report(self) -> dict:
         doc = super().report()

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from controller_service.pacing import sleep_until_ns, spin_margin_ns
 from controller_service.realtime import RealtimePrivileges
 
 from .derive import RAW_RTT, BlockDeriver, DeriveParameters
@@ -33,7 +34,7 @@ from .scenario import Scenario
 
 __all__ = [
     "RunResult", "Recorder", "Run", "run_scenario", "run_to_end", "run_lockstep_together",
-    "lockstep_steps", "lockstep_loop", "realtime_loop", "sleep_until_ns", "RunStopped",
+    "lockstep_steps", "lockstep_loop", "realtime_loop", "RunStopped",
     "STATUS_EXIT_CODES"]
 
 LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
@@ -198,38 +199,6 @@ class _NoCsv:
         return None
 
 
-def sleep_until_ns(deadline_ns: int, spin_ns: int = 200_000) -> int:
-    """Sleep until ``deadline_ns`` on ``time.perf_counter_ns``; returns the wake-up time.
-
-    Sleeps coarsely until ``spin_ns`` before the deadline, then spins: the OS sleep alone
-    overshoots by tens of µs, the spin alone would burn a core.
-    """
-    now = time.perf_counter_ns()
-    remaining = deadline_ns - now - spin_ns
-    if remaining > 0:
-        time.sleep(remaining * 1e-9)
-    now = time.perf_counter_ns()
-    while now < deadline_ns:
-        now = time.perf_counter_ns()
-    return now
-
-
-def spin_margin_ns(period_ns: int, *, fifo: bool) -> int:
-    """How long before each deadline the real-time loop stops sleeping and spins.
-
-    Under SCHED_FIFO a fifth of the period, at most 200 µs: a loop that spins through the whole
-    period (200 µs at 5 kHz) would starve its own message threads, which share its priority.
-    At normal priority four fifths: the loop keeps its vCPU from halting, and on the VMs this
-    bench runs on a wake-up from a halt was the floor (cyclictest p99 158–1,802 µs idle
-    against 27–49 µs with the vCPUs kept busy; misses of an idle ``paper_c1`` 3–26 → 0–3 in
-    10,000, docs/performance.md "sixth round"). The normal scheduler still preempts the spin
-    for any other thread, and the sleep in each period leaves the GIL free.
-    """
-    if fifo:
-        return min(200_000, period_ns // 5)
-    return period_ns * 4 // 5
-
-
 def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, recorder: Recorder,
                    progress: Callable[[int], None] | None = None):
     """Lockstep as a generator: yields each step's measurement ``(k, q̂, r)`` to the caller, is
@@ -284,7 +253,7 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     v = 0 (safe stop) and the run ends with status ``controller_stale``; with ``"hold"`` the
     last command is held and the step is counted. Before the first command the plant holds
     v = 0 for at most ``startup_grace_s``. Each wait sleeps until ``spin_ns`` before the
-    deadline and spins the rest (default: :func:`spin_margin_ns` at SCHED_FIFO).
+    deadline and spins the rest (default: ``controller_service.pacing.spin_margin_ns`` at SCHED_FIFO).
     """
     period_ns = int(round(h * 1e9))
     watchdog_ns = int(watchdog_s * 1e9)

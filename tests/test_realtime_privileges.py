@@ -278,14 +278,3 @@ def test_wmr_controller_takes_the_options_and_reports_them_in_health(privileged)
     assert (got["policy"], got["priority"], got["cpus"]) == ("SCHED_FIFO", 60, [0])
     assert set(got["threads"]) == {"SCHED_FIFO 60"}, got["threads"]
     assert got["memory_locked"] is False and got["problems"] == []
-
-
-@pytest.mark.parametrize("period_us, fifo, spin_us", [
-    (1000, False, 800), (500, False, 400), (200, False, 160),   # normal priority: 4/5 of the period
-    (1000, True, 200), (500, True, 100), (200, True, 40),       # SCHED_FIFO: 1/5, at most 200 µs
-    (20_000, True, 200), (20_000, False, 16_000),
-])
-def test_the_loop_spins_longer_at_normal_priority_than_under_sched_fifo(period_us, fifo, spin_us):
-    from orchestration.master import spin_margin_ns
-
-    assert spin_margin_ns(period_us * 1000, fifo=fifo) == spin_us * 1000

@@ -29,9 +29,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
+from ..pacing import Ticker
 from ..robot import ReferenceSample, RobotGeometry
 from ..scenario_tables import ScenarioError, load_controller_tables
-from ..session import DEFAULT_SPIN_NS
 from ..zenoh_config import ZenohConfigError, add_zenoh_arguments, make_config
 from . import messages
 from .graph import Ros2Node
@@ -230,28 +230,15 @@ class Ros2Controller:
         self._publish(stamp, v1, v2, phi)
 
     def _run(self) -> None:
-        period = max(1, round(self.period * 1e9))
-        t0 = time.perf_counter_ns() + period
-        n = 0
+        ticker = Ticker(max(1, round(self.period * 1e9)))   # built here: the spin follows this thread's policy
         stop = self._stop
         while not stop.is_set():
-            deadline = t0 + n * period
-            remaining = deadline - time.perf_counter_ns()
-            if remaining > DEFAULT_SPIN_NS:
-                time.sleep((remaining - DEFAULT_SPIN_NS) * 1e-9)
-            while time.perf_counter_ns() < deadline:
-                pass
-            now = time.perf_counter_ns()
-            late = now - deadline
-            if late > period:   # skip missed ticks instead of catching up
-                missed = late // period
-                n += missed
-                self.stats.overruns += missed
+            n, now, _late = ticker.wait()   # ticks missed by a late wake-up are skipped, not caught up
+            self.stats.overruns = ticker.overruns
             try:
                 self.tick(n, now)
             except Exception:   # the clock must not die: log and go on
                 log.exception("control tick %d failed", n)
-            n += 1
 
     def close(self) -> None:
         """Stop the clock, then undeclare the node (its tokens vanish from the graph)."""

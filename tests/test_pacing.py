@@ -1,0 +1,62 @@
+"""The one pacing implementation (controller_service.pacing) every paced loop uses."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import pytest
+
+from controller_service.pacing import FIFO_SPIN_MAX_NS, Ticker, sleep_until_ns, spin_margin_ns, thread_is_fifo
+
+
+@pytest.mark.parametrize("period_us, fifo, spin_us", [
+    (1000, False, 800), (500, False, 400), (200, False, 160),   # normal priority: 4/5 of the period
+    (1000, True, 200), (500, True, 100), (200, True, 40),       # SCHED_FIFO: 1/5, at most 200 µs
+    (20_000, True, 200), (20_000, False, 16_000),
+])
+def test_the_loop_spins_longer_at_normal_priority_than_under_sched_fifo(period_us, fifo, spin_us):
+    assert spin_margin_ns(period_us * 1000, fifo=fifo) == spin_us * 1000
+
+
+def test_sleep_until_returns_at_or_after_the_deadline():
+    deadline = time.perf_counter_ns() + 2_000_000
+    woke = sleep_until_ns(deadline, spin_ns=500_000)
+    assert woke >= deadline
+
+
+def test_a_ticker_woken_periods_late_skips_the_missed_ticks_instead_of_catching_up():
+    period = 1_000_000
+    # the first deadline 3.5 periods ago: ticks 0, 1, 2 are missed, tick 3 is half a period late
+    ticker = Ticker(period, spin_ns=0, start_ns=time.perf_counter_ns() - 3 * period - period // 2)
+    n, _woke, late = ticker.wait()
+    assert n == 3 and ticker.overruns == 3
+    assert period // 2 <= late < period
+    n, _woke, _late = ticker.wait()
+    assert n == 4
+
+
+def test_a_ticker_refuses_a_period_that_is_not_positive():
+    with pytest.raises(ValueError, match="period_ns: got 0, expected an integer > 0"):
+        Ticker(0)
+
+
+def test_a_ticker_spins_as_its_threads_policy_asks():
+    assert Ticker(1_000_000).spin_ns == spin_margin_ns(1_000_000, fifo=thread_is_fifo())
+    assert Ticker(1_000_000, spin_ns=5).spin_ns == 5
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
+def test_a_ticker_built_on_a_fifo_thread_spins_the_fifo_margin():
+    seen = {}
+
+    def on_fifo_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        seen["fifo"], seen["spin"] = thread_is_fifo(), Ticker(1_000_000).spin_ns
+
+    thread = threading.Thread(target=on_fifo_thread)
+    thread.start()
+    thread.join()
+    assert seen == {"fifo": True, "spin": FIFO_SPIN_MAX_NS}
+    assert not thread_is_fifo()   # the policy was the other thread's alone
