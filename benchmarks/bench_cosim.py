@@ -159,7 +159,7 @@ def zenoh_runs(duration: float, rt_duration: float) -> dict:
 def reproduce_wall_s(duration: float | None) -> float:
     """Wall time of ``wmr-cosim reproduce`` in a fresh process (the FMU already built)."""
     with tempfile.TemporaryDirectory() as tmp:
-        command = [sys.executable, "-m", "orchestration.cli", "reproduce", "--out", tmp, "--quiet"]
+        command = [sys.executable, "-m", "wmr_cosim", "reproduce", "--out", tmp, "--quiet"]
         if duration is not None:
             command += ["--set", f"simulation.duration={duration}"]
         t0 = time.perf_counter()
@@ -186,7 +186,7 @@ def reproduce_messaging_floor_s(duration: float, *, group: bool = True) -> float
 
     scenarios = paper_scenarios({"simulation.duration": duration})
     low_latency = embedded_low_latency(ControllerOptions(link="zenoh"), lockstep=True)
-    with EmbeddedService(extra_args=["--low-latency"] if low_latency else ()) as service, \
+    with EmbeddedService(extra_args=["--zenoh-low-latency"] if low_latency else ()) as service, \
             open_zenoh_session(make_config(mode="peer", connect=[service.endpoint],
                                            low_latency=low_latency)) as session, \
             contextlib.ExitStack() as stack:

@@ -120,7 +120,7 @@ def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
     """``wmr-cosim run paper_c1 --mode realtime`` at ``rate_hz`` in a fresh process."""
     step = 1.0 / rate_hz
     with tempfile.TemporaryDirectory() as tmp:
-        command = [sys.executable, "-m", "orchestration.cli", "run", str(C1), "--out", tmp, "--mode", "realtime",
+        command = [sys.executable, "-m", "wmr_cosim", "run", str(C1), "--out", tmp, "--mode", "realtime",
                    "--no-figures", "--set", f"simulation.duration={seconds:g}", "--set", f"simulation.step={step!r}",
                    "--rt-priority", str(priority)]
         if step < 1e-3:   # the built-in FMU's RK4 step is 1 ms; a communication step must be a multiple of it

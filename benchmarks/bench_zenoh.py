@@ -116,7 +116,7 @@ def _echo_and_service(low_latency: bool = False) -> Iterator[tuple]:
     Yields ``(echo_session, service_session, service)``.
     """
     with _echo_process(low_latency=low_latency) as echo_endpoint, \
-            EmbeddedService(extra_args=["--low-latency"] if low_latency else ()) as service, \
+            EmbeddedService(extra_args=["--zenoh-low-latency"] if low_latency else ()) as service, \
             open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint], low_latency=low_latency)) as echo, \
             open_zenoh_session(make_config(mode="peer", connect=[service.endpoint],
                                            low_latency=low_latency)) as session:

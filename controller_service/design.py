@@ -62,6 +62,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .argtypes import positive_number
 from .laws.hinf import HInfGains
 
 if TYPE_CHECKING:
@@ -559,16 +560,6 @@ def _format_poles(poles: Sequence[complex]) -> str:
     return ", ".join(parts)
 
 
-def _positive_number(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid number {text!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected a finite number > 0")
-    return value
-
-
 def _build_parser() -> argparse.ArgumentParser:
     paper = HInfGains()
     parser = argparse.ArgumentParser(
@@ -576,22 +567,22 @@ def _build_parser() -> argparse.ArgumentParser:
         description="H-infinity design check of HC per channel: poles, exact L2 gain, the HJI "
                     "certificate of Theorem 1 at gamma, and the smallest certified gamma "
                     "(spec section 4). Exit 0 if the certificate holds on both channels, 1 if not.")
-    parser.add_argument("--beta1", type=_positive_number, default=None,
+    parser.add_argument("--beta1", type=positive_number, default=None,
                         help="P1[0,0]; default: search the best one")
-    parser.add_argument("--beta2", type=_positive_number, default=paper.beta2, help="default %(default)g")
-    parser.add_argument("--beta3", type=_positive_number, default=paper.beta3, help="default %(default)g")
-    parser.add_argument("--beta4", type=_positive_number, default=None,
+    parser.add_argument("--beta2", type=positive_number, default=paper.beta2, help="default %(default)g")
+    parser.add_argument("--beta3", type=positive_number, default=paper.beta3, help="default %(default)g")
+    parser.add_argument("--beta4", type=positive_number, default=None,
                         help="P2[0,0]; default: search the best one")
-    parser.add_argument("--beta5", type=_positive_number, default=paper.beta5, help="default %(default)g")
-    parser.add_argument("--beta6", type=_positive_number, default=paper.beta6, help="default %(default)g")
-    parser.add_argument("--gamma", type=_positive_number, default=DEFAULT_GAMMA,
+    parser.add_argument("--beta5", type=positive_number, default=paper.beta5, help="default %(default)g")
+    parser.add_argument("--beta6", type=positive_number, default=paper.beta6, help="default %(default)g")
+    parser.add_argument("--gamma", type=positive_number, default=DEFAULT_GAMMA,
                         help="attenuation level to certify; default %(default)g")
-    parser.add_argument("--rho", type=_positive_number, default=DEFAULT_RHO,
+    parser.add_argument("--rho", type=positive_number, default=DEFAULT_RHO,
                         help="rho1 (and rho2 unless given); default %(default)g")
-    parser.add_argument("--epsilon", type=_positive_number, default=DEFAULT_EPSILON,
+    parser.add_argument("--epsilon", type=positive_number, default=DEFAULT_EPSILON,
                         help="epsilon1 (and epsilon2 unless given); default %(default)g")
-    parser.add_argument("--rho2", type=_positive_number, default=None, help="default: --rho")
-    parser.add_argument("--epsilon2", type=_positive_number, default=None, help="default: --epsilon")
+    parser.add_argument("--rho2", type=positive_number, default=None, help="default: --rho")
+    parser.add_argument("--epsilon2", type=positive_number, default=None, help="default: --epsilon")
     parser.add_argument("--json", action="store_true", help="print a JSON document instead of the table")
     return parser
 

@@ -2,7 +2,7 @@
 
 For monitoring and for checking a deployment by hand: it takes the same Zenoh options as the
 service (:func:`~controller_service.zenoh_config.add_zenoh_arguments`, so a plant machine's
-``--config`` reaches the service as a run would), prints the reply as JSON and exits 0; when no
+``--zenoh-config`` reaches the service as a run would), prints the reply as JSON and exits 0; when no
 service answers it says which service, where it looked and why that may be, and exits 1.
 """
 
@@ -16,6 +16,8 @@ from collections.abc import Sequence
 
 import zenoh
 
+from .argtypes import add_deprecated_alias, log_level, seconds, service_id
+from .cli import configure_logging
 from .protocol import ServiceKeys, no_service_message
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
@@ -45,7 +47,7 @@ def health(session: zenoh.Session, service_id: str, *, timeout: float = 5.0) -> 
     session : zenoh.Session
         An open session that reaches the service.
     service_id : str
-        The service's ``--id``.
+        The service's ``--service-id``.
     timeout : float, default 5.0
         Seconds to wait for the reply.
 
@@ -74,10 +76,17 @@ def _endpoints(conf: zenoh.Config) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``wmr-health`` command line."""
     parser = argparse.ArgumentParser(prog="wmr-health", description=__doc__.splitlines()[0])
-    parser.add_argument("--id", default="default", metavar="NAME", help="the service's --id (default: default)")
-    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                        help="seconds to wait for the reply (default: 5)")
+    sid = parser.add_argument("--service-id", type=service_id, default="default", metavar="ID",
+                              help="the service's --service-id (default: default)")
+    timeout = parser.add_argument("--control-timeout", type=seconds, default=5.0, metavar="S",
+                                  help="seconds to wait for the reply (default: 5)")
+    add_deprecated_alias(parser, "--id", sid)
+    add_deprecated_alias(parser, "--timeout", timeout)
+    parser.add_argument("--log-level", type=log_level, default="WARNING", metavar="LEVEL",
+                        help="Python log level, any case (default: warning; the reply goes to stdout, "
+                             "log lines to stderr)")
     add_zenoh_arguments(parser)
     return parser
 
@@ -86,6 +95,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Print the health document; returns 0, or 1 when no service answered."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_logging(args.log_level)
     try:
         conf = config_from_args(args)
     except ZenohConfigError as exc:
@@ -95,9 +105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         zenoh.init_log_from_env_or("error")
     try:
         with zenoh.open(conf) as session:
-            document = health(session, args.id, timeout=args.timeout)
+            document = health(session, args.service_id, timeout=args.control_timeout)
     except (NoService, zenoh.ZError):
-        print(f"wmr-health: {no_service_message(args.id, _endpoints(conf), args.timeout)}", file=sys.stderr)
+        print(f"wmr-health: {no_service_message(args.service_id, _endpoints(conf), args.control_timeout)}", file=sys.stderr)
         return EXIT_NO_SERVICE
     except HealthError as exc:
         print(f"wmr-health: {exc}", file=sys.stderr)

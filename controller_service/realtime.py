@@ -409,38 +409,19 @@ class RealtimePrivileges:
             self._gc_held = False
 
 
-def _priority_argument(text: str) -> int:
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer in 0..{MAX_PRIORITY}") from None
-    if not 0 <= value <= MAX_PRIORITY:
-        raise argparse.ArgumentTypeError(f"got {value}, expected an integer in 0..{MAX_PRIORITY}")
-    return value
-
-
-def _cpu_argument(text: str) -> tuple[int, ...]:
-    import argparse
-
-    try:
-        return parse_cpu_list(text)
-    except RealtimeError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def add_realtime_arguments(parser, *, lock_memory_option: bool = True) -> None:
     """Add ``--rt-priority [N]`` (bare: 50), ``--cpu LIST`` and, optionally, ``--no-lock-memory``.
 
     The defaults are None (not given), so a caller can tell them from a scenario's values.
     """
+    from .argtypes import cpu_list, int_in_range
+
     group = parser.add_argument_group("real-time privileges (docs/realtime.md)")
-    group.add_argument("--rt-priority", type=_priority_argument, nargs="?", const=DEFAULT_PRIORITY, default=None,
+    group.add_argument("--rt-priority", type=int_in_range(0, MAX_PRIORITY), nargs="?", const=DEFAULT_PRIORITY, default=None,
                        metavar="N", help=f"SCHED_FIFO priority 1-{MAX_PRIORITY} for the real-time loop and the "
                                          f"threads carrying its messages (bare: {DEFAULT_PRIORITY}; 0: normal "
                                          "priority, the default); needs root, CAP_SYS_NICE or an rtprio limit")
-    group.add_argument("--cpu", type=_cpu_argument, default=None, metavar="LIST",
+    group.add_argument("--cpu", type=cpu_list, default=None, metavar="LIST",
                        help="run every thread on these CPUs, e.g. 1 or 0-1 (taskset -c syntax)")
     if lock_memory_option:
         group.add_argument("--no-lock-memory", dest="lock_memory", action="store_false", default=None,

@@ -1,6 +1,6 @@
 """The controller service: control laws behind Zenoh, one session per plant driver.
 
-``wmr-controller`` (or ``python -m controller_service``) opens a Zenoh session, declares
+The service (``wmr-controller``, ``controller_service/cli.py``) opens a Zenoh session and declares
 
 * a liveliness token on ``{prefix}/{id}/alive`` (clients watch it to notice a dead service),
 * one liveliness subscriber on ``{prefix}/{id}/slot/*/client``: a session ends when the token
@@ -12,46 +12,40 @@
   read by one dispatcher thread that hands each measurement to the lockstep session open on
   its slot, or answers it with ``unknown_session`` if the slot has none
   (:meth:`ControllerService.dispatch`), or a frame of several sessions' records to their
-  group (``session.LockstepGroup``, docs/protocol.md §5.5), and serves a backlog in rounds,
+  group (``sessions.LockstepGroup``, docs/protocol.md §5.5), and serves a backlog in rounds,
   one record per session; a real-time session subscribes to its own meas key and drains it on its tick thread,
 * a thread that closes sessions idle for longer than the idle timeout, every
   :data:`IDLE_SCAN_PERIOD` s,
 
-and serves until SIGINT or SIGTERM. ``docs/protocol.md`` describes every document and byte.
+This module keeps the sessions, their slots and the data plane's dispatcher; the control plane's
+requests are answered by :class:`~controller_service.control_plane.ControlPlane`.
+``docs/protocol.md`` describes every document and byte.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import logging
 import math
-import os
 import secrets
-import signal
-import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping
 
 import zenoh
 
-from .laws import LAWS, ControlLaw, LawSpecError, allowed_laws
-from .protocol import (KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys, SessionKeys, is_service_id,
-                       session_tag)
-from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
-from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepGroup, LockstepSession,
-                      RealtimeSession, build_law)
-from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+from .control_plane import ControlPlane
+from .laws import LAWS, ControlLaw
+from .protocol import KEY_PREFIX, ServiceKeys, SessionKeys
+from .realtime import RealtimePrivileges
+from .sessions import ERR_QOS, ControlSession, LockstepGroup, LockstepSession
+from .stats import ErrorLogLimiter
 
-__all__ = ["ControllerService", "build_parser", "main", "error_reply", "DISPATCH_RING", "DISPATCH_BACKLOG",
-           "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
+__all__ = ["ControllerService", "DISPATCH_RING", "DISPATCH_BACKLOG", "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT",
+           "IDLE_SCAN_PERIOD"]
 
 log = logging.getLogger("controller_service")
-
-_ERR_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
 
 #: A slot freed this recently (s) is neither answered nor given to a new session: measurements
 #: its client sent before it closed may still be on their way (or in the ring), and the client
@@ -72,25 +66,7 @@ DISPATCH_BACKLOG = 16384
 DEFAULT_IDLE_TIMEOUT = 5.0
 #: How often (s) sessions are checked against the idle timeout (by the idle-check thread).
 IDLE_SCAN_PERIOD = 0.1
-#: The fields each control-plane request may carry; any other is refused (bad_field).
-REQUEST_FIELDS = {
-    "open": frozenset({"op", "version", "controller", "robot", "h", "timing", "period", "group"}),
-    "open_group": frozenset({"op", "version"}),
-    "close": frozenset({"op", "session"}),
-    "list": frozenset({"op"}),
-    "health": frozenset({"op"}),
-}
-
-
-def error_reply(code: str, message: str, field: str | None = None) -> dict:
-    """A control-plane error reply ``{"ok": false, "error": {...}}``."""
-    error: dict[str, Any] = {"code": code, "message": message}
-    if field is not None:
-        error["field"] = field
-    return {"ok": False, "error": error}
-
-
-class ControllerService:
+class ControllerService(ControlPlane):
     """The service's Zenoh entities and its sessions.
 
     Parameters
@@ -354,120 +330,10 @@ class ControllerService:
         # secret (no seq, no tag), and a client MUST treat it as advisory (docs/protocol.md §5.3).
         doc = {"code": "unknown_session", "message": f"no open session on slot {slot}", "field": "session"}
         if not self._closed:
-            self._zenoh.put(self.keys.slot(slot).err, json.dumps(doc), **_ERR_QOS)
+            self._zenoh.put(self.keys.slot(slot).err, json.dumps(doc), **ERR_QOS)
         if self._unknown_log.should_log():
             log.warning("measurement on slot %d, which has no open session (error #%d)", slot,
                         self._unknown_log.count)
-
-    # -- control plane ------------------------------------------------------------------------
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        try:
-            payload = query.payload
-            reply = self.handle_control(payload.to_bytes() if payload is not None else b"")
-        except Exception as exc:   # never leave a query unanswered
-            log.exception("control handler failed")
-            reply = error_reply("bad_request", f"internal error: {type(exc).__name__}: {exc}")
-        query.reply(query.key_expr, json.dumps(reply))
-
-    def handle_control(self, payload: bytes) -> dict:
-        """Answer one control-plane document (``payload``: UTF-8 JSON) with a reply document."""
-        try:
-            request = json.loads(payload.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-            # ValueError covers JSONDecodeError and integers beyond Python's digit limit;
-            # RecursionError, documents nested deeper than the decoder's recursion limit.
-            return error_reply("bad_request", f"not a JSON document: {type(exc).__name__}: {exc}")
-        if not isinstance(request, dict):
-            return error_reply("bad_request", f"expected a JSON object, got {type(request).__name__}")
-        op = request.get("op")
-        handlers = {"open": self._open, "open_group": self._open_group, "close": self._close, "list": self._list,
-                    "health": self._health}
-        handler = handlers.get(op) if isinstance(op, str) else None   # a list or object op is unhashable
-        if handler is None:
-            return error_reply("bad_request", f"got {op!r}, expected one of {', '.join(handlers)}", "op")
-        if self._closed:
-            return error_reply("bad_request", "the service is shutting down")
-        try:
-            if op != "open":   # open checks its version first, so a v1 client learns why
-                self._refuse_unknown_fields(op, request)
-            return handler(request)
-        except ProtocolError as exc:
-            return error_reply(exc.code, str(exc), exc.field)
-
-    @staticmethod
-    def _refuse_unknown_fields(op: str, request: dict) -> None:
-        known = REQUEST_FIELDS[op]
-        for name in request:
-            if name not in known:
-                raise ProtocolError("bad_field", f"unknown field of {op}, expected one of {', '.join(sorted(known))}",
-                                    name)
-
-    @staticmethod
-    def _check_version(request: dict) -> None:
-        version = request.get("version")
-        if version != PROTOCOL_VERSION or isinstance(version, bool):
-            hint = (f"; version {version} is no longer served: version 3 drops client, uses the reply's slot "
-                    "keys, declares the liveliness token on keys.client after the reply, and seals every "
-                    "record with AES-256-GCM under the session id's key (docs/protocol.md §1, §5.4)"
-                    ) if version in (1, 2) else ""
-            raise ProtocolError("bad_version", f"got {version!r}, expected {PROTOCOL_VERSION}{hint}", "version")
-
-    def _open(self, request: dict) -> dict:
-        self._check_version(request)
-        self._refuse_unknown_fields("open", request)
-        controller = request.get("controller")
-        if not isinstance(controller, dict):
-            raise ProtocolError("bad_field", "expected a table with kind and gains", "controller")
-        for name in controller:
-            if name not in ("kind", "gains"):
-                raise ProtocolError("bad_field", "unknown controller field, expected kind or gains",
-                                    f"controller.{name}")
-        timing = request.get("timing", "lockstep")
-        if timing not in TIMINGS:
-            raise ProtocolError("bad_field", f"got {timing!r}, expected one of {', '.join(TIMINGS)}", "timing")
-        period = request.get("period", DEFAULT_PERIOD)
-        if timing == "realtime" and (isinstance(period, bool) or not isinstance(period, (int, float))
-                                     or not math.isfinite(period) or not 1e-4 <= period <= 1.0):
-            raise ProtocolError("bad_field", f"got {period!r}, expected a period in [0.0001, 1] s", "period")
-        group = self._group_of(request.get("group"), timing)
-        kind = controller.get("kind")
-        law, _ = build_law(kind, controller.get("gains"), request.get("robot"), request.get("h", 1e-3), self.laws)
-
-        def make(sid: str, slot: int, keys: SessionKeys) -> ControlSession:
-            if timing == "realtime":
-                return RealtimeSession(self._zenoh, sid, slot, keys, law, kind, period=float(period))
-            return LockstepSession(self._zenoh, sid, slot, keys, law, kind, group=group)
-
-        control_session = self._new_session(make)
-        sid, slot, keys = control_session.sid, control_session.slot, control_session.keys
-        log.info("session opened session=%s slot=%d kind=%s timing=%s%s open_sessions=%d", control_session.tag,
-                 slot, kind, timing, f" period={period}" if timing == "realtime" else "", len(self._sessions))
-        reply = {"ok": True, "session": sid, "slot": slot, "keys": keys._asdict(), "version": PROTOCOL_VERSION}
-        if timing == "realtime":   # what the session's tick thread actually got (docs/realtime.md)
-            reply["realtime"] = self.realtime_report(getattr(control_session, "tick_thread_id", None))
-        return reply
-
-    def _group_of(self, group_sid: Any, timing: str) -> LockstepGroup | None:
-        """The open group an ``open`` names in ``group`` (its id: a capability), or None if it names none."""
-        if group_sid is None:
-            return None
-        if timing != "lockstep":
-            raise ProtocolError("bad_field", f"a group steps lockstep sessions only, got timing {timing!r}", "group")
-        group = self._sessions.get(group_sid) if isinstance(group_sid, str) else None
-        if not isinstance(group, LockstepGroup):
-            named = f"{session_tag(group_sid)}…" if isinstance(group_sid, str) else repr(group_sid)
-            raise ProtocolError("unknown_session", f"no open group {named}", "group")
-        return group
-
-    def _open_group(self, request: dict) -> dict:
-        """Open a group (docs/protocol.md §5.5): a slot whose frames carry records of its member sessions."""
-        self._check_version(request)
-        group = self._new_session(lambda sid, slot, keys: LockstepGroup(self._zenoh, sid, slot, keys,
-                                                                        self._slots.get))
-        log.info("group opened session=%s slot=%d open_sessions=%d", group.tag, group.slot, len(self._sessions))
-        return {"ok": True, "session": group.sid, "slot": group.slot, "keys": group.keys._asdict(),
-                "version": PROTOCOL_VERSION}
 
     def _new_session(self, make: Callable[[str, int, SessionKeys], ControlSession]) -> ControlSession:
         """A session ``make(sid, slot, keys)`` builds on a fresh id and the lowest free slot, registered and started.
@@ -493,28 +359,6 @@ class ControllerService:
         control_session.start()
         return control_session
 
-    def realtime_report(self, thread_id: int | None = None) -> dict:
-        """The service's real-time privileges: asked for (``--rt-priority``), had, refused."""
-        privileges = self.privileges
-        report = observe(thread_id)
-        if privileges is not None:
-            report = {"requested": privileges.settings.as_dict(), **report,
-                      "memory_locked": privileges.memory_locked, "problems": list(privileges.problems)}
-        return report
-
-    def _close(self, request: dict) -> dict:
-        sid = request.get("session")
-        with self._lock:
-            control_session = self._sessions.get(sid) if isinstance(sid, str) else None
-            if control_session is not None:
-                self._forget(control_session, "client")
-        if control_session is None:
-            # the tag only: replies end up in logs, and a full id is a capability
-            named = f"{session_tag(sid)}…" if isinstance(sid, str) else repr(sid)
-            raise ProtocolError("unknown_session", f"no open session {named}", "session")
-        self._close_session(control_session, "client")
-        return {"ok": True, "session": sid}
-
     def _close_session(self, control_session: ControlSession, reason: str) -> None:
         """Close a session already dropped from the tables (:meth:`_forget`) and log its statistics."""
         idle_s = control_session.idle_s()
@@ -522,17 +366,6 @@ class ControllerService:
         log.info("session closed session=%s slot=%d reason=%s steps=%d errors=%d unauthenticated=%d replays=%d "
                  "idle_s=%.3f", control_session.tag, control_session.slot, reason, control_session.steps,
                  control_session.errors, control_session.unauthenticated, control_session.replays, idle_s)
-
-    def _list(self, request: dict) -> dict:
-        sessions = [{"tag": s.tag, "slot": s.slot, "kind": s.kind, "timing": s.timing, "steps": s.steps,
-                     "idle_s": s.idle_s()} for s in list(self._sessions.values())]
-        return {"ok": True, "sessions": sessions}
-
-    def _health(self, request: dict) -> dict:
-        sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
-        return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
-                "open_sessions": len(sessions), "laws": list(self.laws), "sessions": sessions,
-                "realtime": self.realtime_report()}
 
     # -- lifetime -----------------------------------------------------------------------------
 
@@ -572,140 +405,3 @@ class ControllerService:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
-
-
-def _service_id(text: str) -> str:
-    if not is_service_id(text):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a service id (letters, digits, '-', '_', '.')")
-    return text
-
-
-def _idle_timeout(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected a number of seconds > 0")
-    return value
-
-
-def _listen_endpoints(conf: zenoh.Config) -> str:
-    """The configured listen endpoints, comma-separated, for the ready line."""
-    endpoints = conf.get_json("listen/endpoints")
-    if isinstance(endpoints, str):
-        try:
-            endpoints = json.loads(endpoints)
-        except json.JSONDecodeError:
-            return endpoints
-    if isinstance(endpoints, dict):   # per-mode form: {"peer": [...], "router": [...]}
-        endpoints = [e for values in endpoints.values() for e in values]
-    return ",".join(map(str, endpoints)) if isinstance(endpoints, list) else str(endpoints)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The ``wmr-controller`` command line."""
-    parser = argparse.ArgumentParser(prog="wmr-controller", description=__doc__.splitlines()[0])
-    parser.add_argument("--id", type=_service_id, default="default", metavar="NAME",
-                        help="service id used in every key (default: default)")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-                        help="Python log level (default: INFO)")
-    parser.add_argument("--idle-timeout", type=_idle_timeout, default=DEFAULT_IDLE_TIMEOUT, metavar="SECONDS",
-                        help="close a session after this long without a measurement "
-                             f"(default: {DEFAULT_IDLE_TIMEOUT:g})")
-    parser.add_argument("--exit-on-stdin-eof", action="store_true",
-                        help="shut down when standard input closes: a service embedded by a run dies with it")
-    parser.add_argument("--ros2", action="store_true",
-                        help="run a law as a ROS 2 node instead (see `wmr-controller --ros2 --help`)")
-    laws = parser.add_argument_group("user control laws (docs/laws.md)")
-    laws.add_argument("--allow-law", action="append", default=[], metavar="SPEC",
-                      help="serve this law besides hc, fc, ftc: an import path package.module:ClassName or an "
-                           "entry-point name of wmr_cosim.laws (repeatable); imported at startup")
-    laws.add_argument("--law-path", action="append", default=[], type=_law_folder, metavar="DIR",
-                      help="folder to import --allow-law modules from, before the Python path (repeatable)")
-    add_zenoh_arguments(parser)
-    add_realtime_arguments(parser)
-    return parser
-
-
-def _law_folder(text: str) -> str:
-    if not os.path.isdir(text):
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected an existing folder")
-    return text
-
-
-def _stop_on_stdin_eof(stop: threading.Event) -> None:
-    """Block on stdin until it closes (the parent exited, even by SIGKILL), then stop."""
-    # os.read, not sys.stdin.buffer: a daemon thread blocked inside the buffered reader holds
-    # its lock, and interpreter shutdown after SIGTERM would then abort on it.
-    fd = sys.stdin.fileno()
-    try:
-        while os.read(fd, 4096):
-            pass
-    except OSError:
-        pass   # a closed or broken stdin means the same: the parent is gone
-    log.info("standard input closed (the parent process is gone), shutting down")
-    stop.set()
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the service until SIGINT or SIGTERM; returns the exit code."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--ros2" in argv:   # a law as a ROS 2 node instead: controller_service/ros2/controller.py
-        from .ros2.controller import main as ros2_main
-
-        return ros2_main([a for a in argv if a != "--ros2"])
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(stream=sys.stderr, level=args.log_level,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        conf = config_from_args(args)
-    except ZenohConfigError as exc:
-        parser.error(str(exc))   # exits 2, naming the option
-    try:
-        laws = allowed_laws(args.allow_law, search_path=args.law_path)
-    except LawSpecError as exc:
-        parser.error(f"--allow-law: {exc}")   # exits 2 before anything is served
-    zenoh.init_log_from_env_or("error")
-
-    stop = threading.Event()
-
-    def request_stop(signum: int, _frame: Any) -> None:
-        log.info("received %s, shutting down", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, request_stop)
-    signal.signal(signal.SIGTERM, request_stop)
-    if args.exit_on_stdin_eof:
-        threading.Thread(target=_stop_on_stdin_eof, args=(stop,), name="stdin-watch", daemon=True).start()
-    # For the service's whole life; applied before the session opens, so Zenoh's threads
-    # inherit it, and again once the service's own threads exist.
-    privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller", hold_gc=False,
-                                    restore=False).apply()
-    try:
-        zenoh_session = zenoh.open(conf)
-    except zenoh.ZError as exc:
-        log.error("cannot open the Zenoh session (check --listen/--connect/--config): %s", exc)
-        return 1
-    with zenoh_session:
-        with ControllerService(zenoh_session, args.id, laws=laws, idle_timeout=args.idle_timeout) as service:
-            if args.allow_law:
-                log.info("user laws allowed: %s", ", ".join(args.allow_law))
-            service.privileges = privileges.apply()
-            if privileges.settings.enabled or privileges.settings.cpus:
-                got = observe()
-                log.info("real-time privileges: %s priority %d on CPUs %s, memory locked %d kB (threads: %s)",
-                         got["policy"], got["priority"], got["cpus"], got["memory_locked_kb"], got["threads"])
-            log.info("wmr-controller ready id=%s listen=%s idle_timeout=%g", args.id, _listen_endpoints(conf),
-                     args.idle_timeout)
-            # Waiting with a timeout keeps the main thread responsive to signals.
-            while not stop.wait(0.2):
-                pass
-            log.info("closing %d session(s)", service.open_sessions)
-    log.info("wmr-controller stopped id=%s", args.id)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

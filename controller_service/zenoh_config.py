@@ -1,7 +1,8 @@
 """The one place that turns options into a ``zenoh.Config``, for the service and the orchestrator.
 
-Both command lines take the same options (``--mode``, ``--listen``, ``--connect``, ``--config``,
-``--scouting``) through :func:`add_zenoh_arguments` and :func:`config_from_args`, so a
+Every command takes the same options (``--zenoh-mode``, ``--zenoh-config``, ``--zenoh-low-latency``,
+``--listen``, ``--connect``, ``--scouting``) through :func:`add_zenoh_arguments` and
+:func:`config_from_args`, so a
 deployment is described the same way on either side. A JSON5 configuration file (TLS, access
 control, authentication, anything Zenoh knows) is loaded first and the command-line options
 are applied on top of it.
@@ -17,13 +18,13 @@ import json
 import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import zenoh
+if TYPE_CHECKING:   # imported where used: the in-process link and its argument types need no Zenoh
+    import zenoh
 
 __all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments",
-           "config_from_args", "parse_endpoint", "endpoint_argument", "config_file_argument",
-           "configured_mode", "configured_endpoints"]
+           "config_from_args", "parse_endpoint", "endpoint_argument", "configured_mode", "configured_endpoints"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -60,6 +61,8 @@ def parse_endpoint(text: str) -> str:
 
 
 def _insert(conf: zenoh.Config, key: str, value: Any, option: str) -> None:
+    import zenoh
+
     try:
         conf.insert_json5(key, json.dumps(value))
     except (zenoh.ZError, ValueError, TypeError) as exc:
@@ -106,20 +109,22 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
         For an unreadable file, an unknown mode, a malformed endpoint or a setting Zenoh refuses;
         ``option`` names the command-line option it came from.
     """
+    import zenoh
+
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
-            raise ZenohConfigError("--config", f"{str(path)!r} is not a file")
+            raise ZenohConfigError("--zenoh-config", f"{str(path)!r} is not a file")
         try:
             conf = zenoh.Config.from_file(str(path))
         except (zenoh.ZError, ValueError) as exc:
-            raise ZenohConfigError("--config", f"cannot load {str(path)!r}: {exc}") from None
+            raise ZenohConfigError("--zenoh-config", f"cannot load {str(path)!r}: {exc}") from None
     else:
         conf = zenoh.Config()
     if mode is not None:
         if mode not in MODES:
-            raise ZenohConfigError("--mode", f"got {mode!r}, expected one of {', '.join(MODES)}")
-        _insert(conf, "mode", mode, "--mode")
+            raise ZenohConfigError("--zenoh-mode", f"got {mode!r}, expected one of {', '.join(MODES)}")
+        _insert(conf, "mode", mode, "--zenoh-mode")
     for option, key, endpoints in (("--connect", "connect/endpoints", connect),
                                    ("--listen", "listen/endpoints", listen)):
         endpoints = list(endpoints)
@@ -135,46 +140,61 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
         _insert(conf, "scouting/gossip/enabled", False, "--scouting")
     if low_latency:
         for key, value in LOW_LATENCY_SETTINGS.items():
-            _insert(conf, key, value, "--low-latency")
+            _insert(conf, key, value, "--zenoh-low-latency")
     for key, value in (extra_json5 or {}).items():
         _insert(conf, key, value, key)
     return conf
 
 
 def endpoint_argument(text: str) -> str:
-    """argparse ``type=`` for a Zenoh endpoint option (the service's and the orchestrator's)."""
+    """argparse ``type=`` for a Zenoh endpoint option (``--listen``, ``--connect``)."""
     try:
         return parse_endpoint(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def config_file_argument(text: str) -> str:
-    """argparse ``type=`` for a Zenoh configuration file option."""
-    if not Path(text).is_file():
-        raise argparse.ArgumentTypeError(f"{text!r} is not a file")
-    return text
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, listen: bool = True, scouting: bool = True,
+                        low_latency_default: bool | None = False, deprecated: bool = True,
+                        connect_help: str = "endpoint to connect to, e.g. tcp/192.0.2.10:7447 (repeatable)",
+                        config_help: str = "Zenoh JSON5 configuration file (TLS, auth, ...); the other options "
+                                           "apply on top",
+                        low_latency_help: str = "Zenoh's low-latency transport (QoS off, no fragmentation); the "
+                                                "other end must use it too") -> argparse.ArgumentParser:
+    """Add the Zenoh options every command shares, under the same names everywhere.
 
-
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add ``--mode``, ``--listen``, ``--connect``, ``--config``, ``--scouting`` and ``--low-latency``.
-
-    Malformed endpoints and missing files are refused by argparse itself (exit 2, naming the
-    option).
+    ``--zenoh-mode``, ``--zenoh-config``, ``--zenoh-low-latency``, ``--connect`` and, with
+    ``listen`` and ``scouting``, ``--listen`` and ``--scouting``. ``low_latency_default`` None
+    makes ``--zenoh-low-latency`` three-valued (``--no-zenoh-low-latency``; None when not given).
+    ``deprecated`` adds the old spellings ``--mode``, ``--config``, ``--low-latency`` (hidden,
+    each says once that it is deprecated). Malformed endpoints and unreadable files are refused by
+    argparse itself (exit 2, naming the option).
     """
+    from .argtypes import add_deprecated_alias, existing_file
+
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", choices=MODES, default=None,
-                       help="Zenoh session mode (default: peer, or the config file's)")
-    group.add_argument("--listen", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
-                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    mode = group.add_argument("--zenoh-mode", choices=MODES, default=None,
+                              help="Zenoh session mode (default: peer, or the config file's)")
+    if listen:
+        group.add_argument("--listen", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
+                           help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
-                       help="endpoint to connect to, e.g. tcp/192.0.2.10:7447 (repeatable)")
-    group.add_argument("--config", type=config_file_argument, default=None, metavar="FILE.json5",
-                       help="Zenoh JSON5 configuration file (TLS, auth, ...); the options above apply on top")
-    group.add_argument("--scouting", action="store_true",
-                       help="enable multicast scouting and gossip (off by default)")
-    group.add_argument("--low-latency", action="store_true",
-                       help="Zenoh's low-latency transport (QoS off, no fragmentation); clients must use it too")
+                       help=connect_help)
+    config = group.add_argument("--zenoh-config", type=existing_file, default=None, metavar="FILE.json5",
+                                help=config_help)
+    if scouting:
+        group.add_argument("--scouting", action="store_true",
+                           help="enable multicast scouting and gossip (off by default)")
+    if low_latency_default is None:
+        low_latency = group.add_argument("--zenoh-low-latency", action=argparse.BooleanOptionalAction, default=None,
+                                         help=low_latency_help)
+    else:
+        low_latency = group.add_argument("--zenoh-low-latency", action="store_true", default=low_latency_default,
+                                         help=low_latency_help)
+    if deprecated:
+        add_deprecated_alias(group, "--mode", mode)
+        add_deprecated_alias(group, "--config", config)
+        add_deprecated_alias(group, "--low-latency", low_latency)
     return parser
 
 
@@ -186,11 +206,12 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     ZenohConfigError
         As :func:`make_config`.
     """
-    mode = args.mode
-    if mode is None and args.config is None:
+    mode = args.zenoh_mode
+    if mode is None and args.zenoh_config is None:
         mode = "peer"
-    return make_config(mode=mode, connect=args.connect, listen=args.listen, config_file=args.config,
-                       scouting=args.scouting, low_latency=args.low_latency)
+    return make_config(mode=mode, connect=args.connect, listen=getattr(args, "listen", ()),
+                       config_file=args.zenoh_config, scouting=getattr(args, "scouting", False),
+                       low_latency=bool(args.zenoh_low_latency))
 
 
 def configured_mode(conf: zenoh.Config) -> str:

@@ -179,8 +179,8 @@ class DeployedService:
                 self._ready.set()
 
     def start(self) -> "DeployedService":
-        command = [sys.executable, "-m", "controller_service", "--id", self.service_id,
-                   "--config", str(self.config), "--listen", self.endpoint]
+        command = [sys.executable, "-m", "controller_service", "--service-id", self.service_id,
+                   "--zenoh-config", str(self.config), "--listen", self.endpoint]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
         threading.Thread(target=self._read, daemon=True).start()

@@ -108,7 +108,7 @@ def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(embe
     assert result.metrics["service"]["low_latency"] is False   # real time: the ordinary transport
     wmr_cosim.run(ROOT / "examples" / "laws" / "lookahead.toml", link="zenoh", overrides={"simulation.duration": 0.1})
     kind = wmr_cosim.load_scenario(ROOT / "examples" / "laws" / "lookahead.toml").controller_kind
-    assert started[-1].extra_args[:3] == ("--low-latency", "--allow-law", kind)   # lockstep
+    assert started[-1].extra_args[:3] == ("--zenoh-low-latency", "--allow-law", kind)   # lockstep
 
 
 @pytest.mark.parametrize("options, expected", [
@@ -126,7 +126,7 @@ def test_a_lockstep_embedded_service_is_on_the_low_latency_transport_unless_told
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", overrides={"simulation.duration": 0.05},
                            **options)
     assert result.status == "ok" and result.metrics["service"]["low_latency"] is expected
-    assert ("--low-latency" in embedded_started[-1].extra_args) is expected
+    assert ("--zenoh-low-latency" in embedded_started[-1].extra_args) is expected
 
 
 def test_a_realtime_run_has_its_timing_columns():
@@ -305,7 +305,7 @@ def test_the_cli_is_a_thin_layer_over_the_api():
     """``wmr-cosim run | reproduce | sweep`` call wmr_cosim; only the API reaches the machinery."""
     import ast
 
-    tree = ast.parse((ROOT / "orchestration" / "cli.py").read_text(encoding="utf-8"))
+    tree = ast.parse((ROOT / "wmr_cosim" / "cli.py").read_text(encoding="utf-8"))
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module} \
         | {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
     assert "wmr_cosim" in imported

@@ -42,7 +42,7 @@ def start_run(out: Path, endpoint: str, service_id: str, *extra: str) -> subproc
     subprocess.Popen
         The orchestrator process (its output is discarded).
     """
-    return subprocess.Popen([sys.executable, "-m", "orchestration.cli", "run", str(SCENARIO), "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIO), "--out", str(out),
                              "--no-figures", "--connect", endpoint, "--service-id", service_id, *extra],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.cli import main as cli_main
+from wmr_cosim.cli import main as cli_main
 
 from _zenoh_helpers import running_service
 
@@ -71,7 +71,7 @@ def test_the_issue_command_line_exits_3_with_the_message(tmp_path):
     """``wmr-cosim run --zenoh-config client.json5 --service-id lab`` as the issue typed it."""
     dead = _unused_endpoint()
     client = _write(tmp_path / "client.json5", f'{{ mode: "client", connect: {{ endpoints: ["{dead}"] }} }}')
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", str(SCENARIO), "--out",
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIO), "--out",
                            str(tmp_path / "run"), "--zenoh-config", str(client), "--service-id", "lab",
                            "--control-timeout", "1", *SHORT], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3, proc.stdout + proc.stderr

@@ -55,7 +55,7 @@ def secure_service(pki, tmp_path_factory):
 
 def _run(config, out, *extra: str) -> subprocess.CompletedProcess:
     """``wmr-cosim run`` of a short scenario against the deployed service, as a plant machine runs it."""
-    command = [sys.executable, "-m", "orchestration.cli", "run", SCENARIO, "--out", str(out), "--no-figures",
+    command = [sys.executable, "-m", "wmr_cosim", "run", SCENARIO, "--out", str(out), "--no-figures",
                "--set", "simulation.duration=0.2", "--zenoh-config", str(config), "--service-id", SERVICE_ID,
                *extra]
     return subprocess.run(command, capture_output=True, text=True, timeout=120, cwd=ROOT)
@@ -158,8 +158,8 @@ def test_a_client_outside_the_rules_cannot_publish_into_a_lab_session(lab_and_ou
 # -- health checks (docs/deployment.md §5) --------------------------------------------------------
 
 def _health_command(config) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "controller_service.health", "--id", SERVICE_ID,
-                           "--config", str(config), "--timeout", "3"],
+    return subprocess.run([sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID,
+                           "--zenoh-config", str(config), "--control-timeout", "3"],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
 
 

@@ -314,7 +314,7 @@ def test_wmr_cosim_design_subcommand_exit_status(argv, code):
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "design", *argv], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "design", *argv], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == code, proc.stdout + proc.stderr
     if code < 2:

@@ -17,7 +17,7 @@ from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 import plant_fmu
-from orchestration.cli import main as cli_main
+from wmr_cosim.cli import main as cli_main
 from orchestration.links import InprocLink
 from orchestration.master import run_scenario
 from orchestration.observers import read_timeseries

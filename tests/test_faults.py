@@ -81,7 +81,7 @@ def test_real_crash_of_the_embedded_service_ends_the_run_with_status_3(tmp_path)
     scenario = tmp_path / "crash.toml"
     scenario.write_text("[simulation]\nduration = 5.0\n[faults]\ncontroller_crash_time = 1.0\n")
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", str(scenario), "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "run", str(scenario), "--out", str(out),
                            "--no-figures"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 3, proc.stderr
     m = json.loads((out / "metrics.json").read_text())

@@ -34,7 +34,7 @@ from hypothesis import strategies as st
 from controller_service.protocol import (ERROR_CODES, FLAG_RESET, MEASUREMENT_SIZE, PROTOCOL_VERSION,
                                          SessionCipher, SessionKeys, encode_measurement, seq_follows)
 from controller_service.service import CLOSED_GRACE
-from controller_service.session import peek_seq
+from controller_service.sessions import peek_seq
 from orchestration.links import InprocLink, ZenohLink, open_zenoh_session
 
 from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop

@@ -46,7 +46,7 @@ def test_eight_orchestrators_on_one_service_match_their_solo_runs(tmp_path):
         for seed in range(1, N_RUNS + 1):
             out = tmp_path / f"zenoh-{seed}"
             procs[seed] = (out, subprocess.Popen(
-                [sys.executable, "-m", "orchestration.cli", "run", str(SCENARIO), "--out", str(out), "--no-figures",
+                [sys.executable, "-m", "wmr_cosim", "run", str(SCENARIO), "--out", str(out), "--no-figures",
                  "--seed", str(seed), "--set", f"simulation.duration={DURATION}",
                  "--connect", service.endpoint, "--service-id", service.service_id],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))

@@ -20,7 +20,7 @@ from controller_service.protocol import (FRAME_HEADER_SIZE, FRAME_MAGIC, FRAME_M
                                          SEALED_COMMAND_SIZE, SEALED_MEASUREMENT_SIZE, ProtocolError,
                                          SessionCipher, decode_frame, encode_frame, encode_measurement)
 from controller_service.service import ControllerService
-from controller_service.session import LockstepGroup
+from controller_service.sessions import LockstepGroup
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerTimeout, LinkError, ZenohLink, free_loopback_port, open_zenoh_session
 from orchestration.links.zenoh import ZenohLockstepGroup

@@ -15,7 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from controller_service.ros2.messages import yaw_of
 from controller_service.ros2.wire import type_hash
-from orchestration.cli import main as cosim
+from wmr_cosim.cli import main as cosim
 from orchestration.recorders.mcap import TOPICS, read_timeseries
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -136,7 +136,7 @@ class NetnsService:
         self._ready = threading.Event()
         self.process = subprocess.Popen(
             ["ip", "netns", "exec", partition.netns, sys.executable, "-m", "controller_service",
-             "--listen", self.endpoint, "--id", self.service_id],
+             "--listen", self.endpoint, "--service-id", self.service_id],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -179,7 +179,7 @@ def partition():
 
 
 def _run(out: Path, service: NetnsService, duration: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "orchestration.cli", "run", str(SCENARIO), "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIO), "--out", str(out),
                              "--no-figures", "--connect", service.endpoint, "--service-id", service.service_id,
                              "--set", f"simulation.duration={duration}"],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import plant_fmu
-from orchestration.cli import main as cli_main
+from wmr_cosim.cli import main as cli_main
 from orchestration.observers import COLUMNS, read_timeseries
 from orchestration.scenario import ScenarioError, load_scenario
 from orchestration.sweep import run_sweep

@@ -30,7 +30,7 @@ WARNING = "real-time privileges not granted"
 
 
 def _run(out: Path, *extra: str, prefix: tuple[str, ...] = (), duration: float = 1.0) -> subprocess.CompletedProcess:
-    command = [*prefix, sys.executable, "-m", "orchestration.cli", "run", str(C1), "--out", str(out), "--mode",
+    command = [*prefix, sys.executable, "-m", "wmr_cosim", "run", str(C1), "--out", str(out), "--mode",
                "realtime", "--no-figures", "--set", f"simulation.duration={duration:g}",
                # a generous watchdog: these tests check what the run got, not the machine's jitter
                "--set", "realtime.watchdog=0.5", *extra]
@@ -111,14 +111,14 @@ def test_scenario_keys_give_the_settings(tmp_path):
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["--rt-priority", "100"], r"--rt-priority: got 100, expected an integer in 0\.\.99"),
+    (["--rt-priority", "100"], r"--rt-priority: got '100', expected an integer in 0\.\.99"),
     (["--rt-priority", "x"], r"--rt-priority: got 'x'"),
     (["--cpu", "1-0"], r"--cpu: got '1-0', expected a CPU list"),
     (["--cpu", "4096"], r"realtime\.cpu: got \[4096\], expected a list of CPU numbers"),
 ])
 def test_bad_options_exit_2_before_running(tmp_path, argv, match):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", str(C1), "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "run", str(C1), "--out", str(out),
                            "--link", "inproc", "--mode", "realtime", *argv], capture_output=True, text=True,
                           timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert proc.returncode == 2

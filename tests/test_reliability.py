@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _start(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "orchestration.cli", "run", str(ROOT / "scenarios/paper_c2.toml"),
+    return subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(ROOT / "scenarios/paper_c2.toml"),
                              "--out", str(out), "--set", "simulation.duration=200", "--no-figures", *extra],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 

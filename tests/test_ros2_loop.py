@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.cli import main as cosim
+from wmr_cosim.cli import main as cosim
 from orchestration.links import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,13 +135,13 @@ def test_ros2_link_refuses_lockstep(tmp_path, capsys, argv, match):
     ([], "--scenario or --path-topic: one is needed for the reference"),
     (["--scenario", str(ROOT / "scenarios" / "paper_c1.toml"), "--rate", "0"], "--rate: got '0', expected a number > 0"),
     (["--scenario", str(ROOT / "scenarios" / "paper_c1.toml"), "--ros2-domain", "300"],
-     "--ros2-domain: got 300, expected an integer 0..232"),
+     "--ros2-domain: got '300', expected an integer in 0..232"),
     (["--scenario", str(ROOT / "scenarios" / "paper_c1.toml"), "--ros2-namespace", "robot1"],
      "namespace: got 'robot1', expected an absolute namespace like /robot1"),
     (["--scenario", str(ROOT / "tests" / "no_such.toml")], "no_such.toml"),
 ])
 def test_ros2_controller_command_line_errors(capsys, argv, match):
-    from controller_service.service import main as controller_main
+    from controller_service.cli import main as controller_main
 
     with pytest.raises(SystemExit) as exc:
         controller_main(["--ros2", "--listen", f"tcp/127.0.0.1:{free_loopback_port()}", *argv])
@@ -158,7 +158,7 @@ def test_ros2_controller_command_line_errors(capsys, argv, match):
 ])
 def test_ros2_controller_refuses_a_bad_scenario_naming_file_and_key(tmp_path, capsys, table, match):
     """The node reads the scenario's [robot], [reference] and [controller] with the bench's checks."""
-    from controller_service.service import main as controller_main
+    from controller_service.cli import main as controller_main
 
     scenario = tmp_path / "node.toml"
     scenario.write_text(table + "[noise]\nkind = \"not checked by the node\"\n", encoding="utf-8")
@@ -172,7 +172,7 @@ def test_bench_refuses_a_bad_ros2_domain(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cosim(["run", SCENARIO, "--link", "ros2", "--ros2-domain", "-1", "--out", str(tmp_path)])
     assert exc.value.code == 2
-    assert "--ros2-domain: got -1, expected an integer 0..232" in capsys.readouterr().err
+    assert "--ros2-domain: got '-1', expected an integer in 0..232" in capsys.readouterr().err
 
 
 def test_ros2_controller_runs_a_user_law_its_operator_names():
@@ -188,7 +188,7 @@ def test_ros2_controller_runs_a_user_law_its_operator_names():
 
 
 def test_ros2_controller_refuses_a_law_that_does_not_resolve(capsys):
-    from controller_service.service import main as controller_main
+    from controller_service.cli import main as controller_main
 
     with pytest.raises(SystemExit) as exc:
         controller_main(["--ros2", "--scenario", SCENARIO, "--law", "no_such_module:Law",

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from controller_service.laws import make_law
-from orchestration.cli import main as cli_main
+from wmr_cosim.cli import main as cli_main
 from orchestration.links import InprocLink
 from orchestration.master import run_scenario
 from orchestration.observers import COLUMNS, read_timeseries
@@ -93,7 +93,7 @@ def _run_cli(scenario: Path, out: Path, *extra: str) -> int:
 
 def test_end_to_end_run_over_the_embedded_zenoh_link_writes_every_output(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", str(SCENARIOS / "paper_c2.toml"),
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIOS / "paper_c2.toml"),
                            "--out", str(out), "--set", "simulation.duration=1.5", "--seed", "3"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -150,7 +150,7 @@ def test_same_seed_same_numbers_other_seed_other_numbers(tmp_path):
 
 def test_reproduce_on_shortened_runs_writes_table_claims_and_figures(tmp_path):
     out = tmp_path / "rep"
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "reproduce", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "reproduce", "--out", str(out),
                            "--set", "simulation.duration=1"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     table = (out / "table1.md").read_text()
@@ -175,7 +175,7 @@ def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says
     # a step timeout no round trip meets: every run ends controller_timeout at its first step,
     # with sums of nothing (C2/C1 ratios 0/0, seen when a profiler paused the processes)
     out = tmp_path / "rep"
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "reproduce", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "reproduce", "--out", str(out),
                            "--step-timeout", "1e-6", "--set", "simulation.duration=0.05", "--quiet"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0, proc.stdout

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.cli import main as cli_main
+from wmr_cosim.cli import main as cli_main
 from orchestration.scenario import (DEFAULTS, PAPER_DISTURBANCE, ScenarioError, load_scenario, parse_override,
                                     scenario_from_dict)
 
@@ -124,7 +124,7 @@ def test_cli_refuses_bad_values_with_status_2_before_running(tmp_path, capsys, a
 
 @pytest.mark.parametrize("argv", [["--seed", "-3"], ["--mode", "sometimes"], ["--connect", "not-an-endpoint"]])
 def test_cli_argument_errors_exit_2(tmp_path, argv):
-    proc = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", str(SCENARIOS / "paper_c1.toml"),
+    proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIOS / "paper_c1.toml"),
                            "--out", str(tmp_path / "o"), *argv], capture_output=True, text=True)
     assert proc.returncode == 2
     assert argv[0] in proc.stderr

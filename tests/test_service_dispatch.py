@@ -24,7 +24,7 @@ import zenoh
 from controller_service.laws import LAWS
 from controller_service.protocol import FLAG_RESET, MEASUREMENT, PROTOCOL_VERSION, SessionCipher, encode_measurement
 from controller_service.service import CLOSED_GRACE, ControllerService
-from controller_service.session import LockstepSession
+from controller_service.sessions import LockstepSession
 from controller_service.zenoh_config import make_config
 from orchestration.links import InprocLink, ZenohLink, free_loopback_port, open_zenoh_session
 

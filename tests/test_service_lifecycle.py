@@ -141,9 +141,14 @@ def test_killed_service_raises_controller_lost_quickly():
 @pytest.mark.parametrize("args, option", [
     (["--listen", "not-an-endpoint"], "--listen"),
     (["--connect", "tcp/127.0.0.1:99999"], "--connect"),
+    (["--zenoh-mode", "router"], "--zenoh-mode"),
+    (["--zenoh-config", "/nonexistent/zenoh.json5"], "--zenoh-config"),
+    (["--service-id", "a/b"], "--service-id"),
+    # the old spellings still check their values the same way
     (["--mode", "router"], "--mode"),
     (["--config", "/nonexistent/zenoh.json5"], "--config"),
     (["--id", "a/b"], "--id"),
+    (["--log-level", "loud"], "--log-level"),
     (["--idle-timeout", "0"], "--idle-timeout"),
     (["--idle-timeout", "soon"], "--idle-timeout"),
     (["--idle-timeout", "inf"], "--idle-timeout"),
@@ -158,10 +163,10 @@ def test_bad_cli_values_exit_2_naming_the_option(args, option):
 def test_bad_config_file_exits_2(tmp_path):
     config = tmp_path / "zenoh.json5"
     config.write_text("{ mode: ")
-    completed = subprocess.run([sys.executable, "-m", "controller_service", "--config", str(config)],
+    completed = subprocess.run([sys.executable, "-m", "controller_service", "--zenoh-config", str(config)],
                                capture_output=True, text=True, timeout=30)
     assert completed.returncode == 2
-    assert "--config" in completed.stderr
+    assert "--zenoh-config" in completed.stderr
 
 
 def test_config_file_is_applied_with_cli_options_on_top(tmp_path):
@@ -204,7 +209,7 @@ def test_low_latency_sets_zenohs_low_latency_transport_and_turns_qos_off():
 
 
 def test_service_with_low_latency_serves_a_low_latency_client():
-    with running_service(extra_args=["--low-latency"]) as service, \
+    with running_service(extra_args=["--zenoh-low-latency"]) as service, \
             open_zenoh_session(make_config(mode="peer", connect=[service.endpoint], low_latency=True)) as session, \
             ZenohLink(session, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
@@ -223,7 +228,7 @@ def test_service_serves_over_a_unix_socket_at_an_absolute_path(tmp_path):
 def test_service_with_id_and_config_file_serves(tmp_path):
     config = tmp_path / "zenoh.json5"
     config.write_text('{ mode: "peer" }')
-    with running_service(service_id="bench-a", extra_args=["--config", str(config)]) as service:
+    with running_service(service_id="bench-a", extra_args=["--zenoh-config", str(config)]) as service:
         assert service.service_id == "bench-a"
         with open_zenoh_session(client_config(service.endpoint)) as session:
             with ZenohLink(session, "bench-a") as link:

@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from controller_service.protocol import ServiceKeys, SessionCipher, encode_measurement
-from controller_service.session import LockstepSession, build_law
+from controller_service.open_request import build_law
+from controller_service.sessions import LockstepSession
 from controller_service.zenoh_config import make_config
 from orchestration.links import InprocLink, LinkError, ZenohLink
 

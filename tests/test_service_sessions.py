@@ -138,7 +138,7 @@ class RawClient:
 def test_lockstep_sessions_share_one_dispatcher_thread(admin_config):
     # N lockstep sessions cost the service no thread and no subscriber of their own: its one
     # subscriber on slot/*/meas feeds one dispatcher thread (docs/protocol.md §9).
-    with running_service(extra_args=["--config", admin_config]) as service, \
+    with running_service(extra_args=["--zenoh-config", admin_config]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
         with ZenohLink(session, service.service_id) as link:   # warm-up: pools that grow on first use
             link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
@@ -162,7 +162,7 @@ def test_lockstep_sessions_share_one_dispatcher_thread(admin_config):
 
 
 def test_sigkilled_client_frees_its_session(admin_config):
-    with running_service(extra_args=["--config", admin_config, "--idle-timeout", "60"]) as service, \
+    with running_service(extra_args=["--zenoh-config", admin_config, "--idle-timeout", "60"]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
         # warm-up: thread pools that grow on first use, then the baseline
         for _ in range(3):
@@ -220,7 +220,7 @@ def test_sigkilled_client_frees_its_session(admin_config):
 
 
 def test_an_idle_session_is_closed_after_the_idle_timeout_and_then_unknown(admin_config):
-    with running_service(extra_args=["--config", admin_config, "--idle-timeout", "1.5"]) as service, \
+    with running_service(extra_args=["--zenoh-config", admin_config, "--idle-timeout", "1.5"]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
         raw = RawClient(session, service.service_id)
         answer = raw.open()
@@ -263,7 +263,7 @@ def test_a_thousand_abandoned_sessions_leave_rss_and_threads_flat(admin_config):
     # Half the cycles abandon the session by undeclaring the client token (as a client that
     # exits), half keep the token for HUNG_S s and just stop sending (a hung client: the idle
     # timeout closes its session, its token then keeps the slot reserved until it goes).
-    with running_service(extra_args=["--config", admin_config, "--idle-timeout", "0.5"]) as service, \
+    with running_service(extra_args=["--zenoh-config", admin_config, "--idle-timeout", "0.5"]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
         raw = RawClient(session, service.service_id)
         hung: collections.deque = collections.deque()   # (since, slot, token)

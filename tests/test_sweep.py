@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from orchestration import cli
+from wmr_cosim import cli
 from orchestration.sweep import (
     SweepError, _read_progress, _SweepProgress, load_sweep, resolve_runs, run_sweep, run_task, run_id,
     write_summary_csv,
@@ -347,7 +347,7 @@ values = ["hc", "fc"]
 def test_a_killed_sweep_resumes_and_equals_an_uninterrupted_one(tmp_path):
     path = _write(tmp_path, RESUME_SWEEP)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "orchestration.cli", "sweep", str(path), "--out", str(killed),
+    proc = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "sweep", str(path), "--out", str(killed),
                              "--workers", "1", "--quiet"], cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     progress = killed / "results.jsonl"

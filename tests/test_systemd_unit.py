@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from _deployment import DEPLOY, installed_config
-from controller_service.service import build_parser
+from controller_service.cli import build_parser
 
 UNIT = DEPLOY / "wmr-controller.service"
 INSTALLED = "/opt/wmr-cosim/.venv/bin/wmr-controller"
@@ -85,4 +85,4 @@ def test_the_units_command_line_is_one_wmr_controller_accepts(tmp_path):
     assert argv[0] == INSTALLED
     config = installed_config("controller.json5", tmp_path / "controller.json5", etc=tmp_path)
     args = build_parser().parse_args([str(config) if a == "/etc/wmr/controller.json5" else a for a in argv[1:]])
-    assert (args.id, args.config) == ("lab", str(config))
+    assert (args.service_id, args.zenoh_config) == ("lab", str(config))

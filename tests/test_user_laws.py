@@ -22,7 +22,7 @@ import pytest
 from _zenoh_helpers import GEOMETRY, H, bits, client_config, closed_loop, control, running_service
 from controller_service.laws import DIAGNOSTIC_FIELDS, ENTRY_POINT_GROUP, LawSpecError, resolve_law
 from controller_service.protocol import PROTOCOL_VERSION
-from orchestration.cli import main as cli_main
+from wmr_cosim.cli import main as cli_main
 from orchestration.links import InprocLink, LinkError, ZenohLink, law_service_arguments, open_zenoh_session
 from orchestration.master import run_scenario
 from orchestration.observers import read_timeseries

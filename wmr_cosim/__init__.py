@@ -17,6 +17,8 @@ Errors are the command line's: :class:`ScenarioError` (``FILE: key: got X, expec
 and the :class:`LinkError` family. See ``docs/api.md``.
 """
 
+from importlib.metadata import PackageNotFoundError, version
+
 from orchestration.links.connection import ControllerOptionError, NoControllerService
 from orchestration.links import ControllerLost, ControllerTimeout, LinkError
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
@@ -24,8 +26,13 @@ from orchestration.sweep import SweepError, SweepResult, load_sweep
 
 from .api import RunResult, as_scenario, reproduce, run, sweep
 
+try:
+    __version__ = version("wmr-cosim")
+except PackageNotFoundError:   # a source tree that was never installed
+    __version__ = "unknown"
+
 __all__ = [
-    "Scenario", "load_scenario", "scenario_from_dict", "as_scenario", "load_sweep",
+    "__version__", "Scenario", "load_scenario", "scenario_from_dict", "as_scenario", "load_sweep",
     "run", "reproduce", "sweep", "RunResult", "SweepResult",
     "ScenarioError", "SweepError", "ControllerOptionError", "NoControllerService", "LinkError",
     "ControllerTimeout", "ControllerLost",

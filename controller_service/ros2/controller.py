@@ -21,17 +21,20 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from typing import Any
 
+from ..argtypes import existing_folder, positive_number, seconds
+from ..cli import add_common_arguments, configure_logging
+from ..daemon import Lifetime
 from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
 from ..pacing import Ticker
 from ..robot import ReferenceSample, RobotGeometry
 from ..scenario_tables import ScenarioError, load_controller_tables
+from ..realtime import RealtimePrivileges, add_realtime_arguments, settings_from_args
 from ..zenoh_config import ZenohConfigError, add_zenoh_arguments, make_config
 from . import messages
 from .graph import Ros2Node
@@ -254,21 +257,11 @@ class Ros2Controller:
 
 # -- command line ----------------------------------------------------------------------------
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected a number > 0") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected a number > 0")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``wmr-controller --ros2`` command line."""
     parser = argparse.ArgumentParser(
         prog="wmr-controller --ros2", description=__doc__.splitlines()[0],
-        epilog="Zenoh: the session is a client unless --listen (or --mode peer) is given; without any "
+        epilog="Zenoh: the session is a client unless --listen (or --zenoh-mode peer) is given; without any "
                "endpoint it connects to tcp/localhost:7447, rmw_zenohd's default. See docs/ros2.md.")
     parser.add_argument("--ros2-namespace", default="/", metavar="NS", help="the robot's namespace (default: /)")
     parser.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID", help="ROS domain id (default: 0)")
@@ -276,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--law", default=None, metavar="KIND",
                         help=f"control law: {', '.join(sorted(LAWS))} or a user law (package.module:ClassName "
                              "or an entry-point name, docs/laws.md); default: the scenario's controller.kind, else hc")
-    parser.add_argument("--law-path", action="append", default=[], metavar="DIR",
+    parser.add_argument("--law-path", action="append", default=[], type=existing_folder, metavar="DIR",
                         help="folder to import a user law's module from, before the Python path (repeatable)")
     parser.add_argument("--scenario", default=None, metavar="FILE",
                         help="scenario TOML: its [reference], [robot] and [controller] gains")
@@ -284,15 +277,16 @@ def build_parser() -> argparse.ArgumentParser:
                         help="take waypoints from a nav_msgs/msg/Path topic instead")
     parser.add_argument("--command", choices=sorted(COMMAND_KINDS), default="ackermann",
                         help="command message (default: ackermann)")
-    parser.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ", help="control rate (default: 1000)")
+    parser.add_argument("--rate", type=positive_number, default=1000.0, metavar="HZ",
+                        help="control rate (default: 1000)")
     parser.add_argument("--joint-name", default="steering", help="JointState joint carrying φ (default: steering)")
     parser.add_argument("--start", choices=START_MODES, default="first-state",
                         help="reference time origin (default: first-state)")
-    parser.add_argument("--watchdog", type=_positive, default=0.1, metavar="S",
+    parser.add_argument("--watchdog", type=seconds, default=0.1, metavar="S",
                         help="a state older than this gives v = 0 (default: 0.1)")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    parser.add_argument("--exit-on-stdin-eof", action="store_true", help="shut down when standard input closes")
+    add_common_arguments(parser)
     add_zenoh_arguments(parser)
+    add_realtime_arguments(parser)
     return parser
 
 
@@ -326,54 +320,50 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(stream=sys.stderr, level=args.log_level,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     if args.scenario is None and args.path_topic is None:
         parser.error("--scenario or --path-topic: one is needed for the reference")
     h = 1.0 / args.rate
     law, geometry, reference = _law_setup(args, parser, h)
     # A client session through the router (rmw_zenohd) reaches every node; a peer only when it
     # listens itself (docs/ros2.md, "Client or peer"). No endpoint: rmw_zenoh's router on localhost.
-    mode, connect = args.mode, args.connect
-    if mode is None and args.config is None:
+    mode, connect = args.zenoh_mode, args.connect
+    if mode is None and args.zenoh_config is None:
         mode = "peer" if args.listen else "client"
-    if not args.connect and not args.listen and args.config is None:
+    if not args.connect and not args.listen and args.zenoh_config is None:
         connect = ["tcp/localhost:7447"]
     try:
-        conf = make_config(mode=mode, connect=connect,
-                           listen=args.listen, config_file=args.config, scouting=args.scouting,
-                           low_latency=args.low_latency)
+        conf = make_config(mode=mode, connect=connect, listen=args.listen, config_file=args.zenoh_config,
+                           scouting=args.scouting, low_latency=args.zenoh_low_latency)
     except ZenohConfigError as exc:
         parser.error(str(exc))
     zenoh.init_log_from_env_or("error")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.set())
-    if args.exit_on_stdin_eof:
-        from ..service import _stop_on_stdin_eof
-
-        threading.Thread(target=_stop_on_stdin_eof, args=(stop,), name="stdin-watch", daemon=True).start()
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError as exc:
-        log.error("cannot open the Zenoh session (check --listen/--connect/--config): %s", exc)
-        return 1
-    with session:
+    with Lifetime("wmr-controller --ros2", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
+        # as the service: before the session opens, so Zenoh's threads inherit it, and again
+        # once the node's clock thread exists
+        privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller --ros2", hold_gc=False,
+                                        restore=False).apply()
         try:
-            controller = Ros2Controller(session, law, geometry, reference, namespace=args.ros2_namespace,
-                                        domain=args.ros2_domain, command=args.command, period=h,
-                                        joint_name=args.joint_name, start=args.start, watchdog=args.watchdog,
-                                        path_topic=args.path_topic, node_name=args.node_name)
-        except (ValueError, WireError) as exc:
-            parser.error(str(exc))
-        controller.start()
-        log.info("wmr-controller ros2 ready node=%s law=%s command=%s rate=%g Hz zid=%s",
-                 controller.node.resolve(args.node_name), law.kind if hasattr(law, "kind") else args.law,
-                 args.command, args.rate, controller.node.zid)
-        while not stop.wait(0.2):
-            pass
-        controller.close()
-        log.info("wmr-controller ros2 stopped: %s", controller.report())
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            log.error("cannot open the Zenoh session (check --listen/--connect/--zenoh-config): %s", exc)
+            return 1
+        with session:
+            try:
+                controller = Ros2Controller(session, law, geometry, reference, namespace=args.ros2_namespace,
+                                            domain=args.ros2_domain, command=args.command, period=h,
+                                            joint_name=args.joint_name, start=args.start, watchdog=args.watchdog,
+                                            path_topic=args.path_topic, node_name=args.node_name)
+            except (ValueError, WireError) as exc:
+                parser.error(str(exc))
+            controller.start()
+            privileges.apply()
+            log.info("wmr-controller ros2 ready node=%s law=%s command=%s rate=%g Hz zid=%s",
+                     controller.node.resolve(args.node_name), law.kind if hasattr(law, "kind") else args.law,
+                     args.command, args.rate, controller.node.zid)
+            lifetime.wait()
+            controller.close()
+            log.info("wmr-controller ros2 stopped: %s", controller.report())
     return 0
 
 

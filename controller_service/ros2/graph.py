@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from ..session import ErrorLogLimiter
+from ..stats import ErrorLogLimiter
 from .wire import (ADMIN_SPACE, Attachment, Qos, Token, WireError, parse_token, prepare, decode_attachment, deserialize, encode_attachment,
                    endpoint_token, fully_qualified_name, make_gid, node_token, serialize, topic_key)
 

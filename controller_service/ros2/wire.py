@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, NamedTuple
 
+from ..argtypes import int_in_range
+
 __all__ = [
     "WireError", "ADMIN_SPACE", "MESSAGE_TYPES", "DEFAULT_TOPICS", "typestore", "dds_type_name", "type_hash",
     "topic_key", "domain_argument", "fully_qualified_name", "mangle", "Attachment", "encode_attachment",
@@ -135,17 +137,8 @@ def fully_qualified_name(name: str, namespace: str = "/") -> str:
 MAX_DOMAIN = 232
 
 
-def domain_argument(text: str) -> int:
-    """argparse ``type=`` for a ROS domain id (``--ros2-domain``)."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer 0..{MAX_DOMAIN}") from None
-    if not 0 <= value <= MAX_DOMAIN:
-        raise argparse.ArgumentTypeError(f"got {value}, expected an integer 0..{MAX_DOMAIN}")
-    return value
+#: argparse ``type=`` for a ROS domain id (``--ros2-domain``).
+domain_argument = int_in_range(0, MAX_DOMAIN)
 
 
 def topic_key(domain: int, topic: str, ros_type: str) -> str:

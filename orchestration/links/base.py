@@ -7,7 +7,7 @@ from typing import Any
 
 from controller_service.protocol import Command
 from controller_service.robot import RobotGeometry
-from controller_service.session import TIMINGS
+from controller_service.open_request import TIMINGS
 
 __all__ = ["LinkError", "ControllerTimeout", "ControllerLost", "ControllerLink", "check_timing", "error_from_document"]
 

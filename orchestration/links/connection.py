@@ -109,7 +109,7 @@ class ControllerOptions:
         Session mode; None keeps the configuration file's (Zenoh's default: ``peer``).
     low_latency : bool or None, default None
         Zenoh's low-latency transport (the embedded service gets it too; a deployed one must
-        run ``wmr-controller --low-latency``). None: on for an embedded service of lockstep
+        run ``wmr-controller --zenoh-low-latency``). None: on for an embedded service of lockstep
         runs when no ``zenoh_config`` is given (a private loopback pair of this command, whose
         messages are all small and share the link with nothing: QoS priorities and
         fragmentation, which the low-latency transport lacks, buy it nothing), off otherwise
@@ -256,8 +256,7 @@ def _make_config(**kwargs: Any) -> "zenoh.Config":
     try:
         return make_config(**kwargs)
     except ZenohConfigError as exc:
-        option = "--zenoh-config" if exc.option == "--config" else exc.option
-        raise ControllerOptionError(option, kwargs.get("config_file"),
+        raise ControllerOptionError(exc.option, kwargs.get("config_file"),
                                     f"a configuration Zenoh accepts ({exc})") from None
 
 
@@ -394,7 +393,7 @@ def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep
                                 low_latency=low_latency, scouting=not configured_endpoints(probe))
         else:
             low_latency = embedded_low_latency(options, lockstep=lockstep)
-            extra = ("--low-latency",) if low_latency else ()
+            extra = ("--zenoh-low-latency",) if low_latency else ()
             service = stack.enter_context(EmbeddedService(extra_args=(*extra, *options.embedded_args)))
             service_id = service.service_id
             mode = options.zenoh_mode or (None if options.zenoh_config is not None else "peer")

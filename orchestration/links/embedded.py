@@ -92,7 +92,7 @@ class EmbeddedService:
         self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         # --exit-on-stdin-eof: the pipe closes when this process dies, however it dies, so an
         # embedded service never outlives the run that started it.
-        command = [self.python, "-m", "controller_service", "--id", self.service_id, "--listen", self.endpoint,
+        command = [self.python, "-m", "controller_service", "--service-id", self.service_id, "--listen", self.endpoint,
                    "--exit-on-stdin-eof", *self.extra_args]
         self._ready.clear()
         self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE,

@@ -8,7 +8,7 @@ from controller_service.laws import GainError, make_law
 from controller_service.laws.registry import DIAGNOSTIC_FIELDS, check_diagnostics, law_step_error
 from controller_service.protocol import Command
 from controller_service.robot import ReferenceSample, RobotGeometry
-from controller_service.session import field_of_error
+from controller_service.open_request import field_of_error
 
 from .base import ControllerLink, LinkError, check_timing
 

@@ -15,58 +15,50 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from controller_service.cli import configure_logging
+from controller_service.argtypes import log_level, non_negative_int, positive_int, seconds, service_id
 from controller_service.realtime import add_realtime_arguments
 from controller_service.ros2.wire import domain_argument
-from controller_service.zenoh_config import config_file_argument, endpoint_argument
+from controller_service.zenoh_config import add_zenoh_arguments
 
 import wmr_cosim
-
-from .links.connection import DEFAULT_CONTROL_TIMEOUT
-from .scenario import apply_overrides
+from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT
+from orchestration.scenario import apply_overrides
 
 __all__ = ["main"]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CONTROLLER = 0, 1, 2, 3
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}, expected an integer >= 0") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"got {value}, expected an integer >= 0")
-    return value
-
-
-def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
+def _add_link_arguments(parser: argparse.ArgumentParser, *, ros2: bool = True) -> None:
+    """The controller link's options; ``ros2``: also ``--link ros2`` and its options (``run`` only)."""
     group = parser.add_argument_group("controller link")
-    group.add_argument("--link", choices=("zenoh", "inproc", "ros2"), default="zenoh",
-                       help="zenoh (default): over the controller service; inproc: the same law in this process; "
-                            "ros2: the plant as a ROS 2 robot for any ROS 2 controller (real time, docs/ros2.md)")
-    group.add_argument("--ros2-namespace", default="/", metavar="NS", help="--link ros2: the robot's namespace")
-    group.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID",
-                       help="--link ros2: ROS domain id (default: 0)")
-    group.add_argument("--connect", action="append", default=[], type=endpoint_argument, metavar="ENDPOINT",
-                       help="a deployed controller service's Zenoh endpoint (repeatable); an embedded "
-                            "service is started only when no endpoint, --service-id or config names one")
-    group.add_argument("--service-id", default=None, metavar="ID",
-                       help="the deployed service's --id; given, it means a deployed service "
+    links = ("zenoh", "inproc", "ros2") if ros2 else ("zenoh", "inproc")
+    group.add_argument("--link", choices=links, default="zenoh",
+                       help="zenoh (default): over the controller service; inproc: the same law in this process"
+                            + ("; ros2: the plant as a ROS 2 robot for any ROS 2 controller (real time, docs/ros2.md)"
+                               if ros2 else ""))
+    if ros2:
+        group.add_argument("--ros2-namespace", default="/", metavar="NS", help="--link ros2: the robot's namespace")
+        group.add_argument("--ros2-domain", type=domain_argument, default=0, metavar="ID",
+                           help="--link ros2: ROS domain id (default: 0)")
+    group.add_argument("--service-id", type=service_id, default=None, metavar="ID",
+                       help="the deployed service's --service-id; given, it means a deployed service "
                             "(default: 'default' for a deployed service)")
-    group.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
-                       help="Zenoh session mode (default: the --zenoh-config file's, else peer)")
-    group.add_argument("--zenoh-config", type=config_file_argument, default=None, metavar="FILE.json5",
-                       help="Zenoh JSON5 configuration (TLS, auth); its connect endpoints mean a deployed "
-                            "service; --connect applies on top")
-    group.add_argument("--control-timeout", type=float, default=DEFAULT_CONTROL_TIMEOUT, metavar="S",
+    group.add_argument("--control-timeout", type=seconds, default=DEFAULT_CONTROL_TIMEOUT, metavar="S",
                        help=f"seconds to wait for the service's control-plane answer "
                             f"(default: {DEFAULT_CONTROL_TIMEOUT:g})")
-    group.add_argument("--zenoh-low-latency", action=argparse.BooleanOptionalAction, default=None,
-                       help="Zenoh's low-latency transport (the embedded service gets it too; a service "
-                            "reached with --connect must run with --low-latency). Default: on for an "
-                            "embedded service of lockstep runs without --zenoh-config, else off")
-    group.add_argument("--step-timeout", type=float, default=None, metavar="S",
+    group.add_argument("--step-timeout", type=seconds, default=None, metavar="S",
                        help="seconds to wait for a lockstep command (default: the scenario's link.step_timeout)")
+    add_zenoh_arguments(
+        parser, listen=False, scouting=False, low_latency_default=None, deprecated=False,
+        connect_help="a deployed controller service's Zenoh endpoint (repeatable); an embedded service is "
+                     "started only when no endpoint, --service-id or config names one",
+        config_help="Zenoh JSON5 configuration (TLS, auth); its connect endpoints mean a deployed service; "
+                    "--connect applies on top",
+        low_latency_help="Zenoh's low-latency transport (the embedded service gets it too; a service reached "
+                         "with --connect must run with --zenoh-low-latency). Default: on for an embedded "
+                         "service of lockstep runs without --zenoh-config, else off")
 
 
 def _set_overrides(args: argparse.Namespace) -> dict:
@@ -98,6 +90,11 @@ def _controller_arguments(args: argparse.Namespace) -> dict:
 
 def _ros2_arguments(args: argparse.Namespace) -> dict:
     return dict(ros2_namespace=args.ros2_namespace, ros2_domain=args.ros2_domain)
+
+
+def _add_log_level(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log-level", type=log_level, default="WARNING", metavar="LEVEL",
+                        help="Python log level of the bench's own log lines, any case (default: warning)")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -157,15 +154,17 @@ def _add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                         help="time algorithm (default: the scenario's simulation.mode)")
-    parser.add_argument("--seed", type=_seed, default=None,
+    parser.add_argument("--seed", type=non_negative_int, default=None,
                         help="noise seed (default: the scenario's simulation.seed)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a dotted scenario key, e.g. --set controller.kind=fc (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``wmr-cosim`` command line (``design`` has its own: ``controller_service.design``)."""
     parser = argparse.ArgumentParser(prog="wmr-cosim", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {wmr_cosim.__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser("run", help="run one scenario")
@@ -176,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record", choices=("mcap",), default=None,
                      help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_link_arguments(run)
+    _add_log_level(run)
     run.set_defaults(handler=_cmd_run)
 
     rep = sub.add_parser("reproduce", help="reproduce the paper's Table I, claims and Figs. 3-5")
@@ -184,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario key in all six runs (e.g. simulation.duration=5)")
     rep.add_argument("--quiet", action="store_true", help="no progress display")
-    _add_link_arguments(rep)
+    _add_link_arguments(rep, ros2=False)
+    _add_log_level(rep)
     rep.set_defaults(handler=_cmd_reproduce)
 
     val = sub.add_parser("validate", help="validate a scenario file (and overrides) without running it")
@@ -196,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("sweep", metavar="SWEEP", help="sweep TOML file (see docs/campaigns.md)")
     swp.add_argument("--out", required=True, metavar="DIR",
                      help="output directory; run again into the same DIR to resume")
-    swp.add_argument("--workers", type=int, default=None, metavar="N",
+    swp.add_argument("--workers", type=positive_int, default=None, metavar="N",
                      help="local worker processes (default: the number of CPUs)")
     swp.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="a Dask distributed scheduler, tcp://HOST:PORT, instead of local processes")
@@ -204,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--record", choices=("mcap",), default=None,
                      help="with --keep-runs: also write each run's run.mcap (rosbag2 MCAP)")
     swp.add_argument("--quiet", action="store_true", help="no progress display")
+    _add_log_level(swp)
     swp.set_defaults(handler=_cmd_sweep)
 
     sub.add_parser("design", help="H-infinity design check (see `wmr-cosim design --help`)", add_help=False)
@@ -216,6 +218,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_design(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "log_level", None):
+        configure_logging(args.log_level)
     try:
         return args.handler(args)
     except wmr_cosim.ScenarioError as exc:   # SweepError and ControllerOptionError too

@@ -1,0 +1,127 @@
+"""``wmr-controller``: the controller service on its own, serving sessions until SIGINT or SIGTERM.
+
+``wmr-controller --ros2 ...`` runs a law as a ROS 2 node instead (``controller_service/ros2/controller.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+
+from .argtypes import add_deprecated_alias, existing_folder, log_level, seconds, service_id
+from .daemon import Lifetime
+from .laws import LawSpecError, allowed_laws
+from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
+from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+
+__all__ = ["build_parser", "main", "add_common_arguments", "configure_logging"]
+
+log = logging.getLogger("controller_service")
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--log-level`` (any case) and ``--exit-on-stdin-eof``: what every long-running command takes."""
+    parser.add_argument("--log-level", type=log_level, default="INFO", metavar="LEVEL",
+                        help="Python log level: debug, info, warning or error, any case (default: info)")
+    parser.add_argument("--exit-on-stdin-eof", action="store_true",
+                        help="shut down when standard input closes: a service embedded by a run dies with it")
+
+
+def configure_logging(level: str) -> None:
+    """One log line per event on stderr, at ``level``."""
+    logging.basicConfig(stream=sys.stderr, level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def _listen_endpoints(conf) -> str:
+    """The configured listen endpoints, comma-separated, for the ready line."""
+    endpoints = conf.get_json("listen/endpoints")
+    if isinstance(endpoints, str):
+        try:
+            endpoints = json.loads(endpoints)
+        except json.JSONDecodeError:
+            return endpoints
+    if isinstance(endpoints, dict):   # per-mode form: {"peer": [...], "router": [...]}
+        endpoints = [e for values in endpoints.values() for e in values]
+    return ",".join(map(str, endpoints)) if isinstance(endpoints, list) else str(endpoints)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``wmr-controller`` command line."""
+    from .service import DEFAULT_IDLE_TIMEOUT
+
+    parser = argparse.ArgumentParser(prog="wmr-controller", description=__doc__.splitlines()[0])
+    sid = parser.add_argument("--service-id", type=service_id, default="default", metavar="ID",
+                              help="service id used in every key (default: default)")
+    add_deprecated_alias(parser, "--id", sid)
+    parser.add_argument("--idle-timeout", type=seconds, default=DEFAULT_IDLE_TIMEOUT, metavar="S",
+                        help="close a session after this long without a measurement "
+                             f"(default: {DEFAULT_IDLE_TIMEOUT:g})")
+    add_common_arguments(parser)
+    parser.add_argument("--ros2", action="store_true",
+                        help="run a law as a ROS 2 node instead (see `wmr-controller --ros2 --help`)")
+    laws = parser.add_argument_group("user control laws (docs/laws.md)")
+    laws.add_argument("--allow-law", action="append", default=[], metavar="SPEC",
+                      help="serve this law besides hc, fc, ftc: an import path package.module:ClassName or an "
+                           "entry-point name of wmr_cosim.laws (repeatable); imported at startup")
+    laws.add_argument("--law-path", action="append", default=[], type=existing_folder, metavar="DIR",
+                      help="folder to import --allow-law modules from, before the Python path (repeatable)")
+    add_zenoh_arguments(parser)
+    add_realtime_arguments(parser)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the service until SIGINT or SIGTERM; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--ros2" in argv:   # a law as a ROS 2 node instead: controller_service/ros2/controller.py
+        from .ros2.controller import main as ros2_main
+
+        return ros2_main([a for a in argv if a != "--ros2"])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    configure_logging(args.log_level)
+    try:
+        conf = config_from_args(args)
+    except ZenohConfigError as exc:
+        parser.error(str(exc))   # exits 2, naming the option
+    try:
+        laws = allowed_laws(args.allow_law, search_path=args.law_path)
+    except LawSpecError as exc:
+        parser.error(f"--allow-law: {exc}")   # exits 2 before anything is served
+    import zenoh
+
+    from .service import ControllerService
+
+    zenoh.init_log_from_env_or("error")
+    with Lifetime("wmr-controller", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
+        # For the service's whole life; applied before the session opens, so Zenoh's threads
+        # inherit it, and again once the service's own threads exist.
+        privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller", hold_gc=False,
+                                        restore=False).apply()
+        try:
+            zenoh_session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            log.error("cannot open the Zenoh session (check --listen/--connect/--zenoh-config): %s", exc)
+            return 1
+        with zenoh_session, ControllerService(zenoh_session, args.service_id, laws=laws,
+                                              idle_timeout=args.idle_timeout) as service:
+            if args.allow_law:
+                log.info("user laws allowed: %s", ", ".join(args.allow_law))
+            service.privileges = privileges.apply()
+            if privileges.settings.enabled or privileges.settings.cpus:
+                got = observe()
+                log.info("real-time privileges: %s priority %d on CPUs %s, memory locked %d kB (threads: %s)",
+                         got["policy"], got["priority"], got["cpus"], got["memory_locked_kb"], got["threads"])
+            log.info("wmr-controller ready id=%s listen=%s idle_timeout=%g", args.service_id,
+                     _listen_endpoints(conf), args.idle_timeout)
+            lifetime.wait()
+            log.info("closing %d session(s)", service.open_sessions)
+    log.info("wmr-controller stopped id=%s", args.service_id)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
