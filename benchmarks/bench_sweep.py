@@ -24,7 +24,7 @@ if __package__ in (None, ""):
     # Run as a script: make the repository importable without installing it.
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from orchestration.sweep import run_sweep
+from orchestration.campaigns import run_sweep
 
 BASE = pathlib.Path(__file__).resolve().parents[1] / "scenarios" / "paper_c2.toml"
 WORKER_COUNTS = (1, 2)

@@ -141,7 +141,7 @@ def test_a_disturbance_profile_reaches_it_through_d_ext_sampled_each_step(tmp_pa
 
 
 def test_the_shipped_actuator_lag_sweep_pairs_each_tau_with_the_three_laws():
-    from orchestration.sweep import load_sweep, resolve_runs
+    from orchestration.campaigns import load_sweep, resolve_runs
 
     runs = resolve_runs(load_sweep(SCENARIOS / "sweeps" / "actuator_lag.toml"))
     assert len(runs) == 18

@@ -18,7 +18,7 @@ import plant_fmu
 from wmr_cosim.cli import main as cli_main
 from orchestration.observers import COLUMNS, read_timeseries
 from orchestration.scenario import ScenarioError, load_scenario
-from orchestration.sweep import run_sweep
+from orchestration.campaigns import run_sweep
 
 from _foreign_fmu import KINEMATIC_CAR_VARIABLES, SOURCE, build_kinematic_car
 

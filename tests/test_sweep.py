@@ -1,4 +1,4 @@
-"""Campaigns (orchestration/sweep.py): the sweep format, validation, results, resume, Dask."""
+"""Campaigns (orchestration/campaigns/): the sweep format, validation, results, resume, Dask."""
 
 from __future__ import annotations
 
@@ -17,11 +17,10 @@ from pathlib import Path
 import pytest
 import tomli_w
 
+from orchestration.campaigns import SweepError, load_sweep, resolve_runs, run_id, run_sweep, run_task
+from orchestration.campaigns.execution import _SweepProgress
+from orchestration.campaigns.results import read_progress, write_summary_csv
 from wmr_cosim import cli
-from orchestration.sweep import (
-    SweepError, _read_progress, _SweepProgress, load_sweep, resolve_runs, run_sweep, run_task, run_id,
-    write_summary_csv,
-)
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = REPO / "scenarios" / "paper_c2.toml"
@@ -203,7 +202,6 @@ def test_identical_runs_are_refused(tmp_path):
 
 @pytest.mark.parametrize("extra, axis, match", [
     ([], 'key = "noise.power"\nvalues = [1e-4, -1.0]', r"wmr-cosim: .*run 1 \(noise\.power = -1\.0\)"),
-    (["--workers", "0"], 'key = "robot.delta"\nvalues = [0.3]', r"wmr-cosim: --workers: workers: got 0, expected"),
     ([], 'key = "robot.delta"\nvalue = [0.3]', r"wmr-cosim: .*axis\[0\]\.value: got \[0\.3\], expected one of"),
 ])
 def test_cli_bad_input_exits_2_before_anything_runs(tmp_path, capsys, extra, axis, match):
@@ -211,6 +209,16 @@ def test_cli_bad_input_exits_2_before_anything_runs(tmp_path, capsys, extra, axi
     out = tmp_path / "out"
     assert cli.main(["sweep", str(path), "--out", str(out), "--quiet", *extra]) == 2
     assert re.search(match, capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_cli_refuses_zero_workers_naming_the_option(tmp_path, capsys):
+    path = _write(tmp_path, _sweep_text('[[axis]]\nkey = "robot.delta"\nvalues = [0.3]'))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["sweep", str(path), "--out", str(out), "--quiet", "--workers", "0"])
+    assert exc.value.code == 2
+    assert "argument --workers: got '0', expected an integer >= 1" in capsys.readouterr().err
     assert not out.exists()
 
 
@@ -364,7 +372,7 @@ def test_a_killed_sweep_resumes_and_equals_an_uninterrupted_one(tmp_path):
     assert 3 <= len(lines) < 10, proc.stderr.read().decode()
     with open(progress, "ab") as f:   # a run torn mid-write
         f.write(b'{"index": 9, "run_id": "torn", "sta')
-    assert len(_read_progress(progress)) == len(lines)
+    assert len(read_progress(progress)) == len(lines)
     assert progress.read_bytes().endswith(b"\n")
 
     resumed = run_sweep(path, killed, workers=2, progress=False)

@@ -27,7 +27,7 @@ from orchestration.links import InprocLink, LinkError, ZenohLink, law_service_ar
 from orchestration.master import run_scenario
 from orchestration.observers import read_timeseries
 from orchestration.scenario import ScenarioError, load_scenario
-from orchestration.sweep import run_sweep
+from orchestration.campaigns import run_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples" / "laws"

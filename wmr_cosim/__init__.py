@@ -22,7 +22,7 @@ from importlib.metadata import PackageNotFoundError, version
 from orchestration.links.connection import ControllerOptionError, NoControllerService
 from orchestration.links import ControllerLost, ControllerTimeout, LinkError
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
-from orchestration.sweep import SweepError, SweepResult, load_sweep
+from orchestration.campaigns import SweepError, SweepResult, load_sweep
 
 from .api import RunResult, as_scenario, reproduce, run, sweep
 

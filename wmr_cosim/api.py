@@ -17,7 +17,7 @@ import numpy as np
 from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
 from orchestration.master import STATUS_EXIT_CODES
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
-from orchestration.sweep import SweepResult, SweepSpec
+from orchestration.campaigns import SweepResult, SweepSpec
 
 __all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep"]
 
@@ -337,7 +337,7 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
     Parameters
     ----------
     spec : SweepSpec or path
-        A sweep file (TOML) or a loaded one (``orchestration.sweep.load_sweep``).
+        A sweep file (TOML) or a loaded one (``orchestration.campaigns.load_sweep``).
     out : path
         Output directory; a second call into the same directory resumes.
     workers : int or None, default None
@@ -363,7 +363,7 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
     SweepError
         A bad sweep file or run, before anything runs (a ``ScenarioError``).
     """
-    from orchestration.sweep import SweepError, run_sweep
+    from orchestration.campaigns import SweepError, run_sweep
 
     if record not in (None, "mcap"):
         raise SweepError.from_message("--record", f"got {record!r}, expected 'mcap' or None")
