@@ -23,7 +23,7 @@ C2 = ROOT / "scenarios" / "paper_c2.toml"
 
 
 def _run(scenario: Path, link_factory, overrides: dict, out_dir: Path | None) -> dict:
-    from orchestration.master import run_scenario
+    from orchestration.run import run_scenario
     from orchestration.scenario import load_scenario
 
     s = load_scenario(scenario, overrides)
@@ -74,7 +74,7 @@ def step_loop_vs_parts(rounds: int, duration: float, n_parts: int) -> dict:
     """
     from bench_laws import step_us
     from orchestration.links import InprocLink
-    from orchestration.master import run_scenario
+    from orchestration.run import run_scenario
 
     scenario = load_scenario_c2({"simulation.duration": duration})
     loops, parts, ratios = [], [], []
@@ -105,7 +105,7 @@ def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
     from controller_service.robot import RobotGeometry
     from controller_service.zenoh_config import make_config
     from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
-    from orchestration.master import run_scenario
+    from orchestration.run import run_scenario
 
     scenario = load_scenario_c2({"simulation.duration": duration})
     n = scenario.n_steps
@@ -219,7 +219,7 @@ def reproduce_messaging_floor_s(duration: float, *, group: bool = True) -> float
 _MEMORY_PROBE = r"""
 import json, resource, sys, tempfile
 from orchestration.links import InprocLink
-from orchestration.master import run_scenario
+from orchestration.run import run_scenario
 from orchestration.scenario import load_scenario
 
 def rss_mb():

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .observers import COLUMNS
+from .recorders.timeseries import COLUMNS
 
 __all__ = ["keep_figures", "run_figures", "compare_errors_figure", "l2_figure", "paths_figure",
            "rows_to_columns", "write_png"]

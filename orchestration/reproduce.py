@@ -27,7 +27,7 @@ from typing import Any
 from .faults import faults_active
 from .figures import compare_errors_figure, keep_figures, l2_figure, paths_figure, rows_to_columns, run_figures
 from .links.base import LinkError
-from .master import Run, RunResult, run_lockstep_together, run_to_end
+from .run import Run, RunResult, run_lockstep_together, run_to_end
 from .progress import ProgressLine
 from .scenario import Scenario, load_scenario
 

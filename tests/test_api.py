@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import wmr_cosim
-from orchestration.observers import COLUMNS, REALTIME_COLUMNS, read_timeseries
+from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS, read_timeseries
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"

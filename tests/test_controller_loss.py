@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from orchestration.links import EmbeddedService
-from orchestration.observers import COLUMNS, REALTIME_COLUMNS
+from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_c2.toml"

@@ -19,8 +19,8 @@ from scipy.integrate import solve_ivp
 import plant_fmu
 from wmr_cosim.cli import main as cli_main
 from orchestration.links import InprocLink
-from orchestration.master import run_scenario
-from orchestration.observers import read_timeseries
+from orchestration.run import run_scenario
+from orchestration.recorders.timeseries import read_timeseries
 from orchestration.plant import FmuPlant, PlantError
 from orchestration.scenario import load_scenario
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from orchestration.links import InprocLink
-from orchestration.master import run_scenario
-from orchestration.observers import read_timeseries
+from orchestration.run import run_scenario
+from orchestration.recorders.timeseries import read_timeseries
 from orchestration.scenario import ScenarioError, scenario_from_dict
 
 ROOT = Path(__file__).resolve().parent.parent

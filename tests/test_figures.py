@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from orchestration import figures
-from orchestration.observers import COLUMNS
+from orchestration.recorders.timeseries import COLUMNS
 
 L2 = ("l2_zz1", "l2_ww1", "l2_zz2", "l2_ww2")
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from orchestration.links import EmbeddedService, InprocLink
-from orchestration.master import run_scenario
-from orchestration.observers import read_timeseries
+from orchestration.run import run_scenario
+from orchestration.recorders.timeseries import read_timeseries
 from orchestration.scenario import apply_overrides, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.observers import COLUMNS
+from orchestration.recorders.timeseries import COLUMNS
 
 from _deployment import stop_process
 

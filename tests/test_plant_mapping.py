@@ -16,7 +16,7 @@ import pytest
 
 import plant_fmu
 from wmr_cosim.cli import main as cli_main
-from orchestration.observers import COLUMNS, read_timeseries
+from orchestration.recorders.timeseries import COLUMNS, read_timeseries
 from orchestration.scenario import ScenarioError, load_scenario
 from orchestration.campaigns import run_sweep
 

@@ -18,7 +18,7 @@ import pytest
 from benchmarks.bench_realtime import cpu_hogs
 from controller_service.realtime import (GcHold, RealtimeError, RealtimePrivileges, RealtimeSettings, observe,
                                          parse_cpu_list, service_arguments)
-from orchestration.observers import COLUMNS, REALTIME_COLUMNS
+from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS
 from orchestration.recorders.csv import TimeseriesCsv
 from orchestration.scenario import ScenarioError, load_scenario
 

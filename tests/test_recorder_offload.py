@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from orchestration.links import InprocLink
-from orchestration import master
-from orchestration.master import Recorder, run_scenario
-from orchestration.observers import read_timeseries
+from orchestration.recorders import recorder as recorder_module
+from orchestration.recorders.recorder import Recorder
+from orchestration.run import run_scenario
+from orchestration.recorders.timeseries import read_timeseries
 from orchestration.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
@@ -37,7 +38,7 @@ def _csv_without_rtt(path: Path) -> dict:
 @pytest.fixture
 def writer_derives_short_runs(monkeypatch):
     """Short runs derived in the writer process too (normally from WRITER_DERIVES_FROM_STEPS on)."""
-    monkeypatch.setattr(master, "WRITER_DERIVES_FROM_STEPS", 1)
+    monkeypatch.setattr(recorder_module, "WRITER_DERIVES_FROM_STEPS", 1)
 
 
 @pytest.mark.parametrize("scenario_name,overrides", [

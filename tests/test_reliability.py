@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestration.observers import COLUMNS, read_timeseries
+from orchestration.recorders.timeseries import COLUMNS, read_timeseries
 
 ROOT = Path(__file__).resolve().parent.parent
 

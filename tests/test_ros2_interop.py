@@ -208,7 +208,7 @@ def test_sdk_graph_query_lists_our_controller_topics(router, sdk_session, our_se
 
 def test_bench_plays_the_robot_for_an_sdk_controller(router, sdk_session, our_session, tmp_path):
     """An external ROS 2 controller written with the SDK drives the plant FMU through the router."""
-    from orchestration.master import run_scenario
+    from orchestration.run import run_scenario
     from orchestration.links.ros2 import Ros2RobotLink
     from orchestration.scenario import load_scenario
 

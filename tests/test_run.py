@@ -17,8 +17,8 @@ import pytest
 from controller_service.laws import make_law
 from wmr_cosim.cli import main as cli_main
 from orchestration.links import InprocLink
-from orchestration.master import run_scenario
-from orchestration.observers import COLUMNS, read_timeseries
+from orchestration.run import run_scenario
+from orchestration.recorders.timeseries import COLUMNS, read_timeseries
 from controller_service.references import Sinusoid
 from orchestration.scenario import load_scenario
 
@@ -230,7 +230,7 @@ def test_a_law_that_blows_up_ends_the_run_diverged(tmp_path):
 
 
 def test_the_series_of_a_run_is_its_csv_number_for_number(tmp_path):
-    from orchestration.observers import read_timeseries
+    from orchestration.recorders.timeseries import read_timeseries
 
     scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 0.8})
     result = run_scenario(scenario, tmp_path, InprocLink(), link_name="inproc", keep_series=True)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from orchestration.links import ControllerLost, ControllerTimeout, InprocLink
-from orchestration.master import Run, run_lockstep_together, run_scenario
-from orchestration.observers import read_timeseries
+from orchestration.run import Run, run_lockstep_together, run_scenario
+from orchestration.recorders.timeseries import read_timeseries
 from orchestration.scenario import load_scenario
 
 from test_run import RK4Plant

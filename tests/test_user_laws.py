@@ -24,8 +24,8 @@ from controller_service.laws import DIAGNOSTIC_FIELDS, ENTRY_POINT_GROUP, LawSpe
 from controller_service.protocol import PROTOCOL_VERSION
 from wmr_cosim.cli import main as cli_main
 from orchestration.links import InprocLink, LinkError, ZenohLink, law_service_arguments, open_zenoh_session
-from orchestration.master import run_scenario
-from orchestration.observers import read_timeseries
+from orchestration.run import run_scenario
+from orchestration.recorders.timeseries import read_timeseries
 from orchestration.scenario import ScenarioError, load_scenario
 from orchestration.campaigns import run_sweep
 

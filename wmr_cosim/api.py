@@ -8,81 +8,16 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
-from orchestration.master import STATUS_EXIT_CODES
-from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 from orchestration.campaigns import SweepResult, SweepSpec
+from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
+from orchestration.run import RunResult
+from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 
 __all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep"]
 
 ScenarioLike = Scenario | str | os.PathLike | Mapping[str, Any]
-
-
-@dataclass(frozen=True)
-class RunResult:
-    """What one run produced: its status, its metrics and its whole time series.
-
-    ``result["e_y"]`` is the column ``e_y`` as a NumPy array (one value per step k, at
-    ``result.time`` = k·h); ``result.columns`` lists the columns (those of ``timeseries.csv``,
-    docs/scenarios.md).
-
-    Attributes
-    ----------
-    status : str
-        ``ok``, ``diverged``, ``controller_lost``, ``controller_timeout``, ``controller_stale``,
-        ``controller_error``, ``law_error``, ``error`` or ``interrupted``.
-    metrics : dict
-        The metrics.json document (IAE, ISE, ISV, L2 gain, timing, the ``service`` block).
-    out_dir : Path or None
-        Where the run's files are; None if it wrote none.
-    scenario : Scenario
-        The resolved scenario that ran.
-    columns : tuple of str
-        Column names of :attr:`series`.
-    series : numpy.ndarray or None
-        Shape (steps, len(columns)): every recorded step; None for a run made with
-        ``keep_series=False``.
-    """
-
-    status: str
-    metrics: dict
-    out_dir: Path | None
-    scenario: Scenario
-    columns: tuple[str, ...]
-    series: np.ndarray | None
-
-    @property
-    def exit_code(self) -> int:
-        """The exit status ``wmr-cosim run`` gives this run (0 ok, 3 controller, 1 otherwise)."""
-        return STATUS_EXIT_CODES.get(self.status, 1)
-
-    @property
-    def service(self) -> dict | None:
-        """Which controller service answered (metrics.json ``service``); None in process."""
-        return self.metrics.get("service")
-
-    @property
-    def time(self) -> np.ndarray:
-        """t_k = k·h of every recorded step, in s."""
-        return self["time"]
-
-    def __getitem__(self, column: str) -> np.ndarray:
-        try:
-            index = self.columns.index(column)
-        except ValueError:
-            raise KeyError(f"{column!r} is not a column; expected one of {', '.join(self.columns)}") from None
-        if self.series is None:
-            raise KeyError(f"{column!r}: the run kept no series (keep_series=False); read timeseries.csv")
-        return self.series[:, index]
-
-    def __contains__(self, column: object) -> bool:
-        return column in self.columns
 
 
 def as_scenario(scenario: ScenarioLike, overrides: Mapping[str, Any] | None = None, *, mode: str | None = None,
@@ -231,7 +166,7 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         If ``scenario`` is not a Scenario, a path or a mapping.
     """
     from orchestration.figures import run_figures
-    from orchestration.master import run_scenario
+    from orchestration.run import run_scenario
 
     if record not in (None, "mcap"):
         raise ScenarioError.from_message("--record", f"got {record!r}, expected 'mcap' or None")
@@ -261,12 +196,7 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         run_figures(raw.figure_rows, raw.out_dir / "figures",
                     title=f"{scenario.controller_kind.upper()} {scenario.name}",
                     gamma=scenario.data["metrics"]["gamma"])
-    return _result(raw, scenario)
-
-
-def _result(raw, scenario: Scenario) -> RunResult:
-    return RunResult(status=raw.status, metrics=raw.metrics, out_dir=raw.out_dir, scenario=scenario,
-                     columns=tuple(raw.columns), series=raw.series)
+    return raw
 
 
 def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mapping[str, Any] | None = None,
@@ -326,7 +256,7 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
             raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,
                                   progress=progress, service=controller.service, scenarios=scenarios,
                                   keep_series=keep_series, group=controller.group, drawing=drawing)
-    return {key: _result(result, scenarios[key]) for key, result in raw.items()}
+    return raw
 
 
 def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None,

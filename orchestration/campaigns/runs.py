@@ -105,7 +105,7 @@ def run_task(task: Mapping[str, Any]) -> dict:
         could not start). An exception is recorded as status ``error`` with its message.
     """
     from ..links import InprocLink
-    from ..master import run_scenario
+    from ..run import run_scenario
     from ..scenario import Scenario
 
     record = {"index": task["index"], "run_id": task["run_id"], "values": task["values"]}

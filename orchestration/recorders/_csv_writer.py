@@ -10,9 +10,9 @@ died (SIGKILL, say): the writer then marks the run's ``metrics.json`` (the optio
 argument), if it still says ``running``, with status ``killed`` and the number of whole rows
 on disk, so the directory says how the run ended.
 
-With ``--derive PARAMETERS`` (JSON of ``orchestration.derive.DeriveParameters``) the input is
+With ``--derive PARAMETERS`` (JSON of ``orchestration.recorders.derive.DeriveParameters``) the input is
 the run's *raw* step values instead (NCOLS of them a row): this process derives each block into
-rows (``orchestration.derive.BlockDeriver``: errors, metric sums, figure rows) before writing
+rows (``orchestration.recorders.derive.BlockDeriver``: errors, metric sums, figure rows) before writing
 it, and after ``END_MARKER`` writes the deriver's state to stdout (pickle) for the run to adopt.
 So the run's loop only packs its values; the array math runs on the other core.
 
@@ -85,7 +85,7 @@ def main(argv: list[str]) -> int:
         at = argv.index("--derive")
         import numpy as np   # only in this mode: the plain writer must start fast
 
-        from orchestration.derive import BlockDeriver, DeriveParameters
+        from orchestration.recorders.derive import BlockDeriver, DeriveParameters
 
         deriver = BlockDeriver(DeriveParameters.from_json(argv[at + 1]))
         argv = argv[:at] + argv[at + 2:]

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from ._csv_writer import END_MARKER, format_rows
 
 if TYPE_CHECKING:
-    from orchestration.derive import DeriveParameters
+    from orchestration.recorders.derive import DeriveParameters
 
 __all__ = ["TimeseriesCsv", "QUEUED_BLOCKS", "PIPE_BYTES"]
 

@@ -9,7 +9,8 @@ the metric sums, the L2 integrals, the ``timeseries.csv`` rows and the figure ro
 It runs in the run's process, or, for a run that writes a CSV and keeps no series, in the CSV
 writer's process on the other core (``orchestration.recorders._csv_writer``), which hands its
 state back when the run closes (:meth:`BlockDeriver.result`). Either way the same code derives
-the same bits. The parameters travel as :meth:`DeriveParameters.to_json`.
+the same bits. The parameters travel as :meth:`DeriveParameters.to_json`. The figure rows are
+every few steps' rows (:class:`FigureBuffer`), the figures' decimated copy of the run.
 """
 
 from __future__ import annotations
@@ -22,10 +23,10 @@ import numpy as np
 
 from controller_service.robot import RobotGeometry, elementwise, flat_state
 
-from .metrics import L2GainMetrics, TrackingMetrics, tracking_errors_block
-from .observers import COLUMNS, REALTIME_COLUMNS, FigureBuffer
+from ..metrics import L2GainMetrics, TrackingMetrics, tracking_errors_block
+from .timeseries import COLUMNS, REALTIME_COLUMNS
 
-__all__ = ["RAW_WIDTH", "DeriveParameters", "BlockDeriver"]
+__all__ = ["RAW_WIDTH", "RAW_RTT", "DeriveParameters", "BlockDeriver", "FigureBuffer"]
 
 #: Raw values the loop packs per step: q, q̂, the reference sample, v, d, the diagnostics and
 #: the round trip (the real-time columns follow when recorded).
@@ -34,6 +35,38 @@ RAW_WIDTH = 4 + 4 + 8 + 2 + 4 + 10 + 1
 RAW_RTT = RAW_WIDTH - 1
 
 _flat_state_block = elementwise(flat_state)
+
+
+class FigureBuffer:
+    """Keeps every ``stride``-th row (at most about ``max_points`` rows) for the figures.
+
+    Blocks keep their kept rows as arrays; ``rows`` turns them into tuples once, when the
+    figures ask for them.
+    """
+
+    def __init__(self, n_steps: int, max_points: int = 4000) -> None:
+        self.stride = max(1, math.ceil(n_steps / max_points))
+        self._rows: list[tuple] = []
+        self._blocks: list = []
+
+    @property
+    def rows(self) -> list[tuple]:
+        """The kept rows, in step order."""
+        if self._blocks:
+            for block in self._blocks:
+                self._rows.extend(map(tuple, block.tolist()))
+            self._blocks.clear()
+        return self._rows
+
+    def record(self, k: int, row: tuple) -> None:
+        if k % self.stride == 0:
+            self.rows.append(row)
+
+    def record_block(self, k0: int, rows) -> None:
+        """Keep the rows of steps k0, k0 + 1, … (an array) whose step is a multiple of the stride."""
+        kept = rows[-k0 % self.stride::self.stride]
+        if len(kept):
+            self._blocks.append(kept.copy())   # a copy: the block's array is reused
 
 
 @dataclass(frozen=True)

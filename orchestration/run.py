@@ -1,13 +1,9 @@
-"""The co-simulation master: the time algorithms (lockstep, real time) and one run end to end.
+"""One run end to end: its files, its roles, its time algorithm, its result (:func:`run_scenario`).
 
-The loops read like the data flow of one step k (docs/architecture.md):
-
-    plant outputs q_k, d_k → reference r_k → noise q̂_k → controller link (q̂_k, r_k) → v_k
-    → recorder (everything) → plant.step(v_k) over [t_k, t_k+1)
-
-Everything else is a role the loops call: the plant adapter, the controller link, the
-injectors, and the recorder (metrics, CSV, figure buffer). Time is the integer step k;
-t_k = k·h is computed, never accumulated.
+A :class:`Run` is a run in parts (files and roles, start, loop, finish), so :func:`run_to_end`
+(one run on this thread) and :func:`run_lockstep_together` (several lockstep runs interleaved
+on one thread) end every run the same way; :class:`RunResult` is what a run produced, and what
+the Python API returns.
 """
 
 from __future__ import annotations
@@ -15,300 +11,93 @@ from __future__ import annotations
 import collections
 import datetime as _dt
 import math
-import struct
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
-from controller_service.pacing import sleep_until_ns, spin_margin_ns
+from controller_service.pacing import spin_margin_ns
 from controller_service.realtime import RealtimePrivileges
 
-from .derive import RAW_RTT, BlockDeriver, DeriveParameters
 from .faults import FaultyLink, faults_active
 from .injectors import DisturbanceStep, SampledDisturbance, make_noise
-from .metrics import TimingStats
-from .observers import FigureBuffer, write_json_atomic
-from .recorders.csv import TimeseriesCsv
+from .loops import RunStopped, lockstep_loop, lockstep_steps, realtime_loop
+from .recorders.json_file import write_json_atomic
+from .recorders.recorder import Recorder
 from .scenario import Scenario
 
-__all__ = [
-    "RunResult", "Recorder", "Run", "run_scenario", "run_to_end", "run_lockstep_together",
-    "lockstep_steps", "lockstep_loop", "realtime_loop", "RunStopped",
-    "STATUS_EXIT_CODES"]
+if TYPE_CHECKING:
+    import numpy as np
 
-LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
-#: A lockstep run of at least this many steps has its blocks derived by the CSV writer process
-#: (a real-time run always): the loop saves ~1.2 µs a step, the writer starts ~0.15 s later
-#: (numpy) and derives and formats ~3.8 µs a row, so the whole run ends sooner from ~20,000
-#: steps on (measured 2026-12-16: 5 s runs 40k -> 22k steps/s, 20 s runs even).
-WRITER_DERIVES_FROM_STEPS = 20_000
+__all__ = ["RunResult", "Run", "run_scenario", "run_to_end", "run_lockstep_together", "STATUS_EXIT_CODES"]
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
 STATUS_EXIT_CODES = {"ok": 0, "controller_lost": 3, "controller_timeout": 3, "controller_stale": 3}
 
 
-class RunStopped(RuntimeError):
-    """The run ended before its last step; ``status`` says why (written to metrics.json)."""
 
-    def __init__(self, status: str, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-@dataclass
+@dataclass(frozen=True)
 class RunResult:
-    """What a run produced: its status, its metrics document, where its files are, and its rows.
+    """What one run produced: its status, its metrics and its whole time series.
 
-    ``series`` holds one row per recorded step in the order of ``columns`` (the columns of
-    ``timeseries.csv``), or None for a run made with ``keep_series=False``.
+    ``result["e_y"]`` is the column ``e_y`` as a NumPy array (one value per step k, at
+    ``result.time`` = k·h); ``result.columns`` lists the columns (those of ``timeseries.csv``,
+    docs/scenarios.md).
+
+    Attributes
+    ----------
+    status : str
+        ``ok``, ``diverged``, ``controller_lost``, ``controller_timeout``, ``controller_stale``,
+        ``controller_error``, ``law_error``, ``error`` or ``interrupted``.
+    metrics : dict
+        The metrics.json document (IAE, ISE, ISV, L2 gain, timing, the ``service`` block).
+    out_dir : Path or None
+        Where the run's files are; None if it wrote none.
+    scenario : Scenario
+        The resolved scenario that ran.
+    columns : tuple of str
+        Column names of :attr:`series`.
+    series : numpy.ndarray or None
+        Shape (steps, len(columns)): every recorded step; None for a run made with
+        ``keep_series=False``.
+    figure_rows : list of tuple
+        Every few steps' rows, for the figures (``orchestration.figures``).
     """
 
     status: str
     metrics: dict
     out_dir: Path | None
-    figure_rows: list = field(default_factory=list, repr=False)
+    scenario: Scenario
     columns: tuple[str, ...] = ()
-    series: Any = field(default=None, repr=False)
+    series: np.ndarray | None = field(default=None, repr=False)
+    figure_rows: list = field(default_factory=list, repr=False)
 
     @property
     def exit_code(self) -> int:
+        """The exit status ``wmr-cosim run`` gives this run (0 ok, 3 controller, 1 otherwise)."""
         return STATUS_EXIT_CODES.get(self.status, 1)
 
-
-class Recorder:
-    """Observer of every step: errors and metrics, the CSV stream, the figure buffer, the series.
-
-    :meth:`record` only packs the step's raw values (states, reference, command, disturbance,
-    diagnostics) into a preallocated block; every ``block_rows`` steps the block is derived at
-    once (``orchestration.derive.BlockDeriver``: reference state, errors, metric sums, L2
-    integrals; bit-identical to the per-step formulas) and streamed to the CSV, the figure
-    buffer and, with ``keep_series``, the run's in-memory series. A run that writes a CSV, keeps
-    no series and is long (``WRITER_DERIVES_FROM_STEPS``) or real time hands its raw blocks to
-    the CSV writer process, which derives them on the other core and returns the sums and
-    figure rows at :meth:`close`; otherwise they are derived here.
-
-    Parameters
-    ----------
-    scenario : Scenario
-        The run's scenario (step, geometry, metric parameters, number of steps).
-    out_dir : path or None
-        Where ``timeseries.csv`` goes; None: nothing is written.
-    realtime : bool
-        Record the real-time columns too (``REALTIME_COLUMNS``).
-    keep_series : bool, default False
-        Keep every row in memory (``series``; 8 bytes per column and step, about 7 MB for a
-        20 s run at 1 kHz, 180 MB for 10 minutes).
-    block_rows : int, optional
-        Steps per block (a run killed mid-block loses at most these rows): 1,000 in lockstep,
-        where fewer, larger blocks cost least; 100 in real time, where handing a block on must
-        fit in the slack of one period without making the next step late.
-    """
-
-    def __init__(self, scenario: Scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = False,
-                 block_rows: int | None = None) -> None:
-        import numpy as np
-
-        parameters = DeriveParameters(h=scenario.step, geometry=asdict(scenario.geometry),
-                                      rho=scenario.data["metrics"]["rho"], l2=scenario.controller_kind == "hc",
-                                      n_steps=scenario.n_steps, realtime=realtime)
-        self.deriver = BlockDeriver(parameters)
-        self.timing = TimingStats()
-        self.columns = parameters.columns
-        # derived in the writer process when nothing here needs the rows as the run goes, and
-        # the run is long enough to pay for the writer's slower start (numpy, ~0.15 s)
-        self._derive_here = (out_dir is None or keep_series
-                             or not (realtime or scenario.n_steps >= WRITER_DERIVES_FROM_STEPS))
-        # out_dir None: metrics only (campaigns), nothing written
-        self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json",
-                                 derive=None if self._derive_here else parameters) \
-            if out_dir is not None else _NoCsv()
-        self.series = np.empty((scenario.n_steps, len(self.columns))) if keep_series else None
-        self.steps = 0          # steps handed on so far; record() adds to the pending block
-        self._width = parameters.raw_width
-        self._raw = struct.Struct(f"<{self._width}d")
-        self._raw_size = self._raw.size
-        self._pack = self._raw.pack_into
-        self._block_rows = block_rows = block_rows or (REALTIME_BLOCK_ROWS if realtime else LOCKSTEP_BLOCK_ROWS)
-        self._block = bytearray(self._raw_size * block_rows)
-        self._pending = 0
+    @property
+    def service(self) -> dict | None:
+        """Which controller service answered (metrics.json ``service``); None in process."""
+        return self.metrics.get("service")
 
     @property
-    def tracking(self):
-        """The tracking metric sums (complete after :meth:`close`)."""
-        return self.deriver.tracking
+    def time(self) -> np.ndarray:
+        """t_k = k·h of every recorded step, in s."""
+        return self["time"]
 
-    @property
-    def l2(self):
-        """The L2 metric sums of an HC run, else None (complete after :meth:`close`)."""
-        return self.deriver.l2
-
-    @property
-    def figures(self) -> FigureBuffer:
-        """The figure rows (complete after :meth:`close`)."""
-        return self.deriver.figures
-
-    def record(self, k: int, q, qm, ref, v1: float, v2: float, d, diag, rtt_ns: int | None,
-               realtime: tuple = ()) -> None:
-        """Record step k (steps come in order from 0); ``rtt_ns``: the lockstep round trip (None in real time)."""
-        i = self._pending
-        self._pack(self._block, i * self._raw_size, *q, *qm, *ref, v1, v2, *d, *diag,
-                   math.nan if rtt_ns is None else rtt_ns * 1e-3, *realtime)
-        self._pending = i + 1
-        if i + 1 == self._block_rows:
-            self.flush()
-
-    def flush(self) -> None:
-        """Hand the pending block on: derive it here, or send it to the writer that derives it."""
-        import numpy as np
-
-        n = self._pending
-        if n == 0:
-            return
-        block = memoryview(self._block)[:n * self._raw_size]
-        if not self._derive_here:
-            block = bytes(block)   # a copy for the writer: _block is reused
-        raw = np.frombuffer(block).reshape(n, self._width)
-        rtt = raw[:, RAW_RTT]
-        if not np.isnan(rtt).all():
-            self.timing.rtt_us.frombytes(np.ascontiguousarray(rtt).tobytes())
-        self._pending = 0
-        k0, self.steps = self.steps, self.steps + n
-        if not self._derive_here:
-            self.csv.write_raw(block)
-            return
-        rows = self.deriver.derive(raw)
-        if self.series is not None:
-            self.series[k0:k0 + n] = rows
-        self.csv.write_block(rows)
-
-    def close(self) -> None:
+    def __getitem__(self, column: str) -> np.ndarray:
         try:
-            self.flush()
-        finally:
-            result = self.csv.close()
-            if result is not None:
-                self.deriver.adopt(result)
+            index = self.columns.index(column)
+        except ValueError:
+            raise KeyError(f"{column!r} is not a column; expected one of {', '.join(self.columns)}") from None
+        if self.series is None:
+            raise KeyError(f"{column!r}: the run kept no series (keep_series=False); read timeseries.csv")
+        return self.series[:, index]
 
-
-class _NoCsv:
-    def write_block(self, rows) -> None:
-        pass
-
-    def close(self) -> None:
-        return None
-
-
-def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, recorder: Recorder,
-                   progress: Callable[[int], None] | None = None):
-    """Lockstep as a generator: yields each step's measurement ``(k, q̂, r)`` to the caller, is
-    sent the controller's answer ``(v1, v2, diagnostics, rtt_ns)``, and steps the plant with it.
-
-    Whoever drives it owns the link: :func:`lockstep_loop` for one run, :func:`run_lockstep_together`
-    for several runs interleaved on one thread.
-    """
-    out = plant.outputs()
-    isfinite = math.isfinite
-    apply_noise, record, plant_step = noise.apply, recorder.record, plant.step
-    d_ext = d_step.d_ext if d_step is not None else None
-    progress_every = max(1, n_steps // 100)
-    # the reference is open loop: drawn a block ahead (array math), indexed per step
-    for k0 in range(0, n_steps, LOCKSTEP_BLOCK_ROWS):
-        for k, ref in enumerate(reference.sample_steps(k0, min(LOCKSTEP_BLOCK_ROWS, n_steps - k0), h), k0):
-            q, d = out[:4], out[4:8]
-            if not (isfinite(q[0]) and isfinite(q[1])):
-                raise RunStopped("diverged", f"plant state is not finite at step {k}: {q}")
-            qm = apply_noise(k, q)
-            v1, v2, diag, rtt = yield k, qm, ref
-            if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:     # NaN or ±inf: the law has blown up
-                raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
-            record(k, q, qm, ref, v1, v2, d, diag, rtt)
-            out = plant_step(v1, v2, d_ext(k) if d_ext is not None else None)
-            if progress is not None and k % progress_every == 0:
-                progress(k)
-
-
-def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder,
-                  progress: Callable[[int], None] | None = None) -> None:
-    """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
-    steps = lockstep_steps(n_steps, h, plant, reference, noise, d_step, recorder, progress)
-    perf, link_step, answer = time.perf_counter_ns, link.step, steps.send
-    try:
-        k, qm, ref = next(steps)
-        while True:
-            t0 = perf()
-            v1, v2, diag = link_step(k, qm, ref)
-            k, qm, ref = answer((v1, v2, diag, perf() - t0))
-    except StopIteration:
-        pass
-
-
-def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder, *,
-                  watchdog_s: float, on_stale: str, startup_grace_s: float, spin_ns: int | None = None,
-                  progress: Callable[[int], None] | None = None) -> None:
-    """Real time: the plant paced to the wall clock on absolute deadlines t0 + k·h.
-
-    Each step publishes the measurement and applies the freshest command held over the step.
-    A command older than ``watchdog_s`` is stale: with ``on_stale == "stop"`` the plant gets
-    v = 0 (safe stop) and the run ends with status ``controller_stale``; with ``"hold"`` the
-    last command is held and the step is counted. Before the first command the plant holds
-    v = 0 for at most ``startup_grace_s``. Each wait sleeps until ``spin_ns`` before the
-    deadline and spins the rest (default: ``controller_service.pacing.spin_margin_ns`` at SCHED_FIFO).
-    """
-    period_ns = int(round(h * 1e9))
-    watchdog_ns = int(watchdog_s * 1e9)
-    grace_ns = int(startup_grace_s * 1e9)
-    timing = recorder.timing
-    d_ext = d_step.d_ext if d_step is not None else (lambda k: None)
-    nan_diag = (math.nan,) * 10
-    progress_every = max(1, n_steps // 100)
-    out = plant.outputs()
-    t_start = time.perf_counter_ns() + 2 * period_ns
-    last_seq = None
-    if spin_ns is None:
-        spin_ns = spin_margin_ns(period_ns, fifo=True)
-    for k in range(n_steps):
-        deadline = t_start + k * period_ns
-        now = sleep_until_ns(deadline, spin_ns)
-        lateness = now - deadline
-        if lateness > period_ns:
-            timing.deadline_misses += 1
-        q, d = out[:4], out[4:8]
-        ref = reference.sample(k * h)
-        qm = noise.apply(k, q)
-        link.publish(k, qm, ref)
-        latest = link.latest()
-        stale = 0
-        if latest is None:
-            if now - t_start > grace_ns:
-                raise RunStopped("controller_stale", f"no command within {startup_grace_s:g} s of the start")
-            v1 = v2 = 0.0
-            diag, age_ns = nan_diag, 0
-        else:
-            command, received_ns = latest
-            # measured after latest(): a command can arrive between the wake-up and here
-            age_ns = time.perf_counter_ns() - received_ns
-            if command.seq == last_seq:
-                stale = 1
-            last_seq = command.seq
-            v1, v2 = command.v
-            diag = command.diagnostics
-            if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:
-                raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
-            if age_ns > watchdog_ns:
-                stale = 1
-                timing.stale_commands += 1
-                if on_stale == "stop":
-                    plant.step(0.0, 0.0, d_ext(k))
-                    raise RunStopped("controller_stale",
-                                     f"command is {age_ns / 1e6:.1f} ms old at step {k} "
-                                     f"(watchdog {watchdog_s * 1e3:g} ms): safe stop, v = 0")
-        timing.lateness_us.append(lateness * 1e-3)
-        timing.cmd_age_us.append(age_ns * 1e-3)
-        recorder.record(k, q, qm, ref, v1, v2, d, diag, None, (lateness * 1e-3, age_ns * 1e-3, stale))
-        out = plant.step(v1, v2, d_ext(k))
-        if progress is not None and k % progress_every == 0:
-            progress(k)
+    def __contains__(self, column: object) -> bool:
+        return column in self.columns
 
 
 def _warm_recorder(scenario: Scenario, plant, reference) -> None:
@@ -545,8 +334,8 @@ class Run:
         if self.metrics_path is not None:
             write_json_atomic(self.metrics_path, document)
         series = recorder.series[:recorder.steps] if recorder.series is not None else None
-        return RunResult(status=self.status, metrics=document, out_dir=self.out_dir,
-                         figure_rows=recorder.figures.rows, columns=recorder.columns, series=series)
+        return RunResult(status=self.status, metrics=document, out_dir=self.out_dir, scenario=scenario,
+                         columns=recorder.columns, series=series, figure_rows=recorder.figures.rows)
 
 
 def _status_of(exc: BaseException) -> tuple[str, str]:
