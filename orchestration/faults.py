@@ -178,7 +178,7 @@ class FaultyLink:
             if self._on_crash is not None:
                 self._on_crash()
             else:
-                from .links import ControllerLost
+                from .links.base import ControllerLost
 
                 raise ControllerLost(f"injected controller crash at t = {k * self.h:.3f} s")
 

@@ -340,7 +340,7 @@ class Run:
 
 def _status_of(exc: BaseException) -> tuple[str, str]:
     """The status and message of metrics.json for what ended a run early."""
-    from .links import ControllerLost, ControllerTimeout, LinkError
+    from .links.base import ControllerLost, ControllerTimeout, LinkError
 
     if isinstance(exc, RunStopped):
         return exc.status, str(exc)

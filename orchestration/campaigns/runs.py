@@ -104,7 +104,7 @@ def run_task(task: Mapping[str, Any]) -> dict:
         ``metrics`` (the metrics.json document; ``{"status", "message"}`` alone if the run
         could not start). An exception is recorded as status ``error`` with its message.
     """
-    from ..links import InprocLink
+    from ..links.inproc import InprocLink
     from ..run import run_scenario
     from ..scenario import Scenario
 
