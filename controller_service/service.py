@@ -44,7 +44,7 @@ from .protocol import (KEY_PREFIX, PROTOCOL_VERSION, ProtocolError, ServiceKeys,
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .session import (DEFAULT_PERIOD, TIMINGS, ControlSession, ErrorLogLimiter, LockstepGroup, LockstepSession,
                       RealtimeSession, build_law)
-from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args, configured_low_latency
 
 __all__ = ["ControllerService", "build_parser", "main", "error_reply", "DISPATCH_RING", "DISPATCH_BACKLOG",
            "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT", "IDLE_SCAN_PERIOD", "REQUEST_FIELDS"]
@@ -106,14 +106,19 @@ class ControllerService:
         other kind is refused with ``unknown_law`` and nothing is imported.
     idle_timeout : float, default DEFAULT_IDLE_TIMEOUT
         Seconds without a record on a session's meas key after which the session is closed.
+    low_latency : bool, default False
+        Whether ``session`` is on Zenoh's low-latency transport (``configured_low_latency`` of
+        its configuration); reported by ``health`` so that a client can match it
+        (docs/protocol.md §3.1, §4.5).
     """
 
     def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX,
                  laws: Mapping[str, type[ControlLaw]] | None = None,
-                 idle_timeout: float = DEFAULT_IDLE_TIMEOUT) -> None:
+                 idle_timeout: float = DEFAULT_IDLE_TIMEOUT, low_latency: bool = False) -> None:
         if not (isinstance(idle_timeout, (int, float)) and math.isfinite(idle_timeout) and idle_timeout > 0):
             raise ValueError(f"idle_timeout: got {idle_timeout!r}, expected a number of seconds > 0")
         self.idle_timeout = float(idle_timeout)
+        self.low_latency = bool(low_latency)
         self._zenoh = session
         self.laws = dict(LAWS if laws is None else laws)
         self.service_id = service_id
@@ -531,8 +536,8 @@ class ControllerService:
     def _health(self, request: dict) -> dict:
         sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
         return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
-                "open_sessions": len(sessions), "laws": list(self.laws), "sessions": sessions,
-                "realtime": self.realtime_report()}
+                "open_sessions": len(sessions), "laws": list(self.laws), "low_latency": self.low_latency,
+                "sessions": sessions, "realtime": self.realtime_report()}
 
     # -- lifetime -----------------------------------------------------------------------------
 
@@ -689,7 +694,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("cannot open the Zenoh session (check --listen/--connect/--config): %s", exc)
         return 1
     with zenoh_session:
-        with ControllerService(zenoh_session, args.id, laws=laws, idle_timeout=args.idle_timeout) as service:
+        with ControllerService(zenoh_session, args.id, laws=laws, idle_timeout=args.idle_timeout,
+                               low_latency=configured_low_latency(conf)) as service:
             if args.allow_law:
                 log.info("user laws allowed: %s", ", ".join(args.allow_law))
             service.privileges = privileges.apply()

@@ -23,7 +23,7 @@ import zenoh
 
 __all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments",
            "config_from_args", "parse_endpoint", "endpoint_argument", "config_file_argument",
-           "configured_mode", "configured_endpoints"]
+           "configured_mode", "configured_endpoints", "configured_low_latency"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -197,6 +197,23 @@ def configured_mode(conf: zenoh.Config) -> str:
     """The session mode a configuration will open in (Zenoh's default, ``peer``, if unset)."""
     mode = json.loads(conf.get_json("mode"))
     return mode if isinstance(mode, str) else "peer"
+
+
+def configured_low_latency(conf: zenoh.Config) -> bool:
+    """Whether a configuration puts its session on Zenoh's low-latency transport.
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+        The configuration, as built by :func:`make_config` (``low_latency=True`` or a
+        configuration file that sets ``transport/unicast/lowlatency``).
+
+    Returns
+    -------
+    bool
+        True when ``transport/unicast/lowlatency`` is ``true``.
+    """
+    return json.loads(conf.get_json("transport/unicast/lowlatency")) is True
 
 
 def configured_endpoints(conf: zenoh.Config, which: str = "connect") -> list[str]:

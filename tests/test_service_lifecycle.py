@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from controller_service.zenoh_config import ZenohConfigError, make_config, parse_endpoint
+from controller_service.zenoh_config import ZenohConfigError, configured_low_latency, make_config, parse_endpoint
 from orchestration.links import (ControllerLost, ControllerTimeout, LinkError, ZenohLink, open_zenoh_session)
 
 from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
@@ -201,6 +201,13 @@ def test_low_latency_sets_zenohs_low_latency_transport_and_turns_qos_off():
     assert conf.get_json("transport/unicast/qos/enabled") in (False, "false")
     plain = make_config()
     assert plain.get_json("transport/unicast/lowlatency") in (False, "false")
+    assert configured_low_latency(conf) is True and configured_low_latency(plain) is False
+
+
+def test_a_config_file_that_sets_low_latency_is_seen_as_low_latency(tmp_path):
+    config = tmp_path / "z.json5"
+    config.write_text("{transport: {unicast: {lowlatency: true, qos: {enabled: false}}}}", encoding="utf-8")
+    assert configured_low_latency(make_config(config_file=config)) is True
 
 
 def test_service_with_low_latency_serves_a_low_latency_client():
@@ -209,7 +216,8 @@ def test_service_with_low_latency_serves_a_low_latency_client():
             ZenohLink(session, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         assert len(closed_loop(link, 10)) == 10
-        assert link.request({"op": "health"})["open_sessions"] == 1
+        health = link.request({"op": "health"})
+        assert health["open_sessions"] == 1 and health["low_latency"] is True
 
 
 def test_service_serves_over_a_unix_socket_at_an_absolute_path(tmp_path):

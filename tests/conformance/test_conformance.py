@@ -88,6 +88,33 @@ def test_list_and_health_show_the_tag_idle_time_and_never_the_full_id(client):
     session.close()
 
 
+def test_health_says_the_service_is_on_the_ordinary_transport(client):
+    # §3.1, §4.5: the suite's service runs without --low-latency
+    assert client.request({"op": "health"})["low_latency"] is False
+
+
+def test_health_says_a_low_latency_service_is_on_the_low_latency_transport():
+    # §3.1, §4.5: a client reads the transport it must match from health, and matches it
+    process = ServiceProcess("--low-latency")
+    try:
+        with zenoh.open(zenoh_config(process.endpoint, low_latency=True)) as zs:
+            c = Client(zs, process.service_id)
+            deadline = time.monotonic() + 10
+            while True:
+                try:
+                    health = c.request({"op": "health"}, timeout=1.0)
+                    break
+                except TimeoutError:   # the client's Zenoh session may still be connecting
+                    assert time.monotonic() < deadline, "no health reply from the low-latency service"
+            assert health["ok"] is True and health["low_latency"] is True
+            session = c.open("hc")
+            run(session, 3)   # both ends on the low-latency transport: the data plane works
+            session.close()
+            c.undeclare_tokens()
+    finally:
+        process.stop()
+
+
 BAD_REQUESTS = [
     ("not_json", b"{oops", "bad_request", None),
     ("not_an_object", b"[1]", "bad_request", None),
@@ -691,4 +718,43 @@ def test_a_sealed_record_whose_seq_does_not_follow_is_dropped_as_a_replay(client
     entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
     assert (entry["steps"], entry["replays"], entry["errors"]) == (len(before), 1, 0)
     assert session.commands.empty()
+    session.close()
+
+
+def test_a_replay_does_not_move_the_seq_reference_point(client):
+    # §6.1 rule 1: after seq 10, a replayed seq 9 is dropped and seq 10 is still the reference,
+    # so a record with seq 10 again is a replay too (had 9 become the reference, 10 would follow)
+    session = client.open("hc")
+    session.send_raw(_record(seq=10, k=0))
+    assert isinstance(session.answer(10), Command)
+    session.send_raw(_record(seq=9, k=1))
+    session.send_raw(_record(seq=10, k=1))
+    session.send_raw(_record(seq=10 + 2**31, k=1))   # exactly half the circle ahead of 10: a replay too
+    session.send_raw(_record(seq=11, k=1))            # follows 10 (not 10 + 2**31): answered
+    assert isinstance(session.answer(11), Command)
+    entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert (entry["steps"], entry["replays"], entry["errors"]) == (2, 3, 0)
+    assert session.commands.empty() and session.errors.empty()
+    session.close()
+
+
+@pytest.mark.parametrize("refused, code", [
+    (_record(seq=2, k=5), "bad_k"),                                   # refused by the rules of §6.1
+    (_record(seq=2, k=1, q=(0.0, math.inf, 0.0, 0.0)), "not_finite"),   # refused by §5.1's checks
+    (_record(seq=2, k=1)[:60], "bad_length"),                         # too short, but long enough for a seq
+], ids=["bad_k", "not_finite", "bad_length"])
+def test_a_refused_record_uses_up_its_seq(client, refused, code):
+    # §6.1 rule 1: a sealed record refused by a later rule still consumes its seq, so the
+    # same seq on a correct record is a replay, dropped unanswered
+    session = client.open("hc")
+    session.send_raw(_record(seq=1, k=0))
+    assert isinstance(session.answer(1), Command)
+    assert _data_error(session, refused).code == code
+    session.send_raw(_record(seq=2, k=1))              # correct, but seq 2 is used up
+    with pytest.raises(TimeoutError):
+        session.next_error(timeout=0.3)
+    session.send_raw(_record(seq=3, k=1))              # the next seq is answered (k = 1 still expected)
+    assert isinstance(session.answer(3), Command)
+    entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert (entry["steps"], entry["replays"], entry["errors"]) == (2, 1, 1)
     session.close()
