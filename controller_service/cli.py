@@ -15,7 +15,7 @@ from .argtypes import add_deprecated_alias, existing_folder, log_level, seconds,
 from .daemon import Lifetime
 from .laws import LawSpecError, allowed_laws
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
-from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args, configured_low_latency
 
 __all__ = ["build_parser", "main", "add_common_arguments", "configure_logging"]
 
@@ -107,7 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.error("cannot open the Zenoh session (check --listen/--connect/--zenoh-config): %s", exc)
             return 1
         with zenoh_session, ControllerService(zenoh_session, args.service_id, laws=laws,
-                                              idle_timeout=args.idle_timeout) as service:
+                                              idle_timeout=args.idle_timeout,
+                                              low_latency=configured_low_latency(conf)) as service:
             if args.allow_law:
                 log.info("user laws allowed: %s", ", ".join(args.allow_law))
             service.privileges = privileges.apply()

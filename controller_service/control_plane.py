@@ -188,5 +188,5 @@ class ControlPlane:
     def _health(self, request: dict) -> dict:
         sessions = {session_tag(sid): s.report() for sid, s in list(self._sessions.items())}
         return {"ok": True, "service": self.service_id, "uptime_s": time.monotonic() - self._started,
-                "open_sessions": len(sessions), "laws": list(self.laws), "sessions": sessions,
-                "realtime": self.realtime_report()}
+                "open_sessions": len(sessions), "laws": list(self.laws), "low_latency": self.low_latency,
+                "sessions": sessions, "realtime": self.realtime_report()}

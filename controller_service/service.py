@@ -82,14 +82,19 @@ class ControllerService(ControlPlane):
         other kind is refused with ``unknown_law`` and nothing is imported.
     idle_timeout : float, default DEFAULT_IDLE_TIMEOUT
         Seconds without a record on a session's meas key after which the session is closed.
+    low_latency : bool, default False
+        Whether ``session`` is on Zenoh's low-latency transport (``configured_low_latency`` of
+        its configuration); reported by ``health`` so that a client can match it
+        (docs/protocol.md §3.1, §4.5).
     """
 
     def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX,
                  laws: Mapping[str, type[ControlLaw]] | None = None,
-                 idle_timeout: float = DEFAULT_IDLE_TIMEOUT) -> None:
+                 idle_timeout: float = DEFAULT_IDLE_TIMEOUT, low_latency: bool = False) -> None:
         if not (isinstance(idle_timeout, (int, float)) and math.isfinite(idle_timeout) and idle_timeout > 0):
             raise ValueError(f"idle_timeout: got {idle_timeout!r}, expected a number of seconds > 0")
         self.idle_timeout = float(idle_timeout)
+        self.low_latency = bool(low_latency)
         self._zenoh = session
         self.laws = dict(LAWS if laws is None else laws)
         self.service_id = service_id

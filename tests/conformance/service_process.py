@@ -23,7 +23,7 @@ class ServiceProcess:
             self.endpoint = f"tcp/127.0.0.1:{probe.getsockname()[1]}"
         self.lines: list[str] = []
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "controller_service", "--id", self.service_id, "--listen", self.endpoint,
+            [sys.executable, "-m", "controller_service", "--service-id", self.service_id, "--listen", self.endpoint,
              "--exit-on-stdin-eof", *extra_args],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})
