@@ -1,4 +1,4 @@
-"""Cost of one control-law step in CPython (issue: ≤ 15 µs for HC).
+"""Cost of one control-law step in CPython (target ≤ 15 µs for HC, benchmarks/__main__.py).
 
 Each law steps along the paper's closed loop (a plain RK4 plant) so its branches are the real
 ones; the figure is the best of several repetitions of the law calls alone.

@@ -39,7 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 C1 = ROOT / "scenarios" / "paper_c1.toml"
 
-#: the priority of the ``load_rt`` condition (the issue's figure)
+#: the priority of the ``load_rt`` condition (as in the targets)
 RT_PRIORITY = 80
 #: (name, hog processes, priority, miss-rate target)
 CONDITIONS = (("idle", 0, 0, 0.01), ("load", 2, 0, 0.01), ("load_rt", 2, RT_PRIORITY, 0.005))

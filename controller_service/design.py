@@ -69,7 +69,7 @@ if TYPE_CHECKING:
     import control
 
 # python-control (and scipy.optimize) are imported where they are used: importing control
-# costs ~1.3 s and ~60 MB, and every run imports this module for its defaults alone.
+# takes seconds and tens of MB, and every run imports this module for its defaults alone.
 
 __all__ = [
     "DEFAULT_GAMMA", "DEFAULT_RHO", "DEFAULT_EPSILON", "GAMMA_SEARCH_LIMIT", "GAMMA_RELATIVE_TOLERANCE",

@@ -42,7 +42,7 @@ __all__ = [
     "FRAME_MAX_ENTRIES", "encode_frame", "decode_frame",
 ]
 
-#: Version 3 (2026-12-16): slot keys, the client token on the slot, sealed records; a version-1
+#: Version 3: slot keys, the client token on the slot, sealed records; a version-1
 #: or -2 open is refused with ``bad_version`` (docs/protocol.md §1).
 PROTOCOL_VERSION = 3
 KEY_PREFIX = "wmr/ctl"
@@ -284,7 +284,7 @@ SEAL_OVERHEAD = NONCE_SIZE + TAG_SIZE
 #: HKDF-SHA256 ``info`` of the session key (no salt; the input key material is the id's 16 bytes).
 KEY_INFO = b"wmr-ctl-v3 session key"
 #: Nonces drawn from ``os.urandom`` at once: os.urandom releases the GIL, and a release per record
-#: handed the GIL to another thread on the hot path (measured: +65 µs per lockstep step).
+#: handed the GIL to another thread on the hot path, which made every lockstep step wait for it.
 NONCE_BATCH = 256
 
 

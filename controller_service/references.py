@@ -8,7 +8,7 @@ is continuous) and differentiated exactly.
 
 ``sample`` is the definition, in scalar ``math``. The lockstep loop draws a block of steps at once
 with :meth:`Reference.sample_steps`: the analytic kinds evaluate the same ``sample`` over
-arrays (``elementwise``, bit-identical), 0.3 µs a step instead of 0.6. The one-off feasibility
+arrays (``elementwise``, bit-identical), about half the cost of a sample a step. The one-off feasibility
 check (:meth:`Reference.check_feasible`) calls the same ``sample`` and the shared flatness
 map :func:`~controller_service.robot.flat_state`, so what it checks is what the laws see.
 

@@ -192,7 +192,7 @@ def flat_state(ref: ReferenceSample, l: float) -> FlatState:
         dv1 = along / v1
     except ZeroDivisionError:
         raise ValueError(f"reference: speed is zero at x={x!r}, y={y!r}; heading is undefined") from None
-    # positional: keyword construction of a named tuple costs ~0.2 µs more, once per law step
+    # positional: keyword construction of a named tuple is dearer, and this runs once per law step
     return FlatState(x, y, math.atan2(dy, dx), math.atan(l * n / v1_cubed), v1, v2, dv1)
 
 

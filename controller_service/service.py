@@ -58,8 +58,7 @@ CLOSED_GRACE = 0.5
 DISPATCH_RING = 16384
 #: At most this many samples taken out of the ring wait in the dispatcher, where a backlog is
 #: served in rounds, one record per session; past it, new samples wait in the ring. So records
-#: are dropped only with more than DISPATCH_BACKLOG + DISPATCH_RING of them waiting: ~0.8 s of
-#: sealed garbage at the dispatcher's pace (~24 µs a record).
+#: are dropped only with more than DISPATCH_BACKLOG + DISPATCH_RING of them waiting.
 DISPATCH_BACKLOG = 16384
 #: A session without a record on its meas key for this long (s) is closed: the orchestrator's
 #: step timeout (0.5 s) plus a margin for a client that is slow but alive. ``--idle-timeout``.
@@ -164,7 +163,7 @@ class ControllerService(ControlPlane):
                 continue
             # Up to two records per open lockstep session (each has one in flight, and a stale one
             # after a timeout) and a few others: in arrival order. More is a backlog, most likely
-            # a flood on one session: served in rounds instead (0.7 µs more per sample).
+            # a flood on one session: served in rounds instead (a little dearer per sample).
             if len(batch) > 2 * len(self._lockstep) + 8:
                 if not self._serve_backlog(batch, try_recv):
                     return

@@ -75,7 +75,7 @@ def _insert(conf: zenoh.Config, key: str, value: Any, option: str) -> None:
 #: Zenoh requires QoS off for it (priorities are then ignored) and it does not fragment, so a
 #: message must fit one batch (64 KiB by default; a larger one is dropped without an error).
 #: Both ends must enable it, or the session falls back to the ordinary transport.
-#: docs/protocol.md §9 has the measurements.
+#: docs/protocol.md §9 gives the reasons; docs/history/protocol-measurements.md the measurements.
 LOW_LATENCY_SETTINGS = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 
 

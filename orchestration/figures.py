@@ -86,8 +86,7 @@ def write_png(fig, path: str | Path, *, dpi: float) -> Path:
 
     The pixels of ``fig.savefig(path, dpi=dpi)`` without its alpha channel, which is opaque
     everywhere on these figures' white face (tests/test_figures.py), at zlib level 3 instead of
-    6: about the same file size (+1 %), and 35 instead of 58 ms of encoding for an 880 × 880
-    figure, of ~200 ms for a kept one (docs/performance.md, "sixth round").
+    6: about the same file size in markedly less encoding time.
     """
     import matplotlib
     from PIL import Image, PngImagePlugin
@@ -95,7 +94,7 @@ def write_png(fig, path: str | Path, *, dpi: float) -> Path:
     path = Path(path)
     fig.set_dpi(dpi)
     fig.canvas.draw()
-    # convert() drops the alpha in 2 ms; a strided [..., :3] view cost 11 ms to hand to PIL
+    # convert() drops the alpha cheaply; a strided [..., :3] view is far dearer to hand to PIL
     rgb = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
     info = PngImagePlugin.PngInfo()
     info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")

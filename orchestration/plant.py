@@ -354,7 +354,7 @@ class FmuPlant:
         self._component = self._fmu.component
         # The per-step calls go straight to the ctypes functions fmpy bound (its library and
         # argtypes), their status checked in _advance as fmpy's wrapper would: the wrapper's
-        # call-logging hook costs ~1 µs a call, a third of the step.
+        # call-logging hook cost a third of the step.
         if self.fmi == 2:
             self._names = ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")
             self._advance = self._advance_fmi2

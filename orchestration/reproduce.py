@@ -216,7 +216,7 @@ def _reproduce(out_dir: Path, scenarios: Mapping[tuple[str, str], Scenario], lin
         raise
     if all(getattr(run.link, "overlaps_steps", False) and not run.realtime for run in runs):
         # one thread for all six: the controller computes one run's step while this thread
-        # steps the others' plants (docs/performance.md, "The reproduction, third round")
+        # steps the others' plants (docs/history/performance-rounds.md, "The reproduction, third round")
         done = run_lockstep_together(runs, on_finished=finished)
     else:
         def one(run: Run) -> RunResult:

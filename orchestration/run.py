@@ -103,8 +103,8 @@ class RunResult:
 def _warm_recorder(scenario: Scenario, plant, reference) -> None:
     """Derive one throwaway block before the clock starts.
 
-    The first block of a process pays lazy imports and dispatch (45 ms here); inside a
-    real-time loop that would be 45 late steps.
+    The first block of a process pays lazy imports and dispatch, tens of periods long; inside a
+    real-time loop those would be late steps.
     """
     warm = Recorder(scenario, None, realtime=True, keep_series=False, block_rows=1)
     out = plant.outputs()
@@ -234,9 +234,9 @@ class Run:
         self.metrics_path = out_dir / "metrics.json" if out_dir is not None else None
         if self.metrics_path is not None:
             write_json_atomic(self.metrics_path, {**self.base, "status": "running", "steps": 0})
-        # Real time: a block every 0.1 s (at least 100 rows). Deriving a block costs ~0.2 ms + ~2 µs
-        # a row here, inside one step: 1000 rows made every 1000th step 1.7 ms late (up to 9 ms),
-        # 100 rows fit in the slack of a 1 ms period.
+        # Real time: a block every 0.1 s (at least 100 rows). A block is derived inside one step:
+        # 1000 rows made every 1000th step late by more than a period, 100 rows fit in the slack
+        # of a 1 ms period.
         self.recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
                                  **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
         self.reference = scenario.reference()
@@ -363,7 +363,7 @@ def run_lockstep_together(runs, on_finished: Callable[[Run, RunResult], None] | 
     while the controller computes; the answers are taken back with ``link.receive`` in the
     order the measurements went out. One thread instead of one per run: on a 2-core VM the
     threads' wake-ups and hand-offs of the GIL, not their Python work, bounded six concurrent
-    Zenoh runs (docs/performance.md, "The reproduction, third round"). The links must overlap
+    Zenoh runs (docs/history/performance-rounds.md, "The reproduction, third round"). The links must overlap
     steps (``link.overlaps_steps``: ``send`` returns before the answer exists).
 
     Each run ends on its own (its status as :func:`run_scenario` would give it); the others go

@@ -1,4 +1,4 @@
-"""Issue #15 point 2: a Zenoh config with connect endpoints, ``--connect`` or ``--service-id`` means a
+"""A Zenoh config with connect endpoints, ``--connect`` or ``--service-id`` means a
 DEPLOYED service, never an embedded one; the run's output and metrics.json say which service
 answered; when none answers the message names the id, the endpoints tried and the likely causes."""
 
@@ -68,7 +68,7 @@ def test_a_named_service_that_does_not_answer_is_never_replaced_by_an_embedded_o
 
 
 def test_the_issue_command_line_exits_3_with_the_message(tmp_path):
-    """``wmr-cosim run --zenoh-config client.json5 --service-id lab`` as the issue typed it."""
+    """``wmr-cosim run --zenoh-config client.json5 --service-id lab``, as a user types it."""
     dead = _unused_endpoint()
     client = _write(tmp_path / "client.json5", f'{{ mode: "client", connect: {{ endpoints: ["{dead}"] }} }}')
     proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIO), "--out",

@@ -1,4 +1,4 @@
-"""User control laws (issue #12 §2): naming, refusals, the service's allow list, every link.
+"""User control laws: naming, refusals, the service's allow list, every link.
 
 The example law of ``examples/laws/`` is used throughout; the laws that fail on purpose are
 written into temporary folders by the tests, each under a module name of its own (a module

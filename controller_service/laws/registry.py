@@ -83,7 +83,7 @@ def _is_dotted_name(text: str) -> bool:
 
 
 def _entry_points() -> dict[str, "metadata.EntryPoint"]:
-    from importlib import metadata   # here: 30 ms of imports that only a user law's lookup needs
+    from importlib import metadata   # here: imports that only a user law's lookup needs
 
     return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
 

@@ -130,7 +130,7 @@ class ControlSession(ABC):
         """Handle one sample from the session's meas key; never raises (a failure is logged).
 
         Called by the service's dispatcher thread (lockstep) or the session's tick thread (real
-        time). ``key``: ``str(sample.key_expr)``, if the caller has it already (0.3 µs).
+        time). ``key``: ``str(sample.key_expr)``, if the caller has it already (it is not free).
         """
         # A put on a wildcard key (.../slot/*/meas) matches every slot's key; only a measurement
         # sent to this session's exact key is its own (the seal binds the key the sealer named,

@@ -1,7 +1,7 @@
 """Which controller a run talks to: the law in this process, an embedded service, a deployed one,
 or a ROS 2 controller (``--link ros2``: the plant plays a ROS 2 robot, docs/ros2.md).
 
-The rule (issue #15): a *deployed* service is meant whenever something names one — ``connect``
+The rule: a *deployed* service is meant whenever something names one — ``connect``
 endpoints (given, or in the Zenoh configuration file) or an explicit service id. Only when
 nothing names another is an *embedded* service started on a free loopback port. Before any
 run the service is asked for its ``health`` (``docs/protocol.md``), so a run never starts
@@ -189,10 +189,9 @@ def embedded_low_latency(options: ControllerOptions, *, lockstep: bool) -> bool:
     """Whether an embedded service and this side use Zenoh's low-latency transport.
 
     As asked; else on for lockstep runs unless a Zenoh configuration file is given (its
-    settings, e.g. TLS or QoS, are the user's). Lockstep is bound by round trips, and the six
-    sessions of ``wmr-cosim reproduce`` ran 7–10 % faster on it; real-time runs keep the
-    ordinary transport, on which their targets were measured (docs/performance.md, "sixth
-    round").
+    settings, e.g. TLS or QoS, are the user's). Lockstep is bound by round trips, which this
+    transport shortens; real-time runs keep the ordinary transport, on which their targets were
+    measured (docs/history/performance-rounds.md).
     """
     if options.low_latency is not None:
         return bool(options.low_latency)

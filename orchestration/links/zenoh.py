@@ -471,8 +471,8 @@ class ZenohLockstepGroup:
     frame_size : int, optional
         Put a frame as soon as this many records are staged (else when a link waits). Default:
         half the group's links, rounded up: two frames a round, so the service computes one
-        while this thread steps the plants of the other (the reproduction: 14.8–15.1 s against
-        14.8–15.6 s with one frame a round and 16.1–16.6 s with three, docs/performance.md).
+        while this thread steps the plants of the other (the reproduction was fastest so, against
+        one and three frames a round).
     prefix : str
         Key prefix (``KEY_PREFIX``).
 

@@ -41,8 +41,8 @@ def format_rows(data, ncols: int) -> bytes:
 
     ``data`` is any bytes-like object (a block as the run packs it, or a float64 array of
     shape (n, ncols)). orjson formats a float in its shortest round-trip digits (the digits
-    of ``repr``) about ten times faster than ``repr`` and ``join`` (~2.5 against ~20 µs for a
-    38-column row), which made the CSV writer the slowest part of a run. The text differs
+    of ``repr``) an order of magnitude faster than ``repr`` and ``join``, which made the CSV
+    writer the slowest part of a run. The text differs
     from ``repr`` only in how small exponents are written (``0.00001``, ``2.5e-7``); every
     number reads back to the same double. JSON has no NaN or infinity: orjson writes both as
     null, so null is written as ``nan``, and a block holding an infinity (a diverging run) is

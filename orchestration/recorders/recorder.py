@@ -15,9 +15,9 @@ __all__ = ["Recorder", "WRITER_DERIVES_FROM_STEPS", "LOCKSTEP_BLOCK_ROWS", "REAL
 
 LOCKSTEP_BLOCK_ROWS, REALTIME_BLOCK_ROWS = 1000, 100
 #: A lockstep run of at least this many steps has its blocks derived by the CSV writer process
-#: (a real-time run always): the loop saves ~1.2 µs a step, the writer starts ~0.15 s later
-#: (numpy) and derives and formats ~3.8 µs a row, so the whole run ends sooner from ~20,000
-#: steps on (measured 2026-12-16: 5 s runs 40k -> 22k steps/s, 20 s runs even).
+#: (a real-time run always): the loop saves its share of each step, but the writer starts later
+#: (it imports numpy) and derives as well as formats every row, so only a long run ends sooner
+#: (benchmarks/bench_cosim.py measures both sides).
 WRITER_DERIVES_FROM_STEPS = 20_000
 
 class Recorder:
