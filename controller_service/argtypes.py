@@ -12,12 +12,13 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import stat
 import sys
 from collections.abc import Callable
 
 __all__ = [
     "positive_number", "seconds", "non_negative_int", "positive_int", "int_in_range", "existing_folder",
-    "existing_file", "service_id", "cpu_list", "LOG_LEVELS", "log_level", "DeprecatedOption", "add_deprecated_alias",
+    "existing_file", "unreadable", "MISSING", "NOT_A_FILE", "service_id", "cpu_list", "LOG_LEVELS", "log_level", "DeprecatedOption", "add_deprecated_alias",
 ]
 
 #: The log levels a command accepts (``--log-level``, any case).
@@ -78,15 +79,47 @@ def existing_folder(text: str) -> str:
     return text
 
 
+#: What :func:`unreadable` says of a path where there is no file, and of one that is not a regular file.
+MISSING, NOT_A_FILE = "No such file or directory", "not a regular file"
+
+
+def unreadable(path: str | os.PathLike) -> str | None:
+    """Why this process cannot read the file ``path``, or None when it can.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+
+    Returns
+    -------
+    str or None
+        :data:`MISSING`, :data:`NOT_A_FILE`, or the system's reason (``"Permission denied"``:
+        the file, or a folder on the way that this user may not enter); None for a regular file
+        this process can open.
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return MISSING
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if not stat.S_ISREG(mode):
+        return NOT_A_FILE
+    try:
+        with open(path, "rb"):
+            return None
+    except OSError as exc:
+        return exc.strerror or str(exc)
+
+
 def existing_file(text: str) -> str:
     """A path to an existing, readable file (an unreadable one is named with the reason)."""
-    if not os.path.isfile(text):
+    reason = unreadable(text)
+    if reason in (MISSING, NOT_A_FILE):
         raise _refuse(text, "an existing file")
-    try:
-        with open(text, "rb"):
-            pass
-    except OSError as exc:
-        raise argparse.ArgumentTypeError(f"{text}: cannot read: {exc.strerror}") from None
+    if reason is not None:
+        raise argparse.ArgumentTypeError(f"{text}: cannot read: {reason}")
     return text
 
 

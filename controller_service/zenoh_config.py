@@ -25,7 +25,7 @@ if TYPE_CHECKING:   # imported where used: the in-process link and its argument 
 
 __all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments",
            "config_from_args", "parse_endpoint", "endpoint_argument", "configured_mode", "configured_endpoints",
-           "configured_low_latency"]
+           "configured_low_latency", "FILE_SETTINGS"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -59,6 +59,33 @@ def parse_endpoint(text: str) -> str:
     if port is not None and not 0 <= int(port.group(1)) <= 65535:
         raise ValueError(f"{text!r}: port {port.group(1)} is out of range 0..65535")
     return text
+
+
+#: Settings that name a file Zenoh reads: TLS certificates and keys, usrpwd's dictionary, pubkey's
+#: keys. Zenoh reads them only when it opens a link, and then reports an unreadable one without
+#: its name (a listener: "Invalid TLS private key file: Permission denied"; a peer's connection:
+#: retried in the background, logged at debug only), so :func:`make_config` checks them first.
+FILE_SETTINGS = ("transport/link/tls/root_ca_certificate", "transport/link/tls/listen_certificate",
+                 "transport/link/tls/listen_private_key", "transport/link/tls/connect_certificate",
+                 "transport/link/tls/connect_private_key", "transport/auth/usrpwd/dictionary_file",
+                 "transport/auth/pubkey/public_key_file", "transport/auth/pubkey/private_key_file",
+                 "transport/auth/pubkey/known_keys_file")
+
+
+def _check_named_files(conf: zenoh.Config, config_file: Path | None) -> None:
+    """Raise :class:`ZenohConfigError` naming the first file of :data:`FILE_SETTINGS` that cannot be read."""
+    import zenoh
+
+    from .argtypes import unreadable
+
+    for key in FILE_SETTINGS:
+        try:
+            value = json.loads(conf.get_json(key))
+        except (zenoh.ZError, ValueError):   # a key this Zenoh version does not have
+            continue
+        if isinstance(value, str) and (reason := unreadable(value)) is not None:
+            where = key if config_file is None else f"{key} in {config_file}"
+            raise ZenohConfigError("--zenoh-config", f"{value}: cannot read: {reason} ({where})")
 
 
 def _insert(conf: zenoh.Config, key: str, value: Any, option: str) -> None:
@@ -107,15 +134,18 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
     Raises
     ------
     ZenohConfigError
-        For an unreadable file, an unknown mode, a malformed endpoint or a setting Zenoh refuses;
-        ``option`` names the command-line option it came from.
+        For an unreadable file (the configuration or a certificate, key or dictionary it names:
+        ``FILE: cannot read: REASON``), an unknown mode, a malformed endpoint or a setting Zenoh
+        refuses; ``option`` names the command-line option it came from.
     """
     import zenoh
 
-    if config_file is not None:
-        path = Path(config_file)
-        if not path.is_file():
-            raise ZenohConfigError("--zenoh-config", f"{str(path)!r} is not a file")
+    from .argtypes import unreadable
+
+    path = None if config_file is None else Path(config_file)
+    if path is not None:
+        if (reason := unreadable(path)) is not None:
+            raise ZenohConfigError("--zenoh-config", f"{path}: cannot read: {reason}")
         try:
             conf = zenoh.Config.from_file(str(path))
         except (zenoh.ZError, ValueError) as exc:
@@ -144,6 +174,7 @@ def make_config(*, mode: str | None = "peer", connect: Iterable[str] = (), liste
             _insert(conf, key, value, "--zenoh-low-latency")
     for key, value in (extra_json5 or {}).items():
         _insert(conf, key, value, key)
+    _check_named_files(conf, path)
     return conf
 
 

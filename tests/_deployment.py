@@ -98,6 +98,21 @@ def make_pki(root: Path) -> Pki:
     return Pki(etc, other)
 
 
+def unprivileged(command: list[str]) -> list[str]:
+    """``command``, run without the power to read what file permissions keep from it.
+
+    The tests run as root, who reads any file. Running the tool as ``nobody`` is not possible
+    where the interpreter lives under a home directory others cannot enter (a pyenv Python in
+    /root), so root runs it with the two capabilities that bypass permission checks dropped from
+    its bounding set (``CAP_DAC_OVERRIDE``, ``CAP_DAC_READ_SEARCH``): the kernel then refuses to
+    open a mode-000 file, or to enter a mode-000 directory, with ``EACCES``, exactly as for an
+    ordinary user. A non-root caller is such a user already.
+    """
+    if os.geteuid() != 0:
+        return command
+    return ["setpriv", "--bounding-set=-dac_override,-dac_read_search", *command]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -150,7 +150,8 @@ def test_a_realtime_run_has_its_timing_columns():
     ({"service_id": "lab/1"}, wmr_cosim.ControllerOptionError, r"^--service-id: got 'lab/1', expected letters"),
     ({"link": "zenoh", "control_timeout": 0}, wmr_cosim.ControllerOptionError, r"^--control-timeout: got 0"),
     ({"zenoh_config": "/nonexistent/client.json5"}, wmr_cosim.ControllerOptionError,
-     r"^--zenoh-config: got '/nonexistent/client\.json5', expected a Zenoh JSON5 file$"),
+     r"^--zenoh-config: got '/nonexistent/client\.json5', expected a Zenoh JSON5 file it can read "
+     r"\(No such file or directory\)$"),
     ({"link": "ros2", "mode": "lockstep"}, wmr_cosim.ScenarioError,
      r"paper_c1\.toml: simulation\.mode \(--mode\): got 'lockstep', expected 'realtime' with --link ros2$"),
     ({"link": "ros2", "ros2_domain": 233}, wmr_cosim.ControllerOptionError,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -21,7 +22,7 @@ import pytest
 import zenoh
 
 from _deployment import (ROOT, SERVICE_ID, deployed_service, installed_config, make_pki,
-                         plant_config)
+                         plant_config, unprivileged)
 from _zenoh_helpers import reference, wait_until
 from controller_service.protocol import SessionCipher, encode_measurement, session_tag
 from controller_service.robot import RobotGeometry
@@ -179,3 +180,62 @@ def test_wmr_health_says_who_did_not_answer_and_why(pki, secure_service, tmp_pat
     assert re.search(rf"no controller service '{SERVICE_ID}' answered on wmr/ctl/{SERVICE_ID}/control within 3 s "
                      rf"\(endpoints tried: {re.escape(secure_service.endpoint)}; likely causes: the service is not "
                      r"running, a wrong endpoint, or its TLS certificate or credentials were refused\)", result.stderr)
+
+
+# -- a configuration its user cannot read (docs/deployment.md §3) ----------------------------------
+
+TOOLS = {
+    # name: the command line before the configuration file
+    "wmr-health": [sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID, "--timeout", "1",
+                   "--zenoh-config"],
+    "wmr-cosim run": [sys.executable, "-m", "wmr_cosim", "run", SCENARIO, "--no-figures",
+                      "--service-id", SERVICE_ID, "--control-timeout", "1", "--zenoh-config"],
+}
+
+
+def _unreadable_setup(pki, tmp_path, what: str):
+    """deploy/plant.json5 and lab1-plant's certificate in ``tmp_path``, with ``what`` made unreadable;
+    returns (the configuration, the file the message must name)."""
+    certs = tmp_path / "etc"
+    certs.mkdir()
+    for name in ("lab1-plant.pem", "lab1-plant.key"):
+        shutil.copy(pki.etc / name, certs / name)
+    config = plant_config(pki, certs / "plant.json5", "tls/127.0.0.1:9", cert_dir=certs)
+    if what == "the file":
+        config.chmod(0)
+        return config, config
+    if what == "its directory":   # /etc/wmr 0750 root:wmr, seen by a user outside group wmr
+        certs.chmod(0)
+        return config, config
+    key = certs / "lab1-plant.key"
+    key.chmod(0)
+    return config, key
+
+
+@pytest.mark.parametrize("what", ["the file", "its directory", "the key it names"])
+@pytest.mark.parametrize("tool", TOOLS)
+def test_an_unreadable_configuration_is_named_not_a_traceback(pki, tmp_path, tool, what):
+    config, named = _unreadable_setup(pki, tmp_path, what)
+    command = [*TOOLS[tool], str(config)] + (["--out", str(tmp_path / "out")] if tool == "wmr-cosim run" else [])
+    try:
+        result = subprocess.run(unprivileged(command), capture_output=True, text=True, timeout=60, cwd=ROOT)
+    finally:
+        (tmp_path / "etc").chmod(0o700)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    assert f"{named}: cannot read: Permission denied" in result.stderr, result.stderr
+    if what == "the key it names":   # which setting of which file named it
+        assert f"(transport/link/tls/connect_private_key in {config})" in result.stderr, result.stderr
+
+
+def test_the_service_names_its_unreadable_key(pki, tmp_path):
+    etc = tmp_path / "etc"
+    shutil.copytree(pki.etc, etc)
+    config = installed_config("controller.json5", etc / "controller.json5", etc=etc)
+    (etc / "controller.key").chmod(0)
+    result = subprocess.run(unprivileged([sys.executable, "-m", "controller_service", "--service-id", SERVICE_ID,
+                                          "--zenoh-config", str(config), "--listen", "tls/127.0.0.1:0"]),
+                            capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert (f"{etc}/controller.key: cannot read: Permission denied "
+            f"(transport/link/tls/listen_private_key in {config})") in result.stderr, result.stderr

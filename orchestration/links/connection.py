@@ -200,6 +200,7 @@ def embedded_low_latency(options: ControllerOptions, *, lockstep: bool) -> bool:
 
 def _plan(options: ControllerOptions) -> tuple[str, bool]:
     """Validate the options; returns the link to use and whether a deployed service is named."""
+    from controller_service.argtypes import unreadable
     from controller_service.zenoh_config import MODES, parse_endpoint
 
     if options.link is not None and options.link not in LINKS:
@@ -213,8 +214,9 @@ def _plan(options: ControllerOptions) -> tuple[str, bool]:
         raise ControllerOptionError("--service-id", options.service_id, "letters, digits, '-', '_', '.'")
     if options.zenoh_mode is not None and options.zenoh_mode not in MODES:
         raise ControllerOptionError("--zenoh-mode", options.zenoh_mode, f"one of {', '.join(MODES)}")
-    if options.zenoh_config is not None and not Path(options.zenoh_config).is_file():
-        raise ControllerOptionError("--zenoh-config", str(options.zenoh_config), "a Zenoh JSON5 file")
+    if options.zenoh_config is not None and (reason := unreadable(options.zenoh_config)) is not None:
+        raise ControllerOptionError("--zenoh-config", str(options.zenoh_config),
+                                    f"a Zenoh JSON5 file it can read ({reason})")
     timeout = options.control_timeout
     if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not math.isfinite(timeout) \
             or timeout <= 0:
