@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from .argtypes import add_deprecated_alias, existing_folder, log_level, seconds, service_id
 from .daemon import Lifetime
 from .laws import LawSpecError, allowed_laws
+from .logs import configure_logging, start_zenoh_log
 from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args, configured_low_latency
 
@@ -28,11 +29,6 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Python log level: debug, info, warning or error, any case (default: info)")
     parser.add_argument("--exit-on-stdin-eof", action="store_true",
                         help="shut down when standard input closes: a service embedded by a run dies with it")
-
-
-def configure_logging(level: str) -> None:
-    """One log line per event on stderr, at ``level``."""
-    logging.basicConfig(stream=sys.stderr, level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
 def _listen_endpoints(conf) -> str:
@@ -95,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .service import ControllerService
 
-    zenoh.init_log_from_env_or("error")
+    start_zenoh_log()
     with Lifetime("wmr-controller", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
         # For the service's whole life; applied before the session opens, so Zenoh's threads
         # inherit it, and again once the service's own threads exist.

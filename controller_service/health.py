@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Sequence
 
@@ -18,6 +17,7 @@ import zenoh
 
 from .argtypes import add_deprecated_alias, log_level, seconds, service_id
 from .cli import configure_logging
+from .logs import start_zenoh_log
 from .protocol import ServiceKeys, no_service_message
 from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
@@ -101,8 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ZenohConfigError as exc:
         parser.error(str(exc))   # exits 2, naming the option
     # Zenoh logs to stdout, which carries the JSON: only when asked for (RUST_LOG=warn).
-    if os.environ.get("RUST_LOG"):
-        zenoh.init_log_from_env_or("error")
+    start_zenoh_log(when_asked=True)
     try:
         with zenoh.open(conf) as session:
             document = health(session, args.service_id, timeout=args.control_timeout)

@@ -29,6 +29,7 @@ from typing import Any
 
 from ..argtypes import existing_folder, positive_number, seconds
 from ..cli import add_common_arguments, configure_logging
+from ..logs import start_zenoh_log
 from ..daemon import Lifetime
 from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
 from ..pacing import Ticker
@@ -337,7 +338,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                            scouting=args.scouting, low_latency=args.zenoh_low_latency)
     except ZenohConfigError as exc:
         parser.error(str(exc))
-    zenoh.init_log_from_env_or("error")
+    start_zenoh_log()
     with Lifetime("wmr-controller --ros2", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
         # as the service: before the session opens, so Zenoh's threads inherit it, and again
         # once the node's clock thread exists
