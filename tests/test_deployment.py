@@ -1,17 +1,20 @@
 """The secure deployment of docs/deployment.md, followed step by step with the shipped files.
 
-The module makes the lab's certificates with ``deploy/make-certs.sh``, installs
-``deploy/controller.json5`` (mutual TLS, user/password, access control) with the test's paths and
-runs ``wmr-controller`` on a ``tls/127.0.0.1`` endpoint. Plant machines use ``deploy/plant.json5``:
+The module runs the walk-through's certificate and configuration steps with ``deploy/make-certs.sh``
+on a directory per machine, installs ``deploy/controller.json5`` (mutual TLS, user/password,
+access control) with the test's paths and runs ``wmr-controller`` on a ``tls/127.0.0.1`` endpoint
+with the systemd unit's environment (its ``RUST_LOG``). Plant machines use ``deploy/plant.json5``:
 the lab's client runs a co-simulation; each refused client differs from it in one thing only
-(its certificate's CA, no certificate, its password, its name outside the access rules), so each
-refusal is that layer's doing.
+(its certificate's CA, no certificate, its password, its name outside the access rules, the
+name it connects by), so each refusal is that layer's doing, and the service's log carries the
+line docs/deployment.md §5 promises for it.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -21,8 +24,9 @@ import time
 import pytest
 import zenoh
 
-from _deployment import (ROOT, SERVICE_ID, deployed_service, installed_config, make_pki,
-                         plant_config, unprivileged)
+from _deployment import (ROOT, SERVICE_ID, deployed_service, doc_table,
+                         installed_config, log_pattern, make_certs, make_pki, plant_config, unit_environment,
+                         unprivileged)
 from _zenoh_helpers import reference, wait_until
 from controller_service.protocol import SessionCipher, encode_measurement, session_tag
 from controller_service.robot import RobotGeometry
@@ -39,6 +43,12 @@ REFUSED_RUN = (rf"no controller service '{SERVICE_ID}' answered on wmr/ctl/{SERV
 SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
 REMOTE = zenoh.Locality.REMOTE   # a subscriber that does not see its own session's puts
 START = (-2.0, -1.0, math.atan(math.pi), 0.0)
+ANSI = "\x1b["
+#: docs/deployment.md §5: the service's log lines at every start, and for each refused client.
+START_LINES = doc_table("5.", "start")
+REFUSAL_LINES = doc_table("5.", "client")
+#: The refused client of §5 that the certificate's name refuses; it needs its own service.
+MISNAMED = "controller certificate without the name or address the plant connects to"
 
 
 @pytest.fixture(scope="module")
@@ -46,11 +56,25 @@ def pki(tmp_path_factory):
     return make_pki(tmp_path_factory.mktemp("pki"))
 
 
+def _service(pki, directory, replace=None):
+    """deploy/controller.json5 installed as §3 says (with ``replace`` applied), run as the unit runs it."""
+    config = installed_config("controller.json5", directory / "controller.json5", etc=pki.etc, replace=replace)
+    return deployed_service(config, env=unit_environment())
+
+
 @pytest.fixture(scope="module")
 def secure_service(pki, tmp_path_factory):
     """deploy/controller.json5, installed as docs/deployment.md §3 says, serving id ``lab``."""
-    config = installed_config("controller.json5", tmp_path_factory.mktemp("svc") / "controller.json5", etc=pki.etc)
-    with deployed_service(config) as service:
+    with _service(pki, tmp_path_factory.mktemp("svc")) as service:
+        yield service
+
+
+@pytest.fixture(scope="module")
+def misnamed_service(pki, tmp_path_factory):
+    """The same service with a certificate for DNS:controller.lab.example alone (§2's command as
+    written), which the plant machines reach by 127.0.0.1."""
+    replace = {f"{pki.etc}/controller.pem": f"{pki.etc}/byname.pem", f"{pki.etc}/controller.key": f"{pki.etc}/byname.key"}
+    with _service(pki, tmp_path_factory.mktemp("misnamed"), replace) as service:
         yield service
 
 
@@ -63,20 +87,35 @@ def _run(config, out, *extra: str) -> subprocess.CompletedProcess:
 
 
 CLIENTS = {
-    # name: (plant_config keyword arguments, expected to run)
+    # name (a refused one's as in the §5 table): (plant_config keyword arguments, expected to run)
     "lab certificate and password": (dict(), True),
-    "certificate signed by another CA": (dict(cert_dir="other"), False),
-    "no client certificate": (dict(certificate=False), False),
+    "certificate from another CA": (dict(cert_dir="other"), False),
+    "no certificate": (dict(certificate=False), False),
     "wrong password": (dict(password="not-the-password"), False),
-    "lab2-plant, outside the access rules": (dict(plant="lab2-plant"), False),
+    "outside the access rules": (dict(plant="lab2-plant"), False),
 }
 
 
+def test_the_log_table_has_a_row_for_each_refused_client():
+    assert set(REFUSAL_LINES) == {name for name, (_, runs) in CLIENTS.items() if not runs} | {MISNAMED}
+
+
+def _assert_refused(result, service, since: int, client: str) -> None:
+    """The run exited 3 naming the service and endpoint, and the service logged §5's line for ``client``."""
+    assert result.returncode == 3, result.stdout + result.stderr
+    assert re.search(REFUSED_RUN.format(endpoint=re.escape(service.endpoint)), result.stderr), result.stderr
+    pattern = log_pattern(REFUSAL_LINES[client])
+    assert wait_until(lambda: service.logged(pattern, since), timeout=5.0), \
+        f"no {pattern.pattern!r} in the service's log:\n" + "\n".join(service.lines[since:])
+    assert not any(ANSI in line for line in service.lines), "colour codes in the service's log"
+
+
 @pytest.mark.parametrize("kwargs, runs", CLIENTS.values(), ids=CLIENTS.keys())
-def test_only_the_labs_plant_machine_runs_a_cosimulation(pki, secure_service, tmp_path, kwargs, runs):
+def test_only_the_labs_plant_machine_runs_a_cosimulation(pki, secure_service, tmp_path, request, kwargs, runs):
     if kwargs.get("cert_dir") == "other":
         kwargs = {**kwargs, "cert_dir": pki.other}
     config = plant_config(pki, tmp_path / "plant.json5", secure_service.endpoint, **kwargs)
+    since = len(secure_service.lines)
     result = _run(config, tmp_path / "out", "--control-timeout", "2")
     if runs:
         assert result.returncode == 0, result.stdout + result.stderr + secure_service.log()
@@ -86,9 +125,30 @@ def test_only_the_labs_plant_machine_runs_a_cosimulation(pki, secure_service, tm
         assert f"controller: deployed service '{SERVICE_ID}' answered on {secure_service.endpoint}" in result.stdout
         assert metrics["service"]["id"] == SERVICE_ID and metrics["service"]["embedded"] is False
     else:
-        assert result.returncode == 3, result.stdout + result.stderr
-        assert re.search(REFUSED_RUN.format(endpoint=re.escape(secure_service.endpoint)), result.stderr), result.stderr
+        _assert_refused(result, secure_service, since, request.node.callspec.id)
         assert not (tmp_path / "out" / "timeseries.csv").exists() or metrics_status(tmp_path) != "ok"
+
+
+def test_every_start_logs_the_lines_of_the_table(secure_service):
+    start = secure_service.lines[:next(i for i, line in enumerate(secure_service.lines) if "wmr-controller ready" in line)]
+    for what, line in START_LINES.items():
+        assert any(log_pattern(line).search(logged) for logged in start), \
+            f"{what}: no {line!r} before the ready line:\n" + "\n".join(start)
+
+
+def test_a_controller_certificate_without_the_plants_name_is_refused_and_the_plant_says_which(
+        pki, misnamed_service, tmp_path):
+    config = plant_config(pki, tmp_path / "plant.json5", misnamed_service.endpoint)
+    since = len(misnamed_service.lines)
+    _assert_refused(_run(config, tmp_path / "out", "--control-timeout", "2"), misnamed_service, since, MISNAMED)
+    # What §5 tells the plant machine to run, and what it prints
+    result = subprocess.run([sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID,
+                             "--zenoh-config", str(config), "--control-timeout", "2"],
+                            env={**os.environ, "RUST_LOG": "zenoh::net::runtime::orchestrator=debug"},
+                            capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert result.returncode == 1, result.stderr
+    assert ('invalid peer certificate: certificate not valid for name "127.0.0.1"; certificate is only valid for '
+            'DnsName("controller.lab.example")') in result.stdout, result.stdout
 
 
 def metrics_status(tmp_path) -> str | None:
@@ -186,7 +246,7 @@ def test_wmr_health_says_who_did_not_answer_and_why(pki, secure_service, tmp_pat
 
 TOOLS = {
     # name: the command line before the configuration file
-    "wmr-health": [sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID, "--timeout", "1",
+    "wmr-health": [sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID, "--control-timeout", "1",
                    "--zenoh-config"],
     "wmr-cosim run": [sys.executable, "-m", "wmr_cosim", "run", SCENARIO, "--no-figures",
                       "--service-id", SERVICE_ID, "--control-timeout", "1", "--zenoh-config"],
@@ -199,7 +259,7 @@ def _unreadable_setup(pki, tmp_path, what: str):
     certs = tmp_path / "etc"
     certs.mkdir()
     for name in ("lab1-plant.pem", "lab1-plant.key"):
-        shutil.copy(pki.etc / name, certs / name)
+        shutil.copy(pki.plant / name, certs / name)
     config = plant_config(pki, certs / "plant.json5", "tls/127.0.0.1:9", cert_dir=certs)
     if what == "the file":
         config.chmod(0)
@@ -239,3 +299,46 @@ def test_the_service_names_its_unreadable_key(pki, tmp_path):
     assert result.returncode == 2, result.stdout + result.stderr
     assert (f"{etc}/controller.key: cannot read: Permission denied "
             f"(transport/link/tls/listen_private_key in {config})") in result.stderr, result.stderr
+
+
+# -- certificates: each machine's key stays where it was made (docs/deployment.md §2) --------------
+
+def test_each_private_key_stays_on_the_machine_that_made_it(pki):
+    assert sorted(path.name for path in pki.ca.glob("*.key")) == ["ca.key"]
+    assert sorted(path.name for path in pki.etc.glob("*.key")) == ["byname.key", "controller.key"]
+    assert sorted(path.name for path in pki.plant.glob("*.key")) == ["lab1-plant.key", "lab2-plant.key"]
+    for key in (*pki.ca.glob("*.key"), *pki.etc.glob("*.key"), *pki.plant.glob("*.key")):
+        assert key.stat().st_mode & 0o007 == 0, f"{key}: readable by others"   # controller.key: group wmr
+
+
+def test_csr_prints_the_fingerprint_that_sign_shows_and_refuses_to_replace_a_key(pki, tmp_path):
+    made = make_certs("csr", tmp_path, "lab3-plant")
+    fingerprint = re.search(r"lab3-plant\.csr \(public key sha256 ([0-9a-f]{64})\); .*lab3-plant\.key stays here",
+                            made.stdout)
+    assert fingerprint, made.stdout
+    signed = make_certs("sign", tmp_path / "ca", str(tmp_path / "lab3-plant.csr"), check=False)
+    assert signed.returncode == 2 and "expected 'make-certs.sh ca" in signed.stderr, signed.stderr
+    shutil.copytree(pki.ca, tmp_path / "ca", ignore=shutil.ignore_patterns("*.csr", "*.pem"), dirs_exist_ok=True)
+    shutil.copy(pki.ca / "ca.pem", tmp_path / "ca")
+    signed = make_certs("sign", tmp_path / "ca", str(tmp_path / "lab3-plant.csr"))
+    assert f"signing {tmp_path}/lab3-plant.csr: CN=lab3-plant, public key sha256 {fingerprint.group(1)}" in signed.stderr
+    assert (tmp_path / "ca" / "lab3-plant.pem").is_file()
+    again = make_certs("csr", tmp_path, "lab3-plant", check=False)
+    assert again.returncode == 2
+    assert f"{tmp_path}/lab3-plant.key: exists, expected no key of that name" in again.stderr, again.stderr
+
+
+@pytest.mark.parametrize("content, message", [
+    ("lab1-plant", "its common name is 'lab1-plant', expected 'renamed' (the file's name)"),
+    ("garbage", "not a certificate request signed by its own key"),
+])
+def test_sign_refuses_a_request_it_cannot_vouch_for(pki, tmp_path, content, message):
+    csr = tmp_path / "renamed.csr"
+    if content == "garbage":
+        csr.write_text("-----BEGIN CERTIFICATE REQUEST-----\nAAAA\n-----END CERTIFICATE REQUEST-----\n")
+    else:
+        shutil.copy(pki.plant / "lab1-plant.csr", csr)
+    result = make_certs("sign", pki.ca, str(csr), check=False)
+    assert result.returncode == 2
+    assert f"make-certs.sh: {csr}: {message}" in result.stderr, result.stderr
+    assert not (pki.ca / "renamed.pem").exists()
