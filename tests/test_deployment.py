@@ -24,7 +24,7 @@ import time
 import pytest
 import zenoh
 
-from _deployment import (ROOT, SERVICE_ID, deployed_service, doc_table,
+from _deployment import (DEPLOY, ROOT, SERVICE_ID, deployed_service, doc_blocks, doc_table,
                          installed_config, log_pattern, make_certs, make_pki, plant_config, unit_environment,
                          unprivileged)
 from _zenoh_helpers import reference, wait_until
@@ -342,3 +342,71 @@ def test_sign_refuses_a_request_it_cannot_vouch_for(pki, tmp_path, content, mess
     assert result.returncode == 2
     assert f"make-certs.sh: {csr}: {message}" in result.stderr, result.stderr
     assert not (pki.ca / "renamed.pem").exists()
+
+
+# -- access rules: one subject per plant machine (docs/deployment.md §3) -----------------------------
+
+LAB1_SUBJECT = '{ id: "lab1-plant", cert_common_names: ["lab1-plant"], usernames: ["lab1-plant"] },'
+LAYOUTS = {
+    # name: (the subjects, the policy's subjects, lab1-plant's certificate with lab2-plant's password admitted)
+    "one subject per machine": (LAB1_SUBJECT + '\n{ id: "lab2-plant", cert_common_names: ["lab2-plant"], '
+                                'usernames: ["lab2-plant"] },', '["lab1-plant", "lab2-plant"]', False),
+    "both machines in one subject": ('{ id: "lab1-plant", cert_common_names: ["lab1-plant", "lab2-plant"], '
+                                     'usernames: ["lab1-plant", "lab2-plant"] },', '["lab1-plant"]', True),
+}
+
+
+def _health_of(config, timeout: float = 2.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID,
+                           "--zenoh-config", str(config), "--control-timeout", str(timeout)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+
+@pytest.mark.parametrize("subjects, policy, admitted", LAYOUTS.values(), ids=LAYOUTS.keys())
+def test_a_certificate_is_bound_to_its_user_only_by_a_subject_of_its_own(pki, tmp_path, subjects, policy,
+                                                                         admitted):
+    replace = {LAB1_SUBJECT: subjects, 'subjects: ["lab1-plant"] }': f"subjects: {policy} }}"}
+    with _service(pki, tmp_path, replace) as service:
+        own = _health_of(plant_config(pki, tmp_path / "lab2.json5", service.endpoint, plant="lab2-plant"))
+        mixed = _health_of(plant_config(pki, tmp_path / "mixed.json5", service.endpoint, user="lab2-plant"))
+    assert own.returncode == 0, own.stderr   # lab2-plant itself is let in: the rules do admit it
+    assert mixed.returncode == (0 if admitted else 1), mixed.stdout + mixed.stderr
+
+
+# -- revoking a plant machine (docs/deployment.md §6) ---------------------------------------------
+
+def test_a_revoked_plant_machine_is_refused(pki, tmp_path):
+    etc = tmp_path / "etc"
+    shutil.copytree(pki.etc, etc)
+    credentials = etc / "credentials.txt"
+    lines = credentials.read_text(encoding="utf-8").splitlines(keepends=True)
+    credentials.write_text("".join(line for line in lines if not line.startswith("lab1-plant:")), encoding="utf-8")
+    # the last machine of the rules: no subject, no policy left
+    text = (DEPLOY / "controller.json5").read_text(encoding="utf-8")
+    subjects = text[text.index("    subjects: ["):text.index("  },\n}")]
+    config = installed_config("controller.json5", etc / "controller.json5", etc=etc,
+                              replace={subjects: "    subjects: [],\n    policies: [],\n"})
+    with deployed_service(config, env=unit_environment()) as service:
+        since = len(service.lines)
+        result = _run(plant_config(pki, tmp_path / "plant.json5", service.endpoint, password=pki.password("lab1-plant")),
+                      tmp_path / "out", "--control-timeout", "2")
+        assert result.returncode == 3, result.stdout + result.stderr
+        assert wait_until(lambda: service.logged(log_pattern("UsrPwd extension - Recv OpenSyn. Invalid user."), since),
+                          timeout=5.0), service.log()
+
+
+# -- the password typed per run (docs/deployment.md §6) ---------------------------------------------
+
+def test_a_run_with_the_password_typed_in_and_not_stored(pki, secure_service, tmp_path):
+    (block,) = doc_blocks("6.", re.compile(r"^# per run, on the plant machine$"))
+    template = plant_config(pki, tmp_path / "plant.json5", secure_service.endpoint, password="CHANGE-ME")
+    script = "\n".join(block).replace("/etc/wmr/plant.json5", str(template)).replace("/opt/wmr-cosim", str(ROOT))
+    script = script.replace("~/results/lab", str(tmp_path / "out")).replace(
+        "wmr-cosim run", f"{sys.executable} -m wmr_cosim run --no-figures --set simulation.duration=0.2")
+    result = subprocess.run(["bash", "-eu", "-c", script], input=pki.password("lab1-plant") + "\n",
+                            capture_output=True, text=True, timeout=120, cwd=ROOT,
+                            env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["status"] == "ok"
+    assert "CHANGE-ME" in template.read_text()   # the stored file never held the password
+    assert sorted(path.name for path in tmp_path.glob("tmp.*")) == []   # the copy is gone
