@@ -18,7 +18,8 @@ from collections.abc import Callable
 
 __all__ = [
     "positive_number", "seconds", "non_negative_int", "positive_int", "int_in_range", "existing_folder",
-    "existing_file", "unreadable", "MISSING", "NOT_A_FILE", "service_id", "cpu_list", "LOG_LEVELS", "log_level", "DeprecatedOption", "add_deprecated_alias",
+    "existing_file", "unreadable", "MISSING", "NOT_A_FILE", "service_id", "cpu_list", "LOG_LEVELS", "log_level",
+    "DeprecatedOption", "add_deprecated_alias",
 ]
 
 #: The log levels a command accepts (``--log-level``, any case).

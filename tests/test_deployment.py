@@ -33,7 +33,7 @@ from controller_service.robot import RobotGeometry
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerTimeout, ZenohLink, open_zenoh_session
 
-#: The refusal of a run no service answers (issue #15 point 2).
+#: The refusal of a run no service answers.
 REFUSED = (rf"no controller service (?:'{SERVICE_ID}' )?answered on wmr/ctl/{SERVICE_ID}/control "
            r"within \d+(\.\d+)? s")
 #: What ``wmr-cosim run`` says then: the service, the endpoints tried and the likely causes.
@@ -73,7 +73,8 @@ def secure_service(pki, tmp_path_factory):
 def misnamed_service(pki, tmp_path_factory):
     """The same service with a certificate for DNS:controller.lab.example alone (§2's command as
     written), which the plant machines reach by 127.0.0.1."""
-    replace = {f"{pki.etc}/controller.pem": f"{pki.etc}/byname.pem", f"{pki.etc}/controller.key": f"{pki.etc}/byname.key"}
+    replace = {f"{pki.etc}/controller.pem": f"{pki.etc}/byname.pem",
+               f"{pki.etc}/controller.key": f"{pki.etc}/byname.key"}
     with _service(pki, tmp_path_factory.mktemp("misnamed"), replace) as service:
         yield service
 
@@ -121,7 +122,7 @@ def test_only_the_labs_plant_machine_runs_a_cosimulation(pki, secure_service, tm
         assert result.returncode == 0, result.stdout + result.stderr + secure_service.log()
         metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
         assert metrics["status"] == "ok" and metrics["steps"] == 200
-        # The deployed service answered, not an embedded one (issue #15 point 2).
+        # The deployed service answered, not an embedded one.
         assert f"controller: deployed service '{SERVICE_ID}' answered on {secure_service.endpoint}" in result.stdout
         assert metrics["service"]["id"] == SERVICE_ID and metrics["service"]["embedded"] is False
     else:
@@ -130,7 +131,8 @@ def test_only_the_labs_plant_machine_runs_a_cosimulation(pki, secure_service, tm
 
 
 def test_every_start_logs_the_lines_of_the_table(secure_service):
-    start = secure_service.lines[:next(i for i, line in enumerate(secure_service.lines) if "wmr-controller ready" in line)]
+    lines = secure_service.lines
+    start = lines[:next(i for i, line in enumerate(lines) if "wmr-controller ready" in line)]
     for what, line in START_LINES.items():
         assert any(log_pattern(line).search(logged) for logged in start), \
             f"{what}: no {line!r} before the ready line:\n" + "\n".join(start)
@@ -246,8 +248,8 @@ def test_wmr_health_says_who_did_not_answer_and_why(pki, secure_service, tmp_pat
 
 TOOLS = {
     # name: the command line before the configuration file
-    "wmr-health": [sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID, "--control-timeout", "1",
-                   "--zenoh-config"],
+    "wmr-health": [sys.executable, "-m", "controller_service.health", "--service-id", SERVICE_ID,
+                   "--control-timeout", "1", "--zenoh-config"],
     "wmr-cosim run": [sys.executable, "-m", "wmr_cosim", "run", SCENARIO, "--no-figures",
                       "--service-id", SERVICE_ID, "--control-timeout", "1", "--zenoh-config"],
 }
@@ -321,7 +323,8 @@ def test_csr_prints_the_fingerprint_that_sign_shows_and_refuses_to_replace_a_key
     shutil.copytree(pki.ca, tmp_path / "ca", ignore=shutil.ignore_patterns("*.csr", "*.pem"), dirs_exist_ok=True)
     shutil.copy(pki.ca / "ca.pem", tmp_path / "ca")
     signed = make_certs("sign", tmp_path / "ca", str(tmp_path / "lab3-plant.csr"))
-    assert f"signing {tmp_path}/lab3-plant.csr: CN=lab3-plant, public key sha256 {fingerprint.group(1)}" in signed.stderr
+    shown = f"signing {tmp_path}/lab3-plant.csr: CN=lab3-plant, public key sha256 {fingerprint.group(1)}"
+    assert shown in signed.stderr, signed.stderr
     assert (tmp_path / "ca" / "lab3-plant.pem").is_file()
     again = make_certs("csr", tmp_path, "lab3-plant", check=False)
     assert again.returncode == 2
@@ -388,8 +391,8 @@ def test_a_revoked_plant_machine_is_refused(pki, tmp_path):
                               replace={subjects: "    subjects: [],\n    policies: [],\n"})
     with deployed_service(config, env=unit_environment()) as service:
         since = len(service.lines)
-        result = _run(plant_config(pki, tmp_path / "plant.json5", service.endpoint, password=pki.password("lab1-plant")),
-                      tmp_path / "out", "--control-timeout", "2")
+        config = plant_config(pki, tmp_path / "plant.json5", service.endpoint, password=pki.password("lab1-plant"))
+        result = _run(config, tmp_path / "out", "--control-timeout", "2")
         assert result.returncode == 3, result.stdout + result.stderr
         assert wait_until(lambda: service.logged(log_pattern("UsrPwd extension - Recv OpenSyn. Invalid user."), since),
                           timeout=5.0), service.log()

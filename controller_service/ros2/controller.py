@@ -29,9 +29,9 @@ from typing import Any
 
 from ..argtypes import existing_folder, positive_number, seconds
 from ..cli import add_common_arguments, configure_logging
-from ..logs import start_zenoh_log
 from ..daemon import Lifetime
 from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
+from ..logs import start_zenoh_log
 from ..pacing import Ticker
 from ..robot import ReferenceSample, RobotGeometry
 from ..scenario_tables import ScenarioError, load_controller_tables
