@@ -29,6 +29,27 @@ __all__ = ["main"]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CONTROLLER = 0, 1, 2, 3
 
+#: The modules of the ``[bench]`` extra (pyproject.toml) by the distribution that installs them:
+#: a controller host installs the base package only, where these are missing.
+BENCH_MODULES = {"fmpy": "fmpy", "control": "control", "slycot": "slycot", "matplotlib": "matplotlib",
+                 "PIL": "pillow", "tomli_w": "tomli-w", "distributed": "distributed", "orjson": "orjson",
+                 "mcap": "mcap"}
+
+
+def missing_bench_modules() -> list[str]:
+    """The distributions of the ``[bench]`` extra that are not installed, in a stable order."""
+    from importlib.util import find_spec
+
+    missing = []
+    for module, distribution in BENCH_MODULES.items():
+        try:
+            found = find_spec(module) is not None
+        except (ImportError, ValueError):   # a module that is present but cannot be imported
+            found = False
+        if not found:
+            missing.append(distribution)
+    return missing
+
 
 def _add_link_arguments(parser: argparse.ArgumentParser, *, ros2: bool = True) -> None:
     """The controller link's options; ``ros2``: also ``--link ros2`` and its options (``run`` only)."""
@@ -214,10 +235,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not (argv and argv[0] == "design"):
+        args = parser.parse_args(argv)   # --help and --version answer without the bench
+    missing = missing_bench_modules()
+    if missing:   # a controller host's install (the base package): say what is missing, run nothing
+        print(f"wmr-cosim: the bench's dependencies are not installed (missing: {', '.join(missing)}); "
+              "install them with: pip install 'wmr-cosim[bench]' (docs/deployment.md)", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if argv and argv[0] == "design":
         return _cmd_design(argv[1:])
-    parser = build_parser()
-    args = parser.parse_args(argv)
     if getattr(args, "log_level", None):
         configure_logging(args.log_level)
     try:

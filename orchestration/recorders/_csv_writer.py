@@ -26,8 +26,6 @@ import json
 import os
 import sys
 
-import orjson
-
 #: Sent by the run before closing the pipe; 8 bytes, so never a whole row.
 END_MARKER = b"WMR-END!"
 
@@ -56,6 +54,8 @@ def format_rows(data, ncols: int) -> bytes:
     rows = [values[i:i + ncols] for i in range(0, len(values), ncols)]
     if any(pattern in raw for pattern in _INFINITIES):
         return ("\n".join(",".join(map(repr, row)) for row in rows) + "\n").encode("ascii")
+    import orjson   # here, not at import: wmr-cosim starts without the [bench] extra, to say it is missing
+
     text = b"\n".join(orjson.dumps(rows)[2:-2].split(b"],["))
     if b"null" in text:
         text = b"nan".join(text.split(b"null"))   # split + join: twice as fast as replace here
