@@ -14,11 +14,11 @@ from collections.abc import Sequence
 from .argtypes import add_deprecated_alias, existing_folder, log_level, seconds, service_id
 from .daemon import Lifetime
 from .laws import LawSpecError, allowed_laws
-from .logs import configure_logging, start_zenoh_log
-from .realtime import RealtimePrivileges, add_realtime_arguments, observe, settings_from_args
-from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args, configured_low_latency
+from .logs import configure_logging
+from .realtime import add_realtime_arguments, observe, settings_from_args
+from .zenoh_config import add_zenoh_arguments, config_or_exit, configured_low_latency
 
-__all__ = ["build_parser", "main", "add_common_arguments", "configure_logging"]
+__all__ = ["build_parser", "main", "add_common_arguments"]
 
 log = logging.getLogger("controller_service")
 
@@ -79,29 +79,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(args.log_level)
-    try:
-        conf = config_from_args(args)
-    except ZenohConfigError as exc:
-        parser.error(str(exc))   # exits 2, naming the option
+    conf = config_or_exit(parser, args)
     try:
         laws = allowed_laws(args.allow_law, search_path=args.law_path)
     except LawSpecError as exc:
         parser.error(f"--allow-law: {exc}")   # exits 2 before anything is served
-    import zenoh
-
     from .service import ControllerService
 
-    start_zenoh_log()
     with Lifetime("wmr-controller", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
-        # For the service's whole life; applied before the session opens, so Zenoh's threads
-        # inherit it, and again once the service's own threads exist.
-        privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller", hold_gc=False,
-                                        restore=False).apply()
-        try:
-            zenoh_session = zenoh.open(conf)
-        except zenoh.ZError as exc:
-            log.error("cannot open the Zenoh session (check --listen/--connect/--zenoh-config): %s", exc)
+        # the privileges for the service's whole life (docs/realtime.md)
+        zenoh_session = lifetime.open_session(conf, settings_from_args(args))
+        if zenoh_session is None:
             return 1
+        privileges = lifetime.privileges
         with zenoh_session, ControllerService(zenoh_session, args.service_id, laws=laws,
                                               idle_timeout=args.idle_timeout,
                                               low_latency=configured_low_latency(conf)) as service:

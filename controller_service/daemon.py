@@ -18,7 +18,10 @@ import os
 import signal
 import sys
 import threading
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zenoh
 
 __all__ = ["Lifetime"]
 
@@ -48,6 +51,8 @@ class Lifetime:
         self.name = name
         self.exit_on_stdin_eof = exit_on_stdin_eof
         self.stop = threading.Event()
+        #: the real-time privileges :meth:`open_session` took (None before)
+        self.privileges = None
         self._previous: dict[int, Any] = {}
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
@@ -72,6 +77,26 @@ class Lifetime:
         if self.exit_on_stdin_eof:
             threading.Thread(target=self._watch_stdin, name="stdin-watch", daemon=True).start()
         return self
+
+    def open_session(self, conf, settings) -> "zenoh.Session | None":
+        """Take the command's real-time privileges, then open its Zenoh session; None (logged) if it cannot open.
+
+        The privileges come first so that Zenoh's threads inherit them; the caller applies them
+        again (``self.privileges.apply()``) once its own threads exist.
+        """
+        import zenoh
+
+        from .logs import start_zenoh_log
+        from .realtime import RealtimePrivileges
+
+        start_zenoh_log()
+        self.privileges = RealtimePrivileges(settings, who=self.name, hold_gc=False, restore=False).apply()
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            log.error("%s: cannot open the Zenoh session (check --listen/--connect/--zenoh-config): %s",
+                      self.name, exc)
+            return None
 
     def wait(self) -> None:
         """Block until a stop is asked for."""

@@ -16,10 +16,9 @@ from collections.abc import Sequence
 import zenoh
 
 from .argtypes import add_deprecated_alias, log_level, seconds, service_id
-from .cli import configure_logging
-from .logs import start_zenoh_log
+from .logs import configure_logging, start_zenoh_log
 from .protocol import ServiceKeys, no_service_message
-from .zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+from .zenoh_config import add_zenoh_arguments, config_or_exit
 
 __all__ = ["HealthError", "NoService", "health", "build_parser", "main"]
 
@@ -96,10 +95,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(args.log_level)
-    try:
-        conf = config_from_args(args)
-    except ZenohConfigError as exc:
-        parser.error(str(exc))   # exits 2, naming the option
+    conf = config_or_exit(parser, args)
     # Zenoh logs to stdout, which carries the JSON: only when asked for (RUST_LOG=warn).
     start_zenoh_log(when_asked=True)
     try:

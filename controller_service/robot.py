@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import types
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 __all__ = [
     "RobotGeometry",

@@ -25,7 +25,7 @@ if TYPE_CHECKING:   # imported where used: the in-process link and its argument 
 
 __all__ = ["ZenohConfigError", "MODES", "LOW_LATENCY_SETTINGS", "make_config", "add_zenoh_arguments",
            "config_from_args", "parse_endpoint", "endpoint_argument", "configured_mode", "configured_endpoints",
-           "configured_low_latency", "FILE_SETTINGS"]
+           "configured_low_latency", "FILE_SETTINGS", "config_or_exit"]
 
 #: Session modes a controller or orchestrator may run in (a router is zenohd's job).
 MODES = ("peer", "client")
@@ -244,6 +244,14 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return make_config(mode=mode, connect=args.connect, listen=getattr(args, "listen", ()),
                        config_file=args.zenoh_config, scouting=getattr(args, "scouting", False),
                        low_latency=bool(args.zenoh_low_latency))
+
+
+def config_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> zenoh.Config:
+    """:func:`config_from_args`, or exit 2 through ``parser.error`` naming the option that is wrong."""
+    try:
+        return config_from_args(args)
+    except ZenohConfigError as exc:
+        parser.error(str(exc))
 
 
 def configured_mode(conf: zenoh.Config) -> str:

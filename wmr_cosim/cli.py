@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from controller_service.cli import configure_logging
+from controller_service.logs import configure_logging
 from controller_service.argtypes import log_level, non_negative_int, positive_int, seconds, service_id
 from controller_service.realtime import add_realtime_arguments
 from controller_service.ros2.wire import domain_argument

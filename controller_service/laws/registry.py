@@ -24,7 +24,10 @@ import sys
 import threading
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from importlib import metadata
 
 from .base import DIAGNOSTIC_FIELDS, ControlLaw, GainError
 from .feedback_linearization import FeedbackLinearizationController

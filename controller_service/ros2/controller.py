@@ -28,14 +28,14 @@ from collections.abc import Sequence
 from typing import Any
 
 from ..argtypes import existing_folder, positive_number, seconds
-from ..cli import add_common_arguments, configure_logging
+from ..cli import add_common_arguments
 from ..daemon import Lifetime
 from ..laws import LAWS, GainError, allowed_laws, is_builtin, make_law
-from ..logs import start_zenoh_log
+from ..logs import configure_logging
 from ..pacing import Ticker
+from ..realtime import add_realtime_arguments, settings_from_args
 from ..robot import ReferenceSample, RobotGeometry
 from ..scenario_tables import ScenarioError, load_controller_tables
-from ..realtime import RealtimePrivileges, add_realtime_arguments, settings_from_args
 from ..zenoh_config import ZenohConfigError, add_zenoh_arguments, make_config
 from . import messages
 from .graph import Ros2Node
@@ -317,7 +317,6 @@ def _law_setup(args: argparse.Namespace, parser: argparse.ArgumentParser, h: flo
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the node until SIGINT/SIGTERM (or stdin EOF with ``--exit-on-stdin-eof``)."""
-    import zenoh
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -338,16 +337,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                            scouting=args.scouting, low_latency=args.zenoh_low_latency)
     except ZenohConfigError as exc:
         parser.error(str(exc))
-    start_zenoh_log()
     with Lifetime("wmr-controller --ros2", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
-        # as the service: before the session opens, so Zenoh's threads inherit it, and again
-        # once the node's clock thread exists
-        privileges = RealtimePrivileges(settings_from_args(args), who="wmr-controller --ros2", hold_gc=False,
-                                        restore=False).apply()
-        try:
-            session = zenoh.open(conf)
-        except zenoh.ZError as exc:
-            log.error("cannot open the Zenoh session (check --listen/--connect/--zenoh-config): %s", exc)
+        session = lifetime.open_session(conf, settings_from_args(args))   # applied again once the clock runs
+        if session is None:
             return 1
         with session:
             try:
@@ -358,7 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except (ValueError, WireError) as exc:
                 parser.error(str(exc))
             controller.start()
-            privileges.apply()
+            lifetime.privileges.apply()
             log.info("wmr-controller ros2 ready node=%s law=%s command=%s rate=%g Hz zid=%s",
                      controller.node.resolve(args.node_name), law.kind if hasattr(law, "kind") else args.law,
                      args.command, args.rate, controller.node.zid)
