@@ -6,11 +6,13 @@ v_d2, spec §2). The analytic references (sinusoid, circle, figure-eight) differ
 closed form; waypoints are interpolated by a quintic spline (C4, so the third derivative
 is continuous) and differentiated exactly.
 
-``sample`` is the definition, in scalar ``math``. The lockstep loop draws a block of steps at once
-with :meth:`Reference.sample_steps`: the analytic kinds evaluate the same ``sample`` over
-arrays (``elementwise``, bit-identical), about half the cost of a sample a step. The one-off feasibility
-check (:meth:`Reference.check_feasible`) calls the same ``sample`` and the shared flatness
-map :func:`~controller_service.robot.flat_state`, so what it checks is what the laws see.
+The samples are computed in C (``controller_service/native/references.c``), the one
+implementation, which the controller FMU runs too: ``sample`` is one step, and the lockstep
+loop draws a block of steps at once with :meth:`Reference.sample_steps` (the same function per
+step, the same bits). The one-off feasibility check (:meth:`Reference.check_feasible`) calls
+the same ``sample`` and the shared flatness map :func:`~controller_service.robot.flat_state`,
+so what it checks is what the laws see. The classes here hold the parameters, check them and
+build the waypoint spline (scipy).
 
 Waypoint files are CSV with a *required* header row ``t,x,y``; blank lines and lines
 starting with ``#`` are skipped. Error messages name the file and its 1-based line number.
@@ -18,8 +20,8 @@ starting with ``#`` are skipped. Error messages name the file and its 1-based li
 
 from __future__ import annotations
 
-import bisect
 import csv
+import ctypes
 import functools
 import inspect
 import math
@@ -31,7 +33,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from .robot import ReferenceSample, RobotGeometry, elementwise, flat_state
+from . import native
+from .robot import ReferenceSample, RobotGeometry, flat_state
 
 if TYPE_CHECKING:
     from scipy.interpolate import BSpline
@@ -97,22 +100,40 @@ _FEASIBLE_KEPT = 256
 class Reference(ABC):
     """A reference trajectory in flat outputs, sampled at any time t.
 
-    Subclasses set ``kind`` (the scenario's ``reference.kind``) and implement
-    :meth:`sample` with exact derivatives.
+    Subclasses set ``kind`` (the scenario's ``reference.kind``), hold and check their
+    parameters, and build the C ``WmrReference`` that :meth:`sample` evaluates
+    (:meth:`_native_reference`).
     """
 
     kind: ClassVar[str]
 
     @abstractmethod
+    def _native_reference(self) -> native.Reference:
+        """The C ``WmrReference`` of this reference (built once, by :meth:`native`)."""
+
+    @property
+    def native(self) -> native.Reference:
+        """The C ``WmrReference`` the samples are computed from (and the controller FMU's parameters)."""
+        reference = self.__dict__.get("_native")
+        if reference is None:
+            reference = self.__dict__["_native"] = self._native_reference()
+            self.__dict__["_sample_out"] = (ctypes.c_double * 8)()
+        return reference
+
     def sample(self, t: float) -> ReferenceSample:
         """Flat outputs and their first three derivatives at time ``t`` (s)."""
+        reference = self.native
+        out = self.__dict__["_sample_out"]
+        if native.library().wmr_reference_sample(reference, t, out) != native.OK:
+            raise self._outside(t)
+        return _new_reference_sample(out[:])
+
+    def _outside(self, t: float) -> TrajectoryError:
+        return TrajectoryError(f"reference {self.kind}: t = {t:.6g} s is outside its time range")
 
     @abstractmethod
     def parameters(self) -> dict[str, Any]:
         """The parameters that define this reference, as the scenario would spell them."""
-
-    #: ``sample`` is branch-free in ``math`` and arithmetic, so it runs over arrays too
-    vectorizable: ClassVar[bool] = False
 
     def sample_steps(self, k0: int, n: int, h: float) -> list[ReferenceSample]:
         """``[sample(k * h) for k in range(k0, k0 + n)]``, the same bits, drawn at once.
@@ -126,12 +147,16 @@ class Reference(ABC):
         h : float
             Step size in s (t_k = k·h: integer step counts, never a float sum).
         """
-        if not self.vectorizable:
-            return [self.sample(k * h) for k in range(k0, k0 + n)]
-        t = np.arange(k0, k0 + n, dtype=float) * h   # float(k) * h, exactly as k * h in the loop
-        columns = [np.broadcast_to(np.asarray(value, dtype=float), t.shape).tolist()
-                   for value in _vectorized_sample(type(self))(self, t)]
-        return list(map(_new_reference_sample, zip(*columns)))
+        out = np.empty((n, 8))
+        done = native.library().wmr_reference_sample_steps(self.native, k0, n, h,
+                                                           out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        if done != n:
+            raise self._outside((k0 + done) * h)
+        return list(map(_new_reference_sample, out.tolist()))
+
+    def __getstate__(self) -> dict:
+        # the C struct holds pointers: built again where the reference is unpickled
+        return {k: v for k, v in self.__dict__.items() if k not in ("_native", "_sample_out", "_native_arrays")}
 
     def __repr__(self) -> str:
         args = ", ".join(f"{name}={value!r}" for name, value in self.parameters().items())
@@ -229,7 +254,6 @@ class Sinusoid(Reference):
     """
 
     kind: ClassVar[str] = "sinusoid"
-    vectorizable: ClassVar[bool] = True
 
     def __init__(self, *, amplitude: float = 1.0, omega: float = math.pi, speed: float = 1.0,
                  x0: float = 0.0, y0: float = 0.0) -> None:
@@ -243,14 +267,9 @@ class Sinusoid(Reference):
         return {"amplitude": self.amplitude, "omega": self.omega, "speed": self.speed,
                 "x0": self.x0, "y0": self.y0}
 
-    def sample(self, t: float) -> ReferenceSample:
-        w = self.omega
-        a_sin = self.amplitude * math.sin(w * t)
-        aw_cos = self.amplitude * w * math.cos(w * t)
-        return ReferenceSample(
-            self.x0 + self.speed * t, self.speed, 0.0, 0.0,
-            self.y0 + a_sin, aw_cos, -w * w * a_sin, -w * w * aw_cos,
-        )
+    def _native_reference(self) -> native.Reference:
+        return native.Reference(native.KINDS[self.kind], (ctypes.c_double * 5)(
+            self.amplitude, self.omega, self.speed, self.x0, self.y0))
 
 
 class Circle(Reference):
@@ -271,7 +290,6 @@ class Circle(Reference):
     """
 
     kind: ClassVar[str] = "circle"
-    vectorizable: ClassVar[bool] = True
 
     def __init__(self, *, radius: float = 2.0, omega: float = 0.5, cx: float = 0.0, cy: float = 0.0,
                  phase: float = 0.0) -> None:
@@ -287,16 +305,9 @@ class Circle(Reference):
         return {"radius": self.radius, "omega": self.omega, "cx": self.cx, "cy": self.cy,
                 "phase": self.phase}
 
-    def sample(self, t: float) -> ReferenceSample:
-        w = self.omega
-        angle = w * t + self.phase
-        r_cos = self.radius * math.cos(angle)
-        r_sin = self.radius * math.sin(angle)
-        w2 = w * w
-        return ReferenceSample(
-            self.cx + r_cos, -w * r_sin, -w2 * r_cos, w2 * w * r_sin,
-            self.cy + r_sin, w * r_cos, -w2 * r_sin, -w2 * w * r_cos,
-        )
+    def _native_reference(self) -> native.Reference:
+        return native.Reference(native.KINDS[self.kind], (ctypes.c_double * 5)(
+            self.radius, self.omega, self.cx, self.cy, self.phase))
 
 
 class FigureEight(Reference):
@@ -316,7 +327,6 @@ class FigureEight(Reference):
     """
 
     kind: ClassVar[str] = "figure_eight"
-    vectorizable: ClassVar[bool] = True
 
     def __init__(self, *, a: float = 2.0, omega: float = 0.3, cx: float = 0.0, cy: float = 0.0) -> None:
         self.a = _number("a", a)
@@ -327,38 +337,17 @@ class FigureEight(Reference):
     def parameters(self) -> dict[str, Any]:
         return {"a": self.a, "omega": self.omega, "cx": self.cx, "cy": self.cy}
 
-    def sample(self, t: float) -> ReferenceSample:
-        w = self.omega
-        a = self.a
-        u = w * t
-        sin_u, cos_u = math.sin(u), math.cos(u)
-        # sin u cos u = sin(2u)/2 makes y's derivatives one-liners.
-        sin_2u, cos_2u = 2.0 * sin_u * cos_u, cos_u * cos_u - sin_u * sin_u
-        w2 = w * w
-        return ReferenceSample(
-            self.cx + a * sin_u, a * w * cos_u, -a * w2 * sin_u, -a * w2 * w * cos_u,
-            self.cy + 0.5 * a * sin_2u, a * w * cos_2u, -2.0 * a * w2 * sin_2u, -4.0 * a * w2 * w * cos_2u,
-        )
-
-
-def _quintic_derivatives(coeffs: tuple[float, ...], s: float) -> tuple[float, float, float, float]:
-    """Value and first three derivatives of b0 + b1 s + … + b5 s⁵ by Horner's rule."""
-    b0, b1, b2, b3, b4, b5 = coeffs
-    return (
-        b0 + s * (b1 + s * (b2 + s * (b3 + s * (b4 + s * b5)))),
-        b1 + s * (2.0 * b2 + s * (3.0 * b3 + s * (4.0 * b4 + s * 5.0 * b5))),
-        2.0 * b2 + s * (6.0 * b3 + s * (12.0 * b4 + s * 20.0 * b5)),
-        6.0 * b3 + s * (24.0 * b4 + s * 60.0 * b5),
-    )
+    def _native_reference(self) -> native.Reference:
+        return native.Reference(native.KINDS[self.kind], (ctypes.c_double * 5)(self.a, self.omega, self.cx, self.cy))
 
 
 class Waypoints(Reference):
     """Timed waypoints (t, x, y) interpolated by quintic splines x(t), y(t).
 
     A quintic interpolating spline (``make_interp_spline``, k = 5, not-a-knot ends) is C4,
-    so x_d''' — which v_d2 needs — is continuous. For speed, ``sample`` evaluates the
-    spline's piecewise-polynomial form (``PPoly.from_spline``) scalar-wise: ``bisect`` for
-    the interval, Horner for the value and three derivatives.
+    so x_d''' — which v_d2 needs — is continuous. ``sample`` evaluates the spline's
+    piecewise-polynomial form (``PPoly.from_spline``, its pieces handed to C): a binary search
+    for the interval, Horner for the value and three derivatives.
 
     The reference is defined on [t0, tN] only; ``check_feasible`` refuses a simulation that
     starts before t0 or lasts past tN, and ``sample`` refuses times outside it.
@@ -551,16 +540,17 @@ class Waypoints(Reference):
     def parameters(self) -> dict[str, Any]:
         return {"file": self.source, "points": len(self.points), "t_start": self.t_start, "t_end": self.t_end}
 
-    def sample(self, t: float) -> ReferenceSample:
-        if t < self.t_start - self._time_tolerance or t > self.t_end + self._time_tolerance:
-            raise TrajectoryError(f"{self.source}: t = {t:.6g} s is outside the waypoint time range "
-                                 f"[{self.t_start:g}, {self.t_end:g}] s")
-        index = bisect.bisect_right(self._starts, t) - 1
-        start, x_coeffs, y_coeffs = self._pieces[index if index >= 0 else 0]
-        s = t - start
-        x, dx, ddx, dddx = _quintic_derivatives(x_coeffs, s)
-        y, dy, ddy, dddy = _quintic_derivatives(y_coeffs, s)
-        return ReferenceSample(x, dx, ddx, dddx, y, dy, ddy, dddy)
+    def _native_reference(self) -> native.Reference:
+        starts = (ctypes.c_double * len(self._pieces))(*self._starts)
+        coefficients = (ctypes.c_double * (12 * len(self._pieces)))(
+            *(c for _, x_coeffs, y_coeffs in self._pieces for c in (*x_coeffs, *y_coeffs)))
+        self.__dict__["_native_arrays"] = (starts, coefficients)   # kept alive with the struct
+        return native.Reference(native.KINDS[self.kind], (ctypes.c_double * 5)(), len(self._pieces), starts,
+                                coefficients, self.t_start, self.t_end, self._time_tolerance)
+
+    def _outside(self, t: float) -> TrajectoryError:
+        return TrajectoryError(f"{self.source}: t = {t:.6g} s is outside the waypoint time range "
+                               f"[{self.t_start:g}, {self.t_end:g}] s")
 
     def spline(self, coordinate: str) -> BSpline:
         """The interpolating B-spline of ``coordinate`` ("x" or "y"), e.g. for plotting."""
@@ -584,12 +574,6 @@ class Waypoints(Reference):
 
 #: ReferenceSample from a tuple without its Python-level __new__ (half the cost a sample)
 _new_reference_sample = functools.partial(tuple.__new__, ReferenceSample)
-
-
-@functools.cache
-def _vectorized_sample(cls: type[Reference]):
-    """``cls.sample`` over arrays of t (built once per class)."""
-    return elementwise(cls.sample)
 
 
 REFERENCE_KINDS: dict[str, type[Reference]] = {

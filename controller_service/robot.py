@@ -1,22 +1,26 @@
 """Robot geometry and reference math shared by the control laws and the orchestrator.
 
-Everything here is the single home of a formula of ``WMR-SPEC.md`` §1–§3: the look-ahead
-output ζ, the decoupling matrix A(θ, φ) and its inverse, the disturbance map Γ1, angle
-wrapping, and the flatness map from a reference sample (flat outputs x_d, y_d and their
-derivatives) to the reference state q_d, inputs v_d and v̇_d1.
-
-All functions use scalar ``math`` on floats: they run once or twice per 1 ms tick, where
-building numpy arrays would cost more than the arithmetic. The orchestrator's recorder needs the
-same formulas over blocks of steps; :func:`elementwise` gives it the same function bound to
-element-wise array math instead of writing the formula a second time (see there).
+The formulas of ``WMR-SPEC.md`` §1–§3 — the look-ahead output ζ, the decoupling matrix A(θ, φ)
+and its inverse, the disturbance map Γ1, angle wrapping, and the flatness map from a reference
+sample (flat outputs x_d, y_d and their derivatives) to the reference state q_d, inputs v_d and
+v̇_d1 — are written once, in C (``controller_service/native/robot.c``), which the laws' steps
+and the controller FMU call directly. These functions are their Python face: one value per
+call, and the ``*_block`` forms over float64 arrays of a block of steps (the recorder's metrics),
+which run the same C function per element and so give the same bits.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
-import types
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
+
+from . import native
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "RobotGeometry",
@@ -30,10 +34,12 @@ __all__ = [
     "solve_a",
     "gamma1",
     "flat_state",
-    "elementwise",
+    "native_geometry",
+    "wrap_angle_block",
+    "output_map_block",
+    "gamma1_block",
+    "flat_state_block",
 ]
-
-TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -96,21 +102,20 @@ class FlatState(NamedTuple):
     dv1: float
 
 
+@functools.lru_cache(maxsize=256)
+def native_geometry(geom: RobotGeometry) -> native.Geometry:
+    """The C ``WmrGeometry`` of a geometry (built once per geometry)."""
+    return native.Geometry(geom.l, geom.delta, geom.phi_max)
+
+
 def wrap_angle(angle: float) -> float:
     """Wrap an angle to (−π, π]."""
-    wrapped = math.fmod(angle + math.pi, TWO_PI)
-    # branch-free (adds exactly 0.0 or 2π), so the same line serves arrays (elementwise)
-    wrapped += TWO_PI * (wrapped <= 0.0)
-    return wrapped - math.pi
+    return native.library().wmr_wrap_angle(angle)
 
 
 def clamp(value: float, limit: float) -> float:
     """Clamp ``value`` into [−limit, limit]."""
-    if value > limit:
-        return limit
-    if value < -limit:
-        return -limit
-    return value
+    return native.library().wmr_clamp(value, limit)
 
 
 def output_map(x: float, y: float, theta: float, phi: float,
@@ -120,20 +125,9 @@ def output_map(x: float, y: float, theta: float, phi: float,
     Returns (ζ1, ζ2, a11, a12, a21, a22). Both share their sines and cosines, and the laws
     and metrics need both at once, so they are computed together.
     """
-    ct, st = math.cos(theta), math.sin(theta)
-    tp = theta + phi
-    ctp, stp = math.cos(tp), math.sin(tp)
-    tphi = math.tan(phi)
-    l, delta = geom.l, geom.delta
-    ratio = delta / l
-    return (
-        x + l * ct + delta * ctp,
-        y + l * st + delta * stp,
-        ct - tphi * (st + ratio * stp),
-        -delta * stp,
-        st + tphi * (ct + ratio * ctp),
-        delta * ctp,
-    )
+    out = (ctypes.c_double * 6)()
+    native.library().wmr_output_map(x, y, theta, phi, native_geometry(geom), out)
+    return tuple(out[:])
 
 
 def zeta(x: float, y: float, theta: float, phi: float, geom: RobotGeometry) -> tuple[float, float]:
@@ -148,20 +142,16 @@ def a_matrix(theta: float, phi: float, geom: RobotGeometry) -> tuple[float, floa
 
 def solve_a(a: tuple[float, float, float, float], b1: float, b2: float) -> tuple[float, float]:
     """Solve A · u = b for u (2×2, by Cramer's rule; det A = δ / cos φ never vanishes)."""
-    a11, a12, a21, a22 = a
-    det = a11 * a22 - a12 * a21
-    return ((a22 * b1 - a12 * b2) / det, (a11 * b2 - a21 * b1) / det)
+    u = (ctypes.c_double * 2)()
+    native.library().wmr_solve_a((ctypes.c_double * 4)(*a), b1, b2, u)
+    return u[0], u[1]
 
 
 def gamma1(theta: float, phi: float, d: tuple[float, float, float, float], geom: RobotGeometry) -> tuple[float, float]:
     """Disturbance part Γ1(d) of ζ̇ (spec §3)."""
-    d1, d2, d3, d4 = d
-    tp = theta + phi
-    d34 = d3 + d4
-    return (
-        d1 - geom.l * math.sin(theta) * d3 - geom.delta * math.sin(tp) * d34,
-        d2 + geom.l * math.cos(theta) * d3 + geom.delta * math.cos(tp) * d34,
-    )
+    out = (ctypes.c_double * 2)()
+    native.library().wmr_gamma1(theta, phi, (ctypes.c_double * 4)(*d), native_geometry(geom), out)
+    return out[0], out[1]
 
 
 def flat_state(ref: ReferenceSample, l: float) -> FlatState:
@@ -179,77 +169,68 @@ def flat_state(ref: ReferenceSample, l: float) -> FlatState:
     ValueError
         If the reference speed is zero, where heading and steering are undefined.
     """
-    x, dx, ddx, dddx, y, dy, ddy, dddy = ref
-    speed_sq = dx * dx + dy * dy
-    v1 = math.sqrt(speed_sq)
-    n = dx * ddy - dy * ddx
-    v1_cubed = v1 * speed_sq
-    along = dx * ddx + dy * ddy
-    try:
-        # zero speed makes the denominator 0 (n = 0 too): Python floats raise, which costs
-        # nothing on the way through and keeps the body valid for arrays (elementwise)
-        v2 = l * v1 * ((dx * dddy - dy * dddx) * speed_sq - 3.0 * n * along) / (v1_cubed * v1_cubed + l * l * n * n)
-        dv1 = along / v1
-    except ZeroDivisionError:
-        raise ValueError(f"reference: speed is zero at x={x!r}, y={y!r}; heading is undefined") from None
-    # positional: keyword construction of a named tuple is dearer, and this runs once per law step
-    return FlatState(x, y, math.atan2(dy, dx), math.atan(l * n / v1_cubed), v1, v2, dv1)
+    out = (ctypes.c_double * 7)()
+    if native.library().wmr_flat_state((ctypes.c_double * 8)(*ref), l, out) != native.OK:
+        raise ValueError(f"reference: speed is zero at x={ref[0]!r}, y={ref[4]!r}; heading is undefined")
+    return tuple.__new__(FlatState, out[:])
 
 
-class _ElementwiseMath:
-    """``math`` for float64 arrays, bit-identical to ``math`` on each element.
+# -- the same over blocks of steps: float64 arrays, one C call a block --------------------------------
 
-    Each function is chosen on its first use: numpy's own where it gives libm's bits over a
-    few thousand probe arguments (arithmetic, ``sqrt`` and ``fmod`` are correctly rounded
-    everywhere; ``sin`` and ``cos`` match on this project's machines), otherwise the very libm
-    function ``math`` calls, one element at a time (~45 ns each). numpy's SIMD versions differ
-    from libm in the last bit for some arguments: ``arctan2``, ``arctan`` and ``tan`` here,
-    ``sin`` and ``cos`` too on AVX-512 machines.
+def _column(values) -> np.ndarray:
+    import numpy as np
+
+    return np.ascontiguousarray(values, dtype=float)
+
+
+def _pointer(array: np.ndarray):
+    return array.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+def _pointers(arrays) -> ctypes.Array:
+    return (ctypes.POINTER(ctypes.c_double) * len(arrays))(*map(_pointer, arrays))
+
+
+def _outputs(rows: int, n: int) -> np.ndarray:
+    import numpy as np
+
+    return np.empty((rows, n))
+
+
+def wrap_angle_block(angle) -> np.ndarray:
+    """:func:`wrap_angle` of every element of a float64 array."""
+    angle = _column(angle)
+    out = _outputs(1, len(angle))[0]
+    native.library().wmr_wrap_angle_n(len(angle), _pointer(angle), _pointer(out))
+    return out
+
+
+def output_map_block(x, y, theta, phi, geom: RobotGeometry) -> np.ndarray:
+    """:func:`output_map` of every step: rows ζ1, ζ2, a11, a12, a21, a22 of shape (6, n)."""
+    x, y, theta, phi = map(_column, (x, y, theta, phi))
+    out = _outputs(6, len(x))
+    native.library().wmr_output_map_n(len(x), _pointer(x), _pointer(y), _pointer(theta), _pointer(phi),
+                                      native_geometry(geom), _pointers(out))
+    return out
+
+
+def gamma1_block(theta, phi, d, geom: RobotGeometry) -> np.ndarray:
+    """:func:`gamma1` of every step (``d``: 4 arrays): rows of shape (2, n)."""
+    theta, phi = _column(theta), _column(phi)
+    d = [_column(column) for column in d]
+    out = _outputs(2, len(theta))
+    native.library().wmr_gamma1_n(len(theta), _pointer(theta), _pointer(phi), _pointers(d), native_geometry(geom),
+                                  _pointers(out))
+    return out
+
+
+def flat_state_block(ref, l: float) -> FlatState:
+    """:func:`flat_state` of every step (``ref``: 8 arrays): a FlatState of arrays.
+
+    A sample of zero speed is not refused here: its values are what IEEE arithmetic gives
+    (inf, NaN), as a diverged run's rows are recorded.
     """
-
-    pi = math.pi
-    _NUMPY_NAMES = {"atan": "arctan", "atan2": "arctan2"}
-    _ARITY = {"atan2": 2, "fmod": 2}
-
-    def __getattr__(self, name: str) -> Callable:
-        chosen = self._choose(name)
-        setattr(self, name, chosen)   # found directly from now on
-        return chosen
-
-    def _choose(self, name: str) -> Callable:
-        import numpy as np   # here, not at the top: the service never needs numpy
-
-        scalar = getattr(math, name)
-        vectorized = getattr(np, self._NUMPY_NAMES.get(name, name))
-        rng = np.random.default_rng(20261216)
-        probes = [np.concatenate([rng.uniform(-4.0, 4.0, 4096), rng.uniform(0.0, 1e4, 1024),
-                                  rng.standard_normal(1024) * 1e-3]) for _ in range(self._ARITY.get(name, 1))]
-        if name == "sqrt":
-            probes = [np.abs(p) for p in probes]
-        expected = np.fromiter(map(scalar, *(p.tolist() for p in probes)), dtype=float)
-        if np.array_equal(vectorized(*probes), expected, equal_nan=True):
-            return vectorized
-
-        def each(*arrays):
-            columns = [np.asarray(a, dtype=float).tolist() for a in arrays]
-            return np.fromiter(map(scalar, *columns), dtype=float, count=len(columns[0]))
-
-        return each
-
-
-_ELEMENTWISE_MATH = _ElementwiseMath()
-
-
-def elementwise(function: Callable) -> Callable:
-    """The same formula over float64 arrays: ``function`` with its ``math`` bound to arrays.
-
-    One formula lives in one place: the recorder evaluates ζ, A, Γ1, the flatness map and
-    angle wrapping over blocks of steps with the very code the laws run per step, and gets
-    the same bits (see ``_ElementwiseMath``). Only for the branch-free functions of this
-    module (a Python ``if`` on an array is an error, never a silent difference).
-    """
-    namespace = dict(function.__globals__, math=_ELEMENTWISE_MATH)
-    vectorized = types.FunctionType(function.__code__, namespace, function.__name__, function.__defaults__,
-                                    function.__closure__)
-    vectorized.__doc__ = f"Element-wise over float64 arrays: {function.__name__}. " + (function.__doc__ or "")
-    return vectorized
+    ref = [_column(column) for column in ref]
+    out = _outputs(7, len(ref[0]))
+    native.library().wmr_flat_state_n(len(ref[0]), _pointers(ref), l, _pointers(out))
+    return FlatState(*out)

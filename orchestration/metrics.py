@@ -5,10 +5,11 @@ so a 10-minute run costs a few MB. Sample k is the true state at t_k = k·h befo
 and the command applied over [t_k, t_k+1).
 
 The recorder hands over blocks of steps (``update_block``: columns as float64 arrays), so a
-step costs no Python work here. The block forms evaluate the robot formulas through
-:func:`~controller_service.robot.elementwise` and sum strictly in step order (a running
-``cumsum`` seeded with the total so far), so every sum is bit-identical to adding the samples
-one step at a time with the scalar ``update`` (tests/test_metrics_noise.py checks both).
+step costs no Python work here. The block forms evaluate the robot formulas with their block
+forms (``controller_service.robot``: the same C function per step) and sum strictly in step
+order (a running ``cumsum`` seeded with the total so far), so every sum is bit-identical to
+adding the samples one step at a time with the scalar ``update`` (tests/test_metrics_noise.py
+checks both).
 """
 
 from __future__ import annotations
@@ -18,30 +19,24 @@ from array import array
 
 import numpy as np
 
-from controller_service.robot import FlatState, RobotGeometry, elementwise, gamma1, output_map, wrap_angle
+from controller_service.robot import (FlatState, RobotGeometry, gamma1, gamma1_block, output_map, output_map_block,
+                                      wrap_angle, wrap_angle_block)
 
 __all__ = ["TrackingMetrics", "L2GainMetrics", "TimingStats", "tracking_errors", "tracking_errors_block",
            "running_sums"]
 
-_output_map_block = elementwise(output_map)
-_gamma1_block = elementwise(gamma1)
-
-
 def tracking_errors(q, fs: FlatState, wrap=wrap_angle) -> tuple[float, float, float, float]:
     """e = q − q_d with the angle components wrapped to (−π, π] (spec §8).
 
-    ``q`` and ``fs`` may hold float64 arrays (a block of steps) with ``wrap`` the element-wise
-    :func:`~controller_service.robot.wrap_angle`, as :func:`tracking_errors_block` passes.
+    ``q`` and ``fs`` may hold float64 arrays (a block of steps) with ``wrap`` the block form
+    :func:`~controller_service.robot.wrap_angle_block`, as :func:`tracking_errors_block` passes.
     """
     return (q[0] - fs.x, q[1] - fs.y, wrap(q[2] - fs.theta), wrap(q[3] - fs.phi))
 
 
-_wrap_angle_block = elementwise(wrap_angle)
-
-
 def tracking_errors_block(q, fs: FlatState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`tracking_errors` over a block: ``q`` 4 arrays, ``fs`` a FlatState of arrays."""
-    return tracking_errors(q, fs, _wrap_angle_block)
+    return tracking_errors(q, fs, wrap_angle_block)
 
 
 def running_sums(total: float, values: np.ndarray) -> np.ndarray:
@@ -156,13 +151,13 @@ class L2GainMetrics:
         held1, held2 = np.empty(n), np.empty(n)
         held1[1:], held2[1:] = v1[:-1], v2[:-1]
         held1[0], held2[0] = self._v_held if self._v_held is not None else (fs.v1[0], fs.v2[0])
-        z1, z2, a11, a12, a21, a22 = _output_map_block(q[0], q[1], theta, phi, geom)
-        zd1, zd2, ad11, ad12, ad21, ad22 = _output_map_block(fs.x, fs.y, fs.theta, fs.phi, geom)
+        z1, z2, a11, a12, a21, a22 = output_map_block(q[0], q[1], theta, phi, geom)
+        zd1, zd2, ad11, ad12, ad21, ad22 = output_map_block(fs.x, fs.y, fs.theta, fs.phi, geom)
         x1 = z1 - zd1
         x2 = a11 * held1 + a12 * held2 - (ad11 * fs.v1 + ad12 * fs.v2)
         x3 = z2 - zd2
         x4 = a21 * held1 + a22 * held2 - (ad21 * fs.v1 + ad22 * fs.v2)
-        w1, w2 = _gamma1_block(theta, phi, d, geom)
+        w1, w2 = gamma1_block(theta, phi, d, geom)
         # sample j is summed with row j + 1: prepend the previous block's last sample, if any
         current = (x1, x2, x3, x4, w1, w2, *diag)
         prev = self._prev

@@ -151,7 +151,7 @@ def _random_run(n: int, seed: int = 3):
 
 @pytest.mark.parametrize("block", [1, 7, 250, 1000])
 def test_block_updates_are_bit_identical_to_per_step_updates(block):
-    from controller_service.robot import elementwise
+    from controller_service.robot import flat_state_block
     from orchestration.metrics import tracking_errors_block
 
     geom, steps = _random_run(600)
@@ -163,7 +163,6 @@ def test_block_updates_are_bit_identical_to_per_step_updates(block):
         running.append((scalar_l2.zz[0], scalar_l2.ww[0], scalar_l2.zz[1], scalar_l2.ww[1]))
 
     block_t, block_l2 = TrackingMetrics(H), L2GainMetrics(H, geom, rho=0.7)
-    flat_block = elementwise(flat_state)
     columns = []
     for start in range(0, len(steps), block):
         part = steps[start:start + block]
@@ -172,7 +171,7 @@ def test_block_updates_are_bit_identical_to_per_step_updates(block):
         v1, v2 = np.array([s[3] for s in part]).T
         d = np.array([s[4] for s in part]).T
         diag = np.array([s[5] for s in part]).T
-        fs = flat_block(ref, geom.l)
+        fs = flat_state_block(ref, geom.l)
         block_t.update_block(tracking_errors_block(q, fs), v1, v2)
         columns.append(np.array(block_l2.update_block(q, fs, v1, v2, d, diag)).T)
     assert block_t.summary() == scalar_t.summary()          # == on floats: bit for bit
@@ -180,16 +179,17 @@ def test_block_updates_are_bit_identical_to_per_step_updates(block):
     assert np.array_equal(np.concatenate(columns), np.array(running))
 
 
-def test_elementwise_robot_formulas_match_the_scalar_ones_bit_for_bit():
-    from controller_service.robot import elementwise, gamma1, output_map, wrap_angle
+def test_block_robot_formulas_match_the_scalar_ones_bit_for_bit():
+    from controller_service.robot import flat_state_block, gamma1, gamma1_block, output_map, output_map_block, \
+        wrap_angle, wrap_angle_block
 
     rng = np.random.default_rng(11)
     geom = RobotGeometry(l=0.7, delta=-0.2, phi_max=1.2)
     a = rng.uniform(-3, 3, (8, 2000))
-    fs = elementwise(flat_state)(a, geom.l)
-    om = elementwise(output_map)(*a[:4], geom)
-    g = elementwise(gamma1)(a[2], a[3], a[4:8], geom)
-    w = elementwise(wrap_angle)(a[0] * 7.0)
+    fs = flat_state_block(a, geom.l)
+    om = output_map_block(*a[:4], geom)
+    g = gamma1_block(a[2], a[3], a[4:8], geom)
+    w = wrap_angle_block(a[0] * 7.0)
     for i in range(a.shape[1]):
         assert tuple(c[i] for c in fs) == flat_state(ReferenceSample(*a[:, i]), geom.l)
         assert tuple(c[i] for c in om) == output_map(*a[:4, i], geom)
@@ -197,8 +197,10 @@ def test_elementwise_robot_formulas_match_the_scalar_ones_bit_for_bit():
         assert w[i] == wrap_angle(a[0, i] * 7.0)
 
 
-def test_wrap_angle_branch_free_form_matches_the_branching_one():
-    from controller_service.robot import TWO_PI, wrap_angle
+def test_wrap_angle_matches_the_branching_definition():
+    from controller_service.robot import wrap_angle
+
+    TWO_PI = 2.0 * math.pi
 
     def branching(angle):
         wrapped = math.fmod(angle + math.pi, TWO_PI)

@@ -366,5 +366,7 @@ def test_sample_steps_is_sample_at_each_step_bit_for_bit(reference: Reference, k
     assert np.array_equal(np.array(drawn).view(np.int64), np.array(one_by_one).view(np.int64))
 
 
-def test_the_analytic_kinds_draw_blocks_with_array_math() -> None:
-    assert {kind for kind, cls in REFERENCE_KINDS.items() if cls.vectorizable} == {"sinusoid", "circle", "figure_eight"}
+def test_every_kind_is_sampled_by_the_c_library() -> None:
+    from controller_service import native
+
+    assert set(REFERENCE_KINDS) == set(native.KINDS)

@@ -27,23 +27,19 @@ y''' = x_d''' z3 + 3 ẍ_d w1 z2 + w1² w2 gives w2; then v1 = w1 / cos θ and v
 Valid for references with ẋ_d > 0 (x is the chained form's independent variable) and
 |θ| < π/2: the measured θ is kept within ±theta_max, and |w1| ≥ w1_min. The fractional
 powers have unbounded gain near zero error, so this law amplifies measurement noise most
-(the paper's C2 finding).
+(the paper's C2 finding). The step is ``controller_service/native/laws/ftc.c``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ..robot import ReferenceSample, clamp, wrap_angle
-from .base import NAN, ControlLaw, GainError, require_hurwitz_cubic, sig
+from .. import native
+from .base import GainError, require_hurwitz_cubic
+from .native_law import NativeLaw
 
 __all__ = ["FiniteTimeGains", "FiniteTimeController"]
-
-#: Exponent of the x-subsystem's finite-time law.
-X_EXPONENT = 0.5
-
 
 @dataclass(frozen=True)
 class FiniteTimeGains:
@@ -62,11 +58,14 @@ class FiniteTimeGains:
     w1_min: float = 0.05
 
 
-class FiniteTimeController(ControlLaw):
+class FiniteTimeController(NativeLaw):
     """Finite-time chained-form tracking (see the module docstring for the source and exponents)."""
 
     kind = "ftc"
     Gains = FiniteTimeGains
+    native_name = "ftc"
+    native_gains = native.FtcGains
+    native_state = native.FtcState
 
     @classmethod
     def check_gains(cls, gains: FiniteTimeGains) -> None:
@@ -76,38 +75,3 @@ class FiniteTimeController(ControlLaw):
         if not gains.theta_max < math.pi / 2:
             raise GainError(f"gains.theta_max: got {gains.theta_max!r}, expected in (0, pi/2)")
         require_hurwitz_cubic(cls.kind, ("k3", gains.k3), ("k2", gains.k2), ("k1", gains.k1))
-
-    def reset(self) -> None:
-        alpha = self.gains.alpha
-        self._alpha1 = alpha / (3.0 - 2.0 * alpha)
-        self._alpha2 = alpha / (2.0 - alpha)
-        self._alpha3 = alpha
-
-    def step(self, k: int, q: Sequence[float], ref: ReferenceSample) -> tuple[float, float]:
-        geom, g = self.geometry, self.gains
-        l = geom.l
-        x, y, theta, phi = q
-        phi = clamp(phi, geom.phi_max)
-        # wrapped first: the chained form needs θ in (−π/2, π/2) modulo 2π, not the raw angle
-        theta = clamp(wrap_angle(theta), g.theta_max)
-        ct, st = math.cos(theta), math.sin(theta)
-        tphi = math.tan(phi)
-        z2 = tphi / (l * ct * ct * ct)
-        z3 = st / ct
-
-        w1 = ref.dx - g.k4 * sig(x - ref.x, X_EXPONENT)
-        if abs(w1) < g.w1_min:
-            w1 = math.copysign(g.w1_min, w1)
-        xi1 = y - ref.y
-        xi2 = w1 * z3 - ref.dy
-        xi3 = ref.ddx * z3 + w1 * w1 * z2 - ref.ddy
-        y3 = (ref.dddy - g.k1 * sig(xi1, self._alpha1) - g.k2 * sig(xi2, self._alpha2)
-              - g.k3 * sig(xi3, self._alpha3))
-        w2 = (y3 - ref.dddx * z3 - 3.0 * ref.ddx * w1 * z2) / (w1 * w1)
-
-        v1 = w1 / ct
-        # ż2 = v2 / (l cos³θ cos²φ) + 3 tan²φ sinθ v1 / (l² cos⁴θ), solved for v2.
-        cphi = math.cos(phi)
-        v2 = (w2 - 3.0 * tphi * tphi * st * v1 / (l * l * ct ** 4)) * l * ct ** 3 * cphi * cphi
-        self.diagnostics = (NAN, NAN, NAN, NAN, NAN, NAN, w1, w2, NAN, NAN)
-        return v1, v2

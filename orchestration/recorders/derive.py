@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from controller_service.robot import RobotGeometry, elementwise, flat_state
+from controller_service.robot import RobotGeometry, flat_state_block
 
 from ..metrics import L2GainMetrics, TrackingMetrics, tracking_errors_block
 from .timeseries import COLUMNS, REALTIME_COLUMNS
@@ -33,8 +33,6 @@ __all__ = ["RAW_WIDTH", "RAW_RTT", "DeriveParameters", "BlockDeriver", "FigureBu
 RAW_WIDTH = 4 + 4 + 8 + 2 + 4 + 10 + 1
 #: index of the round trip (µs) in a raw row
 RAW_RTT = RAW_WIDTH - 1
-
-_flat_state_block = elementwise(flat_state)
 
 
 class FigureBuffer:
@@ -142,7 +140,7 @@ class BlockDeriver:
         q, qm, ref = raw[0:4], raw[4:8], raw[8:16]
         v1, v2, d, diag, rtt = raw[16], raw[17], raw[18:22], raw[22:32], raw[32]
         with np.errstate(all="ignore"):   # a diverging run's NaN and inf are recorded as they are
-            fs = _flat_state_block(ref, self.l)
+            fs = flat_state_block(ref, self.l)
             e = tracking_errors_block(q, fs)
             self.tracking.update_block(e, v1, v2)
             l2_cols = self.l2.update_block(q, fs, v1, v2, d, diag) if self.l2 is not None \
