@@ -540,6 +540,15 @@ class Waypoints(Reference):
     def parameters(self) -> dict[str, Any]:
         return {"file": self.source, "points": len(self.points), "t_start": self.t_start, "t_end": self.t_end}
 
+    def pieces(self) -> list[tuple[float, tuple[float, ...], tuple[float, ...]]]:
+        """The spline's pieces: (start time, ascending coefficients of x in t − start, of y)."""
+        return list(self._pieces)
+
+    @property
+    def time_tolerance(self) -> float:
+        """How far outside [t_start, t_end] (s) a time still samples the first or last piece."""
+        return self._time_tolerance
+
     def _native_reference(self) -> native.Reference:
         starts = (ctypes.c_double * len(self._pieces))(*self._starts)
         coefficients = (ctypes.c_double * (12 * len(self._pieces)))(

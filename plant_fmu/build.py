@@ -1,4 +1,4 @@
-"""Build the plant FMUs (FMI 2.0 or 3.0 Co-Simulation) from their C sources.
+"""Build FMUs (FMI 2.0 or 3.0 Co-Simulation) from their C sources: the plants, and components.
 
 Per-model layout, as the Reference FMUs: ``models/<model>/config.h`` (the
 variable table) and ``models/<model>/model.c`` (the equations and three
@@ -8,6 +8,11 @@ declared once, in ``config.h``; this module parses that table to write
 ``modelDescription.xml`` so that the C code and the XML cannot disagree. The
 shared library is compiled with the system C compiler against the FMI headers
 that ship inside fmpy.
+
+The built-in plants (:data:`MODELS`) have their ``config.h`` here. A component
+FMU (the controller, the sensor of an exported SSP) is built from a
+:class:`ModelSpec`: its ``model.c`` under ``models/``, a ``config.h`` its
+exporter wrote, and any further C sources, include folders and resources.
 """
 
 from __future__ import annotations
@@ -100,7 +105,8 @@ class Variable:
     name : str
         Variable name as it appears in modelDescription.xml.
     causality : str
-        ``"independent"``, ``"parameter"``, ``"input"`` or ``"output"``.
+        ``"independent"``, ``"parameter"``, ``"input"``, ``"output"`` or ``"local"`` (internal
+        state kept in the variable store, so FMU-state snapshots carry it).
     unit : str
         Unit string (one of ``BASE_UNITS``).
     start : float
@@ -118,10 +124,56 @@ class Variable:
 
 
 _VARIABLE_ROW = re.compile(
-    r'X\(\s*(\d+)\s*,\s*(\w+)\s*,\s*(INDEPENDENT|PARAMETER|INPUT|OUTPUT)\s*,\s*"([^"]*)"\s*,'
+    r'X\(\s*(\d+)\s*,\s*(\w+)\s*,\s*(INDEPENDENT|PARAMETER|INPUT|OUTPUT|LOCAL)\s*,\s*"([^"]*)"\s*,'
     r'\s*([-+0-9.eE]+)\s*,\s*"([^"]*)"\s*\)'
 )
 _TOKEN = re.compile(r'#define\s+INSTANTIATION_TOKEN\s+"([^"]+)"')
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """What an FMU is built from.
+
+    Attributes
+    ----------
+    info : ModelInfo
+        Identifier and description.
+    config_header : pathlib.Path
+        The ``config.h`` with the variable table.
+    model_source : pathlib.Path
+        The ``model.c`` with the hooks.
+    extra_sources : tuple of (pathlib.Path, str)
+        Further C files compiled into the library, each with its name under ``sources/``.
+    extra_headers : tuple of (pathlib.Path, str)
+        Headers shipped under ``sources/`` with them.
+    include_dirs : tuple of pathlib.Path
+        Folders searched for the extra sources' headers.
+    resources : tuple of (str, bytes)
+        Files of ``resources/``: name and content.
+    variable_step : bool
+        ``canHandleVariableCommunicationStepSize``.
+    default_experiment : dict
+        ``startTime``, ``stopTime``, ``stepSize`` of ``DefaultExperiment``.
+    compiler_flags : tuple of str
+        Flags beyond :data:`COMPILER_FLAGS`.
+    """
+
+    info: ModelInfo
+    config_header: pathlib.Path
+    model_source: pathlib.Path
+    extra_sources: tuple = ()
+    extra_headers: tuple = ()
+    include_dirs: tuple = ()
+    resources: tuple = ()
+    variable_step: bool = True
+    default_experiment: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_EXPERIMENT))
+    compiler_flags: tuple = ()
+
+
+def builtin_spec(model: str) -> ModelSpec:
+    """The :class:`ModelSpec` of a built-in plant model."""
+    info = model_info(model)
+    return ModelSpec(info, MODELS_DIR / info.name / "config.h", MODELS_DIR / info.name / "model.c")
 
 
 def model_info(model: str) -> ModelInfo:
@@ -168,7 +220,7 @@ def read_variables(config_header: pathlib.Path | None = None, *, model: str = "w
     names = [v.name for v in variables]
     if len(set(names)) != len(names):
         raise PlantBuildError(f"{config_header}: duplicate variable names in {names}")
-    unknown_units = {v.unit for v in variables} - BASE_UNITS.keys()
+    unknown_units = {v.unit for v in variables} - BASE_UNITS.keys() - {""}
     if unknown_units:
         raise PlantBuildError(f"{config_header}: units without a definition: {sorted(unknown_units)}")
     return variables
@@ -228,30 +280,47 @@ def _unit_definitions_xml() -> str:
     return "\n".join(lines)
 
 
-def _default_experiment_xml() -> str:
-    attributes = " ".join(f'{key}="{_format_real(value)}"' for key, value in DEFAULT_EXPERIMENT.items())
+def _default_experiment_xml(experiment: dict = DEFAULT_EXPERIMENT) -> str:
+    attributes = " ".join(f'{key}="{_format_real(value)}"' for key, value in experiment.items())
     return f"  <DefaultExperiment {attributes}/>"
 
 
 def _variability(variable: Variable) -> str:
-    return "fixed" if variable.causality == "parameter" else "continuous"
+    return {"parameter": "fixed", "local": "discrete"}.get(variable.causality, "continuous")
 
 
-def model_description_fmi2(variables: list[Variable], guid: str, model: str = "wmr") -> str:
-    """Return the FMI 2.0 ``modelDescription.xml`` text of ``model``."""
-    info = model_info(model)
-    source_list = "\n".join(f'        <File name="{name}"/>' for name in [*COMMON_SOURCES, GLUE_SOURCE[2]])
+def _spec(model: str | ModelSpec) -> ModelSpec:
+    return model if isinstance(model, ModelSpec) else builtin_spec(model)
+
+
+def _compiled_names(spec: ModelSpec, fmi: int) -> list[str]:
+    return [*COMMON_SOURCES, GLUE_SOURCE[fmi], *(name for _, name in spec.extra_sources)]
+
+
+def _attributes(variable: Variable) -> str:
+    """The attributes FMI 2 and FMI 3 share: name, reference, description, causality, variability, initial."""
+    attributes = (f'name="{variable.name}" valueReference="{variable.value_reference}" '
+                  f'description={quoteattr(variable.description)} causality="{variable.causality}" '
+                  f'variability="{_variability(variable)}"')
+    if variable.causality in ("parameter", "local"):
+        attributes += ' initial="exact"'
+    return attributes
+
+
+def _has_start(variable: Variable) -> bool:
+    return variable.causality in ("parameter", "input", "local")
+
+
+def model_description_fmi2(variables: list[Variable], guid: str, model: str | ModelSpec = "wmr") -> str:
+    """Return the FMI 2.0 ``modelDescription.xml`` text of ``model`` (a built-in name or a spec)."""
+    spec = _spec(model)
+    info = spec.info
+    source_list = "\n".join(f'        <File name="{name}"/>' for name in _compiled_names(spec, 2))
     scalar_variables = []
     for variable in variables:
-        attributes = (
-            f'name="{variable.name}" valueReference="{variable.value_reference}" '
-            f'description={quoteattr(variable.description)} causality="{variable.causality}" '
-            f'variability="{_variability(variable)}"'
-        )
-        real = f'<Real unit="{escape(variable.unit)}"'
-        if variable.causality == "parameter":
-            attributes += ' initial="exact"'
-        if variable.causality in ("parameter", "input"):
+        attributes = _attributes(variable)
+        real = f'<Real unit="{escape(variable.unit)}"' if variable.unit else "<Real"
+        if _has_start(variable):
             real += f' start="{_format_real(variable.start)}"'
         scalar_variables.append(
             f"    <!-- {variable.value_reference + 1} -->\n"
@@ -272,7 +341,7 @@ def model_description_fmi2(variables: list[Variable], guid: str, model: str = "w
   numberOfEventIndicators="0">
   <CoSimulation
     modelIdentifier="{info.identifier}"
-    canHandleVariableCommunicationStepSize="true"
+    canHandleVariableCommunicationStepSize="{str(spec.variable_step).lower()}"
     canNotUseMemoryManagementFunctions="true"
     canGetAndSetFMUstate="true"
     canSerializeFMUstate="true">
@@ -281,7 +350,7 @@ def model_description_fmi2(variables: list[Variable], guid: str, model: str = "w
     </SourceFiles>
   </CoSimulation>
 {_unit_definitions_xml()}
-{_default_experiment_xml()}
+{_default_experiment_xml(spec.default_experiment)}
   <ModelVariables>
 {chr(10).join(scalar_variables)}
   </ModelVariables>
@@ -297,20 +366,14 @@ def model_description_fmi2(variables: list[Variable], guid: str, model: str = "w
 """
 
 
-def model_description_fmi3(variables: list[Variable], instantiation_token: str, model: str = "wmr") -> str:
-    """Return the FMI 3.0 ``modelDescription.xml`` text of ``model``."""
-    info = model_info(model)
+def model_description_fmi3(variables: list[Variable], instantiation_token: str, model: str | ModelSpec = "wmr") -> str:
+    """Return the FMI 3.0 ``modelDescription.xml`` text of ``model`` (a built-in name or a spec)."""
+    spec = _spec(model)
+    info = spec.info
     float_variables = []
     for variable in variables:
-        attributes = (
-            f'name="{variable.name}" valueReference="{variable.value_reference}" '
-            f'description={quoteattr(variable.description)} causality="{variable.causality}" '
-            f'variability="{_variability(variable)}"'
-        )
-        if variable.causality == "parameter":
-            attributes += ' initial="exact"'
-        attributes += f' unit="{escape(variable.unit)}"'
-        if variable.causality in ("parameter", "input"):
+        attributes = _attributes(variable) + (f' unit="{escape(variable.unit)}"' if variable.unit else "")
+        if _has_start(variable):
             attributes += f' start="{_format_real(variable.start)}"'
         float_variables.append(f"    <Float64 {attributes}/>")
     output_references = [v.value_reference for v in variables if v.causality == "output"]
@@ -326,13 +389,13 @@ def model_description_fmi3(variables: list[Variable], instantiation_token: str, 
   variableNamingConvention="structured">
   <CoSimulation
     modelIdentifier="{info.identifier}"
-    canHandleVariableCommunicationStepSize="true"
+    canHandleVariableCommunicationStepSize="{str(spec.variable_step).lower()}"
     canGetAndSetFMUState="true"
     canSerializeFMUState="true"
     hasEventMode="false"
     providesIntermediateUpdate="false"/>
 {_unit_definitions_xml()}
-{_default_experiment_xml()}
+{_default_experiment_xml(spec.default_experiment)}
   <ModelVariables>
 {chr(10).join(float_variables)}
   </ModelVariables>
@@ -343,10 +406,11 @@ def model_description_fmi3(variables: list[Variable], instantiation_token: str, 
 """
 
 
-def build_description_fmi3(model: str = "wmr") -> str:
+def build_description_fmi3(model: str | ModelSpec = "wmr") -> str:
     """Return ``sources/buildDescription.xml`` for the FMI 3 archive of ``model``."""
-    info = model_info(model)
-    files = "\n".join(f'      <SourceFile name="{name}"/>' for name in [*COMMON_SOURCES, GLUE_SOURCE[3]])
+    spec = _spec(model)
+    info = spec.info
+    files = "\n".join(f'      <SourceFile name="{name}"/>' for name in _compiled_names(spec, 3))
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiBuildDescription fmiVersion="3.0">
   <BuildConfiguration modelIdentifier="{info.identifier}">
@@ -391,8 +455,8 @@ def find_compiler() -> list[str]:
     )
 
 
-def compile_library(fmi: int, output: pathlib.Path, *, model: str = "wmr") -> None:
-    """Compile the shared library of ``model`` for FMI version ``fmi`` to ``output``.
+def compile_library(fmi: int, output: pathlib.Path, *, model: str | ModelSpec = "wmr") -> None:
+    """Compile the shared library of ``model`` (a built-in name or a spec) for FMI version ``fmi`` to ``output``.
 
     Raises
     ------
@@ -401,15 +465,19 @@ def compile_library(fmi: int, output: pathlib.Path, *, model: str = "wmr") -> No
     PlantBuildError
         If compilation fails; the message carries the compiler's stderr.
     """
-    info = model_info(model)
+    spec = _spec(model)
+    info = spec.info
     compiler = find_compiler()
-    sources = [str(source_path(name, model)) for name in [*COMMON_SOURCES, GLUE_SOURCE[fmi]]]
+    sources = [str(spec.model_source), str(SOURCE_DIR / "instance.c"), str(SOURCE_DIR / GLUE_SOURCE[fmi]),
+               *(str(path) for path, _ in spec.extra_sources)]
     command = [
         *compiler,
         *COMPILER_FLAGS,
+        *spec.compiler_flags,
         f"-I{fmi_include_directory()}",
-        f"-I{source_path('config.h', model).parent}",
+        f"-I{spec.config_header.parent}",
         f"-I{SOURCE_DIR}",
+        *(f"-I{folder}" for folder in spec.include_dirs),
         *sources,
         "-o",
         str(output),
@@ -426,7 +494,7 @@ def compile_library(fmi: int, output: pathlib.Path, *, model: str = "wmr") -> No
         )
 
 
-def build_fmu(out_dir: str | os.PathLike, fmi: int = 2, *, model: str = "wmr") -> pathlib.Path:
+def build_fmu(out_dir: str | os.PathLike, fmi: int = 2, *, model: str | ModelSpec = "wmr") -> pathlib.Path:
     """Build the FMU of ``model`` (``WMR.fmu`` by default) into ``out_dir`` and return its path.
 
     The archive is assembled in a temporary file in ``out_dir`` and moved into
@@ -438,8 +506,8 @@ def build_fmu(out_dir: str | os.PathLike, fmi: int = 2, *, model: str = "wmr") -
         Destination directory (created if missing).
     fmi : int
         FMI version, 2 or 3.
-    model : str
-        Built-in model, a key of ``MODELS`` (default ``"wmr"``).
+    model : str or ModelSpec
+        Built-in model, a key of ``MODELS`` (default ``"wmr"``), or the spec of a component.
 
     Returns
     -------
@@ -447,29 +515,35 @@ def build_fmu(out_dir: str | os.PathLike, fmi: int = 2, *, model: str = "wmr") -
         Path of the written ``<identifier>.fmu``.
     """
     _check_fmi_version(fmi)
-    info = model_info(model)
+    spec = _spec(model)
+    info = spec.info
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    variables = read_variables(model=model)
-    token = read_instantiation_token(model=model)
+    variables = read_variables(spec.config_header)
+    token = read_instantiation_token(spec.config_header)
     if fmi == 2:
-        model_description = model_description_fmi2(variables, token, model)
+        model_description = model_description_fmi2(variables, token, spec)
     else:
-        model_description = model_description_fmi3(variables, token, model)
+        model_description = model_description_fmi3(variables, token, spec)
     binary_dir = binary_directory(fmi)
 
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".wmr-build-") as work:
         work_dir = pathlib.Path(work)
         library = work_dir / f"{info.identifier}.so"
-        compile_library(fmi, library, model=model)
+        compile_library(fmi, library, model=spec)
         archive = work_dir / f"{info.identifier}.fmu"
         with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", model_description)
             zf.write(library, f"binaries/{binary_dir}/{info.identifier}.so")
-            for name in source_files(fmi):
-                zf.write(source_path(name, model), f"sources/{name}")
+            shipped = {"config.h": spec.config_header, "model.c": spec.model_source,
+                       **{name: SOURCE_DIR / name for name in source_files(fmi) if name not in MODEL_FILES},
+                       **{name: path for path, name in (*spec.extra_sources, *spec.extra_headers)}}
+            for name, path in shipped.items():
+                zf.write(path, f"sources/{name}")
             if fmi == 3:
-                zf.writestr("sources/buildDescription.xml", build_description_fmi3(model))
+                zf.writestr("sources/buildDescription.xml", build_description_fmi3(spec))
+            for name, content in spec.resources:
+                zf.writestr(f"resources/{name}", content)
         target = out_dir / f"{info.identifier}.fmu"
         os.replace(archive, target)
     return target

@@ -34,9 +34,15 @@ def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentP
 
 
 def _commands() -> dict[str, argparse.ArgumentParser]:
-    cosim = cosim_parser()
-    commands = {"wmr-cosim": cosim}
-    commands.update({f"wmr-cosim {name}": sub for name, sub in _subparsers(cosim).items() if name != "design"})
+    commands = {}
+
+    def walk(name: str, parser: argparse.ArgumentParser) -> None:
+        commands[name] = parser
+        for sub_name, sub in _subparsers(parser).items():
+            if sub_name != "design":
+                walk(f"{name} {sub_name}", sub)
+
+    walk("wmr-cosim", cosim_parser())
     commands.update({"wmr-cosim design": design_parser(), "wmr-controller": controller_parser(),
                      "wmr-controller --ros2": ros2_parser(), "wmr-health": health_parser()})
     return commands
@@ -76,11 +82,15 @@ def _doc_tables() -> dict[str, set[str]]:
     return tables
 
 
+#: Commands with options of their own (``wmr-cosim export`` only groups its targets).
+WITH_OPTIONS = sorted(name for name, parser in COMMANDS.items() if _shown(parser))
+
+
 def test_docs_cli_md_has_a_table_for_every_command():
-    assert set(_doc_tables()) == set(COMMANDS)
+    assert set(_doc_tables()) == set(WITH_OPTIONS)
 
 
-@pytest.mark.parametrize("command", sorted(COMMANDS))
+@pytest.mark.parametrize("command", WITH_OPTIONS)
 def test_the_table_lists_exactly_what_the_command_shows(command):
     assert _doc_tables()[command] == _shown(COMMANDS[command])
 
@@ -100,9 +110,9 @@ def _command_lines(text: str):
                 program = match.group(1) or {"wmr_cosim": "wmr-cosim", "controller_service": "wmr-controller"}[
                     match.group(2)]
                 words = match.group(3).split()
-                if program == "wmr-cosim" and words and words[0] in _subparsers(COMMANDS["wmr-cosim"]):
-                    program, words = f"wmr-cosim {words[0]}", words[1:]
-                elif program == "wmr-controller" and "--ros2" in words:
+                while words and f"{program} {words[0]}" in COMMANDS:
+                    program, words = f"{program} {words[0]}", words[1:]
+                if program == "wmr-controller" and "--ros2" in words:
                     program, words = "wmr-controller --ros2", [w for w in words if w != "--ros2"]
                 options = [w.split("=")[0].strip("[]()`,;.") for w in words if w.lstrip("[(").startswith("--")]
                 yield program, [o for o in options if re.fullmatch(r"--[a-z0-9][a-z0-9-]*", o)]

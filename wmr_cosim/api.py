@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from orchestration.campaigns import SweepResult, SweepSpec
@@ -15,7 +16,7 @@ from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOp
 from orchestration.run import RunResult
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 
-__all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep"]
+__all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep", "export_controller"]
 
 ScenarioLike = Scenario | str | os.PathLike | Mapping[str, Any]
 
@@ -302,3 +303,33 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
                                                   "(the bag is a run's file)")
     return run_sweep(spec, out, workers=workers, scheduler=scheduler, keep_runs=keep_runs, progress=progress,
                      max_runs=max_runs, record=record)
+
+
+def export_controller(scenario: ScenarioLike, out: str | os.PathLike, *, fmi_version: int = 2,
+                      overrides: Mapping[str, Any] | None = None) -> Path:
+    """Write the scenario's built-in law, gains, robot model and reference as a controller FMU.
+
+    Parameters
+    ----------
+    scenario : Scenario, path or mapping
+        As for :func:`run`.
+    out : path
+        The ``.fmu`` file to write.
+    fmi_version : {2, 3}, default 2
+        FMI version of the co-simulation FMU.
+    overrides : mapping, optional
+        Dotted scenario keys to override first.
+
+    Returns
+    -------
+    Path
+        ``out``.
+
+    Raises
+    ------
+    ScenarioError
+        A bad scenario, or one that cannot be exported (a user law: ``ExportError``).
+    """
+    from orchestration.export import export_controller as export
+
+    return export(as_scenario(scenario, overrides), out, fmi_version=fmi_version)

@@ -160,6 +160,13 @@ def _cmd_design(argv: Sequence[str]) -> int:
     return design_main(list(argv))
 
 
+def _cmd_export_controller(args: argparse.Namespace) -> int:
+    path = wmr_cosim.export_controller(args.scenario, args.out, fmi_version=args.fmi_version,
+                                       overrides=apply_overrides(args.set))
+    print(path)
+    return EXIT_OK
+
+
 def _cmd_validate(args: argparse.Namespace) -> int:
     scenario = wmr_cosim.load_scenario(args.scenario, _overrides(args))
     if args.print:
@@ -213,6 +220,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(val)
     val.add_argument("--print", action="store_true", help="print the resolved scenario as TOML")
     val.set_defaults(handler=_cmd_validate)
+
+    exp = sub.add_parser("export", help="export a scenario for other tools: its controller as an FMU (docs/fmi.md)")
+    targets = exp.add_subparsers(dest="target", required=True, metavar="WHAT")
+    ctl = targets.add_parser("controller", help="the scenario's built-in law, gains, robot model and reference as "
+                                                "an FMI co-simulation FMU")
+    ctl.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    ctl.add_argument("--out", required=True, metavar="FILE.fmu", help="the FMU to write")
+    ctl.add_argument("--fmi-version", type=int, choices=(2, 3), default=2, help="FMI version (default: 2)")
+    ctl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a dotted scenario key first (repeatable)")
+    ctl.set_defaults(handler=_cmd_export_controller)
 
     swp = sub.add_parser("sweep", help="run a campaign: a base scenario over axes of scenario keys")
     swp.add_argument("sweep", metavar="SWEEP", help="sweep TOML file (see docs/campaigns.md)")

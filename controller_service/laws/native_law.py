@@ -70,6 +70,10 @@ class NativeLaw(ControlLaw):
         self.diagnostics = tuple(out[2:])
         return out[0], out[1]
 
+    def state_fields(self) -> dict[str, float]:
+        """The law's state by the C struct's field names (a flag as 0.0 or 1.0)."""
+        return {name: float(getattr(self._state_c, name)) for name, _ in self.native_state._fields_}
+
     def state(self) -> bytes:
         """The law's state (everything :meth:`reset` clears), as bytes."""
         return bytes(self._state_c)

@@ -35,8 +35,9 @@ HERE = Path(__file__).resolve().parent
 SOURCES = ("robot.c", "references.c", "laws/hc.c", "laws/fc.c", "laws/ftc.c")
 HEADERS = ("wmr_control.h",)
 #: No fused multiply-add and no fast math: the results must be the same on every machine and
-#: every build, the controller FMU's included.
-CFLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared", "-Wall", "-Wextra")
+#: every build, the controller FMU's included (it compiles these sources with these flags).
+MATH_FLAGS = ("-ffp-contract=off", "-fno-fast-math")
+CFLAGS = ("-std=c99", "-O2", *MATH_FLAGS, "-fPIC", "-shared", "-Wall", "-Wextra")
 LIBRARY_NAME = "libwmr_control.so"
 CACHE_ENV_VAR = "WMR_COSIM_CACHE"
 

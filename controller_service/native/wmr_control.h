@@ -88,6 +88,11 @@ size_t wmr_reference_sample_steps(const WmrReference *reference, long k0, size_t
 
 #define WMR_DIAGNOSTICS 10
 
+/* The laws, by number (the controller FMU's CONTROLLER_LAW). */
+#define WMR_LAW_HC 0
+#define WMR_LAW_FC 1
+#define WMR_LAW_FTC 2
+
 typedef struct {
     double ko1, ko2, lo1, lo2, beta2, beta3, beta5, beta6;
 } WmrHcGains;

@@ -45,8 +45,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               const fmi2CallbackFunctions *functions, fmi2Boolean visible,
                               fmi2Boolean loggingOn) {
     Fmi2Instance *self;
-    char message[256];
-    (void)fmuResourceLocation;
+    char message[512];
     (void)visible;
 
     if (functions == NULL || functions->logger == NULL) {
@@ -79,10 +78,21 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     self->callbacks = *functions;
     wmr_instance_init(&self->base, instanceName, loggingOn ? 1 : 0, fmi2_log);
+    if (wmr_instance_load_resources(&self->base, fmuResourceLocation, 1, message, sizeof(message)) != 0) {
+        functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError",
+                          "fmi2Instantiate: %s", message);
+        free(self);
+        return NULL;
+    }
     return self;
 }
 
-void fmi2FreeInstance(fmi2Component c) { free(c); }
+void fmi2FreeInstance(fmi2Component c) {
+    if (c != NULL) {
+        wmr_instance_free_resources((WmrInstance *)c);
+    }
+    free(c);
+}
 
 fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
                                fmi2Real tolerance, fmi2Real startTime,

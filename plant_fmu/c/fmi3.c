@@ -89,7 +89,6 @@ fmi3Instance fmi3InstantiateCoSimulation(
     fmi3LogMessageCallback logMessage, fmi3IntermediateUpdateCallback intermediateUpdate) {
     Fmi3Instance *self;
     char message[256];
-    (void)resourcePath;
     (void)visible;
     (void)earlyReturnAllowed;
     (void)requiredIntermediateVariables;
@@ -128,6 +127,13 @@ fmi3Instance fmi3InstantiateCoSimulation(
     self->environment = instanceEnvironment;
     self->log_message = logMessage;
     wmr_instance_init(&self->base, instanceName, loggingOn ? 1 : 0, fmi3_log);
+    if (wmr_instance_load_resources(&self->base, resourcePath, 0, message, sizeof(message)) != 0) {
+        char text[600];
+        snprintf(text, sizeof(text), "fmi3InstantiateCoSimulation: %s", message);
+        log_without_instance(instanceEnvironment, logMessage, text);
+        free(self);
+        return NULL;
+    }
     return self;
 }
 
@@ -149,7 +155,12 @@ fmi3Instance fmi3InstantiateScheduledExecution(
     return NULL;
 }
 
-void fmi3FreeInstance(fmi3Instance inst) { free(inst); }
+void fmi3FreeInstance(fmi3Instance inst) {
+    if (inst != NULL) {
+        wmr_instance_free_resources((WmrInstance *)inst);
+    }
+    free(inst);
+}
 
 fmi3Status fmi3EnterInitializationMode(fmi3Instance inst, fmi3Boolean toleranceDefined,
                                        fmi3Float64 tolerance, fmi3Float64 startTime,

@@ -1,4 +1,5 @@
 /* instance.c - state machine, checks and snapshots shared by fmi2.c and fmi3.c. */
+#include <ctype.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdint.h>
@@ -57,7 +58,7 @@ static void load_start_values(WmrInstance *instance) {
 /* Derived values are computed when read, once per change (Reference-FMUs' isDirtyValues). */
 static void update_values(WmrInstance *instance) {
     if (instance->dirty) {
-        model_calculate_values(instance->values, instance->time, !instance->initialized);
+        model_calculate_values(instance->resources, instance->values, instance->time, !instance->initialized);
         instance->dirty = 0;
     }
 }
@@ -122,7 +123,82 @@ void wmr_instance_init(WmrInstance *instance, const char *instance_name, int log
     instance->mode = WMR_MODE_INSTANTIATED;
     instance->logging_on = logging_on;
     instance->log = log;
+    instance->resources = NULL;
     load_start_values(instance);
+}
+
+#if defined(MODEL_USES_RESOURCES)
+/* The folder of a file: URI (file:///a/b, file:/a/b, file://localhost/a/b), percent-decoded. */
+static int path_of_uri(const char *uri, char *path, size_t size) {
+    const char *p;
+    size_t n = 0;
+    if (strncmp(uri, "file:", 5) != 0) {
+        return 1;
+    }
+    p = uri + 5;
+    if (strncmp(p, "//localhost/", 12) == 0) {
+        p += 11;
+    } else if (strncmp(p, "///", 3) == 0) {
+        p += 2;
+    } else if (strncmp(p, "//", 2) == 0) {
+        return 1; /* a host other than this one */
+    }
+    while (*p != '\0' && n + 1 < size) {
+        if (p[0] == '%' && isxdigit((unsigned char)p[1]) && isxdigit((unsigned char)p[2])) {
+            char hex[3] = {p[1], p[2], '\0'};
+            path[n++] = (char)strtol(hex, NULL, 16);
+            p += 3;
+        } else {
+            path[n++] = *p++;
+        }
+    }
+    path[n] = '\0';
+    return *p != '\0'; /* too long */
+}
+#endif
+
+int wmr_instance_load_resources(WmrInstance *instance, const char *location, int is_uri, char *message,
+                                size_t message_size) {
+#if defined(MODEL_USES_RESOURCES)
+    char folder[4096];
+    size_t length;
+    if (location == NULL || location[0] == '\0') {
+        snprintf(message, message_size, "no resource location given: this FMU reads files from resources/");
+        return 1;
+    }
+    if (is_uri) {
+        if (path_of_uri(location, folder, sizeof(folder) - 1) != 0) {
+            snprintf(message, message_size, "expected fmuResourceLocation = file:///... (a local folder) but was %s",
+                     location);
+            return 1;
+        }
+    } else {
+        snprintf(folder, sizeof(folder) - 1, "%s", location);
+    }
+    length = strlen(folder);
+    if (length == 0 || folder[length - 1] != '/') {
+        folder[length] = '/';
+        folder[length + 1] = '\0';
+    }
+    instance->resources = model_load_resources(folder, message, message_size);
+    return instance->resources == NULL;
+#else
+    (void)instance;
+    (void)location;
+    (void)is_uri;
+    (void)message;
+    (void)message_size;
+    return 0;
+#endif
+}
+
+void wmr_instance_free_resources(WmrInstance *instance) {
+#if defined(MODEL_USES_RESOURCES)
+    if (instance->resources != NULL) {
+        model_free_resources(instance->resources);
+    }
+#endif
+    instance->resources = NULL;
 }
 
 WmrStatus wmr_fail(WmrInstance *instance, const char *function, const char *format, ...) {
@@ -186,11 +262,11 @@ WmrStatus wmr_exit_initialization(WmrInstance *instance, const char *function) {
     if (!wmr_check_mode(instance, function, WMR_MODE_INITIALIZATION)) {
         return WMR_ERROR;
     }
-    if (model_check_parameters(instance->values, message, sizeof(message)) != 0) {
+    if (model_check_parameters(instance->resources, instance->values, message, sizeof(message)) != 0) {
         return wmr_fail(instance, function, "%s", message);
     }
     /* The states start from the values the parameters give. */
-    model_calculate_values(instance->values, instance->time, 1);
+    model_calculate_values(instance->resources, instance->values, instance->time, 1);
     instance->initialized = 1;
     instance->dirty = 1;
     instance->mode = WMR_MODE_STEP;
@@ -224,7 +300,11 @@ WmrStatus wmr_set_real(WmrInstance *instance, const char *function,
             return wmr_fail(instance, function, "unknown value reference %u", vr);
         }
         causality = VARIABLE_CAUSALITIES[vr];
-        if (causality == CAUSALITY_OUTPUT || causality == CAUSALITY_INDEPENDENT) {
+        if (causality == CAUSALITY_OUTPUT || causality == CAUSALITY_INDEPENDENT
+#if defined(CAUSALITY_LOCAL)
+            || causality == CAUSALITY_LOCAL
+#endif
+        ) {
             return wmr_fail(instance, function, "variable %s (value reference %u) cannot be set",
                             VARIABLE_NAMES[vr], vr);
         }
@@ -317,7 +397,7 @@ WmrStatus wmr_do_step(WmrInstance *instance, const char *function,
         }
     }
     /* Internal times come from the importer's communication point, not a running sum. */
-    if (model_do_step(instance->values, current_communication_point, communication_step_size,
+    if (model_do_step(instance->resources, instance->values, current_communication_point, communication_step_size,
                       message, sizeof(message)) != 0) {
         return wmr_fail(instance, function, "%s", message);
     }

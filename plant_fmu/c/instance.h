@@ -48,10 +48,24 @@ struct WmrInstance {
     int initialized;                   /* ExitInitializationMode has completed */
     int dirty;                         /* derived values need model_calculate_values */
     WmrLogFunction log;
+    void *resources;                   /* what the model read from resources/, or NULL */
 };
 
 void wmr_instance_init(WmrInstance *instance, const char *instance_name, int logging_on,
                        WmrLogFunction log);
+
+/**
+ * Load the model's resources from `location`, an FMI 2 fmuResourceLocation URI
+ * (is_uri non-zero: file:///path, percent-encoded) or an FMI 3 resourcePath.
+ * Returns 0, or 1 with the reason in message (a model that needs resources and
+ * got no usable location, or whose files are missing or malformed). A model
+ * without resources always succeeds.
+ */
+int wmr_instance_load_resources(WmrInstance *instance, const char *location, int is_uri, char *message,
+                                size_t message_size);
+
+/** Free the instance's resources (before the instance itself is freed). */
+void wmr_instance_free_resources(WmrInstance *instance);
 
 /** Log an error "<function>: <message>", enter the error mode, return WMR_ERROR. */
 WmrStatus wmr_fail(WmrInstance *instance, const char *function, const char *format, ...)

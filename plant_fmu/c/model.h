@@ -4,8 +4,12 @@
  * A model is a directory plant_fmu/models/<name>/ with config.h (its variable
  * table, MODEL_VARIABLES) and model.c (its equations and these three hooks),
  * in the manner of modelica/Reference-FMUs. The hooks see the variable store
- * only, indexed by value reference: no FMI types, no global state, so the
- * same code gives bit-identical FMI 2 and FMI 3 builds.
+ * only, indexed by value reference, and what the model read from its FMU's
+ * resources/ folder: no FMI types, no global state, so the same code gives
+ * bit-identical FMI 2 and FMI 3 builds.
+ *
+ * A model whose config.h defines MODEL_USES_RESOURCES also gives
+ * model_load_resources and model_free_resources; the others get resources NULL.
  */
 #ifndef WMR_MODEL_H
 #define WMR_MODEL_H
@@ -20,14 +24,15 @@
  * before_step is non-zero (before ExitInitializationMode has finished), the
  * state outputs showing the initial values the parameters give.
  */
-void model_calculate_values(double values[N_VARIABLES], double time, int before_step);
+void model_calculate_values(const void *resources, double values[N_VARIABLES], double time, int before_step);
 
 /**
  * Check the parameters at ExitInitializationMode. Returns 0 when valid;
  * otherwise writes a message naming the parameter, its value and the allowed
  * range into message.
  */
-int model_check_parameters(const double values[N_VARIABLES], char *message, size_t message_size);
+int model_check_parameters(const void *resources, const double values[N_VARIABLES], char *message,
+                           size_t message_size);
 
 /**
  * Advance the state over one communication step [t, t + step) with the
@@ -35,8 +40,20 @@ int model_check_parameters(const double values[N_VARIABLES], char *message, size
  * that is not a whole multiple of the internal step, a state turning
  * non-finite) and leaves values unchanged.
  */
-int model_do_step(double values[N_VARIABLES], double t, double step, char *message,
+int model_do_step(const void *resources, double values[N_VARIABLES], double t, double step, char *message,
                   size_t message_size);
+
+#if defined(MODEL_USES_RESOURCES)
+/**
+ * Read what the model needs from its resources folder (resource_dir ends with a
+ * '/'), once per instance at instantiation. Returns the model's own data, or NULL
+ * with a message naming the file and what is wrong with it.
+ */
+void *model_load_resources(const char *resource_dir, char *message, size_t message_size);
+
+/** Free what model_load_resources returned. */
+void model_free_resources(void *resources);
+#endif
 
 /** Buffer size that wmr_format_real needs. */
 #define WMR_REAL_TEXT_SIZE 32

@@ -66,7 +66,8 @@ static void rk4_step(const Car *car, double h, double q[N_STATES]) {
     if (q[3] < -car->phi_max) q[3] = -car->phi_max;
 }
 
-void model_calculate_values(double values[N_VARIABLES], double time, int before_step) {
+void model_calculate_values(const void *resources, double values[N_VARIABLES], double time, int before_step) {
+    (void)resources;
     (void)time;
     if (before_step) {
         /* At rest in the initial pose: the actuators and the slip start from zero. */
@@ -92,7 +93,9 @@ static int at_least_h_int(const double values[N_VARIABLES], int vr, const char *
     return 0;
 }
 
-int model_check_parameters(const double values[N_VARIABLES], char *message, size_t message_size) {
+int model_check_parameters(const void *resources, const double values[N_VARIABLES], char *message,
+                           size_t message_size) {
+    (void)resources;
     char text[WMR_REAL_TEXT_SIZE];
     if (wmr_check_car_parameters(values[VR_l], values[VR_phi_max], values[VR_h_int], values[VR_phi0], message,
                                  message_size)) {
@@ -108,8 +111,9 @@ int model_check_parameters(const double values[N_VARIABLES], char *message, size
            || at_least_h_int(values, VR_tau_slip, "tau_slip", message, message_size);
 }
 
-int model_do_step(double values[N_VARIABLES], double t, double step, char *message,
+int model_do_step(const void *resources, double values[N_VARIABLES], double t, double step, char *message,
                   size_t message_size) {
+    (void)resources;
     Car car;
     double q[N_STATES];
     const double h_int = values[VR_h_int];

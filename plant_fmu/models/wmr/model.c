@@ -99,7 +99,8 @@ static void rk4_step(const Model *model, const Input *input, double t, double h,
     q[3] = clamp(q[3], model->phi_max);
 }
 
-void model_calculate_values(double values[N_VARIABLES], double time, int before_step) {
+void model_calculate_values(const void *resources, double values[N_VARIABLES], double time, int before_step) {
+    (void)resources;
     Model model;
     double d[N_CHANNELS];
     int i;
@@ -117,13 +118,16 @@ void model_calculate_values(double values[N_VARIABLES], double time, int before_
     }
 }
 
-int model_check_parameters(const double values[N_VARIABLES], char *message, size_t message_size) {
+int model_check_parameters(const void *resources, const double values[N_VARIABLES], char *message,
+                           size_t message_size) {
+    (void)resources;
     return wmr_check_car_parameters(values[VR_l], values[VR_phi_max], values[VR_h_int], values[VR_phi0], message,
                                     message_size);
 }
 
-int model_do_step(double values[N_VARIABLES], double t, double step, char *message,
+int model_do_step(const void *resources, double values[N_VARIABLES], double t, double step, char *message,
                   size_t message_size) {
+    (void)resources;
     Model model;
     Input input;
     double q[N_STATES];
