@@ -19,6 +19,7 @@ from typing import Callable
 from controller_service.pacing import sleep_until_ns, spin_margin_ns
 
 from .recorders.recorder import LOCKSTEP_BLOCK_ROWS, Recorder
+from .scenario.model import COUPLINGS
 
 __all__ = ["RunStopped", "lockstep_steps", "lockstep_loop", "realtime_loop"]
 
@@ -32,18 +33,28 @@ class RunStopped(RuntimeError):
 
 
 def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, recorder: Recorder,
-                   progress: Callable[[int], None] | None = None):
+                   progress: Callable[[int], None] | None = None, *, coupling: str = "feedthrough"):
     """Lockstep as a generator: yields each step's measurement ``(k, q̂, r)`` to the caller, is
     sent the controller's answer ``(v1, v2, diagnostics, rtt_ns)``, and steps the plant with it.
 
     Whoever drives it owns the link: :func:`lockstep_loop` for one run, :func:`run_lockstep_together`
     for several runs interleaved on one thread.
+
+    With ``coupling = "jacobi"`` (:data:`COUPLINGS`) the controller's step k is given the
+    measurement of step k − 1 (the sensor's output one step old; step 0 the measurement of
+    step 0, as a master's initialization passes it on) and the plant holds over [t_k, t_k+1)
+    the command of step k − 1 (0 over the first step). Each row records what the controller
+    was given and what the plant held.
     """
     out = plant.outputs()
     isfinite = math.isfinite
     apply_noise, record, plant_step = noise.apply, recorder.record, plant.step
     d_ext = d_step.d_ext if d_step is not None else None
     progress_every = max(1, n_steps // 100)
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling: got {coupling!r}, expected one of {', '.join(COUPLINGS)}")
+    jacobi = coupling == "jacobi"
+    sensed, held = None, (0.0, 0.0)   # jacobi: the sensor's and the controller's outputs of the step before
     # the reference is open loop: drawn a block ahead (array math), indexed per step
     for k0 in range(0, n_steps, LOCKSTEP_BLOCK_ROWS):
         for k, ref in enumerate(reference.sample_steps(k0, min(LOCKSTEP_BLOCK_ROWS, n_steps - k0), h), k0):
@@ -51,9 +62,13 @@ def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, reco
             if not (isfinite(q[0]) and isfinite(q[1])):
                 raise RunStopped("diverged", f"plant state is not finite at step {k}: {q}")
             qm = apply_noise(k, q)
+            if jacobi:
+                qm, sensed = (qm if sensed is None else sensed), qm
             v1, v2, diag, rtt = yield k, qm, ref
             if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:     # NaN or ±inf: the law has blown up
                 raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
+            if jacobi:
+                (v1, v2), held = held, (v1, v2)
             record(k, q, qm, ref, v1, v2, d, diag, rtt)
             out = plant_step(v1, v2, d_ext(k) if d_ext is not None else None)
             if progress is not None and k % progress_every == 0:
@@ -61,9 +76,9 @@ def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, reco
 
 
 def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder,
-                  progress: Callable[[int], None] | None = None) -> None:
+                  progress: Callable[[int], None] | None = None, *, coupling: str = "feedthrough") -> None:
     """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
-    steps = lockstep_steps(n_steps, h, plant, reference, noise, d_step, recorder, progress)
+    steps = lockstep_steps(n_steps, h, plant, reference, noise, d_step, recorder, progress, coupling=coupling)
     perf, link_step, answer = time.perf_counter_ns, link.step, steps.send
     try:
         k, qm, ref = next(steps)

@@ -122,7 +122,7 @@ def _plant_for(scenario: Scenario):
                     parameters=setup.parameters)
 
 
-def _disturbance_input(scenario: Scenario):
+def disturbance_input(scenario: Scenario):
     """What the loops send to the plant's d_ext inputs: the step, plus the profile for a plant
     that does not evaluate it itself (plant_spec.PlantSetup.profile_in_fmu)."""
     step_spec = scenario.disturbance_step()
@@ -241,7 +241,7 @@ class Run:
                                  **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
         self.reference = scenario.reference()
         self.noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
-        self.d_step = _disturbance_input(scenario)
+        self.d_step = disturbance_input(scenario)
         self.faulty = None
         if faults_active(scenario.data["faults"]):
             link = self.faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed,
@@ -281,12 +281,12 @@ class Run:
                               progress=self.progress)
         else:
             lockstep_loop(scenario.n_steps, scenario.step, self.plant, self.link, self.reference, self.noise,
-                          self.d_step, recorder, progress=self.progress)
+                          self.d_step, recorder, progress=self.progress, coupling=scenario.coupling)
 
     def lockstep_steps(self):
         """The lockstep loop as a generator (:func:`lockstep_steps`), for a caller that owns the link."""
         return lockstep_steps(self.scenario.n_steps, self.scenario.step, self.plant, self.reference, self.noise,
-                              self.d_step, self.recorder, self.progress)
+                              self.d_step, self.recorder, self.progress, coupling=self.scenario.coupling)
 
     def stopped(self, exc: BaseException) -> None:
         """Record why the run ended before its last step (the status of metrics.json)."""

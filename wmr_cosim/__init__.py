@@ -24,7 +24,7 @@ from orchestration.links import ControllerLost, ControllerTimeout, LinkError
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 from orchestration.campaigns import SweepError, SweepResult, load_sweep
 
-from .api import RunResult, as_scenario, export_controller, reproduce, run, sweep
+from .api import RunResult, as_scenario, export_controller, export_ssp, reproduce, run, sweep
 
 try:
     __version__ = version("wmr-cosim")
@@ -33,7 +33,7 @@ except PackageNotFoundError:   # a source tree that was never installed
 
 __all__ = [
     "__version__", "Scenario", "load_scenario", "scenario_from_dict", "as_scenario", "load_sweep",
-    "run", "reproduce", "sweep", "export_controller", "RunResult", "SweepResult",
+    "run", "reproduce", "sweep", "export_controller", "export_ssp", "RunResult", "SweepResult",
     "ScenarioError", "SweepError", "ControllerOptionError", "NoControllerService", "LinkError",
     "ControllerTimeout", "ControllerLost",
 ]

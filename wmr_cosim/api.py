@@ -16,7 +16,7 @@ from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOp
 from orchestration.run import RunResult
 from orchestration.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict
 
-__all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep", "export_controller"]
+__all__ = ["RunResult", "as_scenario", "run", "reproduce", "sweep", "export_controller", "export_ssp"]
 
 ScenarioLike = Scenario | str | os.PathLike | Mapping[str, Any]
 
@@ -331,5 +331,35 @@ def export_controller(scenario: ScenarioLike, out: str | os.PathLike, *, fmi_ver
         A bad scenario, or one that cannot be exported (a user law: ``ExportError``).
     """
     from orchestration.export import export_controller as export
+
+    return export(as_scenario(scenario, overrides), out, fmi_version=fmi_version)
+
+
+def export_ssp(scenario: ScenarioLike, out: str | os.PathLike, *, fmi_version: int | None = None,
+               overrides: Mapping[str, Any] | None = None) -> Path:
+    """Write the scenario as an SSP 1.0 archive: plant, sensor, controller (and disturbance) FMUs.
+
+    Parameters
+    ----------
+    scenario : Scenario, path or mapping
+        As for :func:`run`.
+    out : path
+        The ``.ssp`` file to write.
+    fmi_version : {2, 3}, optional
+        FMI version of the FMUs; default the scenario's ``simulation.fmi``.
+    overrides : mapping, optional
+        Dotted scenario keys to override first.
+
+    Returns
+    -------
+    Path
+        ``out``.
+
+    Raises
+    ------
+    ScenarioError
+        A bad scenario, or one that cannot be exported (a user law, faults: ``ExportError``).
+    """
+    from orchestration.export import export_ssp as export
 
     return export(as_scenario(scenario, overrides), out, fmi_version=fmi_version)

@@ -167,6 +167,13 @@ def _cmd_export_controller(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_export_ssp(args: argparse.Namespace) -> int:
+    path = wmr_cosim.export_ssp(args.scenario, args.out, fmi_version=args.fmi_version,
+                                overrides=apply_overrides(args.set))
+    print(path)
+    return EXIT_OK
+
+
 def _cmd_validate(args: argparse.Namespace) -> int:
     scenario = wmr_cosim.load_scenario(args.scenario, _overrides(args))
     if args.print:
@@ -221,7 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--print", action="store_true", help="print the resolved scenario as TOML")
     val.set_defaults(handler=_cmd_validate)
 
-    exp = sub.add_parser("export", help="export a scenario for other tools: its controller as an FMU (docs/fmi.md)")
+    exp = sub.add_parser("export", help="export a scenario for other tools: its controller as an FMU, the case as "
+                                        "an SSP (docs/fmi.md)")
     targets = exp.add_subparsers(dest="target", required=True, metavar="WHAT")
     ctl = targets.add_parser("controller", help="the scenario's built-in law, gains, robot model and reference as "
                                                 "an FMI co-simulation FMU")
@@ -231,6 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a dotted scenario key first (repeatable)")
     ctl.set_defaults(handler=_cmd_export_controller)
+    ssp = targets.add_parser("ssp", help="the scenario as an SSP 1.0 archive: plant, sensor and controller FMUs, "
+                                         "connected, with its parameter sets")
+    ssp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    ssp.add_argument("--out", required=True, metavar="FILE.ssp", help="the archive to write")
+    ssp.add_argument("--fmi-version", type=int, choices=(2, 3), default=None,
+                     help="FMI version of the FMUs (default: the scenario's simulation.fmi)")
+    ssp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a dotted scenario key first (repeatable)")
+    ssp.set_defaults(handler=_cmd_export_ssp)
 
     swp = sub.add_parser("sweep", help="run a campaign: a base scenario over axes of scenario keys")
     swp.add_argument("sweep", metavar="SWEEP", help="sweep TOML file (see docs/campaigns.md)")

@@ -10,5 +10,6 @@ See docs/fmi.md.
 """
 
 from .controller import ExportError, export_controller
+from .ssp import export_ssp
 
-__all__ = ["ExportError", "export_controller"]
+__all__ = ["ExportError", "export_controller", "export_ssp"]

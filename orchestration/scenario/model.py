@@ -22,7 +22,14 @@ from controller_service.scenario_tables import CONTROLLER_DEFAULTS, REFERENCE_DE
 
 from ..faults import FAULT_DEFAULTS
 
-__all__ = ["Scenario", "DEFAULTS", "PAPER_DISTURBANCE", "CHANNELS"]
+__all__ = ["Scenario", "DEFAULTS", "PAPER_DISTURBANCE", "CHANNELS", "COUPLINGS"]
+
+#: How the controller's command reaches the plant in lockstep (``simulation.coupling``,
+#: docs/fmi.md "Coupling"): ``feedthrough``, the command of step k from the measurement of
+#: step k, held over [t_k, t_k+1) (a discrete controller in Simulink); ``jacobi``, as a
+#: fixed-step Jacobi master couples the exported plant, sensor and controller FMUs (libcosim,
+#: Ecos): each connection delivers what its source gave one communication step before.
+COUPLINGS = ("feedthrough", "jacobi")
 
 CHANNELS = ("x", "y", "theta", "phi")
 
@@ -47,6 +54,7 @@ DEFAULTS: dict[str, Any] = {
         "mode": "lockstep",      # O
         "seed": 0,               # O
         "fmi": 2,                # O: FMI version of the plant FMU
+        "coupling": "feedthrough",   # O: how the command reaches the plant in lockstep (loops.COUPLINGS)
     },
     "robot": dict(ROBOT_DEFAULTS),          # l, delta, phi_max, x0, y0, theta0, phi0
     "reference": dict(REFERENCE_DEFAULTS),  # P: x_d = t, y_d = sin(πt)
@@ -104,6 +112,11 @@ class Scenario:
     @property
     def mode(self) -> str:
         return self.data["simulation"]["mode"]
+
+    @property
+    def coupling(self) -> str:
+        """``simulation.coupling``: ``feedthrough`` or ``jacobi`` (``orchestration.loops.COUPLINGS``)."""
+        return self.data["simulation"]["coupling"]
 
     @property
     def seed(self) -> int:

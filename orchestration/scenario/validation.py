@@ -16,6 +16,8 @@ from controller_service.laws import GainError, is_builtin, resolve_law
 from controller_service.scenario_tables import (ScenarioError, check_number, geometry_of, is_number, reference_of,
                                                 validate_robot)
 
+from .model import COUPLINGS
+
 __all__ = ["validate", "OPEN_TABLES"]
 
 _MODES = ("lockstep", "realtime")
@@ -53,6 +55,11 @@ def validate(data: dict, source: str, base_dir: Path) -> None:
     check_number(data, "simulation", "duration", source, low=0.0)
     check_number(data, "simulation", "step", source, low=0.0, high=1.0)
     _choice(data, "simulation", "mode", _MODES, source)
+    _choice(data, "simulation", "coupling", COUPLINGS, source)
+    if data["simulation"]["coupling"] != "feedthrough" and data["simulation"]["mode"] != "lockstep":
+        raise ScenarioError(source, "simulation.coupling", data["simulation"]["coupling"],
+                            "'feedthrough' in real time (the plant holds the freshest command; "
+                            "'jacobi' is a lockstep coupling)")
     check_number(data, "simulation", "seed", source, low=0, high=2 ** 63, low_open=False, integer=True)
     sim = data["simulation"]
     if sim["fmi"] not in (2, 3):
