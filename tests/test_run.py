@@ -16,6 +16,7 @@ import pytest
 
 from controller_service.laws import make_law
 from wmr_cosim.cli import main as cli_main
+from orchestration.injectors import make_noise
 from orchestration.links import InprocLink
 from orchestration.run import run_scenario
 from orchestration.recorders.timeseries import COLUMNS, read_timeseries
@@ -241,3 +242,22 @@ def test_the_series_of_a_run_is_its_csv_number_for_number(tmp_path):
         assert np.array_equal(result.series[:, j], csv[name], equal_nan=True), name
     bare = run_scenario(scenario, None, InprocLink(), keep_series=False)
     assert bare.series is None and bare.metrics["iae"] == result.metrics["iae"]
+
+
+def test_jacobi_coupling_gives_the_controller_the_last_measurement_and_the_plant_the_last_command(tmp_path):
+    """simulation.coupling = "jacobi": step k's law sees q̂_{k-1} (q̂_0 at k = 0); the plant holds v_{k-1}, 0 first."""
+    import wmr_cosim
+
+    base = {"simulation.duration": 0.05}
+    feed = wmr_cosim.run(SCENARIOS / "paper_c2.toml", link="inproc", overrides=base)
+    jac = wmr_cosim.run(SCENARIOS / "paper_c2.toml", link="inproc", overrides={**base, "simulation.coupling": "jacobi"})
+    assert jac["v1"][0] == 0.0 and jac["v2"][0] == 0.0
+    # the measurement the controller saw: q + n of the step before, from the run's own noise
+    noise = make_noise(jac.scenario.data["noise"], jac.scenario.step, jac.scenario.seed)
+    for k in range(1, 10):
+        q_prev = tuple(jac[c][k - 1] for c in ("x", "y", "theta", "phi"))
+        assert tuple(jac[f"{c}_meas"][k] for c in ("x", "y", "theta", "phi")) == noise.apply(k - 1, q_prev)
+    assert tuple(jac[f"{c}_meas"][0] for c in ("x", "y", "theta", "phi")) == \
+        tuple(feed[f"{c}_meas"][0] for c in ("x", "y", "theta", "phi"))
+    # the first law step is the same in both couplings: feedthrough applies it at once, jacobi one step later
+    assert (jac["v1"][1], jac["v2"][1]) == (feed["v1"][0], feed["v2"][0])

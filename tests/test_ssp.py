@@ -184,3 +184,15 @@ def test_what_cannot_be_exported_is_refused_by_name(tmp_path, capsys, overrides,
     assert cli(argv) == 2
     assert "wmr-cosim:" in capsys.readouterr().err
     assert not (tmp_path / "x.ssp").exists()
+
+
+@pytest.mark.parametrize("name", ["paper_c1", "paper_c2", "figure_eight_noise", "circle_disturbance_step",
+                                  "waypoints_s_curve", "unmodeled_dynamics"])
+def test_every_shipped_scenario_with_a_built_in_law_exports(tmp_path, name):
+    """Each runs in Ecos to its bench jacobi run (1 s of it here; the paper cases in full above)."""
+    scenario = load_scenario(ROOT / "scenarios" / f"{name}.toml",
+                             {"simulation.duration": 1.0, "simulation.coupling": "jacobi", "simulation.mode": "lockstep"})
+    ssp = export_ssp(scenario, tmp_path / f"{name}.ssp", fmi_version=2)
+    run = wmr_cosim.run(scenario, link="inproc")
+    poses = ecos_trajectory(ssp, scenario.n_steps, scenario.step)[:scenario.n_steps]
+    assert np.max(np.abs(poses - _bench_pose(run))) <= 1e-9
