@@ -75,13 +75,17 @@ class ControllerSlave:
 
 
 @pytest.fixture(scope="module")
-def bench_runs():
-    """In-process runs of paper C2 (the three laws) and the waypoint scenario, 3 s each."""
+def bench_runs(tmp_path_factory):
+    """In-process runs of paper C2 (the three laws) and the waypoint scenario, 3 s each: (scenario, CSV columns)."""
+    from orchestration.recorders.timeseries import read_timeseries
+
     runs = {}
     for name, kinds in (("paper_c2.toml", ("hc", "fc", "ftc")), ("waypoints_s_curve.toml", ("hc", "fc"))):
         for kind in kinds:
-            runs[name, kind] = wmr_cosim.run(ROOT / "scenarios" / name, link="inproc",
-                                             overrides={"controller.kind": kind, "simulation.duration": 3.0})
+            out = tmp_path_factory.mktemp(f"{name.split('.')[0]}-{kind}")
+            result = wmr_cosim.run(ROOT / "scenarios" / name, link="inproc", out=out, figures=False,
+                                   overrides={"controller.kind": kind, "simulation.duration": 3.0})
+            runs[name, kind] = (result.scenario, read_timeseries(out / "timeseries.csv"))
     return runs
 
 
@@ -90,15 +94,15 @@ def bench_runs():
                                   ("waypoints_s_curve.toml", "hc"), ("waypoints_s_curve.toml", "fc")],
                          ids=lambda case: f"{case[0].split('.')[0]}-{case[1]}")
 def test_fed_a_bench_runs_measurements_the_fmu_returns_its_commands(bench_runs, tmp_path, fmi, case):
-    run = bench_runs[case]
-    fmu = export_controller(run.scenario, tmp_path / "controller.fmu", fmi_version=fmi)
+    scenario, csv = bench_runs[case]
+    fmu = export_controller(scenario, tmp_path / "controller.fmu", fmi_version=fmi)
     controller = ControllerSlave(fmu)
     controller.initialize()
-    h = run.scenario.step
-    measured = np.stack([run[f"{name}_meas"] for name in INPUTS], axis=1)
+    h = scenario.step
+    measured = np.stack([csv[f"{name}_meas"] for name in INPUTS], axis=1)
     commands = np.array([controller.step(k * h, h, q) for k, q in enumerate(measured)])
     controller.close()
-    expected = np.stack([run["v1"], run["v2"]], axis=1)
+    expected = np.stack([csv["v1"], csv["v2"]], axis=1)
     assert np.max(np.abs(commands - expected) / np.maximum(np.abs(expected), 1e-300)) <= 1e-12
     assert np.array_equal(commands, expected)   # today: bit for bit
 
