@@ -19,7 +19,7 @@ from collections.abc import Callable
 __all__ = [
     "positive_number", "seconds", "non_negative_int", "positive_int", "int_in_range", "existing_folder",
     "existing_file", "unreadable", "MISSING", "NOT_A_FILE", "service_id", "cpu_list", "LOG_LEVELS", "log_level",
-    "DeprecatedOption", "add_deprecated_alias",
+    "LIVE_HOST", "LIVE_PORT", "LIVE_ADDRESS_EXPECTED", "host_port", "DeprecatedOption", "add_deprecated_alias",
 ]
 
 #: The log levels a command accepts (``--log-level``, any case).
@@ -149,6 +149,24 @@ def log_level(text: str) -> str:
     if level not in LOG_LEVELS:
         raise _refuse(text, "one of " + ", ".join(LOG_LEVELS) + " (any case)")
     return level
+
+
+#: Where ``--live`` listens when given bare: loopback, and the Foxglove app's default port.
+LIVE_HOST, LIVE_PORT = "127.0.0.1", 8765
+#: What ``--live`` expects, in every error about its value.
+LIVE_ADDRESS_EXPECTED = "[HOST:]PORT with PORT in 1..65535"
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` (``8765``, ``127.0.0.1:8765``, ``[::1]:8765``) as ``(host, port)``; HOST defaults to loopback."""
+    host, colon, port_text = text.rpartition(":")
+    bracketed = host.startswith("[") and host.endswith("]")   # an IPv6 literal: [::1]
+    if bracketed:
+        host = host[1:-1]
+    bad_host = colon and (not host or any(c.isspace() or c in "[]/" for c in host) or (":" in host and not bracketed))
+    if bad_host or not (port_text.isascii() and port_text.isdigit()) or not 1 <= int(port_text) <= 65535:
+        raise _refuse(text, LIVE_ADDRESS_EXPECTED)
+    return (host if colon else LIVE_HOST), int(port_text)
 
 
 class DeprecatedOption(argparse.Action):

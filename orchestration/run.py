@@ -29,6 +29,8 @@ from .scenario import Scenario
 if TYPE_CHECKING:
     import numpy as np
 
+    from .live import LiveStream
+
 __all__ = ["RunResult", "Run", "run_scenario", "run_to_end", "run_lockstep_together", "STATUS_EXIT_CODES"]
 
 #: Exit status of ``wmr-cosim run`` per run status (anything else: 1).
@@ -143,7 +145,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
                  on_crash: Callable[[], None] | None = None, keep_series: bool = False,
-                 service: dict | None = None) -> RunResult:
+                 service: dict | None = None, live: "LiveStream | None" = None) -> RunResult:
     """Run one scenario into ``out_dir`` with an opened-on-demand controller ``link``.
 
     Writes ``scenario.toml`` (the resolved scenario), ``timeseries.csv`` as the run goes, and
@@ -176,9 +178,14 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None, link, *, link_n
     service : dict, optional
         Which controller service answers (``orchestration.links.connection``), recorded as the
         ``service`` block of metrics.json; None for the in-process link.
+    live : LiveStream, optional
+        Stream the run as it goes (``orchestration.live``): its sampled states, status and
+        metadata; the stream's counters become metrics.json's ``live`` block, and the stream
+        is stopped when the run ends. None: ``live`` is null.
     """
     return run_to_end(Run(scenario, out_dir, link, link_name=link_name, plant_factory=plant_factory,
-                          progress=progress, on_crash=on_crash, keep_series=keep_series, service=service))
+                          progress=progress, on_crash=on_crash, keep_series=keep_series, service=service,
+                          live=live))
 
 
 def run_to_end(run: "Run") -> RunResult:
@@ -213,7 +220,7 @@ class Run:
                  plant_factory: Callable[[Scenario], Any] | None = None,
                  progress: Callable[[int], None] | None = None,
                  on_crash: Callable[[], None] | None = None, keep_series: bool = False,
-                 service: dict | None = None) -> None:
+                 service: dict | None = None, live: "LiveStream | None" = None) -> None:
         if out_dir is not None:
             out_dir = Path(out_dir).absolute()   # the files of a run never depend on a later cwd
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -248,6 +255,8 @@ class Run:
                                             on_crash=on_crash)
             self.noise = self.faulty.measurement_injector(self.noise)
         self.link = link
+        self.live = live
+        self.recorder.live = live   # samples the steps as they are recorded
         self.status, self.message = "ok", ""
         self.plant = None
         self.privileges_report = None
@@ -261,6 +270,8 @@ class Run:
         scenario.law_class()   # a user law is imported from the scenario's folder in this process too
         self.link.open(kind=scenario.controller_kind, gains=scenario.gains, geometry=scenario.geometry,
                        h=scenario.step, timing=scenario.mode)
+        if self.live is not None:
+            self.live.begin_run(self.base, scenario.to_toml(), scenario.n_steps)
         self._t_wall = time.perf_counter()
 
     def loop(self) -> None:
@@ -331,6 +342,11 @@ class Run:
         if self.realtime:   # what the loop and the service actually got (docs/realtime.md)
             document["timing"]["realtime"] = self.privileges_report
             document["timing"]["service_realtime"] = getattr(getattr(link, "link", link), "service_realtime", None)
+        # the viewers get the final document first; the stream's own counters then join it
+        document["live"] = None
+        if self.live is not None:
+            recorder.offer_last()   # where the run ended, sampled or not
+            document["live"] = self.live.end_run(document, scenario.to_toml())
         if self.metrics_path is not None:
             write_json_atomic(self.metrics_path, document)
         series = recorder.series[:recorder.steps] if recorder.series is not None else None

@@ -85,13 +85,53 @@ def _embedded_service_arguments(scenario: Scenario) -> list[str]:
     return [*law_service_arguments(scenario.controller_kind, scenario.base_dir), *realtime]
 
 
+def live_address(live: str | int | tuple[str, int]) -> tuple[str, int]:
+    """``(host, port)`` of a ``live`` argument: ``"[HOST:]PORT"``, a port, or a ``(host, port)`` pair.
+
+    Raises
+    ------
+    LiveError
+        ``--live: got 'abc', expected [HOST:]PORT with PORT in 1..65535``.
+    """
+    import argparse
+
+    from controller_service.argtypes import host_port
+    from orchestration.live import LiveError
+
+    if isinstance(live, tuple) and len(live) == 2:   # (host, port): port 0 is any free port
+        host, port = live
+        if isinstance(host, str) and host and isinstance(port, int) and 0 <= port <= 65535:
+            return host, port
+    text = str(live) if isinstance(live, (str, int)) and not isinstance(live, bool) else repr(live)
+    try:
+        return host_port(text)
+    except argparse.ArgumentTypeError as exc:
+        raise LiveError(str(exc)) from None
+
+
+def _start_live(address: tuple[str, int], rate: float, kind: str, name: str, log: Callable[[str], None] | None,
+                **scenario):
+    """Bind the live stream's server (before anything runs: a port in use is an error now) and say where it is."""
+    from orchestration.live import SUBPROTOCOL, LiveStream
+    from orchestration.live.stream import is_loopback
+
+    stream = LiveStream(*address, kind=kind, rate_hz=rate, name=f"wmr-cosim {kind} {name}", **scenario)
+    if log is not None:
+        log(f"live: {stream.url} (Foxglove WebSocket, {SUBPROTOCOL}; layout docs/foxglove/wmr-cosim-layout.json)")
+        if not is_loopback(address[0]):
+            log(f"live: {address[0]} is not loopback: the stream is unauthenticated, anyone who reaches "
+                f"{stream.url} sees the run")
+    return stream
+
+
 def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
         link: str | None = None, mode: str | None = None, seed: int | None = None, connect: Sequence[str] = (),
         service_id: str | None = None, zenoh_config: str | os.PathLike | None = None, zenoh_mode: str | None = None,
         low_latency: bool | None = None, figures: bool = True, step_timeout: float | None = None,
         control_timeout: float = DEFAULT_CONTROL_TIMEOUT, keep_series: bool = True, record: str | None = None,
         ros2_namespace: str = "/", ros2_domain: int = 0, progress: Callable[[int], None] | None = None,
-        log: Callable[[str], None] | None = None) -> RunResult:
+        log: Callable[[str], None] | None = None, live: str | tuple[str, int] | None = None,
+        live_rate: float = 50.0) -> RunResult:
     """Run one scenario, lockstep or real time, over any link.
 
     Parameters
@@ -145,7 +185,13 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
     progress : callable, optional
         Called with the step index about 100 times per run.
     log : callable, optional
-        Called with one line saying which controller answered, before the run starts.
+        Called with one line saying which controller answered, before the run starts (and,
+        with ``live``, one saying where the stream is).
+    live : str or (host, port) or None, default None
+        Serve the run as it goes over the Foxglove WebSocket protocol on ``"[HOST:]PORT"``
+        (HOST defaults to 127.0.0.1; docs/live.md). The port is bound before anything runs.
+    live_rate : float, default 50.0
+        States per second of the stream at most (the steps between are not streamed).
 
     Returns
     -------
@@ -177,16 +223,24 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
             raise ScenarioError(_source(scenario), "simulation.mode (--mode)", "lockstep",
                                 "'realtime' with --link ros2")
         mode = "realtime"
+    address = live_address(live) if live is not None else None
     scenario = as_scenario(scenario, overrides, mode=mode, seed=seed)
     options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout,
                                   _embedded_service_arguments(scenario), ros2_namespace, ros2_domain)
     if step_timeout is None:
         step_timeout = scenario.data["link"]["step_timeout"]
-    with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep") as controller:
-        if log is not None:
-            log(controller.describe())
-        raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
-                           on_crash=controller.kill, keep_series=keep_series, service=controller.service)
+    stream = _start_live(address, live_rate, "run", scenario.name, log, scenario=scenario) \
+        if address is not None else None
+    try:
+        with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep") as controller:
+            if log is not None:
+                log(controller.describe())
+            raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
+                               on_crash=controller.kill, keep_series=keep_series, service=controller.service,
+                               live=stream)
+    finally:
+        if stream is not None:
+            stream.close()
     if record == "mcap":   # every step recorded, even of a run that stopped early
         from orchestration.recorders.mcap import write_run_mcap
 
@@ -261,7 +315,8 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
 
 def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None,
           scheduler: str | None = None, keep_runs: bool = False, progress: bool = False,
-          max_runs: int | None = None, record: str | None = None) -> SweepResult:
+          max_runs: int | None = None, record: str | None = None, live: str | tuple[str, int] | None = None,
+          log: Callable[[str], None] | None = None) -> SweepResult:
     """Run a campaign: a base scenario over axes of scenario keys (docs/campaigns.md).
 
     Parameters
@@ -282,6 +337,11 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
         Run at most this many of the pending runs (the next call finishes the sweep).
     record : {"mcap"} or None, default None
         Also write each kept run's ``run.mcap`` (needs ``keep_runs``).
+    live : str or (host, port) or None, default None
+        Serve the sweep's progress and each finished run's record over the Foxglove WebSocket
+        protocol on ``"[HOST:]PORT"`` (docs/live.md).
+    log : callable, optional
+        Called with one line saying where the live stream is.
 
     Returns
     -------
@@ -300,5 +360,11 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
     if record and not keep_runs:
         raise SweepError.from_message("--record", f"got {record} without --keep-runs, expected --keep-runs "
                                                   "(the bag is a run's file)")
-    return run_sweep(spec, out, workers=workers, scheduler=scheduler, keep_runs=keep_runs, progress=progress,
-                     max_runs=max_runs, record=record)
+    address = live_address(live) if live is not None else None
+    stream = _start_live(address, 1.0, "sweep", str(spec), log) if address is not None else None
+    try:
+        return run_sweep(spec, out, workers=workers, scheduler=scheduler, keep_runs=keep_runs, progress=progress,
+                         max_runs=max_runs, record=record, live=stream)
+    finally:
+        if stream is not None:
+            stream.close()

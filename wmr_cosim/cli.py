@@ -16,7 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from controller_service.logs import configure_logging
-from controller_service.argtypes import log_level, non_negative_int, positive_int, seconds, service_id
+from controller_service.argtypes import (LIVE_HOST, LIVE_PORT, host_port, log_level, non_negative_int, positive_int,
+                                         positive_number, seconds, service_id)
 from controller_service.realtime import add_realtime_arguments
 from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import add_zenoh_arguments
@@ -33,7 +34,7 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CONTROLLER = 0, 1, 2, 3
 #: a controller host installs the base package only, where these are missing.
 BENCH_MODULES = {"fmpy": "fmpy", "control": "control", "slycot": "slycot", "matplotlib": "matplotlib",
                  "PIL": "pillow", "tomli_w": "tomli-w", "distributed": "distributed", "orjson": "orjson",
-                 "mcap": "mcap"}
+                 "mcap": "mcap", "foxglove": "foxglove-sdk"}
 
 
 def missing_bench_modules() -> list[str]:
@@ -113,6 +114,19 @@ def _ros2_arguments(args: argparse.Namespace) -> dict:
     return dict(ros2_namespace=args.ros2_namespace, ros2_domain=args.ros2_domain)
 
 
+def _add_live(parser: argparse.ArgumentParser, what: str, *, rate: bool) -> None:
+    """``--live [HOST:]PORT`` (and ``--live-rate HZ`` for a run)."""
+    group = parser.add_argument_group("live view (docs/live.md)")
+    group.add_argument("--live", type=host_port, nargs="?", const=(LIVE_HOST, LIVE_PORT), default=None,
+                       metavar="[HOST:]PORT",
+                       help=f"serve {what} as it goes over the Foxglove WebSocket protocol (bare: "
+                            f"{LIVE_HOST}:{LIVE_PORT}; HOST defaults to {LIVE_HOST}; unauthenticated)")
+    if rate:
+        group.add_argument("--live-rate", type=positive_number, default=50.0, metavar="HZ",
+                           help="--live: states per second at most, of wall-clock time (default: 50); the steps "
+                                "between are not streamed")
+
+
 def _add_log_level(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", type=log_level, default="WARNING", metavar="LEVEL",
                         help="Python log level of the bench's own log lines, any case (default: warning)")
@@ -121,7 +135,8 @@ def _add_log_level(parser: argparse.ArgumentParser) -> None:
 def _cmd_run(args: argparse.Namespace) -> int:
     result = wmr_cosim.run(args.scenario, overrides=_set_overrides(args), mode=args.mode, seed=args.seed,
                            out=args.out, figures=not args.no_figures, record=args.record, keep_series=False,
-                           **_controller_arguments(args), **_ros2_arguments(args))
+                           live=args.live, live_rate=args.live_rate, **_controller_arguments(args),
+                           **_ros2_arguments(args))
     m = result.metrics
     name = result.scenario.name
     iae = ", ".join(f"{k} {v:.4g}" for k, v in m["iae_paper"].items())
@@ -145,7 +160,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     result = wmr_cosim.sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
-                             keep_runs=args.keep_runs, progress=not args.quiet, record=args.record)
+                             keep_runs=args.keep_runs, progress=not args.quiet, record=args.record, live=args.live,
+                             log=print)
     total = len(result.records)
     print(f"{args.sweep}: {total} runs ({result.ran} run now, {total - result.ran} already in results.jsonl); "
           f"{result.failed} not ok")
@@ -195,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_realtime_arguments(run)
     run.add_argument("--record", choices=("mcap",), default=None,
                      help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
+    _add_live(run, "the run", rate=True)
     _add_link_arguments(run)
     _add_log_level(run)
     run.set_defaults(handler=_cmd_run)
@@ -226,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--record", choices=("mcap",), default=None,
                      help="with --keep-runs: also write each run's run.mcap (rosbag2 MCAP)")
     swp.add_argument("--quiet", action="store_true", help="no progress display")
+    _add_live(swp, "the sweep's progress and each finished run's metrics", rate=False)
     _add_log_level(swp)
     swp.set_defaults(handler=_cmd_sweep)
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..live.channels import SWEEP_PROGRESS_TOPIC, SWEEP_RUN_TOPIC
 from ..progress import ProgressLine
 from .figures import write_figures
 from .results import read_progress, write_runs_csv, write_summary_csv
@@ -87,7 +88,8 @@ def _prebuild_plants(runs: Sequence[SweepRun]) -> None:
 
 def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int | None = None,
               scheduler: str | None = None, keep_runs: bool = False, progress: bool = True,
-              stream: Any = None, max_runs: int | None = None, record: str | None = None) -> SweepResult:
+              stream: Any = None, max_runs: int | None = None, record: str | None = None,
+              live: Any = None) -> SweepResult:
     """Run a sweep into ``out_dir`` (resuming from its ``results.jsonl``) and write the results.
 
     Parameters
@@ -110,6 +112,9 @@ def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int
         far (a partial sweep; the next call finishes it).
     record : {"mcap"}, optional
         With ``keep_runs``, also write each run's ``run.mcap`` (``orchestration.recorders.mcap``).
+    live : LiveStream, optional
+        A sweep's live stream (``orchestration.live``): the progress and each finished run's
+        record are published on it as they come.
 
     Raises
     ------
@@ -157,6 +162,18 @@ def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int
                     log.flush()
                 if meter is not None:
                     meter.update(record["status"] != "ok")
+                if live is not None:
+                    live.publish(SWEEP_RUN_TOPIC, record)
+                    publish_progress()
+
+            def publish_progress() -> None:
+                done = len(records)
+                failed = sum(r["status"] != "ok" for r in records.values())
+                live.publish(SWEEP_PROGRESS_TOPIC, {"done": done, "failed": failed, "total": len(runs),
+                                                    "progress": done / len(runs) if runs else 1.0})
+
+            if live is not None:
+                publish_progress()
 
             start = time.perf_counter()
             if scheduler is None:

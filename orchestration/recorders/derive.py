@@ -104,6 +104,12 @@ class DeriveParameters:
     def raw_width(self) -> int:
         return RAW_WIDTH + (len(REALTIME_COLUMNS) if self.realtime else 0)
 
+    @classmethod
+    def for_scenario(cls, scenario, *, realtime: bool) -> "DeriveParameters":
+        """The parameters of a run of ``scenario`` (real time or not)."""
+        return cls(h=scenario.step, geometry=asdict(scenario.geometry), rho=scenario.data["metrics"]["rho"],
+                   l2=scenario.controller_kind == "hc", n_steps=scenario.n_steps, realtime=realtime)
+
     def to_json(self) -> str:
         return json.dumps(asdict(self))
 

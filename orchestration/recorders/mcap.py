@@ -35,7 +35,7 @@ from typing import Any
 from controller_service.ros2 import messages as m
 from controller_service.ros2.wire import serialize, typestore
 
-__all__ = ["TOPICS", "write_run_mcap", "read_timeseries"]
+__all__ = ["TOPICS", "StepMessages", "write_run_mcap", "read_timeseries"]
 
 #: topic → message type, in the order they are declared in the file.
 TOPICS = {
@@ -50,6 +50,46 @@ TOPICS = {
 }
 ERROR_LABELS = "e_x,e_y,e_theta,e_phi"
 DISTURBANCE_LABELS = "d1,d2,d3,d4"
+
+
+class StepMessages:
+    """The messages of one step (every topic but ``/wmr/metadata``) from a row of the run's columns.
+
+    One definition of what each topic carries, for the bag (:func:`write_run_mcap`) and the
+    live stream (``orchestration.live``).
+
+    Parameters
+    ----------
+    columns : sequence of str
+        The row's column names (those of ``timeseries.csv``).
+    step : float
+        The step h in s (the command's steering angle φ + v2·h).
+    """
+
+    def __init__(self, columns: Sequence[str], step: float) -> None:
+        it = {name: i for i, name in enumerate(columns)}.__getitem__
+        self.h = step
+        self._pose = it("x"), it("y"), it("theta"), it("phi")
+        self._measured = it("x_meas"), it("y_meas"), it("theta_meas"), it("phi_meas")
+        self._reference = it("x_d"), it("y_d"), it("theta_d")
+        self._v = it("v1"), it("v2")
+        self._errors = [it(n) for n in ("e_x", "e_y", "e_theta", "e_phi")]
+        self._disturbances = [it(n) for n in ("d1", "d2", "d3", "d4")]
+
+    def __call__(self, t_ns: int, row: Sequence[float]) -> tuple[tuple[str, Any], ...]:
+        """``(topic, message)`` of every per-step topic, in the order of :data:`TOPICS`, stamped ``t_ns``."""
+        (ix, iy, ith, iphi), (jx, jy, jth, jphi) = self._pose, self._measured
+        dx, dy, dth = self._reference
+        v1, v2 = float(row[self._v[0]]), float(row[self._v[1]])
+        return (
+            ("/wmr/odom/true", m.odometry(t_ns, row[ix], row[iy], row[ith], v=v1)),
+            ("/wmr/odom/measured", m.odometry(t_ns, row[jx], row[jy], row[jth])),
+            ("/wmr/joint_states", m.joint_state(t_ns, ["steering", "steering_measured"], [row[iphi], row[jphi]])),
+            ("/wmr/command", m.ackermann_command(t_ns, v1, v2, float(row[jphi]), self.h)),
+            ("/wmr/reference", m.pose_stamped(t_ns, row[dx], row[dy], row[dth])),
+            ("/wmr/tracking_error", m.float64_array([row[i] for i in self._errors], ERROR_LABELS)),
+            ("/wmr/disturbance", m.float64_array([row[i] for i in self._disturbances], DISTURBANCE_LABELS)),
+        )
 
 
 def read_timeseries(path: str | Path) -> tuple[tuple[str, ...], list[tuple[float, ...]]]:
@@ -93,9 +133,7 @@ def write_run_mcap(out_dir: str | Path, *, columns: Sequence[str] | None = None,
         metrics = json.loads(metrics_path.read_text(encoding="utf-8")) if metrics_path.exists() else None
         metadata = {"metrics": metrics, "scenario": scenario_text}
     target = Path(path) if path is not None else out_dir / "run.mcap"
-    col = {name: i for i, name in enumerate(columns)}
     period_ns = round(step * 1e9)
-    h = step
 
     # rosbags writes a rosbag2 directory <dir>/<dir>.mcap + metadata.yaml; the .mcap alone is
     # a complete file (schemas, channels, statistics), so it is moved out and the rest dropped.
@@ -107,26 +145,10 @@ def write_run_mcap(out_dir: str | Path, *, columns: Sequence[str] | None = None,
         conns = {topic: writer.add_connection(topic, ros_type, typestore=store) for topic, ros_type in TOPICS.items()}
         writer.write(conns["/wmr/metadata"], 0, serialize(m.string(json.dumps(metadata, sort_keys=True)),
                                                             "std_msgs/msg/String"))
-        it = col.__getitem__
-        ix, iy, ith, iphi = it("x"), it("y"), it("theta"), it("phi")
-        jx, jy, jth, jphi = it("x_meas"), it("y_meas"), it("theta_meas"), it("phi_meas")
-        dx, dy, dth = it("x_d"), it("y_d"), it("theta_d")
-        iv1, iv2 = it("v1"), it("v2")
-        errors = [it(n) for n in ("e_x", "e_y", "e_theta", "e_phi")]
-        disturbances = [it(n) for n in ("d1", "d2", "d3", "d4")]
+        messages = StepMessages(columns, step)
         for k, row in enumerate(rows):
             t = k * period_ns   # simulated time from the step index, never a float sum
-            v1, v2 = float(row[iv1]), float(row[iv2])
-            out = (
-                ("/wmr/odom/true", m.odometry(t, row[ix], row[iy], row[ith], v=v1)),
-                ("/wmr/odom/measured", m.odometry(t, row[jx], row[jy], row[jth])),
-                ("/wmr/joint_states", m.joint_state(t, ["steering", "steering_measured"], [row[iphi], row[jphi]])),
-                ("/wmr/command", m.ackermann_command(t, v1, v2, float(row[jphi]), h)),
-                ("/wmr/reference", m.pose_stamped(t, row[dx], row[dy], row[dth])),
-                ("/wmr/tracking_error", m.float64_array([row[i] for i in errors], ERROR_LABELS)),
-                ("/wmr/disturbance", m.float64_array([row[i] for i in disturbances], DISTURBANCE_LABELS)),
-            )
-            for topic, msg in out:
+            for topic, msg in messages(t, row):
                 writer.write(conns[topic], t, serialize(msg, TOPICS[topic]))
         writer.close()
         partial = target.with_name(target.name + ".part")

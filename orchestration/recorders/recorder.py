@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import asdict
 from pathlib import Path
 
 from ..metrics import TimingStats
@@ -53,9 +52,7 @@ class Recorder:
                  block_rows: int | None = None) -> None:
         import numpy as np
 
-        parameters = DeriveParameters(h=scenario.step, geometry=asdict(scenario.geometry),
-                                      rho=scenario.data["metrics"]["rho"], l2=scenario.controller_kind == "hc",
-                                      n_steps=scenario.n_steps, realtime=realtime)
+        parameters = DeriveParameters.for_scenario(scenario, realtime=realtime)
         self.deriver = BlockDeriver(parameters)
         self.timing = TimingStats()
         self.columns = parameters.columns
@@ -76,6 +73,8 @@ class Recorder:
         self._block_rows = block_rows = block_rows or (REALTIME_BLOCK_ROWS if realtime else LOCKSTEP_BLOCK_ROWS)
         self._block = bytearray(self._raw_size * block_rows)
         self._pending = 0
+        #: the live stream (``orchestration.live.LiveStream``) that samples the steps, or None
+        self.live = None
 
     @property
     def tracking(self):
@@ -96,9 +95,13 @@ class Recorder:
                realtime: tuple = ()) -> None:
         """Record step k (steps come in order from 0); ``rtt_ns``: the lockstep round trip (None in real time)."""
         i = self._pending
-        self._pack(self._block, i * self._raw_size, *q, *qm, *ref, v1, v2, *d, *diag,
+        offset = i * self._raw_size
+        self._pack(self._block, offset, *q, *qm, *ref, v1, v2, *d, *diag,
                    math.nan if rtt_ns is None else rtt_ns * 1e-3, *realtime)
         self._pending = i + 1
+        live = self.live
+        if live is not None and k >= live.next_k:
+            live.offer(k, self._block[offset:offset + self._raw_size], self.timing)
         if i + 1 == self._block_rows:
             self.flush()
 
@@ -125,6 +128,18 @@ class Recorder:
         if self.series is not None:
             self.series[k0:k0 + n] = rows
         self.csv.write_block(rows)
+
+    def offer_last(self) -> None:
+        """Hand the last recorded step to the live stream, if it was not sampled (after :meth:`close`).
+
+        Every block but the last is full, so step k's raw values stay at row ``k % block_rows``
+        of the reused block.
+        """
+        k = self.steps - 1
+        if self.live is None or k < 0 or k == self.live.last_k:
+            return
+        offset = (k % self._block_rows) * self._raw_size
+        self.live.offer(k, self._block[offset:offset + self._raw_size], self.timing)
 
     def close(self) -> None:
         try:
