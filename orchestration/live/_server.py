@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -34,8 +35,9 @@ from .stream import RECORD, SAMPLE
 QUEUE_STATES = 256
 #: The status channel is republished at most this often while a run goes (and at every change).
 STATUS_PERIOD_S = 0.2
-#: How long the server keeps running after the end record, for its last messages to leave.
-LINGER_S = 0.3
+#: How long the server keeps running after the end record, for its last messages to leave;
+#: how long it then waits for its clients to close.
+LINGER_S, STOP_TIMEOUT_S = 0.3, 2.0
 
 log = logging.getLogger("orchestration.live")
 
@@ -87,7 +89,7 @@ class LiveServer:
         self._queued_states = 0
         self._ready = threading.Condition()
         self.stats = {"states_received": 0, "states_published": 0, "dropped_oldest": 0, "clients": 0,
-                      "subscriptions": 0}
+                      "subscriptions": 0, "clients_cut_off": False}
         self._clients: set[int] = set()
         self.server = None
 
@@ -223,8 +225,13 @@ class LiveServer:
             self.server.publish_status(text, level, id="run")
 
     def stop(self) -> None:
+        """Stop serving; a client that does not close its end in ``STOP_TIMEOUT_S`` is cut off at exit."""
         time.sleep(LINGER_S)   # the last messages are in the clients' queues; let them leave
-        self.server.stop()
+        # foxglove's stop waits for every client to close, and a stalled one never does
+        stopper = threading.Thread(target=self.server.stop, name="live-stop", daemon=True)
+        stopper.start()
+        stopper.join(STOP_TIMEOUT_S)
+        self.stats["clients_cut_off"] = stopper.is_alive()
 
 
 def serialize(message: Any, ros_type: str) -> bytes:
@@ -261,4 +268,7 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    code = main(sys.argv[1:])
+    sys.stdout.flush()
+    os._exit(code)   # not sys.exit: the interpreter's exit would wait on a server thread a stalled client holds
+

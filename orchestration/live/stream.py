@@ -135,6 +135,11 @@ class LiveStream:
         os.set_blocking(self._fd, False)
 
     @property
+    def pid(self) -> int:
+        """The server process's pid."""
+        return self._proc.pid
+
+    @property
     def url(self) -> str:
         """``ws://HOST:PORT`` of the server (IPv6 hosts in brackets)."""
         host = f"[{self.host}]" if ":" in self.host else self.host
@@ -231,7 +236,8 @@ class LiveStream:
             ``url``, ``rate_hz``, ``states_offered`` (handed to the pipe or dropped there),
             ``dropped_pipe_full``, and from the server process ``states_received``,
             ``states_published`` (with at least one subscriber), ``dropped_oldest`` (its
-            queue), ``clients`` (distinct clients that subscribed), ``subscriptions``; and
+            queue), ``clients`` (distinct clients that subscribed), ``subscriptions``,
+            ``clients_cut_off`` (a client that did not close when the server stopped); and
             ``problem``: null, or what went wrong with the stream (the run went on).
         """
         if self._summary is not None:
@@ -254,7 +260,7 @@ class LiveStream:
         self._summary = {"url": self.url, "rate_hz": self.rate_hz, "states_offered": self.offered,
                          "dropped_pipe_full": self.dropped_full,
                          **{key: server.get(key) for key in ("states_received", "states_published", "dropped_oldest",
-                                                             "clients", "subscriptions")},
+                                                             "clients", "subscriptions", "clients_cut_off")},
                          "problem": self.problem}
         return self._summary
 
