@@ -30,6 +30,9 @@ TABLE = [
     ("step_loop_us", "step_parts_us", "ratio <= 2 (moonshot 1.3)", lambda v, r: r <= 2.0),
     ("cosim_zenoh_steps_per_s", "cosim_lockstep_bare_steps_per_s", "ratio >= 0.75 (moonshot 0.9)",
      lambda v, r: r >= 0.75),
+    # the same in-process lockstep run with --live and one subscribed client, interleaved rounds
+    ("live_lockstep_steps_per_s", "live_lockstep_bare_steps_per_s", "ratio >= 0.9", lambda v, r: r >= 0.9),
+    ("live_lockstep_stream_s", None, "(server start + stop, per run)", None),
     ("lockstep_steps_per_s", None, ">= 3500", lambda v, r: v >= 3_500),
     ("cosim_lockstep_steps_per_s", None, "(whole run)", None),
     ("lockstep_rtt_us", "pingpong_rtt_us", "ratio <= 1.3", lambda v, r: r <= 1.3),
@@ -46,6 +49,9 @@ TABLE = [
     ("rt_load_p99_lateness_us", "rt_load_cyclictest_p99_us", "(2 hogs, no priority)", None),
     ("rt_load_rt_miss_rate", None, "<= 0.005 (2 hogs, prio 80)", lambda v, r: v <= 0.005),
     ("rt_load_rt_p99_lateness_us", "rt_load_rt_cyclictest_p99_us", "<= 300 us (prio 80)", lambda v, r: v <= 300.0),
+    # bench_realtime: the idle 1 kHz run with --live and one subscribed client, against the same run without
+    ("rt_idle_live_miss_rate", "rt_idle_bare_miss_rate", "(--live, 1 client)", None),
+    ("rt_idle_live_p99_lateness_us", "rt_idle_bare_p99_lateness_us", "(--live, 1 client)", None),
     ("rt_idle_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     ("rt_load_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     ("rt_load_rt_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
@@ -61,7 +67,7 @@ TABLE = [
 
 #: figures whose ratio is measured directly (interleaved rounds) rather than value / baseline
 RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong", "step_loop_us": "step_loop_vs_parts",
-              "cosim_zenoh_steps_per_s": "cosim_vs_lockstep",
+              "cosim_zenoh_steps_per_s": "cosim_vs_lockstep", "live_lockstep_steps_per_s": "live_lockstep_vs_bare",
               "lowlatency_lockstep_rtt_us": "lowlatency_lockstep_vs_pingpong"}
 
 

@@ -92,6 +92,57 @@ def step_loop_vs_parts(rounds: int, duration: float, n_parts: int) -> dict:
             "step_loop_vs_parts": statistics.median(ratios), "step_loop_vs_parts_range": [min(ratios), max(ratios)]}
 
 
+@contextlib.contextmanager
+def live_client(url: str):
+    """A Foxglove client process subscribed to every channel of ``url`` for the block
+    (``benchmarks.live_client``): a viewer on the other core, as a user would have one."""
+    client = subprocess.Popen([sys.executable, "-m", "benchmarks.live_client", url], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        if client.stdout.readline().strip() != "subscribed":
+            raise RuntimeError(f"the live client of {url} did not subscribe")
+        yield client
+    finally:
+        client.wait(timeout=60)   # it ends when the server closes
+
+
+def live_lockstep_vs_bare(rounds: int, duration: float) -> dict:
+    """An in-process lockstep C2 run with ``--live`` and one subscribed client against the same run
+    without, interleaved in rounds (round 0 warms up).
+
+    Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`); ``ratio``
+    is the median of the per-round ratios live / bare. ``live_lockstep_stream_s`` is what the
+    stream adds around the loop per run (starting the server process, its last messages and
+    its stop), the median of whole-run wall-time differences.
+    """
+    from orchestration.links import InprocLink
+    from orchestration.live import LiveStream
+    from orchestration.run import run_scenario
+
+    scenario = load_scenario_c2({"simulation.duration": duration})
+    bare, live, ratios, extra = [], [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for index in range(rounds + 1):
+            t0 = time.perf_counter()
+            m = run_scenario(scenario, Path(tmp) / f"bare{index}", InprocLink()).metrics
+            bare_wall = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            stream = LiveStream("127.0.0.1", 0, scenario=scenario)
+            with live_client(stream.url):
+                t1 = time.perf_counter()
+                n = run_scenario(scenario, Path(tmp) / f"live{index}", InprocLink(), live=stream).metrics
+                live_wall = time.perf_counter() - t1 + (t1 - t0)   # the client's start is not the stream's cost
+            if index:
+                bare.append(m["steps"] / m["timing"]["wall_s"])
+                live.append(n["steps"] / n["timing"]["wall_s"])
+                ratios.append(live[-1] / bare[-1])
+                extra.append(live_wall - bare_wall)
+    return {"live_lockstep_steps_per_s": statistics.median(live),
+            "live_lockstep_bare_steps_per_s": statistics.median(bare),
+            "live_lockstep_vs_bare": statistics.median(ratios), "live_lockstep_vs_bare_range": [min(ratios), max(ratios)],
+            "live_lockstep_stream_s": statistics.median(extra), "live_lockstep_states_published": n["live"]["states_published"]}
+
+
 def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
     """A whole co-simulation over Zenoh against the protocol's own lockstep rate, interleaved.
 
@@ -257,6 +308,7 @@ def run(quick: bool = False) -> dict:
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
     results.update(step_loop_vs_parts(3 if quick else 7, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(3 if quick else 7, 1.0 if quick else 3.0))
+    results.update(live_lockstep_vs_bare(3 if quick else 7, 2.0 if quick else 20.0))
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
     results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)
     results["reproduce_messaging_floor_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0)

@@ -15,6 +15,9 @@ master's sleep-then-spin, at the same priority), then ``wmr-cosim run scenarios/
 FMU's ``plant.start.h_int`` 0.5 and 0.2 ms; the service ticks at the plant's rate). A rate is *sustained* when its run ends ``ok``
 with a miss rate within the target of its condition (1 %, or 0.5 % with priority).
 
+Then the live stream's cost in real time: the idle 1 kHz run with ``--live`` and one Foxglove
+client subscribed to every channel, against the same run without, in back-to-back pairs.
+
     python benchmarks/bench_realtime.py [--quick] [--json FILE]
 
 Needs root (or CAP_SYS_NICE) for the priority rows; without it those rows report the
@@ -29,6 +32,7 @@ import contextlib
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -116,8 +120,12 @@ def pacing_floor_at(priority: int, seconds: float, period: float = 1e-3) -> dict
     return floor
 
 
-def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
-    """``wmr-cosim run paper_c1 --mode realtime`` at ``rate_hz`` in a fresh process."""
+def realtime_run(rate_hz: int, seconds: float, priority: int, *, live: bool = False) -> dict:
+    """``wmr-cosim run paper_c1 --mode realtime`` at ``rate_hz`` in a fresh process; with ``live``,
+    also ``--live`` on a free loopback port and one Foxglove client process subscribed to every
+    channel (``benchmarks.live_client``, connecting as soon as the port is bound)."""
+    from orchestration.links import free_loopback_port
+
     step = 1.0 / rate_hz
     with tempfile.TemporaryDirectory() as tmp:
         command = [sys.executable, "-m", "wmr_cosim", "run", str(C1), "--out", tmp, "--mode", "realtime",
@@ -125,8 +133,22 @@ def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
                    "--rt-priority", str(priority)]
         if step < 1e-3:   # the built-in FMU's RK4 step is 1 ms; a communication step must be a multiple of it
             command += ["--set", f"plant.start.h_int={step!r}"]
-        proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds * 4 + 120,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+        client = None
+        if live:
+            url = f"127.0.0.1:{free_loopback_port()}"
+            command += ["--live", url]
+            client = subprocess.Popen([sys.executable, "-m", "benchmarks.live_client", f"ws://{url}"], cwd=ROOT,
+                                      stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        try:
+            proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds * 4 + 120,
+                                  env={**os.environ, "PYTHONPATH": str(ROOT)})
+        finally:
+            if client is not None:
+                try:
+                    client.wait(timeout=60)   # it ends when the server closes
+                except subprocess.TimeoutExpired:
+                    client.kill()
+                    client.wait()
         metrics_file = Path(tmp) / "metrics.json"
         if not metrics_file.exists():
             return {"status": f"failed to run: {proc.stderr.strip()[-300:]}", "rate_hz": rate_hz}
@@ -140,6 +162,7 @@ def realtime_run(rate_hz: int, seconds: float, priority: int) -> dict:
             "max_lateness_us": (timing["lateness_us"] or {}).get("max"),
             "p99_cmd_age_us": (timing["cmd_age_us"] or {}).get("p99"),
             "stale_commands": timing["stale_commands"],
+            "live": m.get("live"),
             "policy": f"{obtained.get('policy')} {obtained.get('priority')}",
             "service_policy": "{policy} {priority}".format(**(timing.get("service_realtime") or
                                                                {"policy": None, "priority": None}))}
@@ -173,6 +196,27 @@ def run(quick: bool = False) -> dict:
         sustained = [r["rate_hz"] for r in runs if r["status"] == "ok" and r.get("miss_rate", 1.0) <= target]
         results[f"rt_{name}_max_rate_hz"] = max(sustained) if sustained else 0
         results[f"rt_{name}_miss_rate_by_rate"] = {str(r["rate_hz"]): r.get("miss_rate") for r in runs}
+    results.update(live_against_bare(1 if quick else 2, run_s))
+    return results
+
+
+def live_against_bare(pairs: int, seconds: float) -> dict:
+    """The idle 1 kHz run with ``--live`` and one subscribed client against the same run without,
+    in back-to-back pairs; medians over the pairs (``rt_idle_live_*`` and ``rt_idle_bare_*``)."""
+    bare, live = [], []
+    for _ in range(pairs):
+        bare.append(realtime_run(1000, seconds, 0))
+        live.append(realtime_run(1000, seconds, 0, live=True))
+    results: dict = {"rt_idle_bare_runs": bare, "rt_idle_live_runs": live}
+    for name, runs in (("bare", bare), ("live", live)):
+        for key in ("miss_rate", "p99_lateness_us"):
+            values = [r[key] for r in runs if r.get(key) is not None]
+            results[f"rt_idle_{name}_{key}"] = statistics.median(values) if values else None
+    streams = [r.get("live") or {} for r in live]
+    results["rt_idle_live_clients"] = min((s.get("clients") or 0 for s in streams), default=0)
+    results["rt_idle_live_dropped"] = sum((s.get("dropped_pipe_full") or 0) + (s.get("dropped_oldest") or 0)
+                                          for s in streams)
+    results["rt_idle_live_status"] = [r["status"] for r in live]
     return results
 
 
