@@ -29,7 +29,9 @@ class Recorder:
     buffer and, with ``keep_series``, the run's in-memory series. A run that writes a CSV, keeps
     no series and is long (``WRITER_DERIVES_FROM_STEPS``) or real time hands its raw blocks to
     the CSV writer process, which derives them on the other core and returns the sums and
-    figure rows at :meth:`close`; otherwise they are derived here.
+    figure rows at :meth:`close`; otherwise they are derived here. With :attr:`live` set (a
+    ``orchestration.live.LiveStream``), every step whose index reaches its ``next_k`` is also
+    offered to the live stream as the raw values just packed.
 
     Parameters
     ----------
