@@ -32,6 +32,8 @@ TABLE = [
      lambda v, r: r >= 0.75),
     # the same in-process lockstep run with --live and one subscribed client, interleaved rounds
     ("live_lockstep_steps_per_s", "live_lockstep_bare_steps_per_s", "ratio >= 0.9", lambda v, r: r >= 0.9),
+    ("live_lockstep_noclient_steps_per_s", "live_lockstep_bare_steps_per_s", "ratio >= 0.95 (no client)",
+     lambda v, r: r >= 0.95),
     ("live_lockstep_stream_s", None, "(server start + stop, per run)", None),
     ("lockstep_steps_per_s", None, ">= 3500", lambda v, r: v >= 3_500),
     ("cosim_lockstep_steps_per_s", None, "(whole run)", None),
@@ -68,6 +70,7 @@ TABLE = [
 #: figures whose ratio is measured directly (interleaved rounds) rather than value / baseline
 RATIO_KEYS = {"lockstep_rtt_us": "lockstep_vs_pingpong", "step_loop_us": "step_loop_vs_parts",
               "cosim_zenoh_steps_per_s": "cosim_vs_lockstep", "live_lockstep_steps_per_s": "live_lockstep_vs_bare",
+              "live_lockstep_noclient_steps_per_s": "live_lockstep_noclient_vs_bare",
               "lowlatency_lockstep_rtt_us": "lowlatency_lockstep_vs_pingpong"}
 
 

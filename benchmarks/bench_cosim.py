@@ -107,40 +107,49 @@ def live_client(url: str):
 
 
 def live_lockstep_vs_bare(rounds: int, duration: float) -> dict:
-    """An in-process lockstep C2 run with ``--live`` and one subscribed client against the same run
-    without, interleaved in rounds (round 0 warms up).
+    """An in-process lockstep C2 run with ``--live``, with no client and with one subscribed client,
+    against the same run without, interleaved in rounds (round 0 warms up).
 
-    Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`); ``ratio``
-    is the median of the per-round ratios live / bare. ``live_lockstep_stream_s`` is what the
-    stream adds around the loop per run (starting the server process, its last messages and
-    its stop), the median of whole-run wall-time differences.
+    Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`); the ratios
+    are the medians of the per-round ratios to the run without. ``live_lockstep_stream_s`` is
+    what the stream adds around the loop per run (starting the server process, its last
+    messages and its stop), the median of whole-run wall-time differences.
     """
     from orchestration.links import InprocLink
     from orchestration.live import LiveStream
     from orchestration.run import run_scenario
 
     scenario = load_scenario_c2({"simulation.duration": duration})
-    bare, live, ratios, extra = [], [], [], []
+    speeds: dict[str, list[float]] = {"bare": [], "noclient": [], "client": []}
+    extra: list[float] = []
+
+    def timed(name: str, index: int, tmp: str, client: bool = False) -> tuple[float, dict]:
+        t0 = time.perf_counter()
+        stream = LiveStream("127.0.0.1", 0, scenario=scenario) if name != "bare" else None
+        with live_client(stream.url) if client else contextlib.nullcontext():
+            t1 = time.perf_counter()   # the client's start is not the stream's cost
+            m = run_scenario(scenario, Path(tmp) / f"{name}{index}", InprocLink(), live=stream).metrics
+        if index:
+            speeds[name].append(m["steps"] / m["timing"]["wall_s"])
+        return time.perf_counter() - t1 + (t1 - t0 if stream is not None else 0.0), m
+
     with tempfile.TemporaryDirectory() as tmp:
         for index in range(rounds + 1):
-            t0 = time.perf_counter()
-            m = run_scenario(scenario, Path(tmp) / f"bare{index}", InprocLink()).metrics
-            bare_wall = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            stream = LiveStream("127.0.0.1", 0, scenario=scenario)
-            with live_client(stream.url):
-                t1 = time.perf_counter()
-                n = run_scenario(scenario, Path(tmp) / f"live{index}", InprocLink(), live=stream).metrics
-                live_wall = time.perf_counter() - t1 + (t1 - t0)   # the client's start is not the stream's cost
+            bare_wall, _ = timed("bare", index, tmp)
+            timed("noclient", index, tmp)
+            live_wall, m = timed("client", index, tmp, client=True)
             if index:
-                bare.append(m["steps"] / m["timing"]["wall_s"])
-                live.append(n["steps"] / n["timing"]["wall_s"])
-                ratios.append(live[-1] / bare[-1])
                 extra.append(live_wall - bare_wall)
-    return {"live_lockstep_steps_per_s": statistics.median(live),
-            "live_lockstep_bare_steps_per_s": statistics.median(bare),
-            "live_lockstep_vs_bare": statistics.median(ratios), "live_lockstep_vs_bare_range": [min(ratios), max(ratios)],
-            "live_lockstep_stream_s": statistics.median(extra), "live_lockstep_states_published": n["live"]["states_published"]}
+    bare = speeds["bare"]
+    results = {"live_lockstep_bare_steps_per_s": statistics.median(bare),
+               "live_lockstep_stream_s": statistics.median(extra),
+               "live_lockstep_states_published": m["live"]["states_published"]}
+    for name, key in (("client", "live_lockstep"), ("noclient", "live_lockstep_noclient")):
+        ratios = [v / b for v, b in zip(speeds[name], bare)]
+        results[f"{key}_steps_per_s"] = statistics.median(speeds[name])
+        results[f"{key}_vs_bare"] = statistics.median(ratios)
+        results[f"{key}_vs_bare_range"] = [min(ratios), max(ratios)]
+    return results
 
 
 def cosim_vs_lockstep(rounds: int, duration: float) -> dict:

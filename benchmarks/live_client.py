@@ -114,6 +114,7 @@ class FoxgloveClient:
             subscription = len(self._subscriptions) + 1
             self._subscriptions[subscription] = channel
             subscriptions.append({"id": subscription, "channelId": channel["id"]})
+            self._decoder(subscription)   # built now, as a viewer does: not while the messages come
         self.send({"op": "subscribe", "subscriptions": subscriptions})
 
     def _decoder(self, subscription: int):

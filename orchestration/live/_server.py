@@ -20,6 +20,7 @@ import collections
 import json
 import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -81,6 +82,10 @@ class LiveServer:
             column = derive.columns.index
             self._timing_columns = tuple(column(name) if name in derive.columns else None
                                          for name in ("lateness_us", "cmd_age_us", "rtt_us"))
+            # rosbags builds a type's serializer on first use: build them now, not during the run
+            for topic, message in self.messages(0, [0.0] * len(derive.columns)):
+                serialize(message, RUN_TOPICS[topic])
+            serialize(_string(""), RUN_TOPICS[METADATA_TOPIC])
         self._latest: dict[str, tuple[bytes, int]] = {}   # topic → (payload, log time) of a JSON channel
         self._latest_state: tuple | None = None            # (t_ns, row) of the newest state
         self._status: dict = {"status": "starting", "message": "", "step": 0, "steps": 0, "t": 0.0, "progress": 0.0}
@@ -249,6 +254,9 @@ def _string(text: str) -> Any:
 
 def main(argv: list[str]) -> int:
     host, port, kind, parameters = argv[0], int(argv[1]), argv[2], json.loads(argv[3])
+    # Ctrl-C reaches the whole process group: the run ends "interrupted" and tells this process,
+    # which publishes that and stops on the end record (or on EOF if the run's process dies)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING, format="wmr-cosim live: %(message)s")
     try:
         server = LiveServer(kind, parameters)

@@ -235,7 +235,8 @@ class LiveStream:
         dict
             ``url``, ``rate_hz``, ``states_offered`` (handed to the pipe or dropped there),
             ``dropped_pipe_full``, and from the server process ``states_received``,
-            ``states_published`` (with at least one subscriber), ``dropped_oldest`` (its
+            ``states_published`` (sent to a subscriber of a state's topic or of the timing),
+            ``dropped_oldest`` (its
             queue), ``clients`` (distinct clients that subscribed), ``subscriptions``,
             ``clients_cut_off`` (a client that did not close when the server stopped); and
             ``problem``: null, or what went wrong with the stream (the run went on).
