@@ -105,8 +105,10 @@ def _check_against_csv(messages, csv: dict, h: float) -> dict[str, int]:
         elif m.topic == "/wmr/timing":
             assert msg["t"] == csv["time"][k]
             for name in ("rtt_us", "lateness_us", "cmd_age_us"):
-                if name in csv:
-                    assert msg[name] == (csv[name][k] if math.isfinite(csv[name][k]) else None), (name, k)
+                if name in csv and math.isfinite(csv[name][k]):
+                    assert msg[name] == csv[name][k], (name, k)
+                else:   # the mode has no such figure
+                    assert name not in msg, (name, k)
         checked[m.topic] = checked.get(m.topic, 0) + 1
     return checked
 
@@ -202,7 +204,7 @@ def test_a_real_time_run_streams_every_stride_th_step_with_the_csv_numbers_and_k
     steps = [m.log_time // 1_000_000 for m in messages if m.topic == "/wmr/tracking_error"]
     assert len(steps) >= 10 and all(k % 20 == 0 for k in steps[:-1])   # 50 Hz of a 1 kHz run; then the last step
     timing = [m.message for m in messages if m.topic == "/wmr/timing"]
-    assert all(t["rtt_us"] is None and t["lateness_us"] is not None for t in timing)
+    assert all("rtt_us" not in t and "lateness_us" in t for t in timing)
     assert [t["deadline_misses"] for t in timing] == sorted(t["deadline_misses"] for t in timing)
     # the same run without the stream: every column but the wall clock's is the same
     thread, _ = _run_in_thread(tmp_path / "bare", None, mode="realtime", duration=2.0)

@@ -30,6 +30,7 @@ import numpy as np
 
 from .channels import (JSON_SCHEMAS, JSON_TOPICS, METADATA_TOPIC, RUN_TOPICS, STATUS_TOPIC, SWEEP_TOPICS, TIMING_TOPIC,
                        json_document, ros2msg_schema, timing_document)
+from ..recorders.json_file import json_text
 from .stream import RECORD, SAMPLE
 
 #: States the queue holds at most; beyond it the oldest is dropped.
@@ -213,7 +214,7 @@ class LiveServer:
         if op == "json":
             self._publish_json(document["topic"], document["message"], time.time_ns())
         elif op == "metadata":
-            message = json.dumps(document, sort_keys=True, default=str)
+            message = json_text(document, sort_keys=True)
             self._latest[METADATA_TOPIC] = (serialize(_string(message), RUN_TOPICS[METADATA_TOPIC]), t_ns)
             self.channels[METADATA_TOPIC].log(self._latest[METADATA_TOPIC][0], log_time=t_ns)
         elif op == "status":

@@ -9,7 +9,7 @@ Foxglove layout serves a live run and its recording, plus two JSON channels of i
                    scenario, controller, mode, link, message
 ``/wmr/timing``    per state: deadline misses so far, lateness, command age, stale
                    commands so far (real time), round trip (lockstep), states dropped
-                   by the stream so far
+                   by the stream so far; a figure the mode has not is left out
 =================  ==================================================================
 
 A sweep's stream has ``/wmr/sweep/progress`` (runs done, failed, total) and
@@ -18,10 +18,10 @@ A sweep's stream has ``/wmr/sweep/progress`` (runs done, failed, total) and
 
 from __future__ import annotations
 
-import json
 import math
 from functools import lru_cache
 
+from ..recorders.json_file import json_text
 from ..recorders.mcap import TOPICS as MCAP_TOPICS
 
 __all__ = ["SUBPROTOCOL", "STATUS_TOPIC", "TIMING_TOPIC", "METADATA_TOPIC", "RUN_TOPICS", "SWEEP_TOPICS",
@@ -33,8 +33,6 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 
 STATUS_TOPIC, TIMING_TOPIC, METADATA_TOPIC = "/wmr/status", "/wmr/timing", "/wmr/metadata"
 SWEEP_PROGRESS_TOPIC, SWEEP_RUN_TOPIC = "/wmr/sweep/progress", "/wmr/sweep/run"
-
-_NUMBER_OR_NULL = {"type": ["number", "null"]}
 
 #: JSON topic → its JSON schema (advertised with the channel; ``title`` is the schema name).
 JSON_SCHEMAS: dict[str, dict] = {
@@ -48,9 +46,12 @@ JSON_SCHEMAS: dict[str, dict] = {
     TIMING_TOPIC: {
         "title": "wmr_cosim.Timing", "type": "object",
         "properties": {"t": {"type": "number"}, "deadline_misses": {"type": "integer"},
-                       "stale_commands": {"type": "integer"}, "lateness_us": _NUMBER_OR_NULL,
-                       "cmd_age_us": _NUMBER_OR_NULL, "rtt_us": _NUMBER_OR_NULL,
+                       "stale_commands": {"type": "integer"}, "lateness_us": {"type": "number"},
+                       "cmd_age_us": {"type": "number"}, "rtt_us": {"type": "number"},
                        "stream_dropped": {"type": "integer"}},
+        # one type per field: Foxglove's JSON-schema reader takes no ["number", "null"]; a figure
+        # the mode does not have is left out
+        "required": ["t", "deadline_misses", "stale_commands", "stream_dropped"],
     },
     SWEEP_PROGRESS_TOPIC: {
         "title": "wmr_cosim.SweepProgress", "type": "object",
@@ -80,18 +81,16 @@ def ros2msg_schema(ros_type: str) -> str:
     return text
 
 
-def _finite_or_none(value: float) -> float | None:
-    return value if math.isfinite(value) else None   # JSON has no NaN
-
-
 def json_document(document: dict) -> bytes:
-    """A JSON channel's payload (strict JSON: NaN and infinities as null)."""
-    return json.dumps(document, allow_nan=False, default=str, separators=(",", ":")).encode("utf-8")
+    """A JSON channel's payload (strict JSON, as metrics.json: NaN and infinities as null)."""
+    return json_text(document, separators=(",", ":")).encode("utf-8")
 
 
 def timing_document(t: float, deadline_misses: int, stale_commands: int, lateness_us: float, cmd_age_us: float,
                     rtt_us: float, dropped: int) -> dict:
-    """One ``/wmr/timing`` message (NaN, where a mode has no such figure, is null)."""
-    return {"t": t, "deadline_misses": deadline_misses, "stale_commands": stale_commands,
-            "lateness_us": _finite_or_none(lateness_us), "cmd_age_us": _finite_or_none(cmd_age_us),
-            "rtt_us": _finite_or_none(rtt_us), "stream_dropped": dropped}
+    """One ``/wmr/timing`` message; a figure that is NaN (the mode has none) is left out."""
+    document = {"t": t, "deadline_misses": deadline_misses, "stale_commands": stale_commands, "stream_dropped": dropped}
+    for name, value in (("lateness_us", lateness_us), ("cmd_age_us", cmd_age_us), ("rtt_us", rtt_us)):
+        if math.isfinite(value):
+            document[name] = value
+    return document

@@ -40,7 +40,7 @@ def _series(value: str, label: str, *, x: str | None = None) -> dict:
 
 def _plot(title: str, series: list[dict], **config) -> dict:
     return {"foxglovePanelTitle": title, "paths": series, "showXAxisLabels": True, "showYAxisLabels": True,
-            "showLegend": True, "legendDisplay": "floating", "showPlotValuesInLegend": True, "isSynced": True,
+            "showLegend": True, "legendDisplay": "floating", "showPlotValuesInLegend": False, "isSynced": True,
             "xAxisVal": "timestamp", "sidebarDimension": 240, **config}
 
 

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_json_atomic"]
+__all__ = ["write_json_atomic", "json_text"]
 
 
 def write_json_atomic(path: str | Path, document: Any) -> None:
@@ -16,11 +16,16 @@ def write_json_atomic(path: str | Path, document: Any) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(_finite(document), f, indent=2, allow_nan=False, default=_jsonable)
+        f.write(json_text(document, indent=2))
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def json_text(document: Any, **dumps: Any) -> str:
+    """Strict JSON of ``document``: NaN and infinities as null, NumPy scalars as numbers, paths as text."""
+    return json.dumps(_finite(document), allow_nan=False, default=_jsonable, **dumps)
 
 
 def _finite(value: Any) -> Any:
