@@ -6,13 +6,11 @@ channel id, and decodes each binary ``messageData`` frame (opcode 1: subscriptio
 time, payload) with the schema its channel advertised: CDR with a ROS 2 decoder built from
 the ``ros2msg`` schema text (``mcap-ros2-support``, a reader of its own), JSON with ``json``.
 
-    python -m benchmarks.live_client ws://127.0.0.1:8765 [--topics T ...] [--stall] [--picture PNG]
+    python -m benchmarks.live_client ws://127.0.0.1:8765 [--topics T ...] [--stall]
 
 connects (retrying until the server is up), subscribes, prints ``subscribed`` and then, when
 the server closes the connection, one JSON line of message counts per topic; with
-``--stall`` it subscribes and then reads nothing more (a viewer that hangs); with
-``--picture PNG`` it also draws what the shipped layout's panels show from the messages it
-decoded (:func:`draw_layout_panels`: a matplotlib rendering, not a screenshot of a viewer).
+``--stall`` it subscribes and then reads nothing more (a viewer that hangs).
 """
 
 from __future__ import annotations
@@ -162,68 +160,11 @@ class FoxgloveClient:
         self.ws.close()
 
 
-def draw_layout_panels(messages: list[Message], path: str, *, title: str = "") -> None:
-    """Draw the panels of ``docs/foxglove/wmr-cosim-layout.json`` from decoded stream messages, to a PNG.
-
-    The same series as the layout's panels (x–y path, errors, commands, timing, status), in
-    the same arrangement, over the messages' stamps; matplotlib's drawing, labelled as such.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    by_topic: dict[str, list[Message]] = {}
-    for message in messages:
-        by_topic.setdefault(message.topic, []).append(message)
-
-    def series(topic: str, value) -> tuple[list[float], list[float]]:
-        found = by_topic.get(topic, [])
-        return [m.log_time * 1e-9 for m in found], [value(m.message) for m in found]
-
-    figure = plt.figure(figsize=(14, 8.4), layout="constrained")
-    grid = figure.add_gridspec(4, 2, height_ratios=(1, 1, 1, 1))
-    path_axes = figure.add_subplot(grid[0:3, 0])
-    status_axes = figure.add_subplot(grid[3, 0])
-    right = [figure.add_subplot(grid[i, 1]) for i in range(4)]
-    _t, xs = series("/wmr/odom/true", lambda m: m.pose.pose.position.x)
-    _t, ys = series("/wmr/odom/true", lambda m: m.pose.pose.position.y)
-    _t, xr = series("/wmr/reference", lambda m: m.pose.position.x)
-    _t, yr = series("/wmr/reference", lambda m: m.pose.position.y)
-    path_axes.plot(xr, yr, "--", label="reference")
-    path_axes.plot(xs, ys, label="robot (true)")
-    path_axes.set(title="x–y path: robot and reference", xlabel="x (m)", ylabel="y (m)")
-    path_axes.legend(loc="upper right")
-    panels = (("position errors e_x, e_y (m)", "/wmr/tracking_error", (("e_x", lambda m: m.data[0]),
-                                                                        ("e_y", lambda m: m.data[1]))),
-              ("angle errors e_θ, e_φ (rad)", "/wmr/tracking_error", (("e_θ", lambda m: m.data[2]),
-                                                                       ("e_φ", lambda m: m.data[3]))),
-              ("commands v1 (m/s), v2 (rad/s)", "/wmr/command", (("v1", lambda m: m.drive.speed),
-                                                                  ("v2", lambda m: m.drive.steering_angle_velocity))),
-              ("deadline misses so far, lateness (µs)", "/wmr/timing",
-               (("deadline misses", lambda m: m["deadline_misses"]),
-                ("lateness", lambda m: m["lateness_us"] if m["lateness_us"] is not None else float("nan")))))
-    for axes, (panel_title, topic, lines) in zip(right, panels):
-        for label, value in lines:
-            axes.plot(*series(topic, value), label=label)
-        axes.set(title=panel_title, xlabel="t (s, simulated)")
-        axes.legend(loc="upper right")
-    status = by_topic.get("/wmr/status", [])
-    text = json.dumps(status[-1].message, indent=1) if status else "(no /wmr/status message)"
-    status_axes.axis("off")
-    status_axes.set_title("run status (/wmr/status, last message)")
-    status_axes.text(0.0, 1.0, text, family="monospace", fontsize=8, va="top", transform=status_axes.transAxes)
-    figure.suptitle(title or "the shipped layout's panels, drawn with matplotlib from the decoded stream")
-    figure.savefig(path, dpi=80)
-    plt.close(figure)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.live_client", description=__doc__.splitlines()[0])
     parser.add_argument("url")
     parser.add_argument("--topics", nargs="*", default=None)
     parser.add_argument("--stall", action="store_true", help="subscribe, then read nothing")
-    parser.add_argument("--picture", metavar="PNG", help="draw the layout's panels from what was received")
     args = parser.parse_args(argv)
     client = FoxgloveClient(args.url, receive_buffer=4096 if args.stall else None, max_queue=1 if args.stall else 64)
     client.subscribe(args.topics)
@@ -232,16 +173,9 @@ def main(argv=None) -> int:
         sys.stdin.read()   # until told to go (stdin closes)
         return 0
     counts: dict[str, int] = {}
-    kept: list[Message] = []
     while (message := client.receive(timeout=120)) is not None:
         counts[message.topic] = counts.get(message.topic, 0) + 1
-        if args.picture:
-            kept.append(message)
     print(json.dumps(counts), flush=True)
-    if args.picture:
-        draw_layout_panels(kept, args.picture, title=f"{client.server_info.get('name', '')}: the shipped layout's "
-                                                      "panels drawn with matplotlib from the stream's decoded messages "
-                                                      "(not a screenshot of a viewer)")
     return 0
 
 
