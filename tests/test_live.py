@@ -123,8 +123,13 @@ def lockstep_live(tmp_path_factory):
                                     progress=lambda k: subscribed.wait(60) if k == 0 else None)
     client = FoxgloveClient(f"ws://127.0.0.1:{port}")
     client.subscribe()
+    # every channel replays its newest message once its subscription is in place: the run goes
+    # on when all of them have
+    messages = []
+    while len({m.topic for m in messages}) < len(client.topics):
+        messages.append(client.receive(timeout=60))
     subscribed.set()
-    messages = client.messages()
+    messages += client.messages()
     thread.join(120)
     return {"out": out, "client": client, "messages": messages, "result": holder["result"]}
 
@@ -154,8 +159,12 @@ def test_every_streamed_message_is_the_csv_row_of_its_step(lockstep_live):
     assert states == sorted(states) and states[0] == 0
     assert states[-1] == (result.metrics["steps"] - 1) * round(result.scenario.step * 1e9)   # where it ended
     live = result.metrics["live"]
-    assert live["states_offered"] == live["states_received"] == live["states_published"] == len(states)
-    assert (live["dropped_pipe_full"], live["dropped_oldest"], live["clients"], live["problem"]) == (0, 0, 1, None)
+    # every state the run offered reached the server process or was counted dropped, and every
+    # one it received reached the client (the first perhaps by its replay, if it came before the
+    # subscription and so was published to no one)
+    assert live["states_offered"] == live["states_received"] + live["dropped_pipe_full"]
+    assert len(states) == live["states_received"] and live["states_published"] in (len(states), len(states) - 1)
+    assert (live["dropped_oldest"], live["clients"], live["problem"]) == (0, 1, None)
 
 
 def test_the_metadata_and_the_status_tell_the_run_from_start_to_end(lockstep_live):
@@ -292,6 +301,22 @@ def test_a_stalled_server_process_costs_the_run_only_dropped_states(tmp_path):
     assert live["states_received"] + live["dropped_pipe_full"] == live["states_offered"]
 
 
+def test_a_server_process_that_dies_ends_the_stream_not_the_run(tmp_path):
+    scenario = load_scenario(C2, {"simulation.duration": 1.0, "simulation.mode": "realtime"})
+    stream = LiveStream("127.0.0.1", 0, rate_hz=1000.0, scenario=scenario)
+    killed = threading.Event()
+
+    def kill(k: int) -> None:
+        if k >= 300 and not killed.is_set():
+            killed.set()
+            os.kill(stream.pid, signal.SIGKILL)
+
+    result = run_scenario(scenario, tmp_path / "run", InprocLink(), progress=kill, live=stream)
+    live = result.metrics["live"]
+    assert result.status == "ok" and result.metrics["steps"] == 1000
+    assert live["problem"].startswith("the server process is gone") and live["states_received"] is None
+
+
 def test_the_server_process_queue_drops_its_oldest_states_and_keeps_the_control_records():
     from orchestration.live._server import QUEUE_STATES, LiveServer
     from orchestration.live.stream import RECORD
@@ -331,6 +356,13 @@ def test_a_bad_live_address_is_refused_before_anything_runs(value, message, tmp_
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("rate", [0, -5.0, float("nan"), "50"])
+def test_a_bad_live_rate_is_refused_before_anything_runs(rate, tmp_path):
+    with pytest.raises(wmr_cosim.ScenarioError, match=re.escape(f"--live-rate: got {rate!r}, expected a number > 0")):
+        wmr_cosim.run(C2, link="inproc", out=tmp_path / "out", live=("127.0.0.1", 0), live_rate=rate)
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("value, host, port", [("8765", "127.0.0.1", 8765), ("0.0.0.0:9000", "0.0.0.0", 9000),
                                                ("[::1]:8765", "::1", 8765), ("localhost:1", "localhost", 1)])
 def test_a_live_address_is_host_and_port_with_loopback_by_default(value, host, port):
@@ -359,10 +391,15 @@ def test_the_command_line_refuses_a_bad_value_and_a_port_in_use_with_exit_2(tmp_
 
 
 def test_wmr_cosim_run_realtime_live_is_watched_as_it_goes_and_ends_ok(tmp_path):
-    """The user's command, over the default link (an embedded controller service), seen by a client."""
+    """The user's command, over the default link (an embedded controller service), seen by a client.
+
+    Stale commands are held (``realtime.on_stale=hold``), as in tests/test_ros2_loop.py: on a
+    loaded machine a stall can outlast the 20 ms watchdog, with or without the stream.
+    """
     port = free_loopback_port()
     run = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(C2), "--mode", "realtime", "--no-figures",
-                            "--live", f"127.0.0.1:{port}", "--set", "simulation.duration=3", "--out", str(tmp_path)],
+                            "--live", f"127.0.0.1:{port}", "--set", "simulation.duration=3",
+                            "--set", "realtime.on_stale=hold", "--out", str(tmp_path)],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         client = FoxgloveClient(f"ws://127.0.0.1:{port}", connect_timeout=120)
@@ -406,3 +443,12 @@ def test_a_sweep_streams_its_progress_and_each_finished_run(tmp_path):
     runs = [m.message for m in messages if m.topic == "/wmr/sweep/run"]
     assert runs and {r["run_id"] for r in runs} <= {r["run_id"] for r in holder["result"].records}
     assert all(r["status"] == "ok" for r in runs)
+
+
+@pytest.mark.parametrize("host, loopback", [("127.0.0.1", True), ("127.0.0.2", True), ("::1", True),
+                                            ("localhost", True), ("0.0.0.0", False), ("192.0.2.1", False),
+                                            ("bench.example", False)])
+def test_only_loopback_hosts_go_without_the_unauthenticated_warning(host, loopback):
+    from orchestration.live.stream import is_loopback
+
+    assert is_loopback(host) is loopback

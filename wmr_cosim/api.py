@@ -6,6 +6,7 @@ thin command line over these. See ``docs/api.md``.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -119,8 +120,8 @@ def _start_live(address: tuple[str, int], rate: float, kind: str, name: str, log
     if log is not None:
         log(f"live: {stream.url} (Foxglove WebSocket, {SUBPROTOCOL}; layout docs/foxglove/wmr-cosim-layout.json)")
         if not is_loopback(address[0]):
-            log(f"live: {address[0]} is not loopback: the stream is unauthenticated, anyone who reaches "
-                f"{stream.url} sees the run")
+            log(f"live: {address[0]} is not loopback: the stream is unauthenticated, anyone who can reach port "
+                f"{stream.port} there sees the run")
     return stream
 
 
@@ -224,6 +225,9 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
                                 "'realtime' with --link ros2")
         mode = "realtime"
     address = live_address(live) if live is not None else None
+    if isinstance(live_rate, bool) or not isinstance(live_rate, (int, float)) or not math.isfinite(live_rate) \
+            or live_rate <= 0:
+        raise ScenarioError.from_message("--live-rate", f"got {live_rate!r}, expected a number > 0")
     scenario = as_scenario(scenario, overrides, mode=mode, seed=seed)
     options = _controller_options(link, connect, service_id, zenoh_config, zenoh_mode, low_latency, control_timeout,
                                   _embedded_service_arguments(scenario), ros2_namespace, ros2_domain)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import select
 import struct
@@ -97,8 +98,8 @@ class LiveStream:
                  name: str = "wmr-cosim", scenario: "Scenario | None" = None) -> None:
         if kind not in ("run", "sweep"):
             raise ValueError(f"kind: got {kind!r}, expected 'run' or 'sweep'")
-        if not rate_hz > 0:
-            raise LiveError(f"--live-rate: got {rate_hz!r}, expected a number > 0")
+        if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz: got {rate_hz!r}, expected a number > 0")
         self.host, self.rate_hz, self.kind = host, float(rate_hz), kind
         parameters: dict[str, Any] = {"name": name}
         self._sample_size = self._stride = 0
