@@ -217,6 +217,8 @@ def live_against_bare(pairs: int, seconds: float) -> dict:
     results["rt_idle_live_dropped"] = sum((s.get("dropped_pipe_full") or 0) + (s.get("dropped_oldest") or 0)
                                           for s in streams)
     results["rt_idle_live_status"] = [r["status"] for r in live]
+    cpu = [s["cpu_s"] for s in streams if s.get("cpu_s") is not None]
+    results["rt_idle_live_server_cpu_s"] = statistics.median(cpu) if cpu else None   # of a run of `seconds`
     return results
 
 

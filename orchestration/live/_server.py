@@ -266,12 +266,14 @@ def main(argv: list[str]) -> int:
         print(json.dumps({"error": str(exc).removeprefix("FoxgloveError: ")}), flush=True)
         return 1
     print(json.dumps({"ready": bound}), flush=True)
+    serving = time.process_time()
     reader = threading.Thread(target=server.read, args=(sys.stdin.buffer,), name="live-reader", daemon=True)
     reader.start()
     try:
         server.publish_all()
     finally:
         server.stop()
+    server.stats["cpu_s"] = time.process_time() - serving
     print(json.dumps(server.stats), flush=True)
     return 0
 

@@ -239,7 +239,8 @@ class LiveStream:
             ``states_published`` (sent to a subscriber of a state's topic or of the timing),
             ``dropped_oldest`` (its
             queue), ``clients`` (distinct clients that subscribed), ``subscriptions``,
-            ``clients_cut_off`` (a client that did not close when the server stopped); and
+            ``clients_cut_off`` (a client that did not close when the server stopped),
+            ``cpu_s`` (the server process's CPU time while it served, s); and
             ``problem``: null, or what went wrong with the stream (the run went on).
         """
         if self._summary is not None:
@@ -262,7 +263,7 @@ class LiveStream:
         self._summary = {"url": self.url, "rate_hz": self.rate_hz, "states_offered": self.offered,
                          "dropped_pipe_full": self.dropped_full,
                          **{key: server.get(key) for key in ("states_received", "states_published", "dropped_oldest",
-                                                             "clients", "subscriptions", "clients_cut_off")},
+                                                             "clients", "subscriptions", "clients_cut_off", "cpu_s")},
                          "problem": self.problem}
         return self._summary
 
