@@ -433,6 +433,7 @@ def test_a_sweep_streams_its_progress_and_each_finished_run(tmp_path):
         sweep, tmp_path / "out", workers=1, live=("127.0.0.1", port))), daemon=True)
     thread.start()
     client = FoxgloveClient(f"ws://127.0.0.1:{port}")
+    assert client.server_info["name"] == "wmr-cosim sweep sweep"   # the sweep file's stem
     assert set(client.topics) == {"/wmr/sweep/progress", "/wmr/sweep/run"}
     client.subscribe()
     messages = client.messages()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -365,7 +366,8 @@ def sweep(spec: SweepSpec | str | os.PathLike, out: str | os.PathLike, *, worker
         raise SweepError.from_message("--record", f"got {record} without --keep-runs, expected --keep-runs "
                                                   "(the bag is a run's file)")
     address = live_address(live) if live is not None else None
-    stream = _start_live(address, 1.0, "sweep", str(spec), log) if address is not None else None
+    name = spec.name if isinstance(spec, SweepSpec) else Path(spec).stem   # the server's name, as a run's
+    stream = _start_live(address, 1.0, "sweep", name, log) if address is not None else None
     try:
         return run_sweep(spec, out, workers=workers, scheduler=scheduler, keep_runs=keep_runs, progress=progress,
                          max_runs=max_runs, record=record, live=stream)
