@@ -92,6 +92,66 @@ def step_loop_vs_parts(rounds: int, duration: float, n_parts: int) -> dict:
             "step_loop_vs_parts": statistics.median(ratios), "step_loop_vs_parts_range": [min(ratios), max(ratios)]}
 
 
+@contextlib.contextmanager
+def live_client(url: str):
+    """A Foxglove client process subscribed to every channel of ``url`` for the block
+    (``benchmarks.live_client``): a viewer on the other core, as a user would have one."""
+    client = subprocess.Popen([sys.executable, "-m", "benchmarks.live_client", url], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        if client.stdout.readline().strip() != "subscribed":
+            raise RuntimeError(f"the live client of {url} did not subscribe")
+        yield client
+    finally:
+        client.wait(timeout=60)   # it ends when the server closes
+
+
+def live_lockstep_vs_bare(rounds: int, duration: float) -> dict:
+    """An in-process lockstep C2 run with ``--live``, with no client and with one subscribed client,
+    against the same run without, interleaved in rounds (round 0 warms up).
+
+    Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`); the ratios
+    are the medians of the per-round ratios to the run without. ``live_lockstep_stream_s`` is
+    what the stream adds around the loop per run (starting the server process, its last
+    messages and its stop), the median of whole-run wall-time differences.
+    """
+    from orchestration.links import InprocLink
+    from orchestration.live import LiveStream
+    from orchestration.run import run_scenario
+
+    scenario = load_scenario_c2({"simulation.duration": duration})
+    speeds: dict[str, list[float]] = {"bare": [], "noclient": [], "client": []}
+    extra: list[float] = []
+
+    def timed(name: str, index: int, tmp: str, client: bool = False) -> tuple[float, dict]:
+        t0 = time.perf_counter()
+        stream = LiveStream("127.0.0.1", 0, scenario=scenario) if name != "bare" else None
+        with live_client(stream.url) if client else contextlib.nullcontext():
+            t1 = time.perf_counter()   # the client's start is not the stream's cost
+            m = run_scenario(scenario, Path(tmp) / f"{name}{index}", InprocLink(), live=stream).metrics
+        if index:
+            speeds[name].append(m["steps"] / m["timing"]["wall_s"])
+        return time.perf_counter() - t1 + (t1 - t0 if stream is not None else 0.0), m
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for index in range(rounds + 1):
+            bare_wall, _ = timed("bare", index, tmp)
+            timed("noclient", index, tmp)
+            live_wall, m = timed("client", index, tmp, client=True)
+            if index:
+                extra.append(live_wall - bare_wall)
+    bare = speeds["bare"]
+    results = {"live_lockstep_bare_steps_per_s": statistics.median(bare),
+               "live_lockstep_stream_s": statistics.median(extra),
+               "live_lockstep_states_published": m["live"]["states_published"]}
+    for name, key in (("client", "live_lockstep"), ("noclient", "live_lockstep_noclient")):
+        ratios = [v / b for v, b in zip(speeds[name], bare)]
+        results[f"{key}_steps_per_s"] = statistics.median(speeds[name])
+        results[f"{key}_vs_bare"] = statistics.median(ratios)
+        results[f"{key}_vs_bare_range"] = [min(ratios), max(ratios)]
+    return results
+
+
 def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
     """A whole co-simulation over Zenoh against the protocol's own lockstep rate, interleaved.
 
@@ -257,6 +317,7 @@ def run(quick: bool = False) -> dict:
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
     results.update(step_loop_vs_parts(3 if quick else 7, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(3 if quick else 7, 1.0 if quick else 3.0))
+    results.update(live_lockstep_vs_bare(3 if quick else 7, 2.0 if quick else 20.0))
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
     results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)
     results["reproduce_messaging_floor_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0)
