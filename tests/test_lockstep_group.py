@@ -15,7 +15,7 @@ import time
 import pytest
 import zenoh
 
-from controller_service.laws import LAWS
+from controller_service.laws import LAWS, make_law
 from controller_service.protocol import (FRAME_HEADER_SIZE, FRAME_MAGIC, FRAME_MAX_ENTRIES, PROTOCOL_VERSION,
                                          SEALED_COMMAND_SIZE, SEALED_MEASUREMENT_SIZE, ProtocolError,
                                          SessionCipher, decode_frame, encode_frame, encode_measurement)
@@ -210,6 +210,27 @@ def test_a_member_whose_session_ended_times_out_alone(inproc):
         assert closed_loop(healthy, 2, k0=4)   # a link alone in the group, stepped on its own
         healthy.close()
         ended.close()
+
+
+def test_an_answer_that_came_is_taken_even_when_its_turn_comes_after_the_step_timeout(inproc):
+    """The thread that waits is the one that ends the group's other runs (their files, their
+    close): a member whose turn comes late finds its answer, not a timeout."""
+    service, _, client = inproc
+    with ZenohLockstepGroup(client, service.service_id, step_timeout=0.2, frame_size=1) as group:   # a frame each: the late answer waits in the ring
+        first, late = _members(group, ["hc", "fc"])
+        for link in (first, late):
+            link.send(0, START, reference(0.0))
+        first.receive()
+        time.sleep(0.5)   # past the late member's step timeout, its answer long in
+        v1, v2, _ = late.receive()
+        law = make_law("fc", geometry=GEOMETRY, h=H)
+        assert (v1, v2) == law.step(0, START, reference(0.0))   # its own answer, bit for bit
+        # a step whose answer never comes (its session closed on the service) still times out
+        assert service.handle_control(json.dumps({"op": "close", "session": late.sid}).encode())["ok"]
+        late.send(1, START, reference(H))
+        time.sleep(0.3)
+        with pytest.raises(ControllerTimeout, match=r"no command for seq 2 \(k=1\) within 0\.2 s"):
+            late.receive()
 
 
 def test_an_entry_of_a_session_outside_the_group_is_dropped(inproc):

@@ -510,7 +510,7 @@ class ZenohLockstepGroup:
         self._mailbox: dict[int, bytes] = {}   # slot -> its sealed command, from a frame, not yet taken
         self._wake_pending = False
         self._closed = False
-        self._pub = self._sub = self._recv = self._token = None
+        self._pub = self._sub = self._recv = self._try_recv = self._token = None
 
     def open(self) -> "ZenohLockstepGroup":
         """Open the group on the service; returns self."""
@@ -524,7 +524,7 @@ class ZenohLockstepGroup:
         self.sid, self.slot, self.keys = reply["session"], reply["slot"], SessionKeys(**reply["keys"])
         self._token = session.liveliness().declare_token(self.keys.client)
         self._sub = session.declare_subscriber(self.keys.cmd, z.handlers.RingChannel(256))
-        self._recv = self._sub.recv
+        self._recv, self._try_recv = self._sub.recv, self._sub.try_recv
         self._pub = session.declare_publisher(self.keys.meas, express=True, priority=z.Priority.REAL_TIME,
                                               congestion_control=z.CongestionControl.BLOCK)
         return self
@@ -560,29 +560,39 @@ class ZenohLockstepGroup:
 
         From a frame that came already; else, after putting the staged records, from the next
         frame, which waits. None at once if the link has something to raise (an error document,
-        a lost service, a close, its step timeout passed): a wake-up meant for one link may be
-        taken by another one's wait, so each looks before it waits.
+        a lost service, a close), and past its step timeout unless its answer is among the frames
+        that came: a wake-up meant for one link may be taken by another one's wait, so each
+        looks before it waits.
         """
         record = self._mailbox.pop(link.slot, None)
         if record is not None:
             return record
-        since = link._waiting_since
-        if (link._errors or link._lost or link._closed or self._closed
-                or (since and time.perf_counter_ns() - since >= link.step_timeout * 1e9)):
+        if link._errors or link._lost or link._closed or self._closed:
             return None
+        since = link._waiting_since
+        if since and time.perf_counter_ns() - since >= link.step_timeout * 1e9:
+            # Past the step timeout, the answer may still be here: the thread that waits is the
+            # thread that ended the group's other runs meanwhile (their files, their close).
+            # Take the frames that came; give up only if its answer is not among them.
+            while (sample := self._try_recv()) is not None:
+                self._take(sample.payload.to_bytes())
+            return self._mailbox.pop(link.slot, None)
         self.flush()
-        payload = self._recv().payload.to_bytes()
+        self._take(self._recv().payload.to_bytes())
+        return self._mailbox.pop(link.slot, None)
+
+    def _take(self, payload: bytes) -> None:
+        """File a frame's commands in the mailbox (a wake-up, an empty payload, clears the pending one)."""
         if not payload:   # a wake-up (wake())
             self._wake_pending = False
-            return None
+            return
         try:
             entries = decode_frame(payload, SEALED_COMMAND_SIZE)
         except ProtocolError:
-            return None   # not the service's: it answers a frame with a frame
+            return   # not the service's: it answers a frame with a frame
         mailbox = self._mailbox
         for slot, record in entries:
             mailbox[slot] = record
-        return mailbox.pop(link.slot, None)
 
     def wake(self) -> None:
         """Wake the link waiting in :meth:`next_record` (at most one wake-up pending)."""
@@ -618,7 +628,7 @@ class ZenohLockstepGroup:
                     entity.undeclare()
                 except self._z.ZError:
                     pass   # the Zenoh session was closed first
-        self._pub = self._sub = self._recv = self._token = None
+        self._pub = self._sub = self._recv = self._try_recv = self._token = None
 
     def __enter__(self) -> "ZenohLockstepGroup":
         return self.open() if self.sid is None else self
