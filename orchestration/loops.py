@@ -77,7 +77,16 @@ def lockstep_steps(n_steps: int, h: float, plant, reference, noise, d_step, reco
 
 def lockstep_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, recorder: Recorder,
                   progress: Callable[[int], None] | None = None, *, coupling: str = "feedthrough") -> None:
-    """Lockstep: one measurement, one command, one plant step — as fast as the link answers."""
+    """Lockstep: one measurement, one command, one plant step — as fast as the link answers.
+
+    A run the step kernel can take (``orchestration.kernel.eligible``: a built-in law in process,
+    a plant FMU) steps in C, with the same numbers.
+    """
+    from .kernel import eligible, kernel_loop
+
+    if eligible(plant, link, noise, d_step, reference, recorder):
+        kernel_loop(n_steps, h, plant, link, reference, noise, d_step, recorder, progress, coupling=coupling)
+        return
     steps = lockstep_steps(n_steps, h, plant, reference, noise, d_step, recorder, progress, coupling=coupling)
     perf, link_step, answer = time.perf_counter_ns, link.step, steps.send
     try:

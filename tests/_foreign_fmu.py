@@ -22,11 +22,15 @@ KINEMATIC_CAR_VARIABLES = {
 
 
 def build_kinematic_car(out_dir: pathlib.Path, *, description: str | None = None,
-                        name: str = "KinematicCar.fmu") -> pathlib.Path:
-    """Compile and zip the FMU into ``out_dir``; ``description`` replaces modelDescription.xml."""
+                        name: str = "KinematicCar.fmu", fault: tuple[int, float] | None = None) -> pathlib.Path:
+    """Compile and zip the FMU into ``out_dir``; ``description`` replaces modelDescription.xml.
+
+    ``fault = (kind, t)``: from communication point t on, kind 1 refuses doStep, kind 2 steps px to NaN.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
-    library = out_dir / "KinematicCar.so"
-    subprocess.run(["gcc", "-std=c99", "-O2", "-fPIC", "-shared", "-Wall", f"-I{fmi_include_directory()}",
+    library = out_dir / f"{pathlib.Path(name).stem}.so"
+    defines = [] if fault is None else [f"-DFAULT_KIND={fault[0]}", f"-DFAULT_AT={fault[1]!r}"]
+    subprocess.run(["gcc", "-std=c99", "-O2", "-fPIC", "-shared", "-Wall", *defines, f"-I{fmi_include_directory()}",
                     str(SOURCE / "kinematic_car.c"), "-o", str(library), "-lm"], check=True, capture_output=True)
     fmu = out_dir / name
     with zipfile.ZipFile(fmu, "w") as archive:

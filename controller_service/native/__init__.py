@@ -27,7 +27,7 @@ from pathlib import Path
 __all__ = [
     "NativeBuildError", "SOURCES", "CFLAGS", "library", "source_hash", "build", "Geometry", "Reference",
     "HcGains", "HcState", "FcGains", "FcState", "FtcGains", "FtcState", "DIAGNOSTICS", "OK", "ZERO_SPEED",
-    "OUTSIDE", "KINDS",
+    "OUTSIDE", "KINDS", "cached_library", "library_path",
 ]
 
 HERE = Path(__file__).resolve().parent
@@ -89,12 +89,17 @@ class FtcState(ctypes.Structure):
     _fields_ = _doubles("alpha1", "alpha2", "alpha3")
 
 
-def source_hash() -> str:
-    """A hash of the sources, the headers and the flags: a new one for any change to what is compiled."""
+def source_hash(sources: tuple[Path, ...] | None = None, flags: tuple[str, ...] | None = None) -> str:
+    """A hash of the sources, the headers and the flags: a new one for any change to what is compiled.
+
+    Default: this library's own (:data:`SOURCES`, :data:`HEADERS`, :data:`CFLAGS`).
+    """
+    sources = tuple(HERE / name for name in (*HEADERS, *SOURCES)) if sources is None else sources
+    flags = CFLAGS if flags is None else flags
     digest = hashlib.sha256()
-    for name in (*HEADERS, *SOURCES):
-        digest.update(name.encode() + b"\0" + (HERE / name).read_bytes() + b"\0")
-    digest.update(" ".join(CFLAGS).encode())
+    for path in sources:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    digest.update(" ".join(flags).encode())
     return digest.hexdigest()[:16]
 
 
@@ -106,18 +111,25 @@ def _compiler() -> str:
                            "(controller_service/native); install gcc (apt-get install gcc) or set CC")
 
 
-def build(target_dir: Path) -> Path:
-    """Compile the library into ``target_dir/libwmr_control.so`` (atomically); returns its path."""
+def build(target_dir: Path, *, name: str = LIBRARY_NAME, sources: tuple[Path, ...] | None = None,
+          flags: tuple[str, ...] = CFLAGS, include_dirs: tuple[Path, ...] = ()) -> Path:
+    """Compile a shared library into ``target_dir/name`` (atomically); returns its path.
+
+    Default: this library from its :data:`SOURCES`; another one (the orchestrator's step kernel)
+    names its own sources, flags and include folders.
+    """
+    sources = tuple(HERE / s for s in SOURCES) if sources is None else sources
     target_dir.mkdir(parents=True, exist_ok=True)
-    target = target_dir / LIBRARY_NAME
+    target = target_dir / name
     with tempfile.TemporaryDirectory(dir=target_dir, prefix=".build-") as scratch:
-        partial = Path(scratch) / LIBRARY_NAME
-        command = [_compiler(), *CFLAGS, "-o", str(partial), *(str(HERE / s) for s in SOURCES), "-lm"]
+        partial = Path(scratch) / name
+        command = [_compiler(), *flags, *(f"-I{folder}" for folder in include_dirs), "-o", str(partial),
+                   *map(str, sources), "-lm"]
         # the compiler's own temporary files go to the scratch folder: a deployed service's
         # /tmp may be read-only
         completed = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "TMPDIR": scratch})
         if completed.returncode != 0:
-            raise NativeBuildError(f"building {LIBRARY_NAME} failed: {' '.join(command)}\n{completed.stderr}")
+            raise NativeBuildError(f"building {name} failed: {' '.join(command)}\n{completed.stderr}")
         os.replace(partial, target)
     return target
 
@@ -127,16 +139,22 @@ def _cache_root() -> Path:
     return (Path(override) if override else Path.home() / ".cache" / "wmr-cosim") / "native"
 
 
+def cached_library(name: str, sources: tuple[Path, ...], *, headers: tuple[Path, ...] = (),
+                   flags: tuple[str, ...] = CFLAGS, include_dirs: tuple[Path, ...] = ()) -> Path:
+    """A library built for exactly these sources and flags, from the cache (built there on first use)."""
+    key = source_hash((*headers, *sources), flags)
+    cached = _cache_root() / key / name
+    if not cached.is_file():
+        build(cached.parent, name=name, sources=sources, flags=flags, include_dirs=include_dirs)
+    return cached
+
+
 def library_path() -> Path:
     """The library for these sources: the installed build, else the cache's (built there if missing)."""
-    key = source_hash()
-    installed = HERE / "_build" / key / LIBRARY_NAME
+    installed = HERE / "_build" / source_hash() / LIBRARY_NAME
     if installed.is_file():
         return installed
-    cached = _cache_root() / key / LIBRARY_NAME
-    if not cached.is_file():
-        build(cached.parent)
-    return cached
+    return cached_library(LIBRARY_NAME, tuple(HERE / s for s in SOURCES), headers=tuple(HERE / h for h in HEADERS))
 
 
 def _declare(lib: ctypes.CDLL) -> None:

@@ -107,6 +107,30 @@ class Recorder:
         if i + 1 == self._block_rows:
             self.flush()
 
+    def free_rows(self):
+        """The pending block's unwritten raw rows, a (rows, raw width) float64 array over its own memory.
+
+        For a writer in C (``orchestration.kernel``): it fills the first rows, then :meth:`filled`.
+        """
+        import numpy as np
+
+        return np.frombuffer(self._block, dtype=float).reshape(self._block_rows, self._width)[self._pending:]
+
+    def filled(self, n: int, k0: int) -> None:
+        """Take ``n`` rows written into :meth:`free_rows` (steps k0 …): offer the live stream its samples, hand a full block on."""
+        first = self._pending
+        self._pending = first + n
+        live = self.live
+        if live is not None:
+            size = self._raw_size
+            k = max(k0, live.next_k)
+            while k < k0 + n:
+                offset = (first + k - k0) * size
+                live.offer(k, self._block[offset:offset + size], self.timing)
+                k = max(k + 1, live.next_k)
+        if self._pending == self._block_rows:
+            self.flush()
+
     def flush(self) -> None:
         """Hand the pending block on: derive it here, or send it to the writer that derives it."""
         import numpy as np

@@ -7,6 +7,9 @@
  *
  *   px' = cos(yaw) speed,  py' = sin(yaw) speed,  yaw' = tan(steer) / wheelbase speed,
  *   steer' = steering_rate,  steer clamped to [-steer_max, steer_max] after each step.
+ *
+ * For the tests of a run's end, a build may plant a fault from communication point FAULT_AT (s)
+ * on: FAULT_KIND 1 refuses fmi2DoStep, 2 steps px to NaN (a diverged state the FMU does not see).
  */
 #include <math.h>
 #include <stdio.h>
@@ -194,7 +197,13 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noPri
     if (car->mode != STEPPING) return fail(car, "fmi2DoStep", "expected mode StepMode");
     if (fabs(t - car->time) > 1e-9 * fmax(1.0, fabs(t))) return fail(car, "fmi2DoStep", "wrong communication point");
     if (!(h > 0.0)) return fail(car, "fmi2DoStep", "communicationStepSize must be > 0");
+#ifdef FAULT_AT
+    if (t >= FAULT_AT && FAULT_KIND == 1) return fail(car, "fmi2DoStep", "the planted fault at FAULT_AT");
+#endif
     for (j = 0; j < car->substeps; j++) rk4(car, h / car->substeps);
+#ifdef FAULT_AT
+    if (t >= FAULT_AT && FAULT_KIND == 2) car->q[0] = NAN;
+#endif
     car->time = t + h;
     return fmi2OK;
 }
