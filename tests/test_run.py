@@ -173,19 +173,19 @@ def test_reproduce_on_shortened_runs_writes_table_claims_and_figures(tmp_path):
 
 
 def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says_why(tmp_path):
-    # a step timeout no round trip meets: every run ends controller_timeout at its first step,
-    # with sums of nothing (C2/C1 ratios 0/0, seen when a profiler paused the processes)
+    # the embedded service killed before the first step: every run ends controller_lost at its
+    # first step, with sums of nothing (C2/C1 ratios 0/0)
     out = tmp_path / "rep"
     proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "reproduce", "--out", str(out),
-                           "--step-timeout", "1e-6", "--set", "simulation.duration=0.05", "--quiet"],
+                           "--set", "faults.controller_crash_time=0", "--set", "simulation.duration=0.05", "--quiet"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0, proc.stdout
     assert "Traceback" not in proc.stderr, proc.stderr
     table = (out / "table1.md").read_text()
     for run in ("HC C1", "HC C2", "FTC C1", "FTC C2", "FC C1", "FC C2"):
-        assert f"| {run} | controller_timeout |" in table
+        assert f"| {run} | controller_lost |" in table
     claims = (out / "claims.md").read_text()
-    assert "**6 of 6 runs did not end ok:** hc_c1 (controller_timeout, 0 steps)" in claims
+    assert "**6 of 6 runs did not end ok:** hc_c1 (controller_lost, 0 steps)" in claims
     assert claims.index("did not end ok") < claims.index("| claim | verdict |")
     assert "| C2: HC stays close to C1 (C2/C1 IAE of e_y, e_theta, e_phi ≤ 2×) | does not hold | " \
            "geometric mean n/a× (n/a×, n/a×, n/a×) |" in claims
@@ -261,3 +261,34 @@ def test_jacobi_coupling_gives_the_controller_the_last_measurement_and_the_plant
         tuple(feed[f"{c}_meas"][0] for c in ("x", "y", "theta", "phi"))
     # the first law step is the same in both couplings: feedthrough applies it at once, jacobi one step later
     assert (jac["v1"][1], jac["v2"][1]) == (feed["v1"][0], feed["v2"][0])
+
+
+def test_ctrl_c_on_a_real_time_run_keeps_what_it_derived(tmp_path):
+    """Ctrl-C reaches the whole process group, the CSV writer too (which derives a real-time
+    run's rows): the writer lives on to write them and hand the sums back."""
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "rt"
+    proc = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIOS / "paper_c1.toml"), "--out",
+                             str(out), "--mode", "realtime", "--link", "inproc", "--rt-priority", "0", "--no-figures",
+                             "--set", "simulation.duration=30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:   # until the run is under way
+            if (out / "timeseries.csv").exists() and len((out / "timeseries.csv").read_text().splitlines()) > 500:
+                break
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)   # as a terminal's Ctrl-C: every process of the group
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted", stderr
+    steps = metrics["steps"]
+    assert 0 < steps < 30000
+    assert len(read_timeseries(out / "timeseries.csv")["time"]) == steps
+    assert all(value > 0 for value in metrics["iae_paper"].values()), metrics["iae_paper"]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 
 #: Sent by the run before closing the pipe; 8 bytes, so never a whole row.
@@ -80,6 +81,9 @@ def _mark_killed(metrics_path: str, rows: int) -> None:
 
 
 def main(argv: list[str]) -> int:
+    # Ctrl-C reaches the whole process group: the run ends "interrupted" and closes the input
+    # with END_MARKER, and this process must live to write the rest and hand the sums back
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     deriver = None
     if "--derive" in argv:
         at = argv.index("--derive")
