@@ -44,14 +44,17 @@ TABLE = [
     ("realtime_p99_lateness_us", "pacing_floor_p99_us", "<= 300 us", lambda v, r: v <= 300.0),
     # bench_realtime: paper_c1 paced at 1 kHz, idle / two CPU hogs / two hogs with --rt-priority 80,
     # against cyclictest at the same priority and period and the bare pacing loop (same run)
-    ("rt_idle_miss_rate", None, "<= 0.01", lambda v, r: v <= 0.01),
-    ("rt_idle_p99_lateness_us", "rt_idle_cyclictest_p99_us", "(vs cyclictest)", None),
+    # five fresh runs a condition: the worst of them against the target, every run ok
+    # (a run that did not end ok counts as a miss rate of 1)
+    ("rt_idle_miss_rate", None, "worst <= 0.01, all ok (as shipped)", lambda v, r: v <= 0.01),
+    ("rt_idle_miss_rate_median", None, "(median of the runs)", None),
+    ("rt_idle_p99_lateness_us", "rt_idle_cyclictest_p99_us", "(worst, vs cyclictest)", None),
     ("rt_idle_p99_over_floor_us", None, "<= 100 us over pacing floor", lambda v, r: v <= 100.0),
-    ("rt_load_miss_rate", None, "(2 hogs, no priority)", None),
+    ("rt_load_miss_rate", None, "(2 hogs, no priority; worst)", None),
     ("rt_load_p99_lateness_us", "rt_load_cyclictest_p99_us", "(2 hogs, no priority)", None),
-    ("rt_load_rt_miss_rate", None, "<= 0.005 (2 hogs, prio 80)", lambda v, r: v <= 0.005),
-    ("rt_load_rt_p99_lateness_us", "rt_load_rt_cyclictest_p99_us", "<= 300 us (prio 80)", lambda v, r: v <= 300.0),
-    # bench_realtime: the idle 1 kHz run with --live and one subscribed client, against the same run without
+    ("rt_load_rt_miss_rate", None, "worst <= 0.005, all ok (2 hogs, prio 80)", lambda v, r: v <= 0.005),
+    ("rt_load_rt_p99_over_cyclictest_us", None, "worst p99 <= cyclictest p99 + 300 us", lambda v, r: v <= 300.0),
+    ("rt_memory_locked_mb", None, "<= 256 MB a process", lambda v, r: v <= 256.0),
     ("rt_idle_live_miss_rate", "rt_idle_bare_miss_rate", "(--live, 1 client)", None),
     ("rt_idle_live_p99_lateness_us", "rt_idle_bare_p99_lateness_us", "(--live, 1 client)", None),
     ("rt_idle_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),

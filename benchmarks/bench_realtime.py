@@ -3,26 +3,30 @@ machine's own wake-up latency floor measured the standard way, in the same run.
 
 Three conditions, each with its floor measured right before its runs:
 
-* ``idle``: as shipped, normal priority;
-* ``load``: two CPU-bound hog processes (one per core of a 2-core machine), normal priority;
-* ``load_rt``: the same hogs, ``--rt-priority 80`` (SCHED_FIFO for the loop and its message
-  threads on both sides, locked memory).
+* ``idle``: as shipped (no priority option: SCHED_FIFO 50 and locked memory where the process
+  may, docs/realtime.md);
+* ``load``: two CPU-bound hog processes (one per core of a 2-core machine), ``--rt-priority 0``;
+* ``load_rt``: the same hogs, ``--rt-priority 80``.
 
-For each: ``cyclictest`` (Debian ``rt-tests``) at the same priority and period (the kernel's
-wake-up latency, no Python), the pacing floor (a bare Python absolute-deadline loop with the
-master's sleep-then-spin, at the same priority), then ``wmr-cosim run scenarios/paper_c1.toml
---mode realtime`` in a fresh process at 1 kHz, and at 2 and 5 kHz (``simulation.step`` and the
-FMU's ``plant.start.h_int`` 0.5 and 0.2 ms; the service ticks at the plant's rate). A rate is *sustained* when its run ends ``ok``
-with a miss rate within the target of its condition (1 %, or 0.5 % with priority).
+For each: ``cyclictest`` (Debian ``rt-tests``) at the condition's priority and period (the
+kernel's wake-up latency, no Python), the pacing floor (a bare Python absolute-deadline loop
+with the master's sleep-then-spin, at the same priority), then **five** ``wmr-cosim run
+scenarios/paper_c1.toml --mode realtime`` of 20 s at 1 kHz, each in a fresh process: a
+distribution, not a best run. The rows give the worst and the median of the five, and how many
+ended ``ok``; the targets are on the worst (idle: every run ok, worst miss rate ≤ 1 %; two hogs
+with priority: every run ok, worst ≤ 0.5 % and worst p99 ≤ cyclictest's p99 + 300 µs). Then
+one run each at 2 and 5 kHz (``simulation.step`` and the FMU's ``plant.start.h_int`` 0.5 and
+0.2 ms); a rate is *sustained* when its run ends ``ok`` within the condition's miss-rate target.
+``rt_memory_locked_mb``: the most memory either process of any run pinned (≤ 256 MB).
 
 Then the live stream's cost in real time: the idle 1 kHz run with ``--live`` and one Foxglove
 client subscribed to every channel, against the same run without, in back-to-back pairs.
 
     python benchmarks/bench_realtime.py [--quick] [--json FILE]
 
-Needs root (or CAP_SYS_NICE) for the priority rows; without it those rows report the
-normal-priority figures and ``policy`` says so. Without ``cyclictest`` the floor is reported
-as missing (``apt-get install rt-tests``).
+Needs root (or CAP_SYS_NICE) for the priority; without it the runs are at normal priority and
+``policy`` says so. Without ``cyclictest`` (``apt-get install rt-tests``) the benchmark says so
+on stderr and the rows that compare with it are not met.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import shutil
 import statistics
@@ -45,9 +50,11 @@ C1 = ROOT / "scenarios" / "paper_c1.toml"
 
 #: the priority of the ``load_rt`` condition (as in the targets)
 RT_PRIORITY = 80
-#: (name, hog processes, priority, miss-rate target)
-CONDITIONS = (("idle", 0, 0, 0.01), ("load", 2, 0, 0.01), ("load_rt", 2, RT_PRIORITY, 0.005))
+#: (name, hog processes, --rt-priority (None: as shipped), miss-rate target)
+CONDITIONS = (("idle", 0, None, 0.01), ("load", 2, 0, 0.01), ("load_rt", 2, RT_PRIORITY, 0.005))
 RATES_HZ = (1000, 2000, 5000)
+#: fresh-process runs of each condition at 1 kHz
+RUNS_PER_CONDITION = 5
 
 __all__ = ["cpu_hogs", "cyclictest", "pacing_floor_at", "realtime_run", "run", "CONDITIONS", "RATES_HZ"]
 
@@ -120,7 +127,7 @@ def pacing_floor_at(priority: int, seconds: float, period: float = 1e-3) -> dict
     return floor
 
 
-def realtime_run(rate_hz: int, seconds: float, priority: int, *, live: bool = False) -> dict:
+def realtime_run(rate_hz: int, seconds: float, priority: int | None, *, live: bool = False) -> dict:
     """``wmr-cosim run paper_c1 --mode realtime`` at ``rate_hz`` in a fresh process; with ``live``,
     also ``--live`` on a free loopback port and one Foxglove client process subscribed to every
     channel (``benchmarks.live_client``, connecting as soon as the port is bound)."""
@@ -129,8 +136,9 @@ def realtime_run(rate_hz: int, seconds: float, priority: int, *, live: bool = Fa
     step = 1.0 / rate_hz
     with tempfile.TemporaryDirectory() as tmp:
         command = [sys.executable, "-m", "wmr_cosim", "run", str(C1), "--out", tmp, "--mode", "realtime",
-                   "--no-figures", "--set", f"simulation.duration={seconds:g}", "--set", f"simulation.step={step!r}",
-                   "--rt-priority", str(priority)]
+                   "--no-figures", "--set", f"simulation.duration={seconds:g}", "--set", f"simulation.step={step!r}"]
+        if priority is not None:   # None: as shipped
+            command += ["--rt-priority", str(priority)]
         if step < 1e-3:   # the built-in FMU's RK4 step is 1 ms; a communication step must be a multiple of it
             command += ["--set", f"plant.start.h_int={step!r}"]
         client = None
@@ -157,6 +165,8 @@ def realtime_run(rate_hz: int, seconds: float, priority: int, *, live: bool = Fa
     steps = max(1, m["steps"])
     obtained = timing.get("realtime") or {}
     return {"rate_hz": rate_hz, "status": m["status"], "message": m["message"], "steps": m["steps"],
+            # what its processes said on stderr (a run that did not end ok: the writer's traceback, say)
+            "stderr": proc.stderr.strip()[-2000:] if m["status"] != "ok" else None,
             "miss_rate": timing["deadline_misses"] / steps,
             "p99_lateness_us": (timing["lateness_us"] or {}).get("p99"),
             "max_lateness_us": (timing["lateness_us"] or {}).get("max"),
@@ -164,8 +174,16 @@ def realtime_run(rate_hz: int, seconds: float, priority: int, *, live: bool = Fa
             "stale_commands": timing["stale_commands"],
             "live": m.get("live"),
             "policy": f"{obtained.get('policy')} {obtained.get('priority')}",
+            "memory_locked_mb": max((block.get("memory_locked_kb") or 0) / 1024
+                                    for block in (obtained, timing.get("service_realtime") or {})),
             "service_policy": "{policy} {priority}".format(**(timing.get("service_realtime") or
                                                                {"policy": None, "priority": None}))}
+
+
+def _as_shipped_priority() -> int:
+    from controller_service.realtime import DEFAULT_PRIORITY
+
+    return DEFAULT_PRIORITY
 
 
 def run(quick: bool = False) -> dict:
@@ -173,31 +191,69 @@ def run(quick: bool = False) -> dict:
     floor_s = 2.0 if quick else 10.0
     run_s = 2.0 if quick else 20.0
     rate_s = 1.0 if quick else 10.0
-    results: dict = {"rt_quick": quick, "rt_load_hogs": 2, "rt_cpus": os.cpu_count(),
-                     "cyclictest_available": shutil.which("cyclictest") is not None}
+    repeats = 2 if quick else RUNS_PER_CONDITION
+    have_cyclictest = shutil.which("cyclictest") is not None
+    if not have_cyclictest:
+        print("bench_realtime: cyclictest is NOT INSTALLED (apt-get install rt-tests): the machine's wake-up "
+              "floor is not measured and the rows against it are not met", file=sys.stderr)
+    results: dict = {"rt_quick": quick, "rt_load_hogs": 2, "rt_cpus": os.cpu_count(), "rt_runs": repeats,
+                     "cyclictest_available": have_cyclictest}
+    locked = []
     for name, hogs, priority, target in CONDITIONS:
+        floor_priority = _as_shipped_priority() if priority is None else priority
         with cpu_hogs(hogs):
-            ct = cyclictest(priority, 1000, floor_s)
-            floor = pacing_floor_at(priority, floor_s)
-            runs = [realtime_run(1000, run_s, priority)]
-            runs += [realtime_run(rate, rate_s, priority) for rate in RATES_HZ[1:]]
-        main = runs[0]
-        results[f"rt_{name}_cyclictest"] = ct
-        results[f"rt_{name}_cyclictest_p99_us"] = (ct or {}).get("p99_us")
-        results[f"rt_{name}_floor_p99_us"] = floor["p99_us"]
-        results[f"rt_{name}_floor"] = floor
-        results[f"rt_{name}_status"] = main["status"]
-        results[f"rt_{name}_miss_rate"] = main["miss_rate"] if "miss_rate" in main else None
-        results[f"rt_{name}_p99_lateness_us"] = main.get("p99_lateness_us")
-        if main.get("p99_lateness_us") is not None:
-            results[f"rt_{name}_p99_over_floor_us"] = main["p99_lateness_us"] - floor["p99_us"]
-        results[f"rt_{name}_policy"] = main.get("policy")
-        results[f"rt_{name}_runs"] = runs
-        sustained = [r["rate_hz"] for r in runs if r["status"] == "ok" and r.get("miss_rate", 1.0) <= target]
+            ct = cyclictest(floor_priority, 1000, floor_s)
+            floor = pacing_floor_at(floor_priority, floor_s)
+            runs = [realtime_run(1000, run_s, priority) for _ in range(repeats)]
+            rates = [realtime_run(rate, rate_s, priority) for rate in RATES_HZ[1:]]
+        results.update(_condition_rows(name, runs, ct, floor, target))
+        locked += [r["memory_locked_mb"] for r in runs + rates if r.get("memory_locked_mb") is not None]
+        results[f"rt_{name}_runs"] = runs + rates
+        by_rate = [_worst(runs), *rates]
+        sustained = [r["rate_hz"] for r in by_rate if r["status"] == "ok" and (r.get("miss_rate") or 0) <= target]
         results[f"rt_{name}_max_rate_hz"] = max(sustained) if sustained else 0
-        results[f"rt_{name}_miss_rate_by_rate"] = {str(r["rate_hz"]): r.get("miss_rate") for r in runs}
+        results[f"rt_{name}_miss_rate_by_rate"] = {str(r["rate_hz"]): r.get("miss_rate") for r in by_rate}
+    results["rt_memory_locked_mb"] = max(locked) if locked else None
     results.update(live_against_bare(1 if quick else 2, run_s))
     return results
+
+
+def _worst(runs: list[dict]) -> dict:
+    """The run with the highest miss rate (one that did not end ok counts as the worst)."""
+    return max(runs, key=lambda r: (r["status"] != "ok", r.get("miss_rate") if r.get("miss_rate") is not None
+                                    else math.inf))
+
+
+def _condition_rows(name: str, runs: list[dict], ct: dict | None, floor: dict, target: float) -> dict:
+    """The rows of one condition: worst and median over its runs, how many ended ok, against the floors."""
+    def values(key: str) -> list[float]:
+        return [r[key] for r in runs if r.get(key) is not None]
+
+    miss, p99 = values("miss_rate"), values("p99_lateness_us")
+    ok = sum(r["status"] == "ok" for r in runs)
+    ct_p99 = (ct or {}).get("p99_us")
+    rows = {
+        f"rt_{name}_cyclictest": ct,
+        f"rt_{name}_cyclictest_p99_us": ct_p99,
+        f"rt_{name}_floor": floor,
+        f"rt_{name}_floor_p99_us": floor["p99_us"],
+        f"rt_{name}_ok_runs": ok,
+        f"rt_{name}_all_ok": ok == len(runs),
+        f"rt_{name}_statuses": [r["status"] if r["status"] == "ok" else f"{r['status']}: {r.get('message')}"
+                                for r in runs],
+        # a run that ended early has no fair miss rate: it counts as missing every step
+        f"rt_{name}_miss_rate": max(miss + [1.0] * (len(runs) - ok)) if runs else None,
+        f"rt_{name}_miss_rate_median": statistics.median(miss) if miss else None,
+        f"rt_{name}_p99_lateness_us": max(p99) if p99 else None,
+        f"rt_{name}_p99_lateness_median_us": statistics.median(p99) if p99 else None,
+        f"rt_{name}_policy": runs[0].get("policy") if runs else None,
+        f"rt_{name}_met": ok == len(runs) and bool(miss) and max(miss) <= target,
+    }
+    if p99:
+        rows[f"rt_{name}_p99_over_floor_us"] = max(p99) - floor["p99_us"]
+        # without cyclictest there is no floor to be within: not met, and said on stderr
+        rows[f"rt_{name}_p99_over_cyclictest_us"] = max(p99) - ct_p99 if ct_p99 is not None else math.inf
+    return rows
 
 
 def live_against_bare(pairs: int, seconds: float) -> dict:
@@ -205,8 +261,8 @@ def live_against_bare(pairs: int, seconds: float) -> dict:
     in back-to-back pairs; medians over the pairs (``rt_idle_live_*`` and ``rt_idle_bare_*``)."""
     bare, live = [], []
     for _ in range(pairs):
-        bare.append(realtime_run(1000, seconds, 0))
-        live.append(realtime_run(1000, seconds, 0, live=True))
+        bare.append(realtime_run(1000, seconds, None))
+        live.append(realtime_run(1000, seconds, None, live=True))
     results: dict = {"rt_idle_bare_runs": bare, "rt_idle_live_runs": live}
     for name, runs in (("bare", bare), ("live", live)):
         for key in ("miss_rate", "p99_lateness_us"):
@@ -224,7 +280,7 @@ def live_against_bare(pairs: int, seconds: float) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short runs (about 40 s)")
+    parser.add_argument("--quick", action="store_true", help="short runs, two of each condition (about 2 min)")
     parser.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
     args = parser.parse_args(argv)
     results = run(quick=args.quick)

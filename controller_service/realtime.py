@@ -10,8 +10,12 @@ What a real-time loop asks of the operating system, after ros2_control's control
   (after the Zenoh session is open), and threads created later inherit it from their creator
   (Linux copies the policy on ``clone``). A Python thread left at normal priority would be a
   priority inversion anyway: it can hold the GIL the loop waits for.
-* **Locked memory**: ``mlockall(MCL_CURRENT | MCL_FUTURE)``, so no page of the loop is ever
-  paged out or faulted in from disk during the run.
+* **Locked memory**: ``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``, so no page of the
+  loop is ever paged out or read back from disk during the run. ``MCL_ONFAULT`` pins the pages
+  the process has touched (everything the start-up and the first steps used) and each new one
+  as it is first touched, not every page of the address space: without it the kernel commits
+  and pins what libraries only reserve (OpenBLAS's 64 MB buffer and its thread's 8 MB stack
+  under numpy, every thread's whole stack), several times what the run uses.
 * **The garbage collector out of the loop**: ``gc.collect()`` and ``gc.freeze()`` before,
   ``gc.disable()`` during, ``gc.enable()``, ``gc.unfreeze()`` and ``gc.collect()`` after
   (:class:`GcHold`, shared by every loop of a process). Not a privilege: real-time loops get
@@ -37,8 +41,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 __all__ = ["DEFAULT_PRIORITY", "MAX_PRIORITY", "RealtimeError", "RealtimeSettings", "RealtimePrivileges",
-           "GcHold", "GC_HOLD", "observe", "parse_cpu_list", "format_cpu_list", "add_realtime_arguments",
-           "settings_from_args", "service_arguments"]
+           "GcHold", "GC_HOLD", "observe", "realtime_request_line", "parse_cpu_list", "format_cpu_list",
+           "add_realtime_arguments", "settings_from_args", "service_arguments"]
 
 log = logging.getLogger("controller_service.realtime")
 
@@ -47,7 +51,7 @@ DEFAULT_PRIORITY = 50
 #: The highest SCHED_FIFO priority Linux allows.
 MAX_PRIORITY = 99
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 _POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR",
                  getattr(os, "SCHED_BATCH", 3): "SCHED_BATCH", getattr(os, "SCHED_IDLE", 5): "SCHED_IDLE"}
 
@@ -96,7 +100,8 @@ class RealtimeSettings:
     ----------
     priority : int, default 0
         SCHED_FIFO priority 1–99 for the loop and its message threads; 0 leaves the normal
-        scheduler (nothing privileged is attempted).
+        scheduler (nothing privileged is attempted). A scenario's ``realtime.priority``
+        defaults to :data:`DEFAULT_PRIORITY` instead.
     cpus : tuple of int, default ()
         CPUs every thread of the process may run on; empty leaves the affinity alone.
     lock_memory : bool, default True
@@ -122,6 +127,16 @@ class RealtimeSettings:
 
     def as_dict(self) -> dict:
         return {"priority": self.priority, "cpus": list(self.cpus) or None, "lock_memory": self.lock_memory}
+
+    def describe(self) -> str:
+        """What is asked for, in a line: ``SCHED_FIFO priority 50 …, locked memory`` or the normal scheduler."""
+        parts = [f"SCHED_FIFO priority {self.priority} for the loop and its message threads"] if self.enabled \
+            else ["the normal scheduler"]
+        if self.enabled and self.lock_memory:
+            parts.append("locked memory")
+        if self.cpus:
+            parts.append(f"CPUs {format_cpu_list(self.cpus)}")
+        return ", ".join(parts)
 
 
 class GcHold:
@@ -189,15 +204,21 @@ def _scheduling(tid: int) -> tuple[str, int] | None:
         return None
 
 
-def _locked_kb() -> int:
+def _status_kb(path: str, key: str) -> int | None:
     try:
-        with open("/proc/self/status", encoding="ascii") as status:
+        with open(path, encoding="ascii") as status:
             for line in status:
-                if line.startswith("VmLck:"):
+                if line.startswith(key):
                     return int(line.split()[1])
     except OSError:
         pass
-    return 0
+    return None
+
+
+def _locked_kb() -> int:
+    """The pages pinned in memory (``Locked`` of smaps_rollup), else the locked address space."""
+    pinned = _status_kb("/proc/self/smaps_rollup", "Locked:")
+    return pinned if pinned is not None else (_status_kb("/proc/self/status", "VmLck:") or 0)
 
 
 def observe(loop_thread: int | None = None) -> dict:
@@ -212,8 +233,9 @@ def observe(loop_thread: int | None = None) -> dict:
     -------
     dict
         ``policy``, ``priority`` and ``cpus`` of the loop thread; ``threads``: how many of the
-        process's threads run under each ``"POLICY PRIORITY"``; ``memory_locked_kb``
-        (``VmLck``); ``gc_enabled``.
+        process's threads run under each ``"POLICY PRIORITY"``; ``memory_locked_kb``: the
+        pages pinned in memory (what locking costs the machine); ``locked_address_space_kb``
+        (``VmLck``: every mapping marked locked, reserved or not); ``gc_enabled``.
     """
     tid = threading.get_native_id() if loop_thread is None else loop_thread
     policy, priority = _scheduling(tid) or ("unknown", 0)
@@ -228,7 +250,8 @@ def observe(loop_thread: int | None = None) -> dict:
     except OSError:
         cpus = []
     return {"policy": policy, "priority": priority, "cpus": cpus, "threads": counts,
-            "memory_locked_kb": _locked_kb(), "gc_enabled": gc.isenabled()}
+            "memory_locked_kb": _locked_kb(), "locked_address_space_kb": _status_kb("/proc/self/status", "VmLck:") or 0,
+            "gc_enabled": gc.isenabled()}
 
 
 _warned = False
@@ -363,7 +386,11 @@ class RealtimePrivileges:
 
     def _lock_memory(self) -> None:
         libc = _c_library()
-        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+            self._locked = True
+            return
+        errno = ctypes.get_errno()
+        if errno == 22 and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:   # EINVAL: a kernel before 4.4
             self._locked = True
             return
         errno = ctypes.get_errno()
@@ -409,18 +436,28 @@ class RealtimePrivileges:
             self._gc_held = False
 
 
-def add_realtime_arguments(parser, *, lock_memory_option: bool = True) -> None:
+def realtime_request_line(settings: RealtimeSettings) -> str:
+    """What a real-time run asks for and how to change it, for the first line it prints."""
+    if settings.enabled:
+        return (f"asking for {settings.describe()} (realtime.priority {settings.priority}, default "
+                f"{DEFAULT_PRIORITY}; --rt-priority 0 for the normal scheduler)")
+    return f"{settings.describe()} (realtime.priority 0; --rt-priority N for SCHED_FIFO)"
+
+
+def add_realtime_arguments(parser, *, lock_memory_option: bool = True,
+                           default_help: str = "0: normal priority, the default") -> None:
     """Add ``--rt-priority [N]`` (bare: 50), ``--cpu LIST`` and, optionally, ``--no-lock-memory``.
 
-    The defaults are None (not given), so a caller can tell them from a scenario's values.
+    The defaults are None (not given), so a caller can tell them from a scenario's values;
+    ``default_help`` says what not giving ``--rt-priority`` means for this command.
     """
     from .argtypes import cpu_list, int_in_range
 
     group = parser.add_argument_group("real-time privileges (docs/realtime.md)")
     group.add_argument("--rt-priority", type=int_in_range(0, MAX_PRIORITY), nargs="?", const=DEFAULT_PRIORITY, default=None,
                        metavar="N", help=f"SCHED_FIFO priority 1-{MAX_PRIORITY} for the real-time loop and the "
-                                         f"threads carrying its messages (bare: {DEFAULT_PRIORITY}; 0: normal "
-                                         "priority, the default); needs root, CAP_SYS_NICE or an rtprio limit")
+                                         f"threads carrying its messages (bare: {DEFAULT_PRIORITY}; {default_help}); "
+                                         "needs root, CAP_SYS_NICE or an rtprio limit")
     group.add_argument("--cpu", type=cpu_list, default=None, metavar="LIST",
                        help="run every thread on these CPUs, e.g. 1 or 0-1 (taskset -c syntax)")
     if lock_memory_option:

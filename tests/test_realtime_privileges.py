@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks.bench_realtime import cpu_hogs
-from controller_service.realtime import (GcHold, RealtimeError, RealtimePrivileges, RealtimeSettings, observe,
+from controller_service.realtime import (DEFAULT_PRIORITY, GcHold, RealtimeError, RealtimePrivileges, RealtimeSettings, observe,
                                          parse_cpu_list, service_arguments)
 from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS
 from orchestration.recorders.csv import TimeseriesCsv
@@ -107,7 +107,9 @@ def test_scenario_keys_give_the_settings(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text("[realtime]\npriority = 70\ncpu = '0'\nlock_memory = false\n", encoding="utf-8")
     assert load_scenario(path).realtime_settings() == RealtimeSettings(priority=70, cpus=(0,), lock_memory=False)
-    assert load_scenario(C1).realtime_settings() == RealtimeSettings()     # as shipped: normal priority
+    # as shipped: ros2_control's priority, memory locked
+    assert load_scenario(C1).realtime_settings() == RealtimeSettings(priority=DEFAULT_PRIORITY) \
+        == RealtimeSettings(priority=50, lock_memory=True)
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -208,10 +210,31 @@ def test_a_run_with_rt_priority_reports_fifo_on_both_sides(tmp_path, privileged)
     assert ours["spin_us"] == 200.0   # SCHED_FIFO: the message threads at its priority need the core
 
 
-def test_a_run_as_shipped_reports_normal_priority(tmp_path):
+def test_a_run_as_shipped_takes_sched_fifo_50_where_it_may_and_says_so_first(tmp_path, privileged):
     out = tmp_path / "rt"
     proc = _run(out)
     assert proc.returncode == 0, proc.stderr
+    assert WARNING not in proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == ("real time: asking for SCHED_FIFO priority 50 for the loop and its message threads, locked "
+                        "memory (realtime.priority 50, default 50; --rt-priority 0 for the normal scheduler)")
+    assert re.match(r"paper_c1: real time at SCHED_FIFO 50, \d+ MB locked \(service: SCHED_FIFO 50, \d+ MB locked\); "
+                    r"\d+ deadline misses \(\d+\.\d\d%\), lateness p99 \d+ µs, \d+ stale commands$", lines[-2]), lines
+    m = _metrics(out)
+    ours, service = m["timing"]["realtime"], m["timing"]["service_realtime"]
+    assert ours["requested"] == {"priority": 50, "cpus": None, "lock_memory": True}
+    for got in (ours, service):
+        assert (got["policy"], got["priority"]) == ("SCHED_FIFO", 50), got
+        assert got["memory_locked"] and got["problems"] == []
+    assert ours["spin_us"] == 200.0
+
+
+def test_a_run_at_rt_priority_0_reports_normal_priority(tmp_path):
+    out = tmp_path / "rt"
+    proc = _run(out, "--rt-priority", "0")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[0] == ("real time: the normal scheduler (realtime.priority 0; --rt-priority N "
+                                           "for SCHED_FIFO)")
     m = _metrics(out)
     ours, service = m["timing"]["realtime"], m["timing"]["service_realtime"]
     assert ours["requested"]["priority"] == 0
@@ -223,14 +246,28 @@ def test_a_run_as_shipped_reports_normal_priority(tmp_path):
     assert ours["spin_us"] == 800.0   # normal priority: spin 4/5 of the 1 ms period (spin_margin_ns)
 
 
-def test_without_the_privilege_a_run_says_so_once_and_runs_at_normal_priority(tmp_path):
+def test_locked_memory_is_the_pages_the_run_touched_not_its_address_space(tmp_path, privileged):
+    """mlockall with MCL_ONFAULT: what is pinned stays within 256 MB a process, while the locked
+    address space (VmLck, every reservation) is several times that."""
     out = tmp_path / "rt"
-    proc = _run(out, "--rt-priority", "80", prefix=tuple(NO_PRIVILEGE))
+    proc = _run(out)
+    assert proc.returncode == 0, proc.stderr
+    m = _metrics(out)
+    for got in (m["timing"]["realtime"], m["timing"]["service_realtime"]):
+        assert got["memory_locked"]
+        assert 0 < got["memory_locked_kb"] <= 256 * 1024, got
+        assert got["locked_address_space_kb"] > got["memory_locked_kb"], got
+
+
+@pytest.mark.parametrize("options, priority", [(("--rt-priority", "80"), 80), ((), 50)], ids=["asked", "as shipped"])
+def test_without_the_privilege_a_run_says_so_once_and_runs_at_normal_priority(tmp_path, options, priority):
+    out = tmp_path / "rt"
+    proc = _run(out, *options, prefix=tuple(NO_PRIVILEGE))
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.count(WARNING) == 1, proc.stderr
     line = next(line for line in proc.stderr.splitlines() if WARNING in line)
     # what it wanted, what it got, why, and how to grant it
-    for part in ("wanted SCHED_FIFO priority 80", "locked memory (mlockall)", "got SCHED_OTHER priority 0",
+    for part in (f"wanted SCHED_FIFO priority {priority}", "locked memory (mlockall)", "got SCHED_OTHER priority 0",
                  "Operation not permitted", "CAP_SYS_NICE", "rtprio", "limits.conf"):
         assert part in line, part
     m = _metrics(out)
@@ -238,8 +275,8 @@ def test_without_the_privilege_a_run_says_so_once_and_runs_at_normal_priority(tm
     ours, service = m["timing"]["realtime"], m["timing"]["service_realtime"]
     for got in (ours, service):
         assert (got["policy"], got["priority"]) == ("SCHED_OTHER", 0), got
-        assert got["requested"]["priority"] == 80
-        assert any("SCHED_FIFO 80: Operation not permitted" in p for p in got["problems"]), got["problems"]
+        assert got["requested"]["priority"] == priority
+        assert any(f"SCHED_FIFO {priority}: Operation not permitted" in p for p in got["problems"]), got["problems"]
         assert any(p.startswith("mlockall:") for p in got["problems"]), got["problems"]
         assert got["memory_locked"] is False
 

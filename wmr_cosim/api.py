@@ -12,6 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from controller_service.realtime import realtime_request_line
 from orchestration.campaigns import SweepResult, SweepSpec
 from orchestration.links.connection import DEFAULT_CONTROL_TIMEOUT, ControllerOptionError, ControllerOptions, open_controller
 from orchestration.run import RunResult
@@ -236,6 +237,8 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         step_timeout = scenario.data["link"]["step_timeout"]
     stream = _start_live(address, live_rate, "run", scenario.name, log, scenario=scenario) \
         if address is not None else None
+    if log is not None and scenario.mode == "realtime":   # what the run asks for, before anything starts
+        log(f"real time: {realtime_request_line(scenario.realtime_settings())}")
     try:
         with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep") as controller:
             if log is not None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from controller_service.logs import configure_logging
 from controller_service.argtypes import (LIVE_HOST, LIVE_PORT, host_port, log_level, non_negative_int, positive_int,
                                          positive_number, seconds, service_id)
-from controller_service.realtime import add_realtime_arguments
+from controller_service.realtime import DEFAULT_PRIORITY, add_realtime_arguments
 from controller_service.ros2.wire import domain_argument
 from controller_service.zenoh_config import add_zenoh_arguments
 
@@ -142,10 +142,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
     iae = ", ".join(f"{k} {v:.4g}" for k, v in m["iae_paper"].items())
     print(f"{name}: {m['status']} after {m['steps']} steps "
           f"({m['timing']['steps_per_s'] or 0:.0f} steps/s over {m['link']}); IAE {iae}; ISV {m['isv_paper']:.4g}")
+    if m["mode"] == "realtime":
+        print(f"{name}: {realtime_summary(m['timing'], m['steps'])}")
     if m["status"] != "ok":
         print(f"{name}: {m['message']}", file=sys.stderr)
     print(Path(args.out))
     return result.exit_code
+
+
+def realtime_summary(timing: dict, steps: int) -> str:
+    """A real-time run's timing in a line: the scheduling both sides had, misses, lateness, staleness, locked memory."""
+    def had(block: dict | None) -> str:
+        if not block:
+            return "in process"
+        locked = f", {block['memory_locked_kb'] / 1024:.0f} MB locked" if block.get("memory_locked") else ""
+        return f"{block['policy']} {block['priority']}{locked}"
+
+    lateness = timing.get("lateness_us") or {}
+    p99 = f"{lateness['p99']:.0f}" if lateness.get("p99") is not None else "-"
+    misses = timing["deadline_misses"]
+    return (f"real time at {had(timing.get('realtime'))} (service: {had(timing.get('service_realtime'))}); "
+            f"{misses} deadline misses ({misses / max(1, steps):.2%}), lateness p99 {p99} µs, "
+            f"{timing['stale_commands']} stale commands")
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -222,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--no-figures", action="store_true", help="skip the figures")
-    add_realtime_arguments(run)
+    add_realtime_arguments(run, default_help=f"default: the scenario's realtime.priority, {DEFAULT_PRIORITY} unless "
+                                             "it says otherwise; 0: the normal scheduler")
     run.add_argument("--record", choices=("mcap",), default=None,
                      help="also write run.mcap, a rosbag2 MCAP file of standard ROS 2 messages (docs/ros2.md)")
     _add_live(run, "the run", rate=True)

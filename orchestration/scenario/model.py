@@ -17,6 +17,7 @@ from typing import Any
 
 from controller_service.design import DEFAULT_EPSILON, DEFAULT_GAMMA, DEFAULT_RHO
 from controller_service.laws import ControlLaw, resolve_law
+from controller_service.realtime import DEFAULT_PRIORITY
 from controller_service.robot import RobotGeometry
 from controller_service.scenario_tables import CONTROLLER_DEFAULTS, REFERENCE_DEFAULTS, ROBOT_DEFAULTS, geometry_of
 
@@ -75,7 +76,8 @@ DEFAULTS: dict[str, Any] = {
     "realtime": {
         "watchdog": 0.02,        # O: a command older than this (s) is stale
         "on_stale": "stop",      # "stop" (safe stop, v = 0) | "hold" the last command
-        "priority": 0,           # O: SCHED_FIFO priority of the loop, 0 = normal (docs/realtime.md)
+        # O: SCHED_FIFO priority of the loop, 0 = normal; ros2_control's 50 (docs/realtime.md)
+        "priority": DEFAULT_PRIORITY,
         "cpu": [],               # O: CPUs of every thread of the run, [] = any
         "lock_memory": True,     # O: mlockall with priority > 0 (ros2_control's lock_memory)
     },
