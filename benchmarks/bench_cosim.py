@@ -2,14 +2,15 @@
 plant, the reproduction's wall time, and memory (peak RSS, growth over a long run).
 
 Memory and the reproduction run in subprocesses so that each figure is that of a fresh
-``wmr-cosim`` process, not of this benchmark process.
+``wmr-cosim`` process, not of this benchmark process. A figure measured in rounds (the
+in-process run, the step loop, the co-simulation over Zenoh, the reproduction) is the median
+of its rounds, each round's value under ``KEY_rounds`` (``benchmarks.rounds``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -17,7 +18,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "benchmarks"))   # bench_laws, bench_zenoh as modules of their own
+if str(ROOT) not in sys.path:                   # run as a script: this tree, not an installed one
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks.rounds import put, rounds_for
+
 C1 = ROOT / "scenarios" / "paper_c1.toml"
 C2 = ROOT / "scenarios" / "paper_c2.toml"
 
@@ -37,7 +43,7 @@ def _run(scenario: Path, link_factory, overrides: dict, out_dir: Path | None) ->
 
 def inproc_steps_per_s(duration: float) -> float:
     """Steps/s of the in-process co-simulation: FMU via fmpy + HC + C2 noise and disturbance +
-    metrics + streamed outputs, wall time of the whole run (FMU load included)."""
+    metrics + streamed CSV, wall time of the whole run (FMU load included)."""
     from orchestration.links import InprocLink
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -70,26 +76,29 @@ def step_loop_vs_parts(rounds: int, duration: float, n_parts: int) -> dict:
     Each round measures the FMU step (``FmuPlant.step``), the HC step (``bench_laws``, replaying
     a closed loop) and a whole in-process C2 run of ``duration`` s with its CSV, whose loop
     time is ``metrics.json``'s ``timing.wall_s`` (after the FMU is loaded and the link open,
-    until the last step). ``ratio`` is the median of the per-round ratios loop / parts.
+    until the last step). Round 0 only warms every path up. ``step_loop_vs_parts`` is the
+    per-round ratio loop / parts; every figure is a median with its ``_rounds``.
     """
     from bench_laws import step_us
+
     from orchestration.links import InprocLink
     from orchestration.run import run_scenario
 
     scenario = load_scenario_c2({"simulation.duration": duration})
-    loops, parts, ratios = [], [], []
+    loops, parts = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for index in range(rounds + 1):
             fmu = _fmu_step_us(n_parts)
             law = step_us("hc", n_parts, 1)
             m = run_scenario(scenario, Path(tmp) / str(index), InprocLink(), keep_series=False).metrics
-            loop = m["timing"]["wall_s"] / m["steps"] * 1e6
-            if index:   # round 0 warms every path up
-                loops.append(loop)
+            if index:
+                loops.append(m["timing"]["wall_s"] / m["steps"] * 1e6)
                 parts.append(fmu + law)
-                ratios.append(loop / (fmu + law))
-    return {"step_loop_us": statistics.median(loops), "step_parts_us": statistics.median(parts),
-            "step_loop_vs_parts": statistics.median(ratios), "step_loop_vs_parts_range": [min(ratios), max(ratios)]}
+    results: dict = {}
+    put(results, "step_loop_us", loops)
+    put(results, "step_parts_us", parts)
+    put(results, "step_loop_vs_parts", [a / b for a, b in zip(loops, parts)])
+    return results
 
 
 def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
@@ -99,9 +108,10 @@ def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
     lockstep steps (``ZenohLink.step`` with fixed inputs, HC on the service, as
     ``bench_zenoh``) and a whole C2 run of ``duration`` s over the same service (FMU, noise,
     disturbance, recorder, CSV; loop time as :func:`step_loop_vs_parts`). ``ratio`` is the
-    median of the per-round ratios of the two rates.
+    per-round ratio of the two rates; every figure is a median with its ``_rounds``.
     """
     from bench_zenoh import _Q, _REF
+
     from controller_service.robot import RobotGeometry
     from controller_service.zenoh_config import make_config
     from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
@@ -109,7 +119,7 @@ def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
 
     scenario = load_scenario_c2({"simulation.duration": duration})
     n = scenario.n_steps
-    lockstep, cosim, ratios = [], [], []
+    lockstep, cosim = [], []
     with EmbeddedService() as service, \
             open_zenoh_session(make_config(mode="peer", connect=[service.endpoint])) as session, \
             tempfile.TemporaryDirectory() as tmp:
@@ -127,10 +137,11 @@ def cosim_vs_lockstep(rounds: int, duration: float) -> dict:
             if index:
                 lockstep.append(bare)
                 cosim.append(whole)
-                ratios.append(whole / bare)
-    return {"cosim_zenoh_steps_per_s": statistics.median(cosim),
-            "cosim_lockstep_bare_steps_per_s": statistics.median(lockstep),
-            "cosim_vs_lockstep": statistics.median(ratios), "cosim_vs_lockstep_range": [min(ratios), max(ratios)]}
+    results: dict = {}
+    put(results, "cosim_zenoh_steps_per_s", cosim)
+    put(results, "cosim_lockstep_bare_steps_per_s", lockstep)
+    put(results, "cosim_vs_lockstep", [a / b for a, b in zip(cosim, lockstep)])
+    return results
 
 
 def zenoh_runs(duration: float, rt_duration: float) -> dict:
@@ -157,14 +168,52 @@ def zenoh_runs(duration: float, rt_duration: float) -> dict:
 
 
 def reproduce_wall_s(duration: float | None) -> float:
-    """Wall time of ``wmr-cosim reproduce`` in a fresh process (the FMU already built)."""
+    """Wall time of ``wmr-cosim reproduce`` in a fresh process (the FMU already built).
+
+    Raises
+    ------
+    RuntimeError
+        If the reproduction exits non-zero; the message ends with its stderr.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         command = [sys.executable, "-m", "wmr_cosim", "reproduce", "--out", tmp, "--quiet"]
         if duration is not None:
             command += ["--set", f"simulation.duration={duration}"]
         t0 = time.perf_counter()
-        subprocess.run(command, check=True, capture_output=True, timeout=600)
-        return time.perf_counter() - t0
+        proc = subprocess.run(command, check=False, capture_output=True, text=True, timeout=600, cwd=ROOT)
+        wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"wmr-cosim reproduce exited {proc.returncode}: {proc.stderr.strip()[-400:]}")
+    return wall
+
+
+def reproduce_vs_floor(rounds: int, duration: float | None, attempts: int = 2) -> dict:
+    """The reproduction against its messaging floor, interleaved in rounds.
+
+    Each round times :func:`reproduce_wall_s` (a fresh process; ``duration`` None: the paper's
+    20 s runs) and then :func:`reproduce_messaging_floor_s` for as many steps; no warm-up round,
+    since every reproduction is a fresh process and the floor opens a fresh service.
+    ``reproduce_vs_floor`` is the per-round ratio; every figure is a median with its ``_rounds``.
+    A reproduction that fails (a lockstep step timing out on a loaded machine exits 3) is run
+    again, up to ``attempts`` times a round; ``reproduce_failures`` lists what each failure said.
+    """
+    floor_duration = 20.0 if duration is None else duration
+    walls, floors, failures = [], [], []
+    for _ in range(rounds):
+        for attempt in range(attempts):
+            try:
+                walls.append(reproduce_wall_s(duration))
+                break
+            except RuntimeError as exc:
+                failures.append(str(exc))
+                if attempt == attempts - 1:
+                    raise
+        floors.append(reproduce_messaging_floor_s(floor_duration))
+    results: dict = {"reproduce_duration_s": floor_duration, "reproduce_failures": failures}
+    put(results, "reproduce_wall_s", walls)
+    put(results, "reproduce_messaging_floor_s", floors)
+    put(results, "reproduce_vs_floor", [a / b for a, b in zip(walls, floors)])
+    return results
 
 
 def reproduce_messaging_floor_s(duration: float, *, group: bool = True) -> float:
@@ -246,22 +295,25 @@ def memory(duration: float) -> dict:
 
 
 def run(quick: bool = False) -> dict:
+    """Every whole-co-simulation figure (see the module docstring); rounds as ``benchmarks.rounds``."""
     long_s = 60.0 if quick else 600.0
+    rounds = rounds_for(quick)
     results: dict = {}
-    # the first run in a process is cold (page cache, lazy imports): report it, and take the
-    # figure as the better of it and a second, warm run
+    # the first run in a process is cold (page cache, lazy imports): reported on its own, and
+    # not one of the rounds
     duration = 5.0 if quick else 20.0
     results["inproc_steps_per_s_cold"] = inproc_steps_per_s(duration)
-    results["inproc_steps_per_s"] = max(results["inproc_steps_per_s_cold"], inproc_steps_per_s(duration))
+    put(results, "inproc_steps_per_s", [inproc_steps_per_s(duration) for _ in range(rounds)])
+    results["inproc_duration_s"] = duration
     results["inproc_steps_per_s_by_duration"] = {
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
-    results.update(step_loop_vs_parts(3 if quick else 7, 2.0 if quick else 20.0, 3000 if quick else 20000))
-    results.update(cosim_vs_lockstep(3 if quick else 7, 1.0 if quick else 3.0))
+    results.update(step_loop_vs_parts(rounds, 2.0 if quick else 20.0, 3000 if quick else 20000))
+    results.update(cosim_vs_lockstep(rounds, 1.0 if quick else 3.0))
     results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
-    results["reproduce_wall_s"] = reproduce_wall_s(2.0 if quick else None)
-    results["reproduce_messaging_floor_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0)
-    results["reproduce_messaging_no_group_s"] = reproduce_messaging_floor_s(2.0 if quick else 20.0, group=False)
-    results["reproduce_duration_s"] = 2.0 if quick else 20.0
+    results.update(reproduce_vs_floor(rounds, 2.0 if quick else None))
+    # the group against one record per session and step: informational, one measurement
+    results["reproduce_messaging_no_group_s"] = reproduce_messaging_floor_s(results["reproduce_duration_s"],
+                                                                           group=False)
     short = memory(20.0)
     results["rss_mb_20s"] = short["peak_mb"]
     long = memory(long_s)

@@ -14,11 +14,12 @@ Run ``python benchmarks/bench_fmu.py [--quick]``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
-import math
 import pathlib
 import sys
 import time
+from collections.abc import Callable, Iterator
 
 if __package__ in (None, ""):
     # Run as a script: make the repository importable without installing it.
@@ -28,27 +29,31 @@ import fmpy
 from fmpy import fmi2
 
 import plant_fmu
+from benchmarks.rounds import put, rounds_for
 from orchestration.plant import FmuPlant, extract_fmu
 
 STEP = 1e-3
 
 
+def _microseconds_per_step(loop, n_steps: int) -> float:
+    start = time.perf_counter()
+    loop(n_steps)
+    return (time.perf_counter() - start) / n_steps * 1e6
+
+
 def _best_microseconds_per_step(loop, n_steps: int, repetitions: int) -> float:
-    best = math.inf
-    for _ in range(repetitions):
-        start = time.perf_counter()
-        loop(n_steps)
-        best = min(best, time.perf_counter() - start)
-    return best / n_steps * 1e6
+    return min(_microseconds_per_step(loop, n_steps) for _ in range(repetitions))
 
 
-def _time_fmu_plant(fmi: int, n_steps: int, repetitions: int) -> float:
+@contextlib.contextmanager
+def _fmu_plant_loop(fmi: int) -> Iterator[Callable[[int], None]]:
+    """``loop(n)``: n steps of ``FmuPlant.step`` on one instance, open for the block."""
     with FmuPlant(fmi=fmi, step=STEP) as plant:
         def loop(n: int) -> None:
             step = plant.step
             for _ in range(n):
                 step(1.0, 0.1)
-        return _best_microseconds_per_step(loop, n_steps, repetitions)
+        yield loop
 
 
 def _time_fmpy_convenience(n_steps: int, repetitions: int) -> float:
@@ -80,7 +85,9 @@ def _time_fmpy_convenience(n_steps: int, repetitions: int) -> float:
         fmu.freeInstance()
 
 
-def _time_bare_ctypes(n_steps: int, repetitions: int) -> float:
+@contextlib.contextmanager
+def _bare_ctypes_loop() -> Iterator[Callable[[int], None]]:
+    """``loop(n)``: n steps of the three FMI calls through raw ctypes, one instance open for the block."""
     unzip_dir = extract_fmu(plant_fmu.fmu_path(2))
     description = fmpy.read_model_description(str(unzip_dir), validate=False)
     vr = {v.name: v.valueReference for v in description.modelVariables}
@@ -137,10 +144,32 @@ def _time_bare_ctypes(n_steps: int, repetitions: int) -> float:
                 raise RuntimeError("fmi2GetReal failed")
 
     try:
-        return _best_microseconds_per_step(loop, n_steps, repetitions)
+        yield loop
     finally:
         library.fmi2Terminate(component)
         library.fmi2FreeInstance(component)
+
+
+def fmu_vs_bare(rounds: int, n_steps: int) -> dict:
+    """``FmuPlant.step`` against the bare ctypes calls, interleaved in rounds.
+
+    Both instances stay open; each round times ``n_steps`` steps of one and then of the other,
+    round 0 only warms both up. Returns ``fmu_step_us``, ``fmu_bare_step_us`` and
+    ``fmu_vs_bare`` (the per-round ratio), each as a median with its ``_rounds``.
+    """
+    fmu, bare, ratios = [], [], []
+    with _fmu_plant_loop(2) as fmu_loop, _bare_ctypes_loop() as bare_loop:
+        for index in range(rounds + 1):
+            wrapped, raw = _microseconds_per_step(fmu_loop, n_steps), _microseconds_per_step(bare_loop, n_steps)
+            if index:
+                fmu.append(wrapped)
+                bare.append(raw)
+                ratios.append(wrapped / raw)
+    results: dict = {}
+    put(results, "fmu_step_us", fmu)
+    put(results, "fmu_bare_step_us", bare)
+    put(results, "fmu_vs_bare", ratios)
+    return results
 
 
 def run(quick: bool = False) -> dict:
@@ -149,24 +178,24 @@ def run(quick: bool = False) -> dict:
     Parameters
     ----------
     quick : bool
-        Fewer steps and repetitions (for smoke tests); the figures are noisier.
+        Fewer steps, repetitions and rounds (for smoke tests); the figures are noisier.
 
     Returns
     -------
     dict
-        ``fmu_step_us``: FmuPlant.step (FMI 2) per step, in microseconds;
-        ``fmu_bare_step_us``: the same three calls through raw ctypes;
+        ``fmu_step_us``: FmuPlant.step (FMI 2) per step, in microseconds, and
+        ``fmu_bare_step_us``: the same three calls through raw ctypes, in interleaved rounds
+        (:func:`fmu_vs_bare`, medians and ``_rounds``, their ratio ``fmu_vs_bare``);
         ``fmu3_step_us``: FmuPlant.step with the FMI 3 build;
-        ``fmu_convenience_step_us``: fmpy's list-based setReal/doStep/getReal.
-        Each is the best of several repetitions in this process.
+        ``fmu_convenience_step_us``: fmpy's list-based setReal/doStep/getReal, these two the
+        best of several repetitions in this process.
     """
     n_steps, repetitions = (2000, 3) if quick else (20000, 7)
-    return {
-        "fmu_step_us": _time_fmu_plant(2, n_steps, repetitions),
-        "fmu_bare_step_us": _time_bare_ctypes(n_steps, repetitions),
-        "fmu3_step_us": _time_fmu_plant(3, n_steps, repetitions),
-        "fmu_convenience_step_us": _time_fmpy_convenience(n_steps, repetitions),
-    }
+    results = fmu_vs_bare(rounds_for(quick), n_steps)
+    with _fmu_plant_loop(3) as loop:
+        results["fmu3_step_us"] = _best_microseconds_per_step(loop, n_steps, repetitions)
+    results["fmu_convenience_step_us"] = _time_fmpy_convenience(n_steps, repetitions)
+    return results
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
     arguments = parser.parse_args(argv)
     for name, value in run(quick=arguments.quick).items():
-        print(f"{name}: {value:.2f}")
+        print(f"{name}: {value}")
     return 0
 
 

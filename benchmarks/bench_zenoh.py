@@ -12,12 +12,14 @@ Measured in one run, so the figures are comparable:
 * ``lockstep_rtt_us`` / ``lockstep_steps_per_s``: lockstep round trips through
   :class:`orchestration.links.ZenohLink` and the service (HC law, 112-byte records sealed into
   140 bytes both ways),
-  and their ratio to the ping-pong, measured in interleaved rounds (:func:`round_trips`);
+  and their ratio to the ping-pong, measured in interleaved rounds (:func:`round_trips`;
+  every figure measured in rounds is their median, its rounds under ``KEY_rounds``);
 * ``realtime_miss_rate`` / ``realtime_p99_period_error_us``: a real-time session at 1 kHz
   (30 s, 5 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
   1 kHz absolute-deadline loop in this process (the machine's jitter floor);
 * ``sessions_scaling``: aggregate lockstep steps/s of 1, 2, 4 and 8 concurrent sessions
-  (one thread each, one shared Zenoh session) on one service;
+  (one thread each, one shared Zenoh session) on one service, in rounds, and
+  ``sessions_4_vs_1`` the per-round ratio of 4 sessions to 1;
 * ``lowlatency_*``: the ping-pong and the lockstep step again with both ends on Zenoh's
   low-latency transport (``--low-latency``), informational.
 
@@ -50,7 +52,9 @@ from controller_service.pacing import Ticker
 from controller_service.zenoh_config import make_config
 from orchestration.links import EmbeddedService, ZenohLink, free_loopback_port, open_zenoh_session
 
-__all__ = ["run", "echo_main", "round_trips", "realtime", "pacing_floor", "sessions_scaling"]
+from benchmarks.rounds import put, rounds_for
+
+__all__ = ["run", "echo_main", "round_trips", "realtime", "pacing_floor", "sessions_scaling", "sessions_rounds"]
 
 PING_KEY = "wmr/bench/ping"
 PONG_KEY = "wmr/bench/pong"
@@ -169,9 +173,10 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
     ``rounds`` rounds (after a warm-up round) each time n / rounds bare ping-pongs (the
     service's handler mode), n / rounds direct-handler ping-pongs and n / rounds lockstep
     steps through :class:`ZenohLink` and the service, one after the other, so drift of the
-    shared machine hits figure and baseline alike. Returns the median over rounds of each, in µs, and
-    ``ratio``, the median of the per-round ratio lockstep / ping-pong. ``direct=False`` leaves
-    the direct-handler ping-pong out.
+    shared machine hits figure and baseline alike. Returns the median over rounds of each, in µs,
+    with its rounds under ``NAME_rounds``, and ``ratio``, the median of the per-round ratio
+    lockstep / ping-pong (``ratio_rounds``). ``direct=False`` leaves the direct-handler
+    ping-pong out.
     """
     per_round = max(1, n // rounds)
     paths = {"pingpong": _pingpong(echo_session, PING_KEY, PONG_KEY)}
@@ -196,10 +201,10 @@ def round_trips(echo_session, service_session, service_id: str, n: int, rounds: 
                 run(per_round)
                 if index:   # round 0 warms every path up
                     samples[name].append((time.perf_counter_ns() - started) / per_round / 1000.0)
-    ratios = [a / b for a, b in zip(samples["lockstep"], samples["pingpong"])]
-    result = {name: statistics.median(values) for name, values in samples.items()}
-    result["ratio"] = statistics.median(ratios)
-    result["ratio_range"] = [min(ratios), max(ratios)]
+    result: dict = {}
+    for name, values in samples.items():
+        put(result, name, values)
+    put(result, "ratio", [a / b for a, b in zip(samples["lockstep"], samples["pingpong"])])
     return result
 
 
@@ -237,6 +242,20 @@ def sessions_scaling(session, service_id: str, n_per_session: int, counts=(1, 2,
         if failures:
             raise failures[0]
         results[str(count)] = count * n_per_session / elapsed
+    return results
+
+
+def sessions_rounds(session, service_id: str, n_per_session: int, rounds: int) -> dict:
+    """:func:`sessions_scaling` in ``rounds`` rounds (after a warm-up round).
+
+    Returns ``sessions_scaling`` (the median aggregate rate per session count, with
+    ``sessions_scaling_rounds``) and ``sessions_4_vs_1``, the per-round ratio of 4 sessions'
+    aggregate rate to 1 session's (median and ``_rounds``).
+    """
+    found = [sessions_scaling(session, service_id, n_per_session) for _ in range(rounds + 1)][1:]
+    results = {"sessions_scaling": {count: statistics.median(r[count] for r in found) for count in found[0]},
+               "sessions_scaling_rounds": found}
+    put(results, "sessions_4_vs_1", [r["4"] / r["1"] for r in found])
     return results
 
 
@@ -285,6 +304,14 @@ def realtime(session, service_id: str, seconds: float) -> dict:
             "measurements_sent": k, "last_command_seq": received[0].seq if received else None}
 
 
+def _put_trips(results: dict, prefix: str, trips: dict) -> None:
+    """The figures of :func:`round_trips` under their keys (``prefix`` ``lowlatency_`` or none)."""
+    put(results, f"{prefix}pingpong_rtt_us", trips["pingpong_rounds"])
+    put(results, f"{prefix}lockstep_rtt_us", trips["lockstep_rounds"])
+    put(results, f"{prefix}lockstep_steps_per_s", [1e6 / us for us in trips["lockstep_rounds"]])
+    put(results, f"{prefix}lockstep_vs_pingpong", trips["ratio_rounds"])
+
+
 def run(quick: bool = False) -> dict:
     """Run every measurement; returns the figures (see the module docstring).
 
@@ -298,25 +325,18 @@ def run(quick: bool = False) -> dict:
     sizes = [SEALED_MEASUREMENT_SIZE, SEALED_COMMAND_SIZE]   # on the wire, sealed
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
                      "cpus": os.cpu_count(), "payload_bytes": sizes}
+    rounds = rounds_for(quick)
     with _echo_and_service() as (echo_session, session, service):
-        trips = round_trips(echo_session, session, service.service_id, n, rounds=5 if quick else 10)
-        results["pingpong_rtt_us"] = trips["pingpong"]
-        results["pingpong_direct_rtt_us"] = trips["pingpong_direct"]
+        trips = round_trips(echo_session, session, service.service_id, n, rounds=rounds)
+        _put_trips(results, "", trips)
+        put(results, "pingpong_direct_rtt_us", trips["pingpong_direct_rounds"])
         results["querier_rtt_us"] = _querier_rtt_us(echo_session, max(1000, n // 4))
-        results["lockstep_rtt_us"] = trips["lockstep"]
-        results["lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
-        results["lockstep_vs_pingpong"] = trips["ratio"]
-        results["lockstep_vs_pingpong_range"] = trips["ratio_range"]
-        results["sessions_scaling"] = sessions_scaling(session, service.service_id, max(1000, n // 4))
+        results.update(sessions_rounds(session, service.service_id, max(1000, n // 10), rounds))
         rt = realtime(session, service.service_id, rt_seconds)
     # Both ends on Zenoh's low-latency transport (--low-latency): informational, like for like.
     with _echo_and_service(low_latency=True) as (echo_session, session, service):
-        trips = round_trips(echo_session, session, service.service_id, n // 2, rounds=5 if quick else 10,
-                            direct=False)
-        results["lowlatency_pingpong_rtt_us"] = trips["pingpong"]
-        results["lowlatency_lockstep_rtt_us"] = trips["lockstep"]
-        results["lowlatency_lockstep_steps_per_s"] = 1e6 / trips["lockstep"]
-        results["lowlatency_lockstep_vs_pingpong"] = trips["ratio"]
+        trips = round_trips(echo_session, session, service.service_id, n // 2, rounds=rounds, direct=False)
+        _put_trips(results, "lowlatency_", trips)
     floor = pacing_floor(min(rt_seconds, 10.0))
     results["realtime"] = rt
     results["realtime_miss_rate"] = rt["miss_rate"]
