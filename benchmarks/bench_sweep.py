@@ -2,8 +2,8 @@
 
 The sweep is ``paper_c2`` (HC, noise, disturbance) over 100 seeds, each run 2 s long (2,000
 steps; ``--quick``: 10 runs of 1 s). Runs of 2 s rather than the paper's 20 s keep the five
-rounds of both worker counts within about two minutes; they weigh start-up and writing more
-than long runs do, which the split below shows. Each sweep is ``run_sweep`` (as ``wmr-cosim
+rounds of both worker counts within a few minutes of the full benchmark; they weigh start-up
+and writing more than long runs do, which the split below shows. Each sweep is ``run_sweep`` (as ``wmr-cosim
 sweep`` calls it: no per-run files kept, runs.csv, summary.csv and the figures written) in a
 fresh Python process, with 1 and then 2 local workers in each round.
 
