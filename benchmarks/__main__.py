@@ -338,8 +338,15 @@ def notes(results: dict) -> list[str]:
             if None not in values:
                 parts.append(f"{workers} worker{'s' * (workers > 1)} " + " · ".join(f"{v:.0f}" for v in values))
         if parts:
-            what = (f"Sweep, {results.get('sweep_runs')} runs of {results.get('sweep_run_duration_s'):g} s"
-                    if label == "sweep" else f"Its baseline, `{results.get('sweep_baseline_commit')}` (stored)")
+            if label == "sweep":
+                what = f"Sweep, {results.get('sweep_runs')} runs of {results.get('sweep_run_duration_s'):g} s"
+            else:
+                then = " · ".join(f"{results[k]:.3g}" for k in (f"sweep_{w}w_vs_baseline_then" for w in
+                                                                 bench_sweep.WORKER_COUNTS) if k in results)
+                what = (f"Its baseline, `{results.get('sweep_baseline_commit')}` (stored, measured "
+                        f"{results.get('sweep_baseline_date_utc')} interleaved with the tree of that day, "
+                        f"`{results.get('sweep_baseline_then_commit')}`, which ran {then} times its runs/min "
+                        "per worker at 1 · 2 workers)")
             lines.append(f"{what}, ms per run (process start · set-up · steps · writing): " + ", ".join(parts) + ".")
     return lines
 

@@ -169,7 +169,9 @@ def run(quick: bool = False, baseline_path: pathlib.Path = BASELINE) -> dict:
         ``sweep_<W>w_<figure>`` for W in 1, 2 (medians with their ``_rounds``; see the module
         docstring), ``sweep_runs``, ``sweep_run_duration_s``; where the baseline is of the
         same sweep, its medians as ``sweep_baseline_<W>w_<figure>``, ``sweep_<W>w_vs_baseline``
-        (each round over the baseline), ``sweep_baseline_commit`` and ``sweep_baseline_date_utc``.
+        (each round over the baseline), ``sweep_<W>w_vs_baseline_then`` (the tree of the
+        baseline's day over the baseline, in that session), ``sweep_baseline_commit``,
+        ``sweep_baseline_date_utc`` and ``sweep_baseline_then_commit`` (the tree of that day).
     """
     runs, duration = QUICK if quick else FULL
     found = sweep_rounds({"this": ROOT}, rounds_for(quick), runs, duration)["this"]
@@ -180,12 +182,15 @@ def run(quick: bool = False, baseline_path: pathlib.Path = BASELINE) -> dict:
     if baseline is not None and (baseline["runs"], baseline["run_duration_s"]) == (runs, duration):
         results["sweep_baseline_commit"] = baseline["commit"]
         results["sweep_baseline_date_utc"] = baseline["date_utc"]
+        results["sweep_baseline_then_commit"] = baseline["this_tree"]["commit"]
         for key, value in baseline["figures"].items():
             results[f"sweep_baseline_{key}"] = value
         for workers in WORKER_COUNTS:
-            base = baseline["figures"][f"{workers}w_runs_per_min_per_worker"]
-            put(results, f"sweep_{workers}w_vs_baseline",
-                [v / base for v in found[f"{workers}w_runs_per_min_per_worker"]])
+            key = f"{workers}w_runs_per_min_per_worker"
+            base = baseline["figures"][key]
+            put(results, f"sweep_{workers}w_vs_baseline", [v / base for v in found[key]])
+            # the same ratio as it was in the baseline's own session, where no day came between
+            results[f"sweep_{workers}w_vs_baseline_then"] = baseline["this_tree"]["figures"][key] / base
     return results
 
 
