@@ -94,6 +94,7 @@ TABLE = [
     ("rt_load_rt_max_rate_hz", None, "(of 1, 2, 5 kHz)", None),
     # against the same six sessions' round trips alone (bench_cosim.reproduce_messaging_floor_s)
     ("reproduce_wall_s", "reproduce_messaging_floor_s", "ratio <= 1.2", ratio_at_most(1.2)),
+    ("reproduce_failed_attempts", None, "(of reproduce_attempts, as shipped)", None),
     # the same six sessions as one lockstep group against one record per session and step
     ("reproduce_messaging_floor_s", "reproduce_messaging_no_group_s", "(group / no group)", None),
     ("rss_mb_20s", None, "<= 200 MB", at_most(200.0)),
@@ -297,8 +298,8 @@ def _md_met(row: dict | None) -> str:
 
 def _rounded(v):
     """Six significant digits, recursively: a run's data small enough for one comment line."""
-    if isinstance(v, float):
-        return float(f"{v:.6g}") if math.isfinite(v) else None
+    if isinstance(v, float):   # an infinite round (a reproduction that never succeeded) stays one
+        return float(f"{v:.6g}") if math.isfinite(v) else v
     if isinstance(v, dict):
         return {k: _rounded(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
@@ -320,8 +321,8 @@ def notes(results: dict) -> list[str]:
                          + ", ".join(f"{hz} Hz {_md_value(v)}" for hz, v in rates.items()) + ".")
     failures = results.get("reproduce_failures") or []
     if failures:
-        lines.append(f"Reproduction: {len(failures)} attempt{'s' * (len(failures) > 1)} failed and ran again "
-                     f"(the first: {failures[0][-200:]!r}).")
+        lines.append(f"Reproduction: {len(failures)} of {results.get('reproduce_attempts')} attempts failed "
+                     f"(the first: {failures[0][:240]}…).")
     if results.get("peers_missing"):
         lines.append(f"Peers: {results['peers_missing']}.")
     elif results.get("peers_bench_step_s") is not None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -182,34 +183,45 @@ def reproduce_wall_s(duration: float | None) -> float:
         t0 = time.perf_counter()
         proc = subprocess.run(command, check=False, capture_output=True, text=True, timeout=600, cwd=ROOT)
         wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"wmr-cosim reproduce exited {proc.returncode}: {proc.stderr.strip()[-400:]}")
+        if proc.returncode != 0:   # --quiet says nothing: the runs' metrics say what ended them
+            ended = []
+            for path in sorted(Path(tmp).glob("runs/*/metrics.json")):
+                m = json.loads(path.read_text(encoding="utf-8"))
+                if m.get("status") != "ok":
+                    ended.append(f"{path.parent.name}: {m.get('status')} {m.get('message', '')}")
+            raise RuntimeError(f"wmr-cosim reproduce exited {proc.returncode}: "
+                               f"{'; '.join(ended) or proc.stderr.strip()[-400:]}")
     return wall
 
 
-def reproduce_vs_floor(rounds: int, duration: float | None, attempts: int = 2) -> dict:
+def reproduce_vs_floor(rounds: int, duration: float | None, attempts: int = 3) -> dict:
     """The reproduction against its messaging floor, interleaved in rounds.
 
     Each round times :func:`reproduce_wall_s` (a fresh process; ``duration`` None: the paper's
     20 s runs) and then :func:`reproduce_messaging_floor_s` for as many steps; no warm-up round,
     since every reproduction is a fresh process and the floor opens a fresh service.
     ``reproduce_vs_floor`` is the per-round ratio; every figure is a median with its ``_rounds``.
-    A reproduction that fails (a lockstep step timing out on a loaded machine exits 3) is run
-    again, up to ``attempts`` times a round; ``reproduce_failures`` lists what each failure said.
+    A reproduction that fails (as shipped, a lockstep step whose command takes longer than
+    ``link.step_timeout`` ends its run, exit 3) is run again, up to ``attempts`` times a round;
+    a round none of whose attempts succeeds counts as an infinite wall time, a miss.
+    ``reproduce_failures`` lists what each failed attempt said, ``reproduce_attempts`` counts
+    them all and ``reproduce_failed_attempts`` the failed ones.
     """
     floor_duration = 20.0 if duration is None else duration
-    walls, floors, failures = [], [], []
+    walls, floors, failures, tried = [], [], [], 0
     for _ in range(rounds):
-        for attempt in range(attempts):
+        wall = math.inf
+        for _attempt in range(attempts):
+            tried += 1
             try:
-                walls.append(reproduce_wall_s(duration))
+                wall = reproduce_wall_s(duration)
                 break
             except RuntimeError as exc:
                 failures.append(str(exc))
-                if attempt == attempts - 1:
-                    raise
+        walls.append(wall)
         floors.append(reproduce_messaging_floor_s(floor_duration))
-    results: dict = {"reproduce_duration_s": floor_duration, "reproduce_failures": failures}
+    results: dict = {"reproduce_duration_s": floor_duration, "reproduce_failures": failures,
+                     "reproduce_attempts": tried, "reproduce_failed_attempts": len(failures)}
     put(results, "reproduce_wall_s", walls)
     put(results, "reproduce_messaging_floor_s", floors)
     put(results, "reproduce_vs_floor", [a / b for a, b in zip(walls, floors)])

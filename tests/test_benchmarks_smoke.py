@@ -27,7 +27,7 @@ KEYS = ("fmu_step_us", "fmu_bare_step_us", "hc_step_us", "inproc_steps_per_s", "
         "rt_load_rt_miss_rate", "rt_load_rt_p99_lateness_us", "rt_load_rt_max_rate_hz",
         "peers_bench_step_s", "peers_bench_run_s", "peers_ecos_step_s", "peers_libcosim_step_s", "peers_vs_ecos",
         "peers_vs_libcosim", "peers_run_vs_ecos", "peers_run_vs_libcosim", "peers_ecos_max_abs_diff",
-        "peers_libcosim_max_abs_diff", "sweep_1w_runs_per_min_per_worker", "sweep_2w_runs_per_min_per_worker",
+        "peers_libcosim_max_abs_diff", "reproduce_failed_attempts", "sweep_1w_runs_per_min_per_worker", "sweep_2w_runs_per_min_per_worker",
         "sweep_2w_steps_per_s", *(f"sweep_{w}w_{part}" for w in (1, 2)
                                   for part in ("process_ms", "setup_ms", "steps_ms", "write_ms")))
 
@@ -147,6 +147,12 @@ def test_the_rule_without_rounds_and_with_fewer_or_more():
         judge(always, 1.0, 1.0, [1.0] * 5, [1.0] * 4)
     put(results := {}, "x", [3, 1, 2])
     assert results == {"x": 2.0, "x_rounds": [3.0, 1.0, 2.0]}
+    # a reproduction none of whose attempts succeeded is an infinite round: a miss, and no more
+    ratios = [1.0, 1.1, math.inf, 1.0, 1.1]
+    figures = {"reproduce_wall_s": {"value": 20.0, "value_rounds": [20.0] * 5, "base": 18.0,
+                                    "ratio": statistics.median(ratios), "ratio_rounds": ratios}}
+    row = next(r for r in rows_of(figures) if r["figure"] == "reproduce_wall_s")     # ratio ≤ 1.2
+    assert (row["met"], row["passed"], row["ratio_range"]) == (True, 4, (1.0, math.inf))
 
 
 def synthetic_results(scale: float, date: str) -> dict:
