@@ -38,6 +38,7 @@ class _HeldGaussianNoise:
         self._rng = np.random.Generator(np.random.PCG64(seed))
         self._block_index = -1
         self._block: list[tuple[float, float, float, float]] = []
+        self._block_array = np.empty((0, 4))   # the same samples as an array (samples())
         self._block_start = 0   # first hold-interval j of _block (apply's fast path)
 
     def sample(self, k: int) -> tuple[float, float, float, float]:
@@ -49,9 +50,21 @@ class _HeldGaussianNoise:
             while self._block_index < block_index:
                 draws = self._rng.standard_normal((_BLOCK, 4))
                 self._block_index += 1
-            self._block = [tuple(row) for row in (draws * self.std).tolist()]
+            self._block_array = draws * self.std
+            self._block = [tuple(row) for row in self._block_array.tolist()]
             self._block_start = block_index * _BLOCK
         return self._block[offset]
+
+    def samples(self, k0: int, n: int) -> np.ndarray:
+        """The samples of steps k0 … k0 + n − 1 as an (n, 4) array: :meth:`sample` of each, at once."""
+        intervals = np.arange(k0, k0 + n) // self.hold
+        out = np.empty((n, 4))
+        for block_index in range(int(intervals[0]) // _BLOCK, int(intervals[-1]) // _BLOCK + 1):
+            first = block_index * _BLOCK
+            self.sample(first * self.hold if first * self.hold >= k0 else k0)   # block_index is now the current block
+            inside = (intervals >= first) & (intervals < first + _BLOCK)
+            out[inside] = self._block_array[intervals[inside] - first]
+        return out
 
     def apply(self, k: int, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
         offset = k // self.hold - self._block_start

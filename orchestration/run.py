@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable
 from controller_service.pacing import spin_margin_ns
 from controller_service.realtime import RealtimePrivileges
 
+from . import kernel
 from .faults import FaultyLink, faults_active
 from .injectors import DisturbanceStep, SampledDisturbance, make_noise
 from .loops import RunStopped, lockstep_loop, lockstep_steps, realtime_loop
@@ -244,16 +245,18 @@ class Run:
         # Real time: a block every 0.1 s (at least 100 rows). A block is derived inside one step:
         # 1000 rows made every 1000th step late by more than a period, 100 rows fit in the slack
         # of a 1 ms period.
-        self.recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
-                                 **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
-        self.reference = scenario.reference()
-        self.noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
-        self.d_step = disturbance_input(scenario)
         self.faulty = None
         if faults_active(scenario.data["faults"]):
             link = self.faulty = FaultyLink(link, scenario.data["faults"], scenario.step, scenario.seed,
                                             on_crash=on_crash)
+        self.recorder = Recorder(scenario, out_dir, realtime=realtime, keep_series=keep_series,
+                                 fast_loop=kernel.expected(scenario, link),
+                                 **({"block_rows": max(100, round(0.1 / scenario.step))} if realtime else {}))
+        self.reference = scenario.reference()
+        self.noise = make_noise(scenario.data["noise"], scenario.step, scenario.seed)
+        if self.faulty is not None:
             self.noise = self.faulty.measurement_injector(self.noise)
+        self.d_step = disturbance_input(scenario)
         self.link = link
         self.live = live
         self.recorder.live = live   # samples the steps as they are recorded

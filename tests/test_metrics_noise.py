@@ -213,3 +213,18 @@ def test_wrap_angle_matches_the_branching_definition():
     for angle in values:
         assert math.copysign(1.0, wrap_angle(angle)) == math.copysign(1.0, branching(angle))
         assert wrap_angle(angle) == branching(angle)
+
+
+@pytest.mark.parametrize("hold", [1, 3, 7])
+def test_a_block_of_noise_samples_is_the_samples_of_its_steps(hold):
+    """samples(k0, n) (the step kernel's draw) equals sample(k) step by step, across the 4096-interval blocks."""
+    from orchestration.injectors import _HeldGaussianNoise
+
+    by_block, by_step = (_HeldGaussianNoise([0.1, 0.2, 0.3, 0.4], hold, 5) for _ in range(2))
+    lengths = np.random.default_rng(0).integers(1, 3000, size=40)
+    k = 0
+    for n in map(int, lengths):
+        expected = np.array([by_step.sample(j) for j in range(k, k + n)])
+        assert np.array_equal(by_block.samples(k, n), expected), (k, n)
+        k += n
+    assert k > 4096 * hold   # the draws crossed blocks

@@ -35,6 +35,11 @@ def _csv_without_rtt(path: Path) -> dict:
     return columns
 
 
+class PythonLoopLink(InprocLink):
+    """The in-process link as a link of its own: the Python loop steps the run, not the step
+    kernel, and so the writer may derive (the kernel's runs derive here, ``fast_loop``)."""
+
+
 @pytest.fixture
 def writer_derives_short_runs(monkeypatch):
     """Short runs derived in the writer process too (normally from WRITER_DERIVES_FROM_STEPS on)."""
@@ -49,7 +54,7 @@ def writer_derives_short_runs(monkeypatch):
 def test_deriving_in_the_writer_process_gives_the_numbers_derived_here(tmp_path, scenario_name, overrides,
                                                                        writer_derives_short_runs):
     scenario = load_scenario(SCENARIOS / scenario_name, overrides)
-    offloaded = run_scenario(scenario, tmp_path / "offloaded", InprocLink(), keep_series=False)
+    offloaded = run_scenario(scenario, tmp_path / "offloaded", PythonLoopLink(), keep_series=False)
     here = run_scenario(scenario, tmp_path / "here", InprocLink(), keep_series=True)
     bare = run_scenario(scenario, None, InprocLink(), keep_series=False)
     assert offloaded.status == here.status == bare.status == "ok"
@@ -68,21 +73,38 @@ def test_deriving_in_the_writer_process_gives_the_numbers_derived_here(tmp_path,
     assert on_disk["iae"] == here.metrics["iae"] and on_disk["status"] == "ok"
 
 
-@pytest.mark.parametrize("out,keep_series,mode,duration,in_writer", [
-    ("csv", False, "lockstep", 20.0, True),     # long: the writer derives
-    ("csv", False, "lockstep", 19.999, False),  # short: the writer's start-up would cost more
-    ("csv", False, "realtime", 0.1, True),      # real time: always the writer
-    ("csv", True, "lockstep", 20.0, False),     # the series is kept here
-    (None, False, "lockstep", 20.0, False),     # no CSV, no writer
+@pytest.mark.parametrize("out,keep_series,mode,duration,fast_loop,in_writer", [
+    ("csv", False, "lockstep", 20.0, False, True),     # long: the writer derives
+    ("csv", False, "lockstep", 19.999, False, False),  # short: the writer's start-up would cost more
+    ("csv", False, "realtime", 0.1, False, True),      # real time: always the writer
+    ("csv", True, "lockstep", 20.0, False, False),     # the series is kept here
+    (None, False, "lockstep", 20.0, False, False),     # no CSV, no writer
+    ("csv", False, "lockstep", 20.0, True, False),     # stepped in C: the writer is the slower side
 ])
-def test_where_the_blocks_are_derived(tmp_path, out, keep_series, mode, duration, in_writer):
+def test_where_the_blocks_are_derived(tmp_path, out, keep_series, mode, duration, fast_loop, in_writer):
     scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": duration, "simulation.mode": mode})
-    recorder = Recorder(scenario, tmp_path if out else None, realtime=mode == "realtime", keep_series=keep_series)
+    recorder = Recorder(scenario, tmp_path if out else None, realtime=mode == "realtime", keep_series=keep_series,
+                        fast_loop=fast_loop)
     try:
         assert recorder._derive_here is not in_writer
         assert (getattr(recorder.csv, "derive", None) is not None) is in_writer
     finally:
         recorder.close()
+
+
+def test_a_run_the_kernel_steps_derives_here_and_one_it_does_not_in_the_writer(tmp_path, monkeypatch):
+    made = []
+    real = Recorder.__init__
+
+    def spy(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        made.append(self._derive_here)
+
+    monkeypatch.setattr(Recorder, "__init__", spy)
+    scenario = load_scenario(SCENARIOS / "paper_c2.toml", {"simulation.duration": 20.0})
+    for name, link in (("kernel", InprocLink()), ("python", PythonLoopLink())):
+        assert run_scenario(scenario, tmp_path / name, link).status == "ok"
+    assert made == [True, False]
 
 
 def _writer_children() -> list[int]:
@@ -115,7 +137,7 @@ def test_a_writer_that_dies_mid_run_ends_the_run_with_its_rows_on_disk(tmp_path,
             for pid in killed:
                 os.kill(pid, signal.SIGKILL)
 
-    result = run_scenario(scenario, tmp_path, InprocLink(), progress=kill_the_writer)
+    result = run_scenario(scenario, tmp_path, PythonLoopLink(), progress=kill_the_writer)
     assert killed, "no CSV writer child found to kill"
     assert result.status == "error"
     assert "CSV writer" in result.metrics["message"] and str(tmp_path / "timeseries.csv") in result.metrics["message"]

@@ -29,7 +29,7 @@ from ..injectors import NoNoise, _HeldGaussianNoise
 from ..recorders.derive import RAW_WIDTH
 from ..recorders.recorder import LOCKSTEP_BLOCK_ROWS
 
-__all__ = ["eligible", "kernel_loop", "ENABLED"]
+__all__ = ["eligible", "expected", "kernel_loop", "ENABLED"]
 
 #: Off: every run takes the Python loop (the tests compare the two).
 ENABLED = True
@@ -84,6 +84,15 @@ def eligible(plant, link, noise, d_step, reference, recorder) -> bool:
             and (d_step is None or hasattr(d_step, "d_ext")))
 
 
+def expected(scenario, link) -> bool:
+    """Whether the kernel is to step this run, from what is known before it starts (the scenario
+    and the unopened link): a lockstep run over the in-process link with a built-in law."""
+    from ..links.inproc import InprocLink
+
+    return (ENABLED and scenario.mode == "lockstep" and type(link) is InprocLink
+            and issubclass(scenario.law_class(), NativeLaw))
+
+
 def _address(function) -> int:
     return ctypes.cast(function, _P).value
 
@@ -118,10 +127,6 @@ def _kernel(plant, law: NativeLaw, reference, h: float, jacobi: bool, add_noise:
     kn.reference = ctypes.addressof(reference.native)
     kn.jacobi, kn.add_noise = int(jacobi), int(add_noise)
     return kn
-
-
-def _noise_block(noise, k0: int, n: int) -> np.ndarray:
-    return np.array([noise.sample(k) for k in range(k0, k0 + n)], dtype=float)
 
 
 def _d_ext_block(d_step, k0: int, n: int, held: tuple) -> np.ndarray | None:
@@ -166,7 +171,7 @@ def kernel_loop(n_steps: int, h: float, plant, link, reference, noise, d_step, r
             block = min(LOCKSTEP_BLOCK_ROWS, n_steps - k)
             if (k + block - 1) * h > t_end:
                 reference.sample_steps(k, block, h)
-        noise_block = _noise_block(noise, k, n) if add_noise else None
+        noise_block = noise.samples(k, n) if add_noise else None
         d_block = _d_ext_block(d_step, k, n, tuple(kn.d_ext_last))
         done = steps(kn, k, n, None if noise_block is None else noise_block.ctypes.data,
                      None if d_block is None else d_block.ctypes.data, rows.ctypes.data)

@@ -27,7 +27,7 @@ class Recorder:
     once (:class:`~orchestration.recorders.derive.BlockDeriver`: reference state, errors, metric sums, L2
     integrals; bit-identical to the per-step formulas) and streamed to the CSV, the figure
     buffer and, with ``keep_series``, the run's in-memory series. A run that writes a CSV, keeps
-    no series and is long (``WRITER_DERIVES_FROM_STEPS``) or real time hands its raw blocks to
+    no series, is not stepped in C (``fast_loop``) and is long (``WRITER_DERIVES_FROM_STEPS``) or real time hands its raw blocks to
     the CSV writer process, which derives them on the other core and returns the sums and
     figure rows at :meth:`close`; otherwise they are derived here. With :attr:`live` set (a
     ``orchestration.live.LiveStream``), every step whose index reaches its ``next_k`` is also
@@ -48,19 +48,23 @@ class Recorder:
         Steps per block (a run killed mid-block loses at most these rows): 1,000 in lockstep,
         where fewer, larger blocks cost least; 100 in real time, where handing a block on must
         fit in the slack of one period without making the next step late.
+    fast_loop : bool, default False
+        The loop takes a fraction of the writer's time a row (the step kernel,
+        ``orchestration.kernel``): derive here at any length, so the writer only formats.
     """
 
     def __init__(self, scenario, out_dir: Path | None, *, realtime: bool, keep_series: bool = False,
-                 block_rows: int | None = None) -> None:
+                 block_rows: int | None = None, fast_loop: bool = False) -> None:
         import numpy as np
 
         parameters = DeriveParameters.for_scenario(scenario, realtime=realtime)
         self.deriver = BlockDeriver(parameters)
         self.timing = TimingStats()
         self.columns = parameters.columns
-        # derived in the writer process when nothing here needs the rows as the run goes, and
-        # the run is long enough to pay for the writer's slower start (numpy, ~0.15 s)
-        self._derive_here = (out_dir is None or keep_series
+        # derived in the writer process when nothing here needs the rows as the run goes, the
+        # loop is slower than the writer, and the run is long enough to pay for the writer's
+        # slower start (numpy)
+        self._derive_here = (out_dir is None or keep_series or fast_loop
                              or not (realtime or scenario.n_steps >= WRITER_DERIVES_FROM_STEPS))
         # out_dir None: metrics only (campaigns), nothing written
         self.csv = TimeseriesCsv(out_dir / "timeseries.csv", self.columns, metrics_path=out_dir / "metrics.json",
