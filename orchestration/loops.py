@@ -106,10 +106,15 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
 
     Each step publishes the measurement and applies the freshest command held over the step.
     A command older than ``watchdog_s`` is stale: with ``on_stale == "stop"`` the plant gets
-    v = 0 (safe stop) and the run ends with status ``controller_stale``; with ``"hold"`` the
-    last command is held and the step is counted. Before the first command the plant holds
-    v = 0 for at most ``startup_grace_s``. Each wait sleeps until ``spin_ns`` before the
-    deadline and spins the rest (default: ``controller_service.pacing.spin_margin_ns`` at SCHED_FIFO).
+    v = 0 (safe stop, the step recorded) and the run ends with status ``controller_stale``;
+    with ``"hold"`` the last command is held and the step is counted. The watchdog judges the
+    controller only over time this loop was running: after a wake-up more than a period late
+    (this process, or the machine, stalled, and its link could receive nothing meanwhile) the
+    controller's age counts from that wake-up (``loop_stalls`` counts the stalls longer than
+    the watchdog); the recorded ``cmd_age_us`` is the command's true age. Before the first
+    command the plant holds v = 0 for at most ``startup_grace_s``. Each wait sleeps until
+    ``spin_ns`` before the deadline and spins the rest (default:
+    ``controller_service.pacing.spin_margin_ns`` at SCHED_FIFO).
     """
     period_ns = int(round(h * 1e9))
     watchdog_ns = int(watchdog_s * 1e9)
@@ -121,6 +126,8 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     out = plant.outputs()
     t_start = time.perf_counter_ns() + 2 * period_ns
     last_seq = None
+    resumed_ns = 0   # the last wake-up after a stall of this loop: the controller's age counts from there
+    stalling = False
     if spin_ns is None:
         spin_ns = spin_margin_ns(period_ns, fifo=True)
     for k in range(n_steps):
@@ -129,6 +136,10 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
         lateness = now - deadline
         if lateness > period_ns:
             timing.deadline_misses += 1
+            resumed_ns = now
+        if lateness > watchdog_ns:
+            timing.loop_stalls += not stalling   # one stall, however many steps catch up after it
+        stalling = lateness > watchdog_ns
         q, d = out[:4], out[4:8]
         ref = reference.sample(k * h)
         qm = noise.apply(k, q)
@@ -151,10 +162,13 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             diag = command.diagnostics
             if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:
                 raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
-            if age_ns > watchdog_ns:
+            if age_ns > watchdog_ns and now - resumed_ns > watchdog_ns:
                 stale = 1
                 timing.stale_commands += 1
                 if on_stale == "stop":
+                    timing.lateness_us.append(lateness * 1e-3)
+                    timing.cmd_age_us.append(age_ns * 1e-3)
+                    recorder.record(k, q, qm, ref, 0.0, 0.0, d, diag, None, (lateness * 1e-3, age_ns * 1e-3, stale))
                     plant.step(0.0, 0.0, d_ext(k))
                     raise RunStopped("controller_stale",
                                      f"command is {age_ns / 1e6:.1f} ms old at step {k} "

@@ -228,6 +228,8 @@ class TimingStats:
         self.cmd_age_us = array("d")
         self.deadline_misses = 0
         self.stale_commands = 0
+        #: real-time stalls of the loop longer than the watchdog (this process, or the machine, was not running)
+        self.loop_stalls = 0
 
     @staticmethod
     def _percentiles(samples: array) -> dict | None:
@@ -246,4 +248,5 @@ class TimingStats:
             "cmd_age_us": self._percentiles(self.cmd_age_us),
             "deadline_misses": self.deadline_misses,
             "stale_commands": self.stale_commands,
+            "loop_stalls": self.loop_stalls,
         }

@@ -219,7 +219,8 @@ def test_a_run_as_shipped_takes_sched_fifo_50_where_it_may_and_says_so_first(tmp
     assert lines[0] == ("real time: asking for SCHED_FIFO priority 50 for the loop and its message threads, locked "
                         "memory (realtime.priority 50, default 50; --rt-priority 0 for the normal scheduler)")
     assert re.match(r"paper_c1: real time at SCHED_FIFO 50, \d+ MB locked \(service: SCHED_FIFO 50, \d+ MB locked\); "
-                    r"\d+ deadline misses \(\d+\.\d\d%\), lateness p99 \d+ µs, \d+ stale commands$", lines[-2]), lines
+                    r"\d+ deadline misses \(\d+\.\d\d%\), lateness p99 \d+ µs, \d+ stale commands, \d+ stalls of the "
+                    r"loop longer than the watchdog$", lines[-2]), lines
     m = _metrics(out)
     ours, service = m["timing"]["realtime"], m["timing"]["service_realtime"]
     assert ours["requested"] == {"priority": 50, "cpus": None, "lock_memory": True}

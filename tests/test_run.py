@@ -9,6 +9,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -268,7 +269,6 @@ def test_ctrl_c_on_a_real_time_run_keeps_what_it_derived(tmp_path):
     run's rows): the writer lives on to write them and hand the sums back."""
     import os
     import signal
-    import time
 
     out = tmp_path / "rt"
     proc = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIOS / "paper_c1.toml"), "--out",
@@ -292,3 +292,57 @@ def test_ctrl_c_on_a_real_time_run_keeps_what_it_derived(tmp_path):
     assert 0 < steps < 30000
     assert len(read_timeseries(out / "timeseries.csv")["time"]) == steps
     assert all(value > 0 for value in metrics["iae_paper"].values()), metrics["iae_paper"]
+
+
+class OneStepBehindLink(InprocLink):
+    """A real-time link whose commands arrive a step after their measurement, as over a network:
+    latest() is the command of the measurement before the last one, come when that one went out."""
+
+    def open(self, **kwargs):
+        super().open(**kwargs)
+        self._arrived = None
+
+    def publish(self, k, q, ref):
+        self._arrived = self._latest   # what had come by the time this measurement goes out, when it came
+        super().publish(k, q, ref)
+
+    def latest(self):
+        return self._arrived
+
+
+def test_a_stall_of_the_loop_itself_is_not_a_stale_controller(tmp_path):
+    """The loop sleeps 60 ms at step 500 (its process stalled): the command it then holds is
+    60 ms old, but the controller was never given the time to answer; the run goes on, the
+    stall is counted, and the recorded age is the true one."""
+    scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0, "simulation.mode": "realtime",
+                                                           "realtime.priority": 0})
+    stalled = []
+
+    def stall(k):
+        if k >= 500 and not stalled:
+            stalled.append(k)
+            time.sleep(0.06)
+
+    result = run_scenario(scenario, tmp_path, OneStepBehindLink(), progress=stall)
+    assert stalled and result.status == "ok", result.metrics["message"]
+    timing = result.metrics["timing"]
+    assert timing["loop_stalls"] == 1 and timing["stale_commands"] == 0
+    ages = read_timeseries(tmp_path / "timeseries.csv")["cmd_age_us"]
+    assert ages.max() > 50_000   # the true age of the command held after the stall
+
+
+def test_a_controller_silent_for_longer_than_the_watchdog_still_stops_the_run(tmp_path):
+    class FallsSilent(OneStepBehindLink):
+        def publish(self, k, q, ref):
+            if k < 300:
+                super().publish(k, q, ref)
+
+    scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0, "simulation.mode": "realtime",
+                                                           "realtime.priority": 0})
+    result = run_scenario(scenario, tmp_path, FallsSilent())
+    assert result.status == "controller_stale"
+    assert result.metrics["timing"]["loop_stalls"] == 0
+    steps = result.metrics["steps"]
+    assert 300 + 19 <= steps <= 300 + 40, steps   # the watchdog's 20 ms after the last command
+    rows = read_timeseries(tmp_path / "timeseries.csv")
+    assert len(rows["time"]) == steps and rows["v1"][-1] == 0.0 and rows["stale"][-1] == 1.0   # the safe stop, recorded

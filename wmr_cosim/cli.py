@@ -163,7 +163,8 @@ def realtime_summary(timing: dict, steps: int) -> str:
     misses = timing["deadline_misses"]
     return (f"real time at {had(timing.get('realtime'))} (service: {had(timing.get('service_realtime'))}); "
             f"{misses} deadline misses ({misses / max(1, steps):.2%}), lateness p99 {p99} µs, "
-            f"{timing['stale_commands']} stale commands")
+            f"{timing['stale_commands']} stale commands, {timing.get('loop_stalls', 0)} stalls of the loop "
+            "longer than the watchdog")
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
