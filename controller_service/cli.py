@@ -1,6 +1,9 @@
-"""``wmr-controller``: the controller service on its own, serving sessions until SIGINT or SIGTERM.
+"""``wmr-controller``: one instance of a controller service pool, serving sessions until SIGINT or SIGTERM.
 
-``wmr-controller --ros2 ...`` runs a law as a ROS 2 node instead (``controller_service/ros2/controller.py``).
+Every ``wmr-controller --service-id ID`` is an instance of the pool ``ID``; with the pool's key
+(``--pool-key``, the same file for every instance) the sessions of an instance that dies go on
+on another one (docs/protocol.md §4.7, docs/deployment.md). ``wmr-controller --ros2 ...`` runs
+a law as a ROS 2 node instead (``controller_service/ros2/controller.py``).
 """
 
 from __future__ import annotations
@@ -10,11 +13,14 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from .argtypes import add_deprecated_alias, existing_folder, log_level, seconds, service_id
 from .daemon import Lifetime
 from .laws import LawSpecError, allowed_laws
 from .logs import configure_logging
+from .pool import PoolKeyError, default_pool_key_path, load_pool_key
+from .protocol import ServiceKeys
 from .realtime import add_realtime_arguments, observe, settings_from_args
 from .zenoh_config import add_zenoh_arguments, config_or_exit, configured_low_latency
 
@@ -50,8 +56,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="wmr-controller", description=__doc__.splitlines()[0])
     sid = parser.add_argument("--service-id", type=service_id, default="default", metavar="ID",
-                              help="service id used in every key (default: default)")
+                              help="the pool this instance serves in: every instance started with the same ID "
+                                   "(default: default)")
     add_deprecated_alias(parser, "--id", sid)
+    parser.add_argument("--instance-id", type=service_id, default=None, metavar="NAME",
+                        help="this instance's name within the pool, unique in it (default: 8 random hex digits)")
+    keys = parser.add_mutually_exclusive_group()
+    keys.add_argument("--pool-key", type=Path, default=None, metavar="FILE",
+                      help="the pool key shared by the pool's instances: 64 hex digits, not readable by others "
+                           f"(default: {default_pool_key_path()}, made on first use)")
+    keys.add_argument("--no-pool-key", action="store_true",
+                      help="serve without a pool key: no checkpoints, so sessions cannot fail over")
     parser.add_argument("--idle-timeout", type=seconds, default=DEFAULT_IDLE_TIMEOUT, metavar="S",
                         help="close a session after this long without a measurement "
                              f"(default: {DEFAULT_IDLE_TIMEOUT:g})")
@@ -84,7 +99,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         laws = allowed_laws(args.allow_law, search_path=args.law_path)
     except LawSpecError as exc:
         parser.error(f"--allow-law: {exc}")   # exits 2 before anything is served
-    from .service import ControllerService
+    pool_key = _pool_key(parser, args)
+    from .service import ControllerService, new_instance_id
+
+    instance_id = args.instance_id or new_instance_id()
 
     with Lifetime("wmr-controller", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
         # the privileges for the service's whole life (docs/realtime.md)
@@ -92,8 +110,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if zenoh_session is None:
             return 1
         privileges = lifetime.privileges
-        with zenoh_session, ControllerService(zenoh_session, args.service_id, laws=laws,
-                                              idle_timeout=args.idle_timeout,
+        alive = ServiceKeys(args.service_id).instance(instance_id).alive
+        if any(reply.ok is not None for reply in zenoh_session.liveliness().get(alive, timeout=1.0)):
+            zenoh_session.close()
+            log.error("--instance-id: instance %r of pool %r is running already (its token %s answered); "
+                      "expected a name no instance of the pool uses", instance_id, args.service_id, alive)
+            return 2
+        with zenoh_session, ControllerService(zenoh_session, args.service_id, instance_id=instance_id,
+                                              pool_key=pool_key, laws=laws, idle_timeout=args.idle_timeout,
                                               low_latency=configured_low_latency(conf)) as service:
             if args.allow_law:
                 log.info("user laws allowed: %s", ", ".join(args.allow_law))
@@ -102,12 +126,32 @@ def main(argv: Sequence[str] | None = None) -> int:
                 got = observe()
                 log.info("real-time privileges: %s priority %d on CPUs %s, memory locked %d kB (threads: %s)",
                          got["policy"], got["priority"], got["cpus"], got["memory_locked_kb"], got["threads"])
-            log.info("wmr-controller ready id=%s listen=%s idle_timeout=%g", args.service_id,
+            log.info("wmr-controller ready id=%s instance=%s pool_key=%s listen=%s idle_timeout=%g", args.service_id,
+                     instance_id, service.pool.key_id if service.pool is not None else "none",
                      _listen_endpoints(conf), args.idle_timeout)
             lifetime.wait()
             log.info("closing %d session(s)", service.open_sessions)
-    log.info("wmr-controller stopped id=%s", args.service_id)
+    log.info("wmr-controller stopped id=%s instance=%s", args.service_id, instance_id)
     return 0
+
+
+def _pool_key(parser: argparse.ArgumentParser, args: argparse.Namespace) -> bytes | None:
+    """The pool key the options name: exit 2 for a ``--pool-key`` that cannot be used.
+
+    Without ``--pool-key`` the default file is used, made on first use; if that fails the
+    instance serves without one (its sessions cannot fail over) and says so.
+    """
+    if args.no_pool_key:
+        return None
+    try:
+        key, path = load_pool_key(args.pool_key, create=args.pool_key is None)
+    except PoolKeyError as exc:
+        if args.pool_key is not None:
+            parser.error(f"--pool-key: {exc}")
+        log.warning("no pool key (%s): this instance's sessions cannot fail over; give --pool-key FILE", exc)
+        return None
+    log.info("pool key %s", path)
+    return key
 
 
 if __name__ == "__main__":

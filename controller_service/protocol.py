@@ -3,11 +3,13 @@
 Shared by both sides; ``docs/protocol.md`` is the normative specification (this module follows
 it, not the other way round). Two planes:
 
-* **Control plane**: JSON documents over a Zenoh queryable at ``{prefix}/{service}/control``
-  (open, close, list, health), low rate.
+* **Control plane**: JSON documents over Zenoh queryables: every instance of a pool answers
+  ``health`` and ``list`` on the pool's ``{prefix}/{pool}/control``, and every request (open,
+  open_group, resume, close, list, health) on its own ``{prefix}/{pool}/i/{instance}/control``;
+  low rate.
 * **Data plane**: fixed-layout little-endian binary records on the keys of the session's
-  *slot*, ``{prefix}/{service}/slot/{n}/{meas|cmd|err}`` (a small integer reused once free, so
-  Zenoh's per-key state stays bounded), each sealed with AES-256-GCM under a key derived from
+  *slot* on its instance, ``{prefix}/{pool}/i/{instance}/slot/{n}/{meas|cmd|err|ckpt}`` (a
+  small integer reused once free, so Zenoh's per-key state stays bounded), each sealed with AES-256-GCM under a key derived from
   the session id (128 random bits, a capability handed only to the client that opened the
   session): a client without the id reads only ciphertext and cannot forge a record.
   :class:`SessionCipher` is the one implementation of the sealing, for the service and the client.
@@ -32,19 +34,19 @@ from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 __all__ = [
     "PROTOCOL_VERSION", "KEY_PREFIX", "MEASUREMENT", "COMMAND", "FLAG_RESET",
     "N_DIAGNOSTICS", "MEASUREMENT_SIZE", "COMMAND_SIZE",
-    "ProtocolError", "Measurement", "Command", "ServiceKeys", "SessionKeys",
+    "ProtocolError", "Measurement", "Command", "ServiceKeys", "InstanceKeys", "SessionKeys",
     "encode_measurement", "decode_measurement", "encode_command", "decode_command",
     "ERROR_CODES", "session_tag", "KNOWN_FLAGS", "SEQ_MODULUS", "seq_follows",
     "SERVICE_ID_CHARS", "is_service_id", "NO_SERVICE_CAUSES", "no_service_message",
     "NONCE_SIZE", "TAG_SIZE", "SEAL_OVERHEAD", "KEY_INFO", "NONCE_BATCH", "SealError", "session_key",
-    "SessionCipher",
+    "SessionCipher", "aead_sealer", "aead_opener", "CHECKPOINT",
     "parse_slot", "SEALED_MEASUREMENT_SIZE", "SEALED_COMMAND_SIZE", "FRAME_MAGIC", "FRAME_HEADER_SIZE",
     "FRAME_MAX_ENTRIES", "encode_frame", "decode_frame",
 ]
 
-#: Version 3: slot keys, the client token on the slot, sealed records; a version-1
-#: or -2 open is refused with ``bad_version`` (docs/protocol.md §1).
-PROTOCOL_VERSION = 3
+#: Version 4: a pool of instances under one service id, each with its own keys, checkpoints
+#: and ``resume``; an open of versions 1 to 3 is refused with ``bad_version`` (docs/protocol.md §1).
+PROTOCOL_VERSION = 4
 KEY_PREFIX = "wmr/ctl"
 
 #: Characters of a service id: it is one chunk of every key expression, so no '/', '*', '$'.
@@ -59,6 +61,7 @@ def is_service_id(text: object) -> bool:
 #: Record kinds (byte 1 of every data-plane record).
 MEASUREMENT = 1
 COMMAND = 2
+CHECKPOINT = 3
 
 #: Measurement flag: reset the session's law before this step.
 FLAG_RESET = 0x0001
@@ -100,6 +103,7 @@ ERROR_CODES = {
     "law_error": "the control law raised while stepping",
     "bad_flags": "a measurement sets a flag bit this version does not define",
     "bad_k": "a measurement's step index k breaks the k rules",
+    "bad_checkpoint": "a resume whose checkpoint or proof the pool did not issue, or may no longer accept",
 }
 
 
@@ -213,37 +217,83 @@ def decode_command(payload: bytes | bytearray | memoryview) -> Command:
 
 @dataclass(frozen=True)
 class ServiceKeys:
-    """Key expressions of one controller service instance."""
+    """Key expressions of one service id: a **pool** of any number of instances (docs/protocol.md §2)."""
 
     service_id: str
     prefix: str = KEY_PREFIX
 
     @property
     def control(self) -> str:
+        """The pool's control key: every instance answers ``health`` and ``list`` on it."""
         return f"{self.prefix}/{self.service_id}/control"
 
     @property
+    def instances_alive(self) -> str:
+        """Wildcard over every instance's liveliness token (what a client watches)."""
+        return f"{self.prefix}/{self.service_id}/i/*/alive"
+
+    @property
+    def notices(self) -> str:
+        """Where the instances tell each other which checkpoints they issued and which were resumed."""
+        return f"{self.prefix}/{self.service_id}/notices"
+
+    def instance(self, instance_id: str) -> "InstanceKeys":
+        """The keys of one instance of the pool."""
+        return InstanceKeys(self.service_id, instance_id, self.prefix)
+
+    def instance_of(self, key: str) -> str | None:
+        """The instance a key ``{prefix}/{id}/i/{instance}/...`` names, or None."""
+        head = f"{self.prefix}/{self.service_id}/i/"
+        if not key.startswith(head):
+            return None
+        instance = key[len(head):].split("/", 1)[0]
+        return instance if is_service_id(instance) else None
+
+
+@dataclass(frozen=True)
+class InstanceKeys:
+    """Key expressions of one instance of a pool: its control key, token and slots."""
+
+    service_id: str
+    instance_id: str
+    prefix: str = KEY_PREFIX
+
+    @property
+    def base(self) -> str:
+        """``{prefix}/{pool}/i/{instance}``: every key of the instance starts with it."""
+        return f"{self.prefix}/{self.service_id}/i/{self.instance_id}"
+
+    @property
+    def pool(self) -> ServiceKeys:
+        return ServiceKeys(self.service_id, self.prefix)
+
+    @property
+    def control(self) -> str:
+        return f"{self.base}/control"
+
+    @property
     def alive(self) -> str:
-        return f"{self.prefix}/{self.service_id}/alive"
+        return f"{self.base}/alive"
 
     @property
     def slots_meas(self) -> str:
-        """Wildcard over every slot's meas key (what the service's dispatcher subscribes to)."""
-        return f"{self.prefix}/{self.service_id}/slot/*/meas"
+        """Wildcard over every slot's meas key (what the instance's dispatcher subscribes to)."""
+        return f"{self.base}/slot/*/meas"
 
     @property
     def slot_clients(self) -> str:
-        """Wildcard over every slot's client token (what the service watches)."""
-        return f"{self.prefix}/{self.service_id}/slot/*/client"
+        """Wildcard over every slot's client token (what the instance watches)."""
+        return f"{self.base}/slot/*/client"
 
     def slot(self, n: int) -> "SessionKeys":
-        """The keys of slot ``n``: the three data keys and the client's liveliness token."""
-        base = f"{self.prefix}/{self.service_id}/slot/{n}"
-        return SessionKeys(meas=f"{base}/meas", cmd=f"{base}/cmd", err=f"{base}/err", client=f"{base}/client")
+        """The keys of slot ``n``: the four data keys and the client's liveliness token."""
+        base = f"{self.base}/slot/{n}"
+        return SessionKeys(meas=f"{base}/meas", cmd=f"{base}/cmd", err=f"{base}/err", ckpt=f"{base}/ckpt",
+                           client=f"{base}/client")
 
     def slot_of(self, key: str, leaf: str) -> int | None:
-        """The slot a key ``{prefix}/{id}/slot/{n}/{leaf}`` names, or None for any other key."""
-        head = f"{self.prefix}/{self.service_id}/slot/"
+        """The slot a key ``{base}/slot/{n}/{leaf}`` names, or None for any other key."""
+        head = f"{self.base}/slot/"
         if not (key.startswith(head) and key.endswith("/" + leaf)):
             return None
         return parse_slot(key[len(head):-len(leaf) - 1])
@@ -272,6 +322,7 @@ class SessionKeys(NamedTuple):
     meas: str
     cmd: str
     err: str
+    ckpt: str
     client: str
 
 
@@ -306,6 +357,43 @@ def session_key(sid: str) -> bytes:
     return HKDF(algorithm=hashes.SHA256(), length=32, salt=None, info=KEY_INFO).derive(ikm)
 
 
+def aead_sealer(aead: AESGCM, aad: bytes) -> Callable[[bytes], bytes]:
+    """A function sealing plaintexts as ``nonce(12) || AES-256-GCM(nonce, plaintext, aad)`` with ``aead``.
+
+    The nonces come from ``os.urandom`` :data:`NONCE_BATCH` at a time (``os.urandom`` releases
+    the GIL: once per batch, not once per record), handed out by an atomic ``deque.popleft``, so
+    threads sharing a sealer never get the same one. Inline on purpose: this runs twice per
+    lockstep step on each side.
+    """
+    encrypt, urandom = aead.encrypt, os.urandom
+    nonces: collections.deque[bytes] = collections.deque()
+    take = nonces.popleft
+
+    def seal(plaintext: bytes) -> bytes:
+        try:
+            nonce = take()
+        except IndexError:
+            block = urandom(NONCE_SIZE * NONCE_BATCH)
+            nonces.extend(block[i:i + NONCE_SIZE] for i in range(0, len(block), NONCE_SIZE))
+            nonce = take()
+        return nonce + encrypt(nonce, plaintext, aad)
+    return seal
+
+
+def aead_opener(aead: AESGCM, aad: bytes, what: str) -> Callable[[bytes], bytes]:
+    """A function opening what :func:`aead_sealer` sealed; :class:`SealError` naming ``what`` otherwise."""
+    decrypt = aead.decrypt
+
+    def open_(record: bytes) -> bytes:
+        if len(record) < SEAL_OVERHEAD:
+            raise SealError(f"a sealed record is at least {SEAL_OVERHEAD} bytes, got {len(record)}")
+        try:
+            return decrypt(record[:NONCE_SIZE], record[NONCE_SIZE:], aad)
+        except InvalidTag:
+            raise SealError(f"the record does not open with {what}") from None
+    return open_
+
+
 class SessionCipher:
     """Seals and opens one session's records: ``nonce(12) || AES-256-GCM(key, nonce, plaintext, aad)``.
 
@@ -332,37 +420,17 @@ class SessionCipher:
 
     def __init__(self, sid: str, keys: SessionKeys) -> None:
         self._aead = AESGCM(session_key(sid))
-        self._aad = {"meas": keys.meas.encode(), "cmd": keys.cmd.encode(), "err": keys.err.encode()}
+        self._aad = {"meas": keys.meas.encode(), "cmd": keys.cmd.encode(), "err": keys.err.encode(),
+                     "ckpt": keys.ckpt.encode()}
 
     def sealer(self, direction: str) -> Callable[[bytes], bytes]:
-        """A function sealing plaintexts for ``direction`` (``meas``, ``cmd`` or ``err``)."""
-        encrypt, aad, urandom = self._aead.encrypt, self._aad[direction], os.urandom
-        nonces: collections.deque[bytes] = collections.deque()
-        take = nonces.popleft
-
-        def seal(plaintext: bytes) -> bytes:
-            try:
-                nonce = take()
-            except IndexError:
-                block = urandom(NONCE_SIZE * NONCE_BATCH)
-                nonces.extend(block[i:i + NONCE_SIZE] for i in range(0, len(block), NONCE_SIZE))
-                nonce = take()
-            return nonce + encrypt(nonce, plaintext, aad)
-        return seal
+        """A function sealing plaintexts for ``direction`` (``meas``, ``cmd``, ``err`` or ``ckpt``)."""
+        return aead_sealer(self._aead, self._aad[direction])
 
     def opener(self, direction: str) -> Callable[[bytes], bytes]:
         """A function opening records of ``direction``; it raises :class:`SealError` for any record
         this session's key did not seal for that key."""
-        decrypt, aad = self._aead.decrypt, self._aad[direction]
-
-        def open_(record: bytes) -> bytes:
-            if len(record) < SEAL_OVERHEAD:
-                raise SealError(f"a sealed record is at least {SEAL_OVERHEAD} bytes, got {len(record)}")
-            try:
-                return decrypt(record[:NONCE_SIZE], record[NONCE_SIZE:], aad)
-            except InvalidTag:
-                raise SealError("the record does not open with this session's key") from None
-        return open_
+        return aead_opener(self._aead, self._aad[direction], "this session's key")
 
 
 #: A measurement and a command as they travel: the 112-byte record, sealed.

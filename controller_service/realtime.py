@@ -37,7 +37,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 __all__ = ["DEFAULT_PRIORITY", "MAX_PRIORITY", "RealtimeError", "RealtimeSettings", "RealtimePrivileges",
-           "GcHold", "GC_HOLD", "observe", "parse_cpu_list", "format_cpu_list", "add_realtime_arguments",
+           "GcHold", "GC_HOLD", "start_thread", "THREAD_STACK", "fifo_allowed", "observe", "parse_cpu_list", "format_cpu_list", "add_realtime_arguments",
            "settings_from_args", "service_arguments"]
 
 log = logging.getLogger("controller_service.realtime")
@@ -141,11 +141,13 @@ class GcHold:
     def held(self) -> bool:
         return self._holders > 0
 
-    def acquire(self) -> None:
+    def acquire(self, *, collect: bool = True) -> None:
+        """Hold the collector off; ``collect``: collect first if this is the first hold (milliseconds)."""
         with self._lock:
             if self._holders == 0:
                 self._was_enabled = gc.isenabled()
-                gc.collect()
+                if collect:
+                    gc.collect()
                 gc.freeze()
                 gc.disable()
             self._holders += 1
@@ -164,6 +166,40 @@ class GcHold:
 
 #: The process's one hold (the collector is process-wide).
 GC_HOLD = GcHold()
+
+def fifo_allowed() -> bool:
+    """True if this process may run a thread under SCHED_FIFO (root, CAP_SYS_NICE or an rtprio limit).
+
+    Tried on the calling thread at priority 1 and put back at once.
+    """
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (PermissionError, AttributeError, OSError):   # no privilege, or no sched_setscheduler here
+        return False
+    os.sched_setscheduler(0, before[0], before[1])
+    return True
+
+
+#: Stack size (bytes) of a thread started by :func:`start_thread`.
+THREAD_STACK = 1 << 20
+_STACK_LOCK = threading.Lock()
+
+
+def start_thread(thread: threading.Thread, stack: int = THREAD_STACK) -> None:
+    """Start ``thread`` with a stack of ``stack`` bytes instead of the default (8 MB on Linux).
+
+    Under ``mlockall`` every page of a new thread's stack is faulted in and locked at its
+    start: about 5 ms for 8 MB, on the path of whatever waits for the thread (a session moved
+    to this instance, whose plant waits for its next command). The loops run shallow Python
+    and the laws' C; a megabyte is plenty.
+    """
+    with _STACK_LOCK:
+        previous = threading.stack_size(stack)
+        try:
+            thread.start()
+        finally:
+            threading.stack_size(previous)
 
 _libc = None
 

@@ -1,21 +1,27 @@
 """The controller service: control laws behind Zenoh, one session per plant driver.
 
-The service (``wmr-controller``, ``controller_service/cli.py``) opens a Zenoh session and declares
+Every service (``wmr-controller``, ``controller_service/cli.py``) is one **instance** of the pool
+its service id names (``{id}``; any number of instances form a pool, docs/protocol.md §2). Its
+keys are under ``{base}`` = ``{prefix}/{id}/i/{instance}``; it opens a Zenoh session and declares
 
-* a liveliness token on ``{prefix}/{id}/alive`` (clients watch it to notice a dead service),
-* one liveliness subscriber on ``{prefix}/{id}/slot/*/client``: a session ends when the token
+* a liveliness token on ``{base}/alive`` (clients watch ``{prefix}/{id}/i/*/alive`` to notice a
+  dead instance and fail over),
+* one liveliness subscriber on ``{base}/slot/*/client``: a session ends when the token
   its client declared on its slot vanishes, or after :data:`DEFAULT_IDLE_TIMEOUT` s without a
   fresh sealed record; a slot is not given to a new session while a token is on it,
-* a queryable on ``{prefix}/{id}/control`` answering JSON documents (open, open_group, close,
-  list, health),
-* one subscriber on ``{prefix}/{id}/slot/*/meas`` into a ring buffer (:data:`DISPATCH_RING`),
+* a queryable on ``{base}/control`` answering JSON documents (open, open_group, resume, close,
+  list, health), and one on the pool's ``{prefix}/{id}/control`` answering list and health,
+* with a pool key, a subscriber and a publisher on ``{prefix}/{id}/notices``: the checkpoints
+  this instance issued (every :data:`IDLE_SCAN_PERIOD` s, a batch) and resumed (at once), and
+  those of the other instances (``pool.Freshness``),
+* one subscriber on ``{base}/slot/*/meas`` into a ring buffer (:data:`DISPATCH_RING`),
   read by one dispatcher thread that hands each measurement to the lockstep session open on
   its slot, or answers it with ``unknown_session`` if the slot has none
   (:meth:`ControllerService.dispatch`), or a frame of several sessions' records to their
   group (``sessions.LockstepGroup``, docs/protocol.md §5.5), and serves a backlog in rounds,
   one record per session; a real-time session subscribes to its own meas key and drains it on its tick thread,
 * a thread that closes sessions idle for longer than the idle timeout, every
-  :data:`IDLE_SCAN_PERIOD` s,
+  :data:`IDLE_SCAN_PERIOD` s, and puts the notices of the checkpoints issued meanwhile,
 
 This module keeps the sessions, their slots and the data plane's dispatcher; the control plane's
 requests are answered by :class:`~controller_service.control_plane.ControlPlane`.
@@ -35,15 +41,20 @@ from collections.abc import Callable, Mapping
 
 import zenoh
 
+from .checkpoints import CheckpointHeader, encode_checkpoint_record, open_proof, replay_digest, seal_proof
 from .control_plane import ControlPlane
 from .laws import LAWS, ControlLaw
-from .protocol import KEY_PREFIX, ServiceKeys, SessionKeys
+from .laws.registry import check_diagnostics
+from .pool import NOTICE_ISSUED, NOTICE_RESUMED, Checkpoint, Freshness, Notice, PoolSealer
+from .protocol import (KEY_PREFIX, N_DIAGNOSTICS, ProtocolError, SealError, ServiceKeys, SessionCipher, SessionKeys,
+                       decode_measurement, encode_command, encode_measurement, is_service_id)
+from .robot import ReferenceSample
 from .realtime import RealtimePrivileges
 from .sessions import ERR_QOS, ControlSession, LockstepGroup, LockstepSession
 from .stats import ErrorLogLimiter
 
 __all__ = ["ControllerService", "DISPATCH_RING", "DISPATCH_BACKLOG", "CLOSED_GRACE", "DEFAULT_IDLE_TIMEOUT",
-           "IDLE_SCAN_PERIOD"]
+           "IDLE_SCAN_PERIOD", "NOTICE_BATCH", "new_instance_id"]
 
 log = logging.getLogger("controller_service")
 
@@ -65,6 +76,13 @@ DISPATCH_BACKLOG = 16384
 DEFAULT_IDLE_TIMEOUT = 5.0
 #: How often (s) sessions are checked against the idle timeout (by the idle-check thread).
 IDLE_SCAN_PERIOD = 0.1
+#: Entries of one notice of issued checkpoints at most (a bigger batch goes in several).
+NOTICE_BATCH = 1024
+
+
+def new_instance_id() -> str:
+    """A fresh instance id: 8 random hex digits."""
+    return secrets.token_hex(4)
 class ControllerService(ControlPlane):
     """The service's Zenoh entities and its sessions.
 
@@ -73,7 +91,13 @@ class ControllerService(ControlPlane):
     session : zenoh.Session
         An open Zenoh session; the service declares its entities on it and never closes it.
     service_id : str, default "default"
-        Instance name used in every key.
+        The pool's name, in every key.
+    instance_id : str, optional
+        This instance's name within the pool (letters, digits, ``-``, ``_``, ``.``); default
+        :func:`new_instance_id`.
+    pool_key : bytes, optional
+        The pool's 32-byte key (``pool.load_pool_key``): with it the instance issues checkpoints
+        and accepts the pool's resumes; without, its sessions cannot fail over.
     prefix : str
         Key prefix (``KEY_PREFIX``).
     laws : mapping of str to ControlLaw subclass, optional
@@ -87,17 +111,31 @@ class ControllerService(ControlPlane):
         (docs/protocol.md §3.1, §4.5).
     """
 
-    def __init__(self, session: zenoh.Session, service_id: str = "default", *, prefix: str = KEY_PREFIX,
+    def __init__(self, session: zenoh.Session, service_id: str = "default", *, instance_id: str | None = None,
+                 pool_key: bytes | None = None, prefix: str = KEY_PREFIX,
                  laws: Mapping[str, type[ControlLaw]] | None = None,
                  idle_timeout: float = DEFAULT_IDLE_TIMEOUT, low_latency: bool = False) -> None:
         if not (isinstance(idle_timeout, (int, float)) and math.isfinite(idle_timeout) and idle_timeout > 0):
             raise ValueError(f"idle_timeout: got {idle_timeout!r}, expected a number of seconds > 0")
+        instance_id = new_instance_id() if instance_id is None else instance_id
+        if not is_service_id(instance_id):
+            raise ValueError(f"instance_id: got {instance_id!r}, expected letters, digits, '-', '_', '.'")
         self.idle_timeout = float(idle_timeout)
         self.low_latency = bool(low_latency)
         self._zenoh = session
         self.laws = dict(LAWS if laws is None else laws)
         self.service_id = service_id
-        self.keys = ServiceKeys(service_id, prefix)
+        self.instance_id = instance_id
+        self.pool_keys = ServiceKeys(service_id, prefix)
+        self.keys = self.pool_keys.instance(instance_id)
+        #: seals and opens checkpoints and notices; None without a pool key
+        self.pool = PoolSealer(pool_key, self.pool_keys) if pool_key is not None else None
+        #: the newest checkpoint numbers known per session (this instance's and its peers')
+        self.freshness = Freshness()
+        self.notices_received = 0
+        self.notices_refused = 0
+        self._issued: dict[str, int] = {}   # sid -> newest checkpoint issued since the last notice
+        self._issued_lock = threading.Lock()
         self._sessions: dict[str, ControlSession] = {}
         # The slot pool (docs/protocol.md §2): a slot is busy while a session is open on it, while
         # a client token is on it, and for CLOSED_GRACE s after its session closed; a new session
@@ -135,7 +173,13 @@ class ControllerService(ControlPlane):
         # history: tokens declared before the service started count too
         self._client_tokens = session.liveliness().declare_subscriber(self.keys.slot_clients,
                                                                       self._on_client_token, history=True)
+        self._notices = (session.declare_subscriber(self.pool_keys.notices, self._on_notice,
+                                                    allowed_origin=zenoh.Locality.REMOTE)
+                         if self.pool is not None else None)
+        if self.pool is not None:
+            self.warm_up()
         self._queryable = session.declare_queryable(self.keys.control, self._on_query)
+        self._pool_queryable = session.declare_queryable(self.pool_keys.control, self._on_pool_query)
         self._token = session.liveliness().declare_token(self.keys.alive)
 
     # -- data plane ---------------------------------------------------------------------------
@@ -219,8 +263,7 @@ class ControllerService(ControlPlane):
         # this process only. Undeclaring the subscriber instead, while recv() waits on it,
         # raises "Already borrowed" and wakes nothing.
         try:
-            self._zenoh.put(f"{self.keys.prefix}/{self.service_id}/slot/wake/meas", b"",
-                            allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            self._zenoh.put(f"{self.keys.base}/slot/wake/meas", b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
         except zenoh.ZError:
             pass   # the Zenoh session is closed: recv() has raised already
         if self._dispatcher is not threading.current_thread():
@@ -230,8 +273,85 @@ class ControllerService(ControlPlane):
         while not self._stop_idle_check.wait(IDLE_SCAN_PERIOD):
             try:
                 self.close_idle()
+                self.put_issued_notices()
             except Exception:   # the check must not die: log and keep checking
                 log.exception("idle-session check failed")
+
+    def warm_up(self) -> None:
+        """Run a resume's code once before serving (laws, checkpoint, proof, replay), so that the first
+        failover onto this instance pays no first-call costs (the native library, lazy imports)."""
+        sid = secrets.token_hex(16)
+        keys = self.keys.slot(0)
+        measurement = encode_measurement(1, 0, (0.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        for kind, law_class in self.laws.items():
+            if not law_class.checkpointable():
+                continue
+            try:
+                law = law_class(None)
+                law.restore(law.state())
+                decoded = decode_measurement(measurement)
+                law.step(decoded.k, decoded.q, ReferenceSample._make(decoded.ref))
+                encode_command(decoded.seq, decoded.k, (0.0, 0.0), check_diagnostics(law.diagnostics))
+            except Exception:   # a user law whose defaults do not build: nothing to warm
+                log.debug("warming up law %s failed", kind, exc_info=True)
+                continue
+            header = CheckpointHeader(1, 0, 1)
+            blob = self.pool.seal(Checkpoint(header, sid, {"controller": {"kind": kind}}, law.state()))
+            self.pool.open(blob)
+            open_proof(sid, self.keys.control, blob, seal_proof(sid, self.keys.control, blob, [measurement]))
+            replay_digest([encode_command(1, 0, (0.0, 0.0), (0.0,) * N_DIAGNOSTICS)])
+        SessionCipher(sid, keys).sealer("ckpt")(encode_checkpoint_record(CheckpointHeader(1, 0, 1), b"x" * 32))
+
+    # -- the pool's notices (docs/protocol.md §4.7) --------------------------------------------
+
+    def note_issued(self, sid: str, number: int) -> None:
+        """A session here made checkpoint ``number``: remember it, and tell the pool with the next batch."""
+        self.freshness.issued(sid, number)
+        with self._issued_lock:
+            self._issued[sid] = number
+
+    def put_issued_notices(self) -> None:
+        """Tell the other instances which checkpoints this one issued since the last call."""
+        with self._issued_lock:
+            issued, self._issued = self._issued, {}
+        entries = list(issued.items())
+        for at in range(0, len(entries), NOTICE_BATCH):
+            self._put_notice(Notice(NOTICE_ISSUED, tuple(entries[at:at + NOTICE_BATCH]), self.instance_id))
+
+    def announce_resumed(self, sid: str, number: int) -> None:
+        """Tell the other instances, now, that a session was resumed here from checkpoint ``number``."""
+        self._put_notice(Notice(NOTICE_RESUMED, ((sid, number),), self.instance_id))
+
+    def _put_notice(self, notice: Notice) -> None:
+        if self.pool is not None and notice.entries:
+            try:
+                self._zenoh.put(self.pool_keys.notices, self.pool.seal_notice(notice))
+            except zenoh.ZError:
+                log.warning("could not put a notice on %s", self.pool_keys.notices)
+
+    def _on_notice(self, sample: zenoh.Sample) -> None:
+        try:
+            notice = self.pool.open_notice(sample.payload.to_bytes())
+        except (SealError, ProtocolError):
+            self.notices_refused += 1   # not sealed by an instance of this pool (or another version's)
+            return
+        self.notices_received += 1
+        if notice.instance == self.instance_id:
+            return
+        if notice.event == NOTICE_ISSUED:
+            for sid, number in notice.entries:
+                self.freshness.issued(sid, number)
+            return
+        for sid, number in notice.entries:
+            self.freshness.resumed(sid, number)
+            # the session moved on to another instance (this one was stopped or cut off meanwhile):
+            # it must not live on here too
+            with self._lock:
+                moved = self._sessions.get(sid)
+                if moved is not None:
+                    self._forget(moved, "moved")
+            if moved is not None:
+                self._close_session(moved, "moved")
 
     def close_idle(self) -> int:
         """Close every session idle for longer than ``idle_timeout``; returns how many."""
@@ -339,13 +459,15 @@ class ControllerService(ControlPlane):
             log.warning("measurement on slot %d, which has no open session (error #%d)", slot,
                         self._unknown_log.count)
 
-    def _new_session(self, make: Callable[[str, int, SessionKeys], ControlSession]) -> ControlSession:
-        """A session ``make(sid, slot, keys)`` builds on a fresh id and the lowest free slot, registered and started.
+    def _new_session(self, make: Callable[[str, int, SessionKeys], ControlSession], *,
+                     sid: str | None = None) -> ControlSession:
+        """A session ``make(sid, slot, keys)`` builds on the lowest free slot, registered and started.
 
-        Started before the reply: the client publishes once it has the keys. A lockstep session
-        or group is routed by the dispatcher from here on.
+        ``sid``: a fresh id (an open), or the id of a session resumed from a checkpoint. Started
+        before the reply: the client publishes once it has the keys. A lockstep session or
+        group is routed by the dispatcher from here on.
         """
-        sid = secrets.token_hex(16)
+        sid = secrets.token_hex(16) if sid is None else sid
         with self._lock:
             slot = self._take_slot(time.monotonic())   # reserved (None) until the session is registered
         keys = self.keys.slot(slot)
@@ -389,9 +511,13 @@ class ControllerService(ControlPlane):
             self._lockstep.clear()
         for control_session in sessions:
             self._close_session(control_session, "shutdown")
+        self.put_issued_notices()   # the last ones: the pool knows this instance's newest checkpoints
         self._token.undeclare()
         self._queryable.undeclare()
+        self._pool_queryable.undeclare()
         self._client_tokens.undeclare()
+        if self._notices is not None:
+            self._notices.undeclare()
         self._stop_idle_check.set()
         if self._idle_checker is not threading.current_thread():
             self._idle_checker.join(timeout=2.0)

@@ -328,9 +328,16 @@ class Run:
             "model": model_document(scenario),
             "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         }
+        inner = getattr(link, "link", link)   # the link under a FaultyLink
+        # which instances served the run, and each move between them (docs/reliability.md)
+        failovers = [failover.as_dict() for failover in getattr(inner, "failovers", ())]
+        document["failovers"] = failovers
+        document["timing"]["failovers"] = len(failovers)
+        if document["service"] is not None and hasattr(inner, "served"):
+            document["service"] = {**document["service"], **inner.served()}
         if self.realtime:   # what the loop and the service actually got (docs/realtime.md)
             document["timing"]["realtime"] = self.privileges_report
-            document["timing"]["service_realtime"] = getattr(getattr(link, "link", link), "service_realtime", None)
+            document["timing"]["service_realtime"] = getattr(inner, "service_realtime", None)
         if self.metrics_path is not None:
             write_json_atomic(self.metrics_path, document)
         series = recorder.series[:recorder.steps] if recorder.series is not None else None

@@ -16,7 +16,8 @@ from collections.abc import Iterator
 
 import zenoh
 
-from controller_service.protocol import SealError, SessionCipher
+from controller_service.health import pool_health
+from controller_service.protocol import SealError, ServiceKeys, SessionCipher
 from controller_service.robot import RobotGeometry
 from controller_service.zenoh_config import make_config
 from orchestration.links import ControllerLink, EmbeddedService, ZenohLink
@@ -92,10 +93,13 @@ def running_service(**kwargs) -> Iterator[EmbeddedService]:
             service.stop()
 
 
-def control(session: zenoh.Session, service_id: str, payload: bytes | str, timeout: float = 5.0) -> dict:
-    """Send a raw control-plane payload; returns the JSON reply."""
-    link = ZenohLink(session, service_id)
-    replies = session.get(link.service_keys.control, payload=payload, timeout=timeout)
+def control(session: zenoh.Session, service_id: str, payload: bytes | str, timeout: float = 5.0, *,
+            instance: str | None = None) -> dict:
+    """Send a raw control-plane payload to an instance (default: the first of the pool to answer); the JSON reply."""
+    keys = ServiceKeys(service_id)
+    if instance is None:
+        instance = next(iter(pool_health(session, service_id, timeout=timeout)["instances"]))
+    replies = session.get(keys.instance(instance).control, payload=payload, timeout=timeout)
     for reply in replies:
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())

@@ -97,10 +97,13 @@ def test_a_deployed_service_reached_through_a_config_file_runs_and_metrics_name_
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "ok" and metrics["link"] == "zenoh"
     block = metrics["service"]
-    assert {k: v for k, v in block.items() if k != "uptime_s"} == {
+    assert {k: v for k, v in block.items() if k not in ("uptime_s", "no_failover")} == {
         "id": service.service_id, "embedded": False, "endpoints": [service.endpoint], "mode": mode,
-        "low_latency": False, "config_file": str(config)}   # a deployed service: the ordinary transport
+        "low_latency": False, "config_file": str(config),   # a deployed service: the ordinary transport
+        "instances": [service.instance_id], "instance": service.instance_id, "served_by": [service.instance_id],
+        "checkpoint_every": 50}
     assert block["uptime_s"] > 0                       # the service's own answer to `health`
+    assert "has no pool key" in block["no_failover"]   # a pool of one without a key: nowhere to move
     assert stdout[0] == (f"controller: deployed service {service.service_id!r} answered on {service.endpoint} "
                          f"({mode}; config {config})")
     assert "session opened" in log and "kind=hc" in log   # the run's session was on that service

@@ -201,7 +201,7 @@ def test_a_client_outside_the_rules_cannot_open_a_session(lab_and_outsider):
 def test_a_client_outside_the_rules_cannot_publish_into_a_lab_session(lab_and_outsider, key):
     lab, outsider, link = lab_and_outsider
     # The worst case: the outsider even holds the session id (and seals with its key).
-    target = link.keys.meas if key == "exact" else f"wmr/ctl/{SERVICE_ID}/slot/*/meas"
+    target = link.keys.meas if key == "exact" else f"wmr/ctl/{SERVICE_ID}/i/*/slot/*/meas"
     seal = SessionCipher(link.sid, link.keys).sealer("meas")
     before = _steps(lab, link.sid)
     replies = []
@@ -231,7 +231,9 @@ def test_wmr_health_answers_the_labs_plant_machine(pki, secure_service, tmp_path
     assert result.returncode == 0, result.stderr
     document = json.loads(result.stdout)
     assert document["ok"] is True and document["service"] == SERVICE_ID
-    assert document["uptime_s"] > 0 and isinstance(document["open_sessions"], int)
+    assert isinstance(document["open_sessions"], int)
+    (instance,) = document["instances"].values()   # the pool's one instance, its own health
+    assert instance["uptime_s"] > 0 and instance["service"] == SERVICE_ID
 
 
 def test_wmr_health_says_who_did_not_answer_and_why(pki, secure_service, tmp_path):

@@ -20,6 +20,7 @@ than 10 MB over each campaign. Hypothesis runs derandomized (no database), so CI
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import random
@@ -229,9 +230,10 @@ class DataPlaneCampaign:
         self.sent = {"sealed": 0, "unsealed": 0, "replays": 0, "spare": 0, "no_slot": 0}
         self.last_sealed_seq: int | None = None   # the service's seq rule, kept on this side
         keys = self.link.keys
+        self.instance_id = self.link.instance
         self._subs = [
             session.declare_subscriber(keys.cmd, self._on_command),
-            session.declare_subscriber(f"wmr/ctl/{service_id}/slot/*/err", self._on_error),
+            session.declare_subscriber(f"wmr/ctl/{service_id}/i/{self.instance_id}/slot/*/err", self._on_error),
         ]
         self._err_key = keys.err
 
@@ -279,7 +281,7 @@ class DataPlaneCampaign:
             self.sent["spare"] += 1
             self.expected += 1
         else:
-            self.session.put(f"wmr/ctl/{self.service_id}/slot/{target}/meas", payload)
+            self.session.put(f"wmr/ctl/{self.service_id}/i/{self.instance_id}/slot/{target}/meas", payload)
             self.sent["no_slot"] += 1
 
     @property
@@ -371,7 +373,7 @@ _json_leaves = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
                          st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=20))
 _json = st.recursive(_json_leaves, lambda children: st.one_of(
     st.lists(children, max_size=4), st.dictionaries(st.text(max_size=8), children, max_size=4)), max_leaves=12)
-_not_op = _json.filter(lambda v: v not in ("open", "close", "list", "health"))
+_not_op = _json.filter(lambda v: v not in ("open", "open_group", "resume", "close", "list", "health"))
 _not_a_number = st.one_of(st.none(), st.booleans(), st.text(max_size=8), st.lists(_json_leaves, max_size=2),
                           st.dictionaries(st.text(max_size=4), _json_leaves, max_size=2))
 
@@ -418,6 +420,10 @@ _documents = st.one_of(
               _not_op, st.dictionaries(st.text(max_size=8), _json, max_size=3)),      # unknown / mistyped op
     _bad_opens.map(_dumps),                                                          # open, one field wrong
     st.one_of(st.text(max_size=40), _json).map(lambda s: _dumps({"op": "close", "session": s})),   # no such session
+    st.builds(lambda blob, proof: _dumps({"op": "resume", "version": PROTOCOL_VERSION,   # a checkpoint nobody issued
+                                          "checkpoint": base64.b64encode(blob).decode(), "proof": proof}),
+              st.binary(max_size=300), st.one_of(st.binary(max_size=200).map(lambda b: base64.b64encode(b).decode()),
+                                                 _json)),
     st.integers(1000, 200_000).map(lambda n: b"[" * n + b"]" * n),                   # deep nesting
     st.integers(1000, 100_000).map(lambda n: b'{"op":' * n + b"1" + b"}" * n),
     st.integers(4301, 20_000).map(lambda n: b'{"op": "open", "version": ' + b"9" * n + b"}"),   # huge numbers
@@ -434,11 +440,11 @@ def _is_json_object_with_op(data: bytes) -> bool:
         doc = json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError):
         return False
-    return isinstance(doc, dict) and doc.get("op") in ("open", "close", "list", "health")
+    return isinstance(doc, dict) and doc.get("op") in ("open", "open_group", "resume", "close", "list", "health")
 
 
 def test_control_plane_fuzz_every_malformed_document_gets_an_error(service, session):
-    control_key = f"wmr/ctl/{service.service_id}/control"
+    control_key = f"wmr/ctl/{service.service_id}/i/{service.instance_id}/control"
     open_before = _health(session, service.service_id)["open_sessions"]
 
     replies: list[dict] = []

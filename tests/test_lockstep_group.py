@@ -100,10 +100,10 @@ def _good_frame() -> bytes:
 
 @pytest.mark.parametrize("payload, code, message", [
     (b"WG", "bad_length", r"at least 4 bytes, got 2"),
-    (b"XX" + _good_frame()[2:], "bad_version", r"group frame \(b'WG'\), got magic b'XX' version 3"),
+    (b"XX" + _good_frame()[2:], "bad_version", rf"group frame \(b'WG'\), got magic b'XX' version {PROTOCOL_VERSION}"),
     (b"WG\x02" + _good_frame()[3:], "bad_version", r"got magic b'WG' version 2"),
     (_good_frame()[:-1], "bad_length", r"a frame of 2 entries of 140-byte records is 292 bytes, got 291"),
-    (b"WG\x03\x00", "bad_length", r"a frame of 0 entries"),
+    (b"WG" + bytes([PROTOCOL_VERSION, 0]), "bad_length", r"a frame of 0 entries"),
 ])
 def test_a_malformed_frame_is_refused_with_what_is_wrong(payload, code, message):
     with pytest.raises(ProtocolError, match=message) as raised:
@@ -123,7 +123,7 @@ def test_links_of_a_group_give_the_numbers_of_links_alone_in_one_frame_each_way(
         link.open(kind=kind, gains=None, geometry=GEOMETRY, h=H)
         alone.append(bits(closed_loop(link, 40)))
         link.close()
-    seen = service_session.declare_subscriber(f"{service.keys.prefix}/{service.service_id}/slot/*/*",
+    seen = service_session.declare_subscriber(f"{service.keys.base}/slot/*/*",
                                               zenoh.handlers.RingChannel(4096))
     try:
         with ZenohLockstepGroup(client, service.service_id, step_timeout=5.0, frame_size=3) as group:
@@ -158,7 +158,7 @@ def test_links_of_a_group_give_the_numbers_of_links_alone_in_one_frame_each_way(
 
 def test_the_default_frame_is_half_the_group(inproc):
     service, service_session, client = inproc
-    seen = service_session.declare_subscriber(f"{service.keys.prefix}/{service.service_id}/slot/*/meas",
+    seen = service_session.declare_subscriber(f"{service.keys.base}/slot/*/meas",
                                               zenoh.handlers.RingChannel(1024))
     try:
         with ZenohLockstepGroup(client, service.service_id, step_timeout=5.0) as group:
@@ -239,7 +239,7 @@ def test_an_open_into_no_group_or_in_real_time_is_refused(inproc):
             group.link().open(kind="hc", gains=None, geometry=GEOMETRY, h=H, timing="realtime")
         request = {"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": "hc", "gains": None},
                    "timing": "realtime", "group": group.sid}
-        reply = nowhere.request(request)
+        reply = nowhere.request(request, instance=service.instance_id)
         assert reply["error"]["code"] == "bad_field" and reply["error"]["field"] == "group"
         member = group.link()
         member.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
@@ -248,9 +248,10 @@ def test_an_open_into_no_group_or_in_real_time_is_refused(inproc):
         member.close()
     request = {"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": "hc", "gains": None},
                "group": group.sid}   # closed with the with block
-    reply = nowhere.request(request)
+    reply = nowhere.request(request, instance=service.instance_id)
     assert reply["error"]["code"] == "unknown_session" and reply["error"]["field"] == "group"
-    assert nowhere.request({"op": "open_group", "version": 2})["error"]["code"] == "bad_version"
+    assert nowhere.request({"op": "open_group", "version": 2}, instance=service.instance_id)["error"]["code"] \
+        == "bad_version"
 
 
 @pytest.mark.parametrize("frame_size", [0, 256, 2.0, True])

@@ -65,13 +65,27 @@ def test_the_documents_test_vector_is_what_the_service_seals():
     """§5.4's vector, sealed by the project's own code (the conformance suite checks it with its own HKDF)."""
     from controller_service.protocol import ServiceKeys, SessionCipher, encode_measurement, session_key
 
-    sealing = section("### 5.4 Sealing")
+    sealing = section("### 5.4 Sealing").split("### 5.5")[0]
     sid, key, nonce = (re.search(rf"{label}\s+`([0-9a-f]+)`", sealing).group(1)
                        for label in ("Session id", "so key", "with nonce"))
     blocks = [block.replace("\n", "") for block in re.findall(r"```\n([0-9a-f\n]+)```", sealing)]
     plaintext = encode_measurement(1, 0, (-2.0, -1.0, 0.5, 0.0), (0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.0, -0.25))
     assert session_key(sid).hex() == key
     assert blocks == [plaintext.hex(), blocks[1]] and len(bytes.fromhex(blocks[1])) == 140
-    keys = ServiceKeys("default").slot(0)
+    keys = ServiceKeys("default").instance("a1b2c3d4").slot(0)
     assert SessionCipher(sid, keys).opener("meas")(bytes.fromhex(blocks[1])) == plaintext
     assert blocks[1].startswith(nonce)
+
+
+def test_the_documents_proof_vector_is_what_a_client_seals():
+    """§5.6's proof, opened by the project's own code (the conformance suite makes it with its own)."""
+    from controller_service.checkpoints import open_proof, resume_aad
+    from controller_service.protocol import ServiceKeys, encode_measurement
+
+    vector = section("### 5.6 Checkpoint record").split("Test vector (proof)")[1]
+    aad, made = (block.replace("\n", "") for block in re.findall(r"```\n([0-9a-f\n]+)```", vector))
+    control = ServiceKeys("default").instance("a1b2c3d4").control
+    blob = bytes(range(0x40, 0x70))
+    assert resume_aad(control, blob).hex() == aad
+    plaintext = encode_measurement(1, 0, (-2.0, -1.0, 0.5, 0.0), (0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.0, -0.25))
+    assert open_proof("00112233445566778899aabbccddeeff", control, blob, bytes.fromhex(made)) == [plaintext]

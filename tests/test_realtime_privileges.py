@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from benchmarks.bench_realtime import cpu_hogs
-from controller_service.realtime import (GcHold, RealtimeError, RealtimePrivileges, RealtimeSettings, observe,
-                                         parse_cpu_list, service_arguments)
+from controller_service.realtime import (GcHold, RealtimeError, RealtimePrivileges, RealtimeSettings, fifo_allowed,
+                                         observe, parse_cpu_list, service_arguments)
 from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS
 from orchestration.recorders.csv import TimeseriesCsv
 from orchestration.scenario import ScenarioError, load_scenario
@@ -42,20 +42,10 @@ def _metrics(out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
-def _may_use_fifo() -> bool:
-    try:
-        before = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except PermissionError:
-        return False
-    os.sched_setscheduler(0, before[0], before[1])
-    return True
-
-
 @pytest.fixture
 def privileged():
     """These tests need the privilege they check (root or CAP_SYS_NICE; the CI runs as root)."""
-    assert _may_use_fifo(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
+    assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
 
 
 @pytest.mark.parametrize("text, cpus", [("1", (1,)), ("0,2", (0, 2)), ("0-3", (0, 1, 2, 3)), ("3,0-1", (0, 1, 3))])

@@ -106,7 +106,7 @@ def test_an_unknown_session_is_answered_before_a_later_measurement_is_stepped(in
     service, service_session, client = inproc
     # What the service puts, in the order it puts it (delivered to this subscriber on its own
     # session as each put is made).
-    seen = service_session.declare_subscriber(f"{service.keys.prefix}/{service.service_id}/slot/*/*",
+    seen = service_session.declare_subscriber(f"{service.keys.base}/slot/*/*",
                                               zenoh.handlers.RingChannel(1024))
     try:
         healthy = _open(client, service)
@@ -140,7 +140,7 @@ def test_an_unknown_session_is_answered_before_a_later_measurement_is_stepped(in
 
 def test_a_backlog_on_one_session_is_served_in_rounds_not_ahead_of_another_session(inproc):
     service, service_session, client = inproc
-    seen = service_session.declare_subscriber(f"{service.keys.prefix}/{service.service_id}/slot/*/*",
+    seen = service_session.declare_subscriber(f"{service.keys.base}/slot/*/*",
                                               zenoh.handlers.RingChannel(4096))
     STALL.clear()
     STALLED.clear()
@@ -194,7 +194,7 @@ def test_dispatch_hands_a_sample_to_its_session_or_answers_it_by_the_rules(inpro
     try:
         seal = SessionCipher(link.sid, link.keys).sealer("meas")
         record = seal(encode_measurement(1, 0, START, reference(0.0)))
-        base = f"{service.keys.prefix}/{service.service_id}/slot"
+        base = f"{service.keys.base}/slot"
         # to no session and not answered: a wildcard key (the answer would go to every err key),
         # a slot chunk that is not canonical decimal, a slot never handed out, a real-time slot
         for key in (f"{base}/*/meas", f"{base}/0{link.slot}/meas", f"{base}/{10**6}/meas",

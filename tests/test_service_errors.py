@@ -149,7 +149,7 @@ def test_a_measurement_on_a_slot_without_session_gets_a_plaintext_unknown_sessio
 
 def test_a_slot_never_handed_out_is_not_answered(zsession, service, healthy):
     # the keys the service puts on stay a bounded set: only slots of its pool are answered
-    base = f"wmr/ctl/{service.service_id}/slot/{10**6}"
+    base = f"wmr/ctl/{service.service_id}/i/{service.instance_id}/slot/{10**6}"
     collector = ErrorCollector(zsession, f"{base}/err")
     try:
         zsession.put(f"{base}/meas", encode_measurement(12, 0, Q, REF))

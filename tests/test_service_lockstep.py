@@ -121,7 +121,7 @@ def test_health_and_list_report_sessions_and_close_forgets_them(zsession, servic
         sid = link.sid
     # The link's close() closed the session on the service: it is unknown now.
     with ZenohLink(zsession, service.service_id) as probe:
-        assert probe.request({"op": "close", "session": sid}) == {
+        assert probe.request({"op": "close", "session": sid}, instance=service.instance_id) == {
             "ok": False, "error": {"code": "unknown_session", "message": f"no open session {sid[:8]}…",
                                    "field": "session"}}
         assert sid[:8] not in probe.request({"op": "health"})["sessions"]
@@ -132,8 +132,9 @@ def test_open_reply_names_the_session_and_its_slot_keys(zsession, service):
     with ZenohLink(zsession, service.service_id) as link:
         link.open(kind="hc", gains=None, geometry=GEOMETRY, h=H)
         assert len(link.sid) == 32 and int(link.sid, 16) >= 0
-        prefix = f"wmr/ctl/{service.service_id}/slot/{link.slot}/"
-        assert link.keys == (prefix + "meas", prefix + "cmd", prefix + "err", prefix + "client")
+        prefix = f"wmr/ctl/{service.service_id}/i/{service.instance_id}/slot/{link.slot}/"
+        assert link.keys == (prefix + "meas", prefix + "cmd", prefix + "err", prefix + "ckpt", prefix + "client")
+        assert link.instance == service.instance_id
         assert link.sid not in "".join(link.keys)   # the capability is in no key
 
 
@@ -172,7 +173,7 @@ def test_closing_a_session_while_it_publishes_never_raises(bad_payload):
         for attempt in range(40):
             law, _ = build_law("fc", None, None, H)
             sid = f"{attempt:032x}"
-            keys = ServiceKeys("race").slot(attempt)
+            keys = ServiceKeys("race").instance("i").slot(attempt)
             control_session = LockstepSession(zsession, sid, attempt, keys, law, "fc")
             seal = SessionCipher(sid, keys).sealer("meas")
 

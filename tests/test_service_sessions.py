@@ -87,7 +87,7 @@ def admin_config(tmp_path_factory):
 def meas_subscribers(session: zenoh.Session, service_id: str) -> set[str]:
     """The slot chunks (``0``, ``*``) of the subscribers on meas keys, as the Zenoh admin space lists them."""
     chunks = set()
-    pattern = re.compile(rf"/subscriber/wmr/ctl/{re.escape(service_id)}/slot/([^/]+)/meas$")
+    pattern = re.compile(rf"/subscriber/wmr/ctl/{re.escape(service_id)}/i/[^/]+/slot/([^/]+)/meas$")
     for reply in session.get("@/**", timeout=2.0):
         if reply.ok is not None:
             match = pattern.search(str(reply.ok.key_expr))
@@ -104,9 +104,9 @@ def open_tags(session: zenoh.Session, service_id: str) -> set[str]:
 class RawClient:
     """Opens sessions by hand (open, token on the slot, one step) and abandons them without ``close``."""
 
-    def __init__(self, session: zenoh.Session, service_id: str) -> None:
+    def __init__(self, session: zenoh.Session, service_id: str, instance_id: str) -> None:
         self.session = session
-        self.keys = ServiceKeys(service_id)
+        self.keys = ServiceKeys(service_id).instance(instance_id)
 
     def open(self) -> dict:
         request = {"op": "open", "version": PROTOCOL_VERSION, "controller": {"kind": "fc"}, "timing": "lockstep"}
@@ -222,7 +222,7 @@ def test_sigkilled_client_frees_its_session(admin_config):
 def test_an_idle_session_is_closed_after_the_idle_timeout_and_then_unknown(admin_config):
     with running_service(extra_args=["--zenoh-config", admin_config, "--idle-timeout", "1.5"]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
-        raw = RawClient(session, service.service_id)
+        raw = RawClient(session, service.service_id, service.instance_id)
         answer = raw.open()
         token = raw.declare_token(answer)   # the client stays alive
         try:
@@ -265,7 +265,7 @@ def test_a_thousand_abandoned_sessions_leave_rss_and_threads_flat(admin_config):
     # timeout closes its session, its token then keeps the slot reserved until it goes).
     with running_service(extra_args=["--zenoh-config", admin_config, "--idle-timeout", "0.5"]) as service, \
             open_zenoh_session(client_config(service.endpoint)) as session:
-        raw = RawClient(session, service.service_id)
+        raw = RawClient(session, service.service_id, service.instance_id)
         hung: collections.deque = collections.deque()   # (since, slot, token)
 
         def cycles(n: int) -> set[int]:
@@ -358,7 +358,7 @@ def test_the_service_log_never_holds_a_full_session_id():
             session.put(link.keys.meas, seal(encode_measurement(4, 1, START, reference(0.0))))   # a replay
             time.sleep(0.3)
             link.request({"op": "close", "session": "0" * 32})
-        raw = RawClient(session, service.service_id)
+        raw = RawClient(session, service.service_id, service.instance_id)
         for keep_token in (False, True):   # abandoned: client gone, then hung (idle)
             answer = raw.open()
             token = raw.declare_token(answer)
@@ -380,7 +380,7 @@ def test_the_service_log_never_holds_a_full_session_id():
         slot = link.slot
         link.close()
         time.sleep(0.6)
-        session.put(link.service_keys.slot(slot).meas, encode_measurement(9, 0, START, reference(0.0)))
+        session.put(link.instance_keys.slot(slot).meas, encode_measurement(9, 0, START, reference(0.0)))
         assert wait_until(lambda: "which has no open session" in service.output())
         assert service.stop() == 0
     log = service.output()

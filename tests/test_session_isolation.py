@@ -20,7 +20,7 @@ from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from _zenoh_helpers import ErrorCollector, client_config, reference, wait_until
-from controller_service.protocol import (NONCE_SIZE, SessionCipher, encode_measurement, session_key,
+from controller_service.protocol import (NONCE_SIZE, PROTOCOL_VERSION, SessionCipher, encode_measurement, session_key,
                                          session_tag)
 from controller_service.robot import RobotGeometry
 from orchestration.links import ZenohLink, open_zenoh_session
@@ -86,7 +86,7 @@ def test_a_measurement_on_a_wildcard_key_drives_no_session(service, zsession, in
     # (and dropped) them.
     seal = SessionCipher(victim.sid, victim.keys).sealer("meas")
     for ahead in range(1, 201):
-        intruder.put(f"wmr/ctl/{service.service_id}/slot/*/meas", seal(_measurement(victim, ahead)))
+        intruder.put(f"wmr/ctl/{service.service_id}/i/{service.instance_id}/slot/*/meas", seal(_measurement(victim, ahead)))
         intruder.put(f"wmr/ctl/{service.service_id}/**", seal(_measurement(victim, ahead)))
         if wait_until(dropped, timeout=0.02):
             break
@@ -104,7 +104,7 @@ def test_a_measurement_on_a_wildcard_key_drives_no_session(service, zsession, in
 def test_a_wildcard_subscriber_reads_only_ciphertext_it_cannot_open(service, intruder, victim):
     """What the limit of version 2 became: the intruder gets every record, and no plaintext."""
     seen: list[tuple[str, bytes]] = []
-    sub = intruder.declare_subscriber(f"wmr/ctl/{service.service_id}/slot/*/*",
+    sub = intruder.declare_subscriber(f"wmr/ctl/{service.service_id}/i/{service.instance_id}/slot/*/*",
                                       lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
     try:
         # The subscription reaches the service after a moment: step until it sees a command.
@@ -126,11 +126,11 @@ def test_a_wildcard_subscriber_reads_only_ciphertext_it_cannot_open(service, int
         for aead in guesses:
             with pytest.raises(InvalidTag):
                 aead.decrypt(record[:NONCE_SIZE], record[NONCE_SIZE:], key.encode())
-        # the plaintext layout (version byte 3, kind, seq) is not visible either
+        # the plaintext layout (version byte, kind, seq) is not visible either
         assert encode_measurement(victim._seq, k, START, reference(k * 1e-3))[:8] not in record
     # only the session's own key opens them
     opener = SessionCipher(victim.sid, victim.keys).opener("cmd")
-    assert all(opener(record)[:2] == b"\x03\x02" for key, record in seen if key == victim.keys.cmd)
+    assert all(opener(record)[:2] == bytes([PROTOCOL_VERSION, 2]) for key, record in seen if key == victim.keys.cmd)
 
 
 def test_replayed_records_change_nothing_and_the_real_client_sees_nothing(service, zsession, intruder, victim):

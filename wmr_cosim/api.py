@@ -183,7 +183,10 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
                                   _embedded_service_arguments(scenario), ros2_namespace, ros2_domain)
     if step_timeout is None:
         step_timeout = scenario.data["link"]["step_timeout"]
-    with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep") as controller:
+    link_table = scenario.data["link"]
+    with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep",
+                         checkpoint_every=link_table["checkpoint_every"],
+                         failover_after=link_table["failover_after"]) as controller:
         if log is not None:
             log(controller.describe())
         raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
@@ -248,10 +251,13 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
     # the drawing processes first: their second of imports overlaps the checks and the service's start
     with paper.figure_pool() as drawing:
         scenarios = paper.paper_scenarios(overrides)   # all six validated before anything starts
+        link_table = scenarios[("hc", "c1")].data["link"]
         if step_timeout is None:
-            step_timeout = scenarios[("hc", "c1")].data["link"]["step_timeout"]
+            step_timeout = link_table["step_timeout"]
         lockstep = all(s.mode == "lockstep" for s in scenarios.values())
-        with open_controller(options, step_timeout=step_timeout, lockstep=lockstep) as controller:
+        with open_controller(options, step_timeout=step_timeout, lockstep=lockstep,
+                             checkpoint_every=link_table["checkpoint_every"],
+                             failover_after=link_table["failover_after"]) as controller:
             if log is not None:
                 log(controller.describe())
             raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,

@@ -111,6 +111,19 @@ class ControlLaw(ABC):
     def reset(self) -> None:
         """Return to the state before the first step."""
 
+    @classmethod
+    def checkpointable(cls) -> bool:
+        """Whether the law's state can be checkpointed: it defines ``state()`` and ``restore(state)``.
+
+        Both are optional. ``state()`` returns the law's whole internal state (everything
+        :meth:`reset` clears) as bytes; ``restore(state)`` puts back what ``state()`` returned,
+        so that the next :meth:`step` computes exactly what it would have computed; it raises
+        ``ValueError`` for bytes that are not such a state. A session of a law with both can move
+        to another instance of its pool when its instance dies (docs/laws.md, docs/protocol.md
+        §4.7); without them it is served all the same and cannot.
+        """
+        return callable(getattr(cls, "state", None)) and callable(getattr(cls, "restore", None))
+
     @abstractmethod
     def step(self, k: int, q: Sequence[float], ref: ReferenceSample) -> tuple[float, float]:
         """Compute the command (v1, v2) for [t_k, t_k+1) and update ``diagnostics``.

@@ -5,6 +5,11 @@ record the key did not seal is dropped unanswered and counted, and so is a seale
 does not follow the last one (a replay). Every other measurement is validated; a bad one is
 answered with a sealed error document on the session's err key and the session goes on.
 Nothing here touches another session.
+
+A session whose client asked for checkpoints (and whose law has ``state()``) gets a
+:class:`Checkpointer`: every so many steps its law's state, sealed by the pool
+(``controller_service.pool``) and then with the session's key, goes to the client on the
+session's ckpt key (docs/protocol.md §5.6).
 """
 
 from __future__ import annotations
@@ -16,16 +21,21 @@ import struct
 import threading
 import time
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import zenoh
 
+from ..checkpoints import FLAG_NO_MEASUREMENT, CheckpointHeader, encode_checkpoint_record
 from ..laws import ControlLaw
 from ..protocol import (FLAG_RESET, KNOWN_FLAGS, Measurement, ProtocolError, SealError, SessionCipher, SessionKeys,
                         decode_measurement, seq_follows, session_tag)
 from ..stats import BurstLogLimiter, ErrorLogLimiter, RunningStats
 
-__all__ = ["ControlSession", "ERR_QOS", "peek_seq", "finite_command"]
+if TYPE_CHECKING:
+    from ..pool import PoolSealer
+
+__all__ = ["ControlSession", "ERR_QOS", "peek_seq", "finite_command", "Checkpointer"]
 
 log = logging.getLogger("controller_service.session")
 
@@ -39,6 +49,52 @@ def peek_seq(payload: bytes) -> int | None:
     if len(payload) >= 8:
         return _SEQ.unpack_from(payload, 4)[0]
     return None
+
+
+class Checkpointer:
+    """A session's checkpoints (docs/protocol.md §5.6): numbered, sealed by the pool, announced to it.
+
+    Parameters
+    ----------
+    sealer : PoolSealer
+        The instance's pool sealer.
+    params : dict
+        The open request's law part, which every checkpoint carries (``pool.Checkpoint.params``).
+    every : int
+        Steps (lockstep) or ticks with a command (real time) between two checkpoints.
+    number : int, default 0
+        The number of the session's last checkpoint so far (a resumed session goes on from it).
+    on_issued : callable, optional
+        Called with ``(sid, number)`` for every checkpoint made (the instance's notices).
+    """
+
+    def __init__(self, sealer: "PoolSealer", params: dict, every: int, number: int = 0,
+                 on_issued: Callable[[str, int], None] | None = None) -> None:
+        from ..pool import Checkpoint   # the service's side only: a client never makes checkpoints
+
+        self._checkpoint = Checkpoint
+        self.sealer = sealer
+        self.params = params
+        self.every = every
+        self.number = number
+        self._on_issued = on_issued
+
+    def record(self, sid: str, law: ControlLaw, seq: int | None, k: int | None) -> bytes:
+        """The plaintext of the next checkpoint record: the law's state now, after measurement (seq, k).
+
+        ``seq`` None: the law has stepped no measurement yet (the checkpoint of an open).
+        """
+        self.number += 1
+        header = (CheckpointHeader(0, -1, self.number, FLAG_NO_MEASUREMENT) if seq is None
+                  else CheckpointHeader(seq, k, self.number))
+        blob = self.sealer.seal(self._checkpoint(header, sid, self.params, law.state()))
+        if self._on_issued is not None:
+            self._on_issued(sid, self.number)
+        return encode_checkpoint_record(header, blob)
+
+
+#: QoS of checkpoint records: below commands, so a checkpoint never delays one.
+CHECKPOINT_PRIORITY = zenoh.Priority.DATA_HIGH
 
 
 def finite_command(v: tuple[float, float]) -> tuple[float, float]:
@@ -63,9 +119,12 @@ class ControlSession(ABC):
     keys : SessionKeys
         The slot's keys.
     law : ControlLaw
-        A freshly built law.
+        A freshly built law (or one restored from a checkpoint).
     kind : str
         The law's kind, for reports.
+    checkpointer : Checkpointer, optional
+        Makes the session's checkpoints; None: the session makes none (its client did not ask,
+        the law has no ``state()``, or the instance has no pool key).
 
     Notes
     -----
@@ -75,7 +134,7 @@ class ControlSession(ABC):
     timing: ClassVar[str]
 
     def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw,
-                 kind: str) -> None:
+                 kind: str, *, checkpointer: Checkpointer | None = None) -> None:
         self.sid = sid
         self.tag = session_tag(sid)
         self.slot = slot
@@ -84,6 +143,11 @@ class ControlSession(ABC):
         self._open_meas = cipher.opener("meas")
         self._seal_cmd = cipher.sealer("cmd")
         self._seal_err = cipher.sealer("err")
+        self._seal_ckpt = cipher.sealer("ckpt")
+        self.checkpointer = checkpointer
+        self._since_checkpoint = 0
+        #: a sealed checkpoint record made after the last step, to put once its command is out
+        self._checkpoint_due: bytes | None = None
         #: records dropped because they did not open with the key / sealed records that were replays
         self.unauthenticated = 0
         self.replays = 0
@@ -109,6 +173,9 @@ class ControlSession(ABC):
         self._lock = threading.RLock()
         self._cmd = session.declare_publisher(keys.cmd, **self.command_qos())
         self._err = session.declare_publisher(keys.err, **ERR_QOS)
+        self._ckpt = (session.declare_publisher(keys.ckpt, priority=CHECKPOINT_PRIORITY,
+                                                congestion_control=self.command_qos()["congestion_control"])
+                      if checkpointer is not None else None)
         self._zenoh = session
         self._measurements: zenoh.Subscriber | None = None
         self._started = False
@@ -186,6 +253,27 @@ class ControlSession(ABC):
     def on_measurement(self, payload: bytes) -> None:
         """Handle one measurement record (called by :meth:`on_sample`)."""
 
+    def sealed_checkpoint(self, seq: int | None, k: int | None) -> bytes:
+        """A checkpoint record of the law's state now (after measurement (seq, k)), sealed for the ckpt key."""
+        return self._seal_ckpt(self.checkpointer.record(self.sid, self.law, seq, k))
+
+    def _count_step(self, seq: int, k: int) -> None:
+        """After a law step with a checkpointer: make the checkpoint when one is due (put it later)."""
+        self._since_checkpoint += 1
+        if self._since_checkpoint >= self.checkpointer.every:
+            self._since_checkpoint = 0
+            try:
+                self._checkpoint_due = self.sealed_checkpoint(seq, k)
+            except Exception:   # a checkpoint must never cost the session its command
+                log.exception("session %s: making a checkpoint failed", self.tag)
+
+    def _put_checkpoint(self) -> None:
+        """Put the checkpoint :meth:`_count_step` made, once the step's command is out."""
+        record, self._checkpoint_due = self._checkpoint_due, None
+        with self._lock:
+            if not self.closed:
+                self._ckpt.put(record)
+
     def report_error(self, code: str, message: str, *, field: str | None = None, seq: int | None = None) -> None:
         """Publish an error document on the err key and log it (rate-limited)."""
         self.errors += 1
@@ -203,8 +291,11 @@ class ControlSession(ABC):
 
     def report(self) -> dict:
         """Health entry of this session."""
+        checkpointer = self.checkpointer
         return {"kind": self.kind, "timing": self.timing, "slot": self.slot, "steps": self.steps,
                 "errors": self.errors, "unauthenticated": self.unauthenticated, "replays": self.replays,
+                "checkpoint_every": checkpointer.every if checkpointer is not None else 0,
+                "checkpoint": checkpointer.number if checkpointer is not None else None,
                 "exec_us": self._stats_doc(self.exec_us),
                 "age_s": time.monotonic() - self.opened_at, "idle_s": self.idle_s()}
 
@@ -231,6 +322,8 @@ class ControlSession(ABC):
             self.closed = True
             self._cmd.undeclare()
             self._err.undeclare()
+            if self._ckpt is not None:
+                self._ckpt.undeclare()
 
     def _decode(self, plaintext: bytes) -> Measurement | None:
         """The measurement, or None: a refused plaintext is answered (unless it is a replay)."""

@@ -26,7 +26,7 @@ from ..protocol import (FLAG_RESET, KNOWN_FLAGS, SEALED_MEASUREMENT_SIZE, Protoc
                         encode_command, encode_frame)
 from ..robot import ReferenceSample
 from ..stats import BurstLogLimiter
-from .base import ControlSession, finite_command
+from .base import Checkpointer, ControlSession, finite_command
 
 __all__ = ["LockstepSession", "LockstepGroup"]
 
@@ -39,8 +39,8 @@ class LockstepSession(ControlSession):
     timing = "lockstep"
 
     def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw,
-                 kind: str, *, group: "LockstepGroup | None" = None) -> None:
-        super().__init__(session, sid, slot, keys, law, kind)
+                 kind: str, *, group: "LockstepGroup | None" = None, checkpointer: Checkpointer | None = None) -> None:
+        super().__init__(session, sid, slot, keys, law, kind, checkpointer=checkpointer)
         #: the group whose frames may carry this session's measurements (docs/protocol.md §5.5)
         self.group = group
 
@@ -50,6 +50,8 @@ class LockstepSession(ControlSession):
             with self._lock:
                 if not self.closed:
                     self._cmd.put(command)
+            if self._checkpoint_due is not None:
+                self._put_checkpoint()
 
     def command_for(self, payload: bytes) -> bytes | None:
         """The sealed command answering one sealed measurement, or None (refused, reported, or closed).
@@ -90,6 +92,8 @@ class LockstepSession(ControlSession):
                 return None
             # counted before it is sent: a client that has its command may ask for the count
             self.steps += 1
+            if self.checkpointer is not None:
+                self._count_step(measurement.seq, k)
             sealed = self._seal_cmd(command)
         self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)
         return sealed
@@ -151,4 +155,8 @@ class LockstepGroup(ControlSession):
             if not self.closed:
                 self.steps += 1
                 self._cmd.put(encode_frame(answers))
+        for slot, _ in answers:   # the members' checkpoints go on their own keys, after the frame
+            session = member(slot)
+            if session is not None and session._checkpoint_due is not None:
+                session._put_checkpoint()
         self.exec_us.add((time.perf_counter_ns() - started) / 1000.0)

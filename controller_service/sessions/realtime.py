@@ -12,10 +12,10 @@ from ..laws.registry import check_diagnostics, law_step_error
 from ..open_request import DEFAULT_PERIOD
 from ..pacing import Ticker
 from ..protocol import FLAG_RESET, Measurement, SessionKeys, encode_command
-from ..realtime import GC_HOLD
+from ..realtime import GC_HOLD, start_thread
 from ..robot import ReferenceSample
 from ..stats import RunningStats
-from .base import ControlSession, finite_command
+from .base import Checkpointer, ControlSession, finite_command
 
 __all__ = ["RealtimeSession", "MEASUREMENT_RING"]
 
@@ -47,8 +47,9 @@ class RealtimeSession(ControlSession):
     timing = "realtime"
 
     def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw, kind: str,
-                 *, period: float = DEFAULT_PERIOD, spin_ns: int | None = None) -> None:
-        super().__init__(session, sid, slot, keys, law, kind)
+                 *, period: float = DEFAULT_PERIOD, spin_ns: int | None = None,
+                 checkpointer: Checkpointer | None = None) -> None:
+        super().__init__(session, sid, slot, keys, law, kind, checkpointer=checkpointer)
         self.period = period
         self._period_ns = max(1, round(period * 1e9))
         self._spin_ns = spin_ns
@@ -66,7 +67,7 @@ class RealtimeSession(ControlSession):
         self._try_recv = None
         self._gc_held = False
         self._thread = threading.Thread(target=self._run, name=f"realtime-{sid[:8]}", daemon=True)
-        self._thread.start()
+        start_thread(self._thread)
 
     @property
     def tick_thread_id(self) -> int | None:
@@ -141,6 +142,10 @@ class RealtimeSession(ControlSession):
                         if not self.closed:
                             cmd.put(seal(command))
                     self.steps += 1
+                    if self.checkpointer is not None:
+                        self._count_step(measurement.seq, measurement.k)
+                        if self._checkpoint_due is not None:
+                            self._put_checkpoint()
             self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
 
     def report(self) -> dict:

@@ -8,7 +8,9 @@ run the service is asked for its ``health`` (``docs/protocol.md``), so a run nev
 against a service that is not there:
 
 * it answered: :attr:`Controller.service` is the ``service`` block of metrics.json (its id,
-  embedded or deployed, the endpoints, the session mode, the configuration file, its uptime);
+  embedded or deployed, the endpoints, the session mode, the configuration file, its uptime,
+  the instances of its pool that answered; a run adds the instance that served it and its
+  moves, ``Run.finish``);
 * nothing answered within the control-plane timeout: :class:`NoControllerService`, whose
   message names the service id, the endpoints tried and the likely causes.
 
@@ -19,6 +21,7 @@ against a service that is not there:
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import threading
 import time
@@ -27,12 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from controller_service.protocol import is_service_id, no_service_message
+from controller_service.protocol import ServiceKeys, is_service_id, no_service_message
 
 from .base import ControllerLink, ControllerTimeout, LinkError
 from .embedded import EmbeddedService
 from .inproc import InprocLink
-from .zenoh import ZenohLink, ZenohLockstepGroup
+from .zenoh import DEFAULT_FAILOVER_AFTER, ZenohLink, ZenohLockstepGroup
 from ..scenario import ScenarioError
 
 if TYPE_CHECKING:
@@ -40,6 +43,8 @@ if TYPE_CHECKING:
 
 __all__ = ["LINKS", "ROS2_DEFAULT_ROUTER", "DEFAULT_CONTROL_TIMEOUT", "ControllerOptionError", "NoControllerService",
            "ControllerOptions", "Controller", "open_controller", "describe_service", "embedded_low_latency"]
+
+log = logging.getLogger("orchestration.links")
 
 #: The controller links a run can use.
 LINKS = ("inproc", "zenoh", "ros2")
@@ -182,7 +187,9 @@ def describe_service(service: dict | None) -> str:
     extra = ", low-latency" if service.get("low_latency") else ""
     extra += f"; config {service['config_file']}" if service.get("config_file") else ""
     kind = "embedded" if service["embedded"] else "deployed"
-    return f"controller: {kind} service {service['id']!r} answered on {where} ({service['mode']}{extra})"
+    instances = service.get("instances") or []
+    pool = f" (a pool of {len(instances)} instances: {', '.join(instances)})" if len(instances) > 1 else ""
+    return f"controller: {kind} service {service['id']!r}{pool} answered on {where} ({service['mode']}{extra})"
 
 
 def embedded_low_latency(options: ControllerOptions, *, lockstep: bool) -> bool:
@@ -282,8 +289,8 @@ def _close_session(session: "zenoh.Session", timeout: float = 0.5) -> None:
 
 
 def _open_and_ask(conf: "zenoh.Config", service_id: str, endpoints: Sequence[str],
-                  timeout: float) -> tuple["zenoh.Session", dict]:
-    """Open the session and ask the service for its health, retrying until ``timeout``.
+                  timeout: float) -> tuple["zenoh.Session", list[dict]]:
+    """Open the session and ask the pool's instances for their health, retrying until ``timeout``.
 
     A client-mode session refuses to open while no endpoint answers (or TLS refuses it); a
     peer session opens and its query finds no queryable until the link is up. Both are
@@ -296,6 +303,8 @@ def _open_and_ask(conf: "zenoh.Config", service_id: str, endpoints: Sequence[str
     """
     import zenoh
 
+    from controller_service.health import pool_replies
+
     deadline = time.monotonic() + timeout
     session, detail = None, ""
     try:
@@ -307,11 +316,10 @@ def _open_and_ask(conf: "zenoh.Config", service_id: str, endpoints: Sequence[str
                 except zenoh.ZError as exc:
                     detail = str(exc)
             if session is not None:
-                with ZenohLink(session, service_id, open_timeout=max(remaining, 0.05)) as probe:
-                    try:
-                        return session, probe.request({"op": "health"})
-                    except ControllerTimeout:
-                        pass
+                replies = pool_replies(session, ServiceKeys(service_id).control, {"op": "health"},
+                                       max(remaining, 0.05))
+                if replies:
+                    return session, replies
             if time.monotonic() >= deadline:
                 raise NoControllerService(service_id, endpoints, timeout, detail)
             time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
@@ -348,7 +356,8 @@ def _ros2_controller(options: ControllerOptions) -> Iterator[Controller]:
 
 
 @contextlib.contextmanager
-def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep: bool = False) -> Iterator[Controller]:
+def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep: bool = False,
+                    checkpoint_every: int = 0, failover_after: float = DEFAULT_FAILOVER_AFTER) -> Iterator[Controller]:
     """Reach the controller the options name, for the duration of a command.
 
     Owns the embedded service (if one is started) and the Zenoh session; both are closed on
@@ -363,6 +372,12 @@ def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep
     lockstep : bool, default False
         Whether every run of the command is lockstep (the embedded service's transport then
         defaults to low-latency, :func:`embedded_low_latency`).
+    checkpoint_every : int, default 0
+        A deployed pool's links ask for a checkpoint every this many steps, so that a session
+        moves to another instance when its own is lost (``link.checkpoint_every``); an embedded
+        service is a pool of one and its links ask for none.
+    failover_after : float
+        Real time: how long without a fresh command moves a session (``link.failover_after``).
 
     Raises
     ------
@@ -402,8 +417,9 @@ def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep
                                 low_latency=low_latency)
             kill = lambda: service.process.kill()   # noqa: E731 - a real crash: SIGKILL
         endpoints = configured_endpoints(conf)
-        session, health = _open_and_ask(conf, service_id, endpoints, timeout)
+        session, replies = _open_and_ask(conf, service_id, endpoints, timeout)
         stack.callback(_close_session, session)
+        healthy = [reply for reply in replies if reply.get("ok")]
         described = {
             "id": service_id,
             "embedded": not deployed,
@@ -411,13 +427,22 @@ def open_controller(options: ControllerOptions, *, step_timeout: float, lockstep
             "mode": configured_mode(conf),
             "low_latency": low_latency,
             "config_file": str(options.zenoh_config) if options.zenoh_config is not None else None,
-            "uptime_s": health.get("uptime_s") if health.get("ok") else None,
+            "uptime_s": max((reply.get("uptime_s", 0.0) for reply in healthy), default=None),
+            "instances": sorted(str(reply.get("instance")) for reply in healthy),
         }
+        keys = {reply.get("pool_key_id") for reply in healthy}
+        if deployed and len(healthy) > 1 and len(keys) > 1:
+            log.warning("the instances of pool %r use %d different pool keys (%s): a session cannot move between "
+                        "instances of different keys (docs/deployment.md)", service_id, len(keys),
+                        ", ".join(sorted(str(key) for key in keys)))
+        every = checkpoint_every if deployed else 0
 
         def factory() -> ZenohLink:
-            return ZenohLink(session, service_id, step_timeout=step_timeout, open_timeout=timeout)
+            return ZenohLink(session, service_id, step_timeout=step_timeout, open_timeout=timeout,
+                             checkpoint_every=every, failover_after=failover_after)
 
         def group() -> ZenohLockstepGroup:
-            return ZenohLockstepGroup(session, service_id, step_timeout=step_timeout, open_timeout=timeout)
+            return ZenohLockstepGroup(session, service_id, step_timeout=step_timeout, open_timeout=timeout,
+                                      checkpoint_every=every)
 
         yield Controller(factory=factory, link="zenoh", service=described, kill=kill, group=group)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import os
+import re
 import secrets
 import signal
 import socket
@@ -49,7 +50,12 @@ class EmbeddedService:
     Parameters
     ----------
     service_id : str, optional
-        Service id; default ``embedded-`` and 8 random hex digits.
+        Service id (the pool); default ``embedded-`` and 8 random hex digits.
+    instance_id : str, optional
+        The instance's id; default the service's own choice.
+    pool_key : path, optional
+        The pool key file (``--pool-key``); default none (``--no-pool-key``): an embedded
+        service is a pool of one, its sessions have nowhere to move.
     python : str
         Interpreter to run the service with.
     extra_args : sequence of str
@@ -58,9 +64,12 @@ class EmbeddedService:
         Seconds to wait for the service to be ready.
     """
 
-    def __init__(self, *, service_id: str | None = None, python: str = sys.executable,
+    def __init__(self, *, service_id: str | None = None, instance_id: str | None = None,
+                 pool_key: str | os.PathLike | None = None, python: str = sys.executable,
                  extra_args: Sequence[str] = (), ready_timeout: float = 20.0) -> None:
         self.service_id = service_id or f"embedded-{secrets.token_hex(4)}"
+        self.instance_id = instance_id
+        self.pool_key = pool_key
         self.python = python
         self.extra_args = tuple(extra_args)
         self.ready_timeout = ready_timeout
@@ -85,6 +94,8 @@ class EmbeddedService:
             line = line.rstrip("\n")
             self.log_lines.append(line)
             if "wmr-controller ready" in line:
+                if self.instance_id is None and (found := re.search(r" instance=(\S+)", line)):
+                    self.instance_id = found.group(1)
                 self._ready.set()
         stream.close()
 
@@ -93,7 +104,9 @@ class EmbeddedService:
         # --exit-on-stdin-eof: the pipe closes when this process dies, however it dies, so an
         # embedded service never outlives the run that started it.
         command = [self.python, "-m", "controller_service", "--service-id", self.service_id, "--listen", self.endpoint,
-                   "--exit-on-stdin-eof", *self.extra_args]
+                   "--exit-on-stdin-eof",
+                   *(("--pool-key", os.fspath(self.pool_key)) if self.pool_key is not None else ("--no-pool-key",)),
+                   *(("--instance-id", self.instance_id) if self.instance_id is not None else ()), *self.extra_args]
         self._ready.clear()
         self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         stderr=subprocess.STDOUT, text=True, bufsize=1,
@@ -117,7 +130,7 @@ class EmbeddedService:
 
         from controller_service.zenoh_config import make_config
 
-        alive = ServiceKeys(self.service_id).alive
+        alive = ServiceKeys(self.service_id).instance(self.instance_id).alive
         with zenoh.open(make_config(mode="client", connect=[self.endpoint])) as probe:
             while time.monotonic() < deadline:
                 if any(reply.ok is not None for reply in probe.liveliness().get(alive, timeout=1.0)):

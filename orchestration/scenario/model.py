@@ -71,7 +71,9 @@ DEFAULTS: dict[str, Any] = {
         "cpu": [],               # O: CPUs of every thread of the run, [] = any
         "lock_memory": True,     # O: mlockall with priority > 0 (ros2_control's lock_memory)
     },
-    "link": {"step_timeout": 0.5},   # O: lockstep command wait (s)
+    # O: lockstep command wait (s); over a deployed pool, a checkpoint every N steps (0: none, no
+    # failover) and, in real time, how long without a fresh command moves the session (s)
+    "link": {"step_timeout": 0.5, "checkpoint_every": 50, "failover_after": 0.01},
     "faults": dict(FAULT_DEFAULTS),  # O: none unless asked (orchestration/faults.py)
     # O: the plant; model None and fmu None: the built-in "wmr" (orchestration/plant_spec.py)
     "plant": {"model": None, "fmu": None, "variables": {}, "start": {}},

@@ -77,6 +77,9 @@ def validate(data: dict, source: str, base_dir: Path) -> None:
     _choice(data, "realtime", "on_stale", ("stop", "hold"), source)
     _validate_realtime_privileges(data, source)
     check_number(data, "link", "step_timeout", source, low=0.0)
+    check_number(data, "link", "checkpoint_every", source, low=0, high=1_000_000, low_open=False, high_open=False,
+                 integer=True)
+    check_number(data, "link", "failover_after", source, low=0.0)
 
     _validate_faults(data, source)
     _validate_plant(data, source, base_dir)

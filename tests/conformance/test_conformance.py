@@ -6,6 +6,8 @@ service is a subprocess (conftest.py), the client is ``wmr_client.py``.
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import json
 import math
 import re
@@ -19,9 +21,9 @@ import zenoh
 from cryptography.exceptions import InvalidTag
 
 from service_process import IDLE_TIMEOUT, ServiceProcess
-from wmr_client import (DIAGNOSTICS, FLAG_RESET, MEASUREMENT, NONCE_SIZE, PREFIX, VERSION, Client, Command,
-                        ControlError, ErrorDocument, Session, encode_measurement, plant_step, reference, seal,
-                        session_key, unseal, zenoh_config)
+from wmr_client import (CHECKPOINT, DIAGNOSTICS, FLAG_RESET, MEASUREMENT, NO_MEASUREMENT, NONCE_SIZE, PREFIX,
+                        RESUME_LABEL, VERSION, Client, Command, ControlError, ErrorDocument, Session,
+                        encode_measurement, plant_step, proof, reference, seal, session_key, unseal, zenoh_config)
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 H = 0.001
@@ -60,12 +62,13 @@ def bits(commands: list[Command]) -> bytes:
 def test_open_reply_names_the_session_its_slot_and_the_slot_keys(client, service):
     session = client.open("hc")
     reply = session.reply
-    assert reply["ok"] is True and reply["version"] == VERSION
+    assert reply["ok"] is True and reply["version"] == VERSION and reply["instance"] == service.instance_id
     assert re.fullmatch(r"[0-9a-f]{32}", reply["session"])
     assert isinstance(reply["slot"], int) and reply["slot"] >= 0
-    base = f"{PREFIX}/{service.service_id}/slot/{reply['slot']}"
+    base = f"{PREFIX}/{service.service_id}/i/{service.instance_id}/slot/{reply['slot']}"
     assert reply["keys"] == {"meas": f"{base}/meas", "cmd": f"{base}/cmd", "err": f"{base}/err",
-                             "client": f"{base}/client"}
+                             "ckpt": f"{base}/ckpt", "client": f"{base}/client"}
+    assert reply["checkpoint_every"] == 0 and "checkpoint" not in reply   # none asked for
     assert reply["session"] not in json.dumps(reply["keys"])   # §2: the capability is in no key
     assert session.close() == {"ok": True, "session": reply["session"]}
 
@@ -84,6 +87,7 @@ def test_list_and_health_show_the_tag_idle_time_and_never_the_full_id(client):
     assert report["steps"] == 25 and report["errors"] == 0 and report["idle_s"] >= 0 and report["age_s"] > 0
     assert report["slot"] == session.slot and report["unauthenticated"] == 0 and report["replays"] == 0
     assert health["ok"] and health["service"] and health["open_sessions"] >= 1 and health["uptime_s"] > 0
+    assert health["instance"] == client.instance and listing["instance"] == client.instance
     assert session.sid not in json.dumps(listing) + json.dumps(health)
     session.close()
 
@@ -122,6 +126,7 @@ BAD_REQUESTS = [
     ("version_1", {"op": "open", "version": 1}, "bad_version", "version"),
     ("version_2", {"op": "open", "version": 2, "client": "c" * 32, "controller": {"kind": "hc"}}, "bad_version",
      "version"),
+    ("version_3", {"op": "open", "version": 3, "controller": {"kind": "hc"}}, "bad_version", "version"),
     ("version_missing", {"op": "open"}, "bad_version", "version"),
     ("unknown_open_field", {"op": "open", "version": VERSION, "extra": 1}, "bad_field", "extra"),
     ("unknown_list_field", {"op": "list", "extra": 1}, "bad_field", "extra"),
@@ -148,6 +153,13 @@ BAD_REQUESTS = [
     ("client_is_not_a_v3_member", {"op": "open", "version": VERSION, "controller": {"kind": "hc"},
                                    "client": secrets.token_hex(16)}, "bad_field", "client"),
     ("close_unknown", {"op": "close", "session": "0" * 32}, "unknown_session", "session"),
+    ("checkpoint_every", {"op": "open", "version": VERSION, "controller": {"kind": "hc"}, "checkpoint_every": -1},
+     "bad_field", "checkpoint_every"),
+    ("resume_without_proof", {"op": "resume", "version": VERSION, "checkpoint": "AAAA"}, "bad_field", "proof"),
+    ("resume_not_base64", {"op": "resume", "version": VERSION, "checkpoint": "not base64!", "proof": "AAAA"},
+     "bad_field", "checkpoint"),
+    ("unknown_resume_field", {"op": "resume", "version": VERSION, "checkpoint": "AAAA", "proof": "AAAA", "x": 1},
+     "bad_field", "x"),
 ]
 
 
@@ -159,12 +171,15 @@ def test_a_bad_request_gets_one_ok_false_reply_naming_code_and_field(client, nam
     assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
 
 
-@pytest.mark.parametrize("version", [1, 2])
-def test_an_older_client_is_told_what_version_3_needs(client, version):
-    reply = client.request({"op": "open", "version": version, "controller": {"kind": "hc"}})
+@pytest.mark.parametrize("on", ["instance", "pool"])
+@pytest.mark.parametrize("version", [1, 2, 3])
+def test_an_older_client_is_told_what_version_4_needs(client, version, on):
+    # §1: on the pool's key too, where an older client sends its open
+    key = f"{client.pool}/control" if on == "pool" else None
+    reply = client.request({"op": "open", "version": version, "controller": {"kind": "hc"}}, key=key)
     message = reply["error"]["message"]
     assert reply["error"]["code"] == "bad_version" and reply["error"]["field"] == "version"
-    assert "slot" in message and "AES-256-GCM" in message and "token" in message
+    assert "slot" in message and "AES-256-GCM" in message and "token" in message and "instance" in message
 
 
 # -- §8 laws: gain names and defaults -----------------------------------------------------------------
@@ -320,6 +335,10 @@ CODE_RECIPES = {
     "bad_flags": (_code_on_session("hc", [], _record(flags=0xFFFE)), "flags", 7),
     "bad_k": (_code_on_session("hc", [], _record(k=-5)), "k", 7),
     "unknown_session": (_unknown_session_on_the_data_plane, "session", None),
+    # §4.7: a checkpoint nobody in the pool sealed
+    "bad_checkpoint": (_control_code({"op": "resume", "version": VERSION, "checkpoint": base64.b64encode(
+        secrets.token_bytes(64)).decode(), "proof": base64.b64encode(secrets.token_bytes(40)).decode()}),
+        "checkpoint", None),
 }
 
 
@@ -425,7 +444,7 @@ def test_close_ends_the_session(client, zsession):
 def test_a_session_ends_when_its_client_token_vanishes(client, zsession, service):
     session = client.open("hc")
     run(session, 5)
-    other = Client(zsession, service.service_id)
+    other = Client(zsession, service.service_id, service.instance_id)
     try:
         survivor = other.open("hc")   # another client's session is not affected
         session.undeclare_token()
@@ -455,7 +474,7 @@ def test_an_idle_session_is_closed_after_the_idle_timeout(client, zsession):
 def test_the_service_token_goes_when_the_service_stops():
     service = ServiceProcess()
     with zenoh.open(zenoh_config(service.endpoint)) as z:
-        alive = f"{PREFIX}/{service.service_id}/alive"
+        alive = f"{PREFIX}/{service.service_id}/i/{service.instance_id}/alive"
         events: list[zenoh.SampleKind] = []
         sub = z.liveliness().declare_subscriber(alive, lambda s: events.append(s.kind), history=True)
         deadline = time.monotonic() + 10
@@ -473,8 +492,8 @@ def test_the_service_token_goes_when_the_service_stops():
 # -- smaller rules --------------------------------------------------------------------------------------
 
 def test_numbers_are_json_numbers_and_lockstep_ignores_period(client):
-    # §4.2: version 3.0 is 3; period is only read in real time; absent gains are the defaults
-    reply = client.request({"op": "open", "version": 3.0, "controller": {"kind": "fc"}, "period": 99})
+    # §4.2: version 4.0 is 4; period is only read in real time; absent gains are the defaults
+    reply = client.request({"op": "open", "version": 4.0, "controller": {"kind": "fc"}, "period": 99})
     assert reply["ok"] is True, reply
     assert client.request({"op": "close", "session": reply["session"]})["ok"] is True
     assert client.request({"op": "open", "version": True,
@@ -592,14 +611,23 @@ def _advisory_on(zsession, session: Session, plaintext: bytes) -> ErrorDocument:
 #: §5.4's test vector, copied from the doc
 VECTOR_SID = "00112233445566778899aabbccddeeff"
 VECTOR_KEY = "0b116d1c63eeda829b8f82523fa31031fc741bcf1a00d439be18d922737534c6"
-VECTOR_AAD = "wmr/ctl/default/slot/0/meas"
+VECTOR_AAD = "wmr/ctl/default/i/a1b2c3d4/slot/0/meas"
 VECTOR_NONCE = "a0a1a2a3a4a5a6a7a8a9aaab"
-VECTOR_PLAINTEXT = ("0301000001000000000000000000000000000000000000c0000000000000f0bf000000000000e03f0000000000000000"
+VECTOR_PLAINTEXT = ("0401000001000000000000000000000000000000000000c0000000000000f0bf000000000000e03f0000000000000000"
                     "0000000000000000000000000000f03f000000000000000000000000000000000000000000000000000000000000e03f"
                     "0000000000000000000000000000d0bf")
-VECTOR_SEALED = ("a0a1a2a3a4a5a6a7a8a9aaab010ba8845ff47cc54db2c29cad1d3504a5d79b6be56afe21f2211ddaf1326b28ba040ea3"
+VECTOR_SEALED = ("a0a1a2a3a4a5a6a7a8a9aaab060ba8845ff47cc54db2c29cad1d3504a5d79b6be56afe21f2211ddaf1326b28ba040ea3"
                  "722c83e77d3209bdfbcae2bf4cc0fbeb3a56ca33fca0851ea6877c86c72f6257d6771df5e383e10d081b82bbc9e70f40"
-                 "5d1c99a3c8bb206e0199521b130b77ee17393c06673ac077fdcf518e02eaee5f289f5e6321ef5aa1206baa75")
+                 "5d1c99a3c8bb206e0199521b130b77ee17393c06673ac077fdcf518e59d82fcfc68ae05e440ca911286452c2")
+#: §5.6's proof vector
+VECTOR_CONTROL = "wmr/ctl/default/i/a1b2c3d4/control"
+VECTOR_BLOB = bytes(range(0x40, 0x70))
+VECTOR_PROOF_NONCE = "b0b1b2b3b4b5b6b7b8b9babb"
+VECTOR_PROOF_AAD = ("776d722d63746c2d763420726573756d6500776d722f63746c2f64656661756c742f692f61316232633364342f636f"
+                    "6e74726f6c006f8c40508471ed66a982c13dd5275455008ec1cd33fdbd2351a5d8c8f1574564")
+VECTOR_PROOF = ("b0b1b2b3b4b5b6b7b8b9babb8c16c2bf3131b7b8246a312b9128571ed7f442231eeb1491bfab8d2d1279b6d3684b89"
+                "15237339ddfc01979f6d96a00b38774e8beb88306d16e44a7fe8a74569b53cd4d0452fbc031ceacc8b74529a3d298a"
+                "c8a4e7ad34a2c8d27623b7fcbedb78a8496c733f94032a35a8c95ba0d8e9d6e025a14a4a36c3320e183d9d022923")
 
 
 def test_the_sealing_matches_the_documents_test_vector():
@@ -610,8 +638,9 @@ def test_the_sealing_matches_the_documents_test_vector():
     sealed = seal(key, VECTOR_AAD, plaintext, bytes.fromhex(VECTOR_NONCE))
     assert sealed.hex() == VECTOR_SEALED and len(sealed) == 12 + 112 + 16
     assert unseal(key, VECTOR_AAD, sealed) == plaintext
-    for aad in ("wmr/ctl/default/slot/0/cmd", "wmr/ctl/default/slot/1/meas", "wmr/ctl/lab/slot/0/meas"):
-        with pytest.raises(InvalidTag):   # the aad binds direction, slot and service
+    for aad in ("wmr/ctl/default/i/a1b2c3d4/slot/0/cmd", "wmr/ctl/default/i/a1b2c3d4/slot/1/meas",
+                "wmr/ctl/default/i/e5f6a7b8/slot/0/meas", "wmr/ctl/lab/i/a1b2c3d4/slot/0/meas"):
+        with pytest.raises(InvalidTag):   # the aad binds direction, slot, instance and pool
             unseal(key, aad, sealed)
     the_doc = DOC.read_text(encoding="utf-8")
     assert all(value in the_doc.replace("\n", "").replace(" ", "") for value in
@@ -664,7 +693,7 @@ def test_a_measurement_not_sealed_with_the_session_key_for_its_meas_key_is_dropp
 
 def test_a_wildcard_subscriber_reads_only_ciphertext_it_cannot_open(client, zsession, service):
     seen: list[tuple[str, bytes]] = []
-    sub = zsession.declare_subscriber(f"{PREFIX}/{service.service_id}/slot/*/cmd",
+    sub = zsession.declare_subscriber(f"{PREFIX}/{service.service_id}/i/*/slot/*/cmd",
                                       lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
     time.sleep(0.2)
     session = client.open("fc")
@@ -758,3 +787,166 @@ def test_a_refused_record_uses_up_its_seq(client, refused, code):
     entry = client.request({"op": "health"})["sessions"][session.sid[:8]]
     assert (entry["steps"], entry["replays"], entry["errors"]) == (2, 1, 1)
     session.close()
+
+
+# -- §4.1, §4.7, §5.6 a pool: checkpoints and resume ---------------------------------------------------------
+
+def test_the_proof_matches_the_documents_test_vector():
+    plaintext = bytes.fromhex(VECTOR_PLAINTEXT)
+    aad = RESUME_LABEL + b"\x00" + VECTOR_CONTROL.encode() + b"\x00" + hashlib.sha256(VECTOR_BLOB).digest()
+    assert aad.hex() == VECTOR_PROOF_AAD
+    made = proof(VECTOR_SID, VECTOR_CONTROL, VECTOR_BLOB, [plaintext], bytes.fromhex(VECTOR_PROOF_NONCE))
+    assert made.hex() == VECTOR_PROOF and len(made) == 12 + 112 + 16
+    assert unseal(session_key(VECTOR_SID), aad, made) == plaintext
+    the_doc = DOC.read_text(encoding="utf-8").replace("\n", "").replace(" ", "")
+    assert VECTOR_PROOF_AAD in the_doc and VECTOR_PROOF in the_doc
+
+
+def test_every_instance_answers_health_and_list_on_the_pools_key(client, service, standby):
+    health = client.pool_request({"op": "health"})
+    assert sorted(h["instance"] for h in health) == sorted([service.instance_id, standby.instance_id])
+    assert all(h["ok"] and h["service"] == service.service_id for h in health)
+    assert len({h["pool_key_id"] for h in health}) == 1 and health[0]["pool_key_id"]   # one pool key
+    listing = client.pool_request({"op": "list"})
+    assert sorted(entry["instance"] for entry in listing) == sorted(h["instance"] for h in health)
+
+
+@pytest.mark.parametrize("op", ["open", "open_group", "resume", "close"])
+def test_the_pools_key_answers_only_health_and_list(client, op):
+    # §4.1: what changes a session goes to an instance's key
+    document = {"op": op, "version": VERSION, "controller": {"kind": "hc"}} if op != "close" else \
+        {"op": op, "session": "0" * 32}
+    reply = client.request(document, key=f"{client.pool}/control")
+    assert reply["ok"] is False and reply["error"]["code"] == "bad_request" and reply["error"]["field"] == "op"
+
+
+def test_a_client_chooses_the_least_loaded_instance(zsession, service, standby):
+    busy = Client(zsession, service.service_id, service.instance_id)
+    try:
+        held = [busy.open("hc") for _ in range(2)]
+        chooser = Client(zsession, service.service_id)   # §4.1: as many sessions as load
+        assert chooser.instance == standby.instance_id
+        for session in held:
+            session.close()
+    finally:
+        busy.undeclare_tokens()
+
+
+def test_the_open_reply_carries_the_first_checkpoint_and_records_come_every_n_steps(client):
+    session = client.open("hc", checkpoint_every=5)
+    assert session.reply["checkpoint_every"] == 5
+    first, _ = session.checkpoint()
+    assert first == {"version": VERSION, "kind": CHECKPOINT, "flags": NO_MEASUREMENT, "seq": 0, "k": -1,
+                     "number": 1}
+    commands = run(session, 12)
+    deadline = time.monotonic() + 5
+    while len(session.checkpoints) < 3:
+        assert time.monotonic() < deadline, f"checkpoints: {[c[0] for c in session.checkpoints]}"
+        time.sleep(0.01)
+    # after k = 4 and k = 9, each naming the measurement the law stepped last
+    assert [(h["number"], h["k"], h["seq"], h["flags"]) for h, _ in session.checkpoints[1:]] == \
+        [(2, 4, commands[4].seq, 0), (3, 9, commands[9].seq, 0)]
+    assert session.foreign == []
+    health = client.request({"op": "health"})["sessions"][session.sid[:8]]
+    assert health["checkpoint_every"] == 5 and health["checkpoint"] == 3
+    session.close()
+
+
+def test_a_session_resumed_on_another_instance_goes_on_bit_identically(client, zsession, standby):
+    session, twin = client.open("hc", checkpoint_every=5), client.open("hc")
+    q = Q0
+    for k in range(12):   # both: the same closed loop
+        a, b = session.step(k, q, reference(k * H)), twin.step(k, q, reference(k * H))
+        assert a.bits() == b.bits()
+        q = plant_step(q, a.v, H)
+    deadline = time.monotonic() + 5
+    while session.checkpoint()[0]["number"] < 3:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    header, blob = session.checkpoint()
+    replay = session.journal(header)
+    assert header["k"] == 9 and len(replay) == 2
+    reply = client.resume_request(standby.instance_id, session.sid, blob, replay)
+    assert reply["ok"] is True and reply["instance"] == standby.instance_id, reply
+    assert reply["replayed"] == 2 and reply["k"] == 11 and session.sid not in json.dumps(reply)
+    key = session_key(session.sid)
+    last = Command.decode(unseal(key, reply["keys"]["cmd"], base64.b64decode(reply["command"])))
+    assert (last.seq, last.k) == (session.seq, 11)   # the answer to the last replayed measurement
+    fresh = unseal(key, reply["keys"]["ckpt"], base64.b64decode(reply["checkpoint"]))
+    assert struct.unpack_from("<BBHIqQ", fresh)[5] == 4   # numbering goes on across the move
+    session.undeclare()
+    moved = Session(client, {**reply, "session": session.sid})
+    moved.seq = session.seq
+    for k in range(12, 40):
+        a, b = moved.step(k, q, reference(k * H)), twin.step(k, q, reference(k * H))
+        assert a.bits() == b.bits()   # §4.7: as if nothing had happened
+        q = plant_step(q, a.v, H)
+    # §4.6: the first instance heard of the resume and let go of its copy
+    deadline = time.monotonic() + 5
+    while session.sid[:8] in _open_tags(client):
+        assert time.monotonic() < deadline, "the first instance kept the moved session"
+        time.sleep(0.02)
+    moved.close()
+    twin.close()
+
+
+def _stepped_with_checkpoints(client, steps: int = 12) -> Session:
+    session = client.open("fc", checkpoint_every=5)
+    run(session, steps)
+    deadline = time.monotonic() + 5
+    while session.checkpoint()[0]["number"] < 1 + steps // 5:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    return session
+
+
+def _flip(blob: bytes, at: int) -> bytes:
+    return blob[:at] + bytes([blob[at] ^ 1]) + blob[at + 1:]
+
+
+@pytest.mark.parametrize("how, field", [
+    ("forged", "checkpoint"),           # a bit of the sealed checkpoint flipped
+    ("foreign", "proof"),               # another session's checkpoint, with this session's proof
+    ("no_session_key", "proof"),        # a proof sealed under a guessed id
+    ("for_another_instance", "proof"),  # a proof made for the first instance, sent to the second
+    ("stale", "checkpoint"),            # the open's checkpoint, after two newer ones
+    ("used", "checkpoint"),             # a checkpoint resumed once already
+])
+def test_a_resume_the_pool_may_not_accept_is_bad_checkpoint_and_changes_nothing(client, zsession, service, standby,
+                                                                               how, field):
+    session = _stepped_with_checkpoints(client)
+    header, blob = session.checkpoint()
+    replay, target, sid = session.journal(header), standby.instance_id, session.sid
+    control = f"{client.pool}/i/{target}/control"
+    if how == "forged":
+        blob = _flip(blob, len(blob) // 2)
+    elif how == "foreign":
+        other = _stepped_with_checkpoints(client)
+        blob = other.checkpoint()[1]
+    elif how == "no_session_key":
+        sid = secrets.token_hex(16)
+    elif how == "for_another_instance":
+        control = f"{client.pool}/i/{service.instance_id}/control"
+    elif how == "stale":   # §4.7: the standby hears of checkpoints 2 and 3 within 0.1 s
+        header, blob = session.checkpoint(1)
+        replay = session.journal(header)
+        time.sleep(0.5)
+    if how == "used":
+        assert client.resume_request(target, sid, blob, replay)["ok"] is True
+        target = service.instance_id   # ... then the same, to the instance that heard of it
+        control = f"{client.pool}/i/{target}/control"
+        deadline = time.monotonic() + 5
+        while session.sid[:8] in _open_tags(client):   # its copy closed: `moved`
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+    before = client.request({"op": "health"}, key=f"{client.pool}/i/{target}/control")
+    reply = client.request({"op": "resume", "version": VERSION, "checkpoint": base64.b64encode(blob).decode(),
+                            "proof": base64.b64encode(proof(sid, control, blob, replay)).decode()},
+                           key=f"{client.pool}/i/{target}/control")
+    assert reply["ok"] is False and reply["error"]["code"] == "bad_checkpoint", reply
+    assert reply["error"]["field"] == field and session.sid not in json.dumps(reply)
+    after = client.request({"op": "health"}, key=f"{client.pool}/i/{target}/control")
+    assert after["open_sessions"] == before["open_sessions"] and set(after["sessions"]) == set(before["sessions"])
+    if how != "used":   # the session goes on where it was
+        assert isinstance(session.step(12, Q0, reference(12 * H)), Command)
+        session.close()
