@@ -976,23 +976,35 @@ class ZenohLockstepGroup:
         record = self._mailbox.pop(link.slot, None)
         if record is not None:
             return record
+        if any(slot == link.slot for slot, _ in self._staged):
+            # Its record has not gone out yet (this thread was busy, e.g. ending another run):
+            # the service cannot be late for it, so its wait starts now.
+            self.flush()
+            link._waiting_since = time.perf_counter_ns()
+        if link._errors or link._lost or link._closed or self._closed:
+            return None
         since = link._waiting_since
-        if (link._errors or link._lost or link._closed or self._closed
-                or (since and time.perf_counter_ns() - since >= link.step_timeout * 1e9)):
-            return None
+        if since and time.perf_counter_ns() - since >= link.step_timeout * 1e9:
+            # frames that came while this thread was busy are answers, not a late service
+            while (sample := self._sub.try_recv()) is not None:
+                self._take_frame(sample.payload.to_bytes())
+            return self._mailbox.pop(link.slot, None)
         self.flush()
-        payload = self._recv().payload.to_bytes()
-        if not payload:   # a wake-up (wake())
+        self._take_frame(self._recv().payload.to_bytes())
+        return self._mailbox.pop(link.slot, None)
+
+    def _take_frame(self, payload: bytes) -> None:
+        """Put a frame's commands in the mailbox; an empty payload is a wake-up (:meth:`wake`)."""
+        if not payload:
             self._wake_pending = False
-            return None
+            return
         try:
             entries = decode_frame(payload, SEALED_COMMAND_SIZE)
         except ProtocolError:
-            return None   # not the service's: it answers a frame with a frame
+            return   # not the service's: it answers a frame with a frame
         mailbox = self._mailbox
         for slot, record in entries:
             mailbox[slot] = record
-        return mailbox.pop(link.slot, None)
 
     def wake(self) -> None:
         """Wake the link waiting in :meth:`next_record` (at most one wake-up pending)."""
