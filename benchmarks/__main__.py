@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import bench_cosim, bench_fmu, bench_laws, bench_realtime, bench_zenoh
+from . import bench_cosim, bench_fmu, bench_laws, bench_pool, bench_realtime, bench_zenoh
 
 #: (key, baseline key or None, target text, check(value, ratio) -> bool or None)
 TABLE = [
@@ -56,6 +56,12 @@ TABLE = [
     ("rss_mb_20s", None, "<= 200 MB", lambda v, r: v <= 200.0),
     ("rss_growth_mb_long", None, "<= 20 MB", lambda v, r: v <= 20.0),
     ("sessions_4_vs_1", None, ">= 1.5", lambda v, r: v >= 1.5),
+    # bench_pool: eight lockstep sessions on a pool of two instances against the same on one
+    ("pool_8_sessions_1_instance_steps_per_s", None, "(8 sessions, 1 instance)", None),
+    ("pool_8_sessions_2_instances_steps_per_s", "pool_8_sessions_1_instance_steps_per_s", "(2 instances / 1)", None),
+    ("failover_lockstep_ms", None, "(SIGKILL, lockstep)", None),
+    ("failover_realtime_ms", None, "(SIGKILL, 1 kHz)", None),
+    ("failover_realtime_gap_steps", None, "<= 20 steps", lambda v, r: v <= 20),
 ]
 
 
@@ -77,7 +83,7 @@ def run(quick: bool) -> dict:
                      "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                      "loadavg_start": os.getloadavg()[0]}
     for name, module in (("fmu", bench_fmu), ("laws", bench_laws), ("zenoh", bench_zenoh), ("cosim", bench_cosim),
-                         ("realtime", bench_realtime)):
+                         ("realtime", bench_realtime), ("pool", bench_pool)):
         t0 = time.perf_counter()
         results.update(module.run(quick=quick))
         results[f"{name}_bench_s"] = time.perf_counter() - t0

@@ -14,7 +14,7 @@ import numpy as np
 from .recorders.timeseries import COLUMNS
 
 __all__ = ["keep_figures", "run_figures", "compare_errors_figure", "l2_figure", "paths_figure",
-           "rows_to_columns", "write_png"]
+           "rows_to_columns", "write_png", "failover_figure"]
 
 _ERRORS = (("e_x", "$e_x$ [m]"), ("e_y", "$e_y$ [m]"), ("e_theta", r"$e_\theta$ [rad]"),
            ("e_phi", r"$e_\phi$ [rad]"))
@@ -244,3 +244,54 @@ def _null_locator():
     from matplotlib.ticker import NullLocator
 
     return NullLocator()
+
+
+def failover_figure(columns: Mapping[str, np.ndarray], failover: Mapping, path: str | Path, *,
+                    before_s: float = 0.06, after_s: float = 0.09, title: str = "") -> Path:
+    """One session's move to another instance, in real time: v1, v2 and e_y around it, the gap shaded.
+
+    Parameters
+    ----------
+    columns : mapping of str to array
+        A real-time run's timeseries (``recorders.timeseries.read_timeseries``): ``time``, ``v1``,
+        ``v2``, ``e_y`` and ``stale`` (1 where the step had no fresh command).
+    failover : mapping
+        The move, as metrics.json's ``failovers`` records it (``k``, ``from``, ``to``, ``reason``,
+        ``gap_steps``).
+    path : path
+        The PNG to write.
+    before_s, after_s : float
+        Seconds shown before and after the move's step.
+    title : str
+        The figure's title (default: what moved, from where to where).
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    plt = _pyplot()
+    t, stale = columns["time"], columns["stale"] > 0
+    k = int(failover["k"])
+    h = float(t[1] - t[0]) if len(t) > 1 else 1e-3
+    window = (t >= t[k] - before_s) & (t <= t[k] + after_s)
+    # the gap: the run of steps without a fresh command that holds the move's step (or ends just before it)
+    start = k
+    while start > 0 and not stale[start]:
+        start -= 1
+    while start > 0 and stale[start - 1]:
+        start -= 1
+    end = start
+    while end + 1 < len(stale) and stale[end + 1]:
+        end += 1
+    fig, axes = plt.subplots(3, 1, figsize=(7.0, 6.0), sharex=True)
+    for ax, (name, label) in zip(axes, (*_COMMANDS, ("e_y", "$e_y$ [m]"))):
+        ax.plot(t[window], columns[name][window], color="tab:blue", linewidth=1.0, drawstyle="steps-post")
+        ax.axvspan(t[start], t[end] + h, color="tab:red", alpha=0.2, linewidth=0)
+        ax.set_ylabel(label)
+    axes[0].legend([plt.Line2D([], [], color="tab:red", alpha=0.4, linewidth=6)],
+                   [f"{end - start + 1} steps without a fresh command"], loc="upper right", fontsize="small")
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(title or f"instance {failover['from']} lost ({failover['reason']}); the session moved to "
+                               f"{failover['to']}", y=1.0)
+    return _save(fig, path)

@@ -194,3 +194,24 @@ def test_write_png_writes_the_pixels_savefig_writes_without_their_opaque_alpha(t
             assert image.mode == "RGB" and image.info["dpi"] == pytest.approx((110, 110), abs=0.01), path.name   # pixels per metre
         assert rgba.shape[2] == 4 and np.all(rgba[..., 3] == 1.0), path.name
         assert np.array_equal(_pixels(path), rgba[..., :3]), path.name
+
+
+def test_the_failover_figure_shades_the_steps_without_a_fresh_command(tmp_path):
+    from PIL import Image
+
+    n, k = 400, 200
+    t = np.arange(n) * 1e-3
+    stale = np.zeros(n)
+    stale[k - 5:k + 9] = 1.0   # 14 steps on one command around the move
+    columns = {"time": t, "v1": np.where(stale > 0, 1.0, 1.0 + 0.1 * np.sin(t * 50)),
+               "v2": np.cos(t), "e_y": 0.01 * np.sin(t * 20), "stale": stale}
+    failover = {"k": k, "from": "a", "to": "b", "reason": "lost", "gap_steps": 14}
+    path = figures.failover_figure(columns, failover, tmp_path / "failover.png")
+    pixels = np.asarray(Image.open(path).convert("RGB"), dtype=int)
+    red, green, blue = pixels[..., 0], pixels[..., 1], pixels[..., 2]
+    shaded = (red > green + 30) & (red > blue + 30)   # tab:red at alpha 0.2 over white
+    row = shaded[int(pixels.shape[0] * 0.8)]           # across the e_y panel, below the legend
+    band = np.flatnonzero(row)
+    assert band.size and np.all(np.diff(band) == 1)    # one band
+    # 14 of the 150 steps shown: about a tenth of the panel's width, starting at the gap's first step
+    assert 0.06 < band.size / pixels.shape[1] < 0.12

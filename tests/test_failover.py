@@ -1,0 +1,489 @@
+"""A session outlives the instance that served it: pools of ``wmr-controller`` and failover (docs/reliability.md).
+
+Each test starts its own pool: two ``wmr-controller --service-id POOL`` subprocesses on loopback
+sharing a pool key file (the second connects to the first, so that their notices reach each
+other), and runs ``wmr-cosim run --service-id POOL --connect A --connect B`` against it. The
+instance serving the run (the one whose log says ``session opened``) is SIGKILLed or
+SIGSTOPped mid-run:
+
+* lockstep: the run ends ``ok`` and its timeseries.csv (every column but ``rtt_us``, which is
+  wall-clock time) and metrics.json (all but the wall-clock ``timing``, the ``service`` block and
+  the record of the move) are bit-identical to an unfaulted run of the same scenario;
+* real time: the plant goes at most 20 consecutive steps without a fresh command and the
+  tracking stays within 1 % of an unfaulted run (needs SCHED_FIFO: root or CAP_SYS_NICE; the
+  instances run ``--rt-priority 90 --no-lock-memory``, docs/deployment.md §8 says why);
+* the last instance dying ends the run ``controller_lost`` with its rows on disk; a checkpoint
+  the pool did not issue, one of another session, a stale one, are refused ``bad_checkpoint``
+  and change nothing; a user law without ``state()`` is served and says it cannot move; eight
+  sessions spread over two instances and give the numbers of one instance.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller_service.checkpoints import decode_checkpoint_record, seal_proof
+from controller_service.protocol import PROTOCOL_VERSION, SessionCipher, session_tag
+from controller_service.realtime import fifo_allowed
+from controller_service.robot import RobotGeometry
+from controller_service.zenoh_config import make_config
+from orchestration.links import EmbeddedService, ZenohLink, open_zenoh_session
+from orchestration.links.connection import ControllerOptions, open_controller
+from orchestration.recorders.timeseries import COLUMNS
+from orchestration.run import Run, run_lockstep_together
+from orchestration.scenario import load_scenario
+
+from _zenoh_helpers import START, reference, wait_until
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_C1 = ROOT / "scenarios" / "paper_c1.toml"
+PAPER_C2 = ROOT / "scenarios" / "paper_c2.toml"
+LOOKAHEAD = ROOT / "examples" / "laws" / "lookahead.toml"
+#: metrics.json members that say how and when a run ran, not what it computed
+RUN_SPECIFIC = ("started", "finished", "timing", "service", "failovers")
+
+
+
+
+@pytest.fixture(scope="module")
+def pool_key(tmp_path_factory) -> Path:
+    """A pool key file, mode 0600, shared by every instance of the module's pools."""
+    path = tmp_path_factory.mktemp("pool") / "pool.key"
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(descriptor, "w") as f:
+        f.write(os.urandom(32).hex() + "\n")
+    return path
+
+
+class Pool:
+    """Instances of one pool, started and stopped (SIGCONT first) by the test."""
+
+    def __init__(self, name: str, key: Path, count: int = 2, extra: tuple[str, ...] = ()) -> None:
+        self.name = name
+        self.instances: list[EmbeddedService] = []
+        for index in range(count):
+            connect = ("--connect", self.instances[0].endpoint) if self.instances else ()
+            self.instances.append(EmbeddedService(service_id=name, pool_key=key, instance_id=f"i{index}",
+                                                  extra_args=(*connect, *extra)).start())
+
+    @property
+    def endpoints(self) -> list[str]:
+        return [instance.endpoint for instance in self.instances]
+
+    def connect_args(self) -> list[str]:
+        return [arg for endpoint in self.endpoints for arg in ("--connect", endpoint)]
+
+    def serving(self, opened: int = 1) -> EmbeddedService:
+        """The instance whose log says it opened (or resumed) a session, ``opened`` times in the pool."""
+        def found():
+            hits = [i for i in self.instances if any(("session opened" in line or "session resumed" in line)
+                                                      for line in list(i.log_lines))]
+            return hits[0] if len(hits) == 1 else None
+        assert wait_until(lambda: found() is not None, timeout=10.0), "\n".join(i.output() for i in self.instances)
+        return found()
+
+    def log(self) -> str:
+        return "\n\n".join(f"[{i.instance_id}]\n{i.output()}" for i in self.instances)
+
+    def continue_all(self) -> None:
+        """SIGCONT every instance (a test's SIGSTOP must not outlive it)."""
+        for instance in self.instances:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(instance.pid, signal.SIGCONT)
+
+    def stop(self) -> None:
+        for instance in self.instances:
+            if instance.process is not None and instance.process.poll() is None:
+                instance.stop()
+
+
+@pytest.fixture
+def make_pool(pool_key, request):
+    pools: list[Pool] = []
+
+    def make(count: int = 2, extra: tuple[str, ...] = ()) -> Pool:
+        pool = Pool(f"pool-{os.getpid()}-{len(pools)}-{request.node.name[:20]}".replace("[", "-").replace("]", ""),
+                    pool_key, count, extra)
+        pools.append(pool)
+        return pool
+
+    yield make
+    for pool in pools:
+        pool.stop()
+
+
+def _run(out: Path, pool: Pool, scenario: Path = PAPER_C2, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(scenario), "--out", str(out), "--no-figures",
+                             "--service-id", pool.name, *pool.connect_args(), *extra],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT)
+
+
+def _rows(out: Path) -> int:
+    try:
+        return max(0, (out / "timeseries.csv").read_bytes().count(b"\n") - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 120.0) -> tuple[int, str]:
+    try:
+        _, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, stderr = proc.communicate()
+        pytest.fail(f"the run did not end within {timeout} s: {stderr}")
+    return proc.returncode, stderr
+
+
+def _fault_at(out: Path, proc: subprocess.Popen, pool: Pool, rows: int, sig: int) -> EmbeddedService:
+    """Signal the serving instance once ``rows`` rows are on disk; returns it."""
+    serving = pool.serving()
+    deadline = time.monotonic() + 120
+    while _rows(out) < rows:
+        assert proc.poll() is None, f"the run ended early: {proc.communicate()}"
+        assert time.monotonic() < deadline, f"fewer than {rows} rows after 120 s"
+        time.sleep(0.005)
+    os.kill(serving.pid, sig)
+    return serving
+
+
+def _metrics(out: Path) -> dict:
+    return json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+
+
+def _columns(out: Path) -> dict[str, list[str]]:
+    with open(out / "timeseries.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    return {name: [row[i] for row in rows[1:]] for i, name in enumerate(rows[0])}
+
+
+def _computed(metrics: dict) -> dict:
+    return {key: value for key, value in metrics.items() if key not in RUN_SPECIFIC}
+
+
+def _max_stale_run(out: Path) -> int:
+    longest = run = 0
+    for stale in _columns(out)["stale"]:
+        run = run + 1 if float(stale) else 0
+        longest = max(longest, run)
+    return longest
+
+
+# -- lockstep --------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def unfaulted(tmp_path_factory, pool_key):
+    """paper_c2 (20,000 steps) over a pool of two with no fault: what a faulted run must reproduce."""
+    out = tmp_path_factory.mktemp("unfaulted")
+    pool = Pool(f"pool-{os.getpid()}-unfaulted", pool_key)
+    try:
+        rc, stderr = _finish(_run(out, pool))
+    finally:
+        pool.stop()
+    assert rc == 0, stderr
+    metrics = _metrics(out)
+    assert metrics["failovers"] == [] and metrics["timing"]["failovers"] == 0
+    assert metrics["service"]["instances"] == ["i0", "i1"] and len(metrics["service"]["served_by"]) == 1
+    return out
+
+
+@pytest.mark.parametrize("sig, reason", [(signal.SIGKILL, "lost"), (signal.SIGSTOP, "timeout")],
+                         ids=["sigkill", "sigstop"])
+def test_a_lockstep_run_whose_instance_dies_at_step_5000_ends_ok_bit_identical(make_pool, unfaulted, tmp_path,
+                                                                                sig, reason):
+    pool = make_pool()
+    proc = _run(tmp_path, pool)
+    try:
+        victim = _fault_at(tmp_path, proc, pool, 5000, sig)
+        rc, stderr = _finish(proc)
+    finally:
+        pool.continue_all()
+    assert rc == 0, stderr
+    metrics, expected = _metrics(tmp_path), _metrics(unfaulted)
+    assert metrics["status"] == "ok" and metrics["steps"] == 20000
+    (failover,) = metrics["failovers"]
+    survivor = next(i for i in pool.instances if i is not victim)
+    assert failover["from"] == victim.instance_id and failover["to"] == survivor.instance_id
+    assert failover["reason"] == reason and 5000 <= failover["k"] < 20000
+    assert 1 <= failover["replayed"] <= 51 and failover["wall_ms"] > 0 and failover["replay_matches"] is True
+    assert metrics["timing"]["failovers"] == 1
+    assert metrics["service"]["served_by"] == [victim.instance_id, survivor.instance_id]
+    assert _computed(metrics) == _computed(expected)
+    columns, reference_columns = _columns(tmp_path), _columns(unfaulted)
+    assert list(columns) == list(COLUMNS)
+    for name in COLUMNS:
+        if name != "rtt_us":   # wall-clock time
+            assert columns[name] == reference_columns[name], name
+    if sig == signal.SIGSTOP:   # continued, the stopped instance lets go of the session that moved on
+        # (its token gone, the resume's notice, or its idle clock: whichever it sees first)
+        assert wait_until(lambda: re.search(r"session closed .*reason=(moved|client_gone|idle)", victim.output()),
+                          timeout=15.0), victim.output()
+
+
+def test_when_the_last_instance_dies_the_run_ends_controller_lost_with_its_rows_on_disk(make_pool, tmp_path):
+    pool = make_pool()
+    proc = _run(tmp_path, pool, PAPER_C2, "--set", "simulation.duration=60")
+    first = _fault_at(tmp_path, proc, pool, 3000, signal.SIGKILL)
+    second = next(i for i in pool.instances if i is not first)
+    assert wait_until(lambda: "session resumed" in second.output(), timeout=20.0), pool.log()
+    rows = _rows(tmp_path)
+    assert wait_until(lambda: _rows(tmp_path) > rows + 1000, timeout=30.0)
+    os.kill(second.pid, signal.SIGKILL)
+    rc, stderr = _finish(proc)
+    assert rc == 3, stderr
+    metrics = _metrics(tmp_path)
+    assert metrics["status"] == "controller_lost"
+    assert "no instance of the pool took the session" in metrics["message"]
+    assert len(metrics["failovers"]) == 1 and metrics["failovers"][0]["to"] == second.instance_id
+    text = (tmp_path / "timeseries.csv").read_text(encoding="utf-8")
+    lines = text.splitlines()
+    assert text.endswith("\n") and all(line.count(",") == len(COLUMNS) - 1 for line in lines)
+    assert metrics["steps"] == len(lines) - 1 > 4000
+
+
+# -- real time -------------------------------------------------------------------------------------
+
+@pytest.fixture
+def privileged():
+    """Real time is measured at SCHED_FIFO on both sides (root or CAP_SYS_NICE; the CI runs as root)."""
+    assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
+
+
+#: SCHED_FIFO 90 on both sides: above the priorities other real-time work on a shared machine uses (80 and below)
+RT = ("--mode", "realtime", "--rt-priority", "90", "--set", "simulation.duration=10")
+RT_INSTANCE = ("--rt-priority", "90", "--no-lock-memory")
+
+
+@pytest.fixture(scope="module")
+def unfaulted_realtime(tmp_path_factory, pool_key):
+    assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
+    out = tmp_path_factory.mktemp("unfaulted-rt")
+    pool = Pool(f"pool-{os.getpid()}-unfaulted-rt", pool_key, extra=RT_INSTANCE)
+    try:   # held through a stall of the machine, if one comes: the reference for the tracking only
+        rc, stderr = _finish(_run(out, pool, PAPER_C1, *RT, "--set", "realtime.on_stale=hold"))
+    finally:
+        pool.stop()
+    assert rc == 0, stderr
+    return _metrics(out)
+
+
+@pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
+                         ids=["sigkill", "sigstop"])
+def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without_a_fresh_command(
+        privileged, make_pool, unfaulted_realtime, tmp_path, sig, reasons):
+    pool = make_pool(extra=RT_INSTANCE)
+    proc = _run(tmp_path, pool, PAPER_C1, *RT)
+    try:
+        _fault_at(tmp_path, proc, pool, 4900, sig)   # rows reach the file a block (0.1 s) behind the loop
+        rc, stderr = _finish(proc)
+    finally:
+        pool.continue_all()
+    assert rc == 0, stderr
+    metrics = _metrics(tmp_path)
+    assert metrics["status"] == "ok" and metrics["steps"] == 10000
+    assert metrics["timing"]["failovers"] == 1
+    (failover,) = metrics["failovers"]
+    assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000
+    # the longest run of consecutive steps on a command that is not fresh: the move's
+    assert failover["gap_steps"] <= 20 and _max_stale_run(tmp_path) <= 20, (failover, _max_stale_run(tmp_path))
+    for name, value in unfaulted_realtime["iae"].items():
+        assert metrics["iae"][name] == pytest.approx(value, rel=0.01), name
+    for name, value in unfaulted_realtime["ise"].items():
+        assert metrics["ise"][name] == pytest.approx(value, rel=0.01), name
+    assert metrics["isv"] == pytest.approx(unfaulted_realtime["isv"], rel=0.01)
+
+
+# -- what the pool refuses (docs/protocol.md §4.7) -------------------------------------------------
+
+@pytest.fixture
+def two_sessions(make_pool):
+    """A pool of two, a Zenoh session reaching both, and two lockstep sessions on instance i0 that stepped."""
+    pool = make_pool()
+    with open_zenoh_session(make_config(mode="peer", connect=pool.endpoints)) as zsession:
+        links = [ZenohLink(zsession, pool.name, checkpoint_every=5, instance="i0") for _ in range(2)]
+        for link in links:
+            link.open(kind="hc", gains=None, geometry=RobotGeometry(), h=1e-3)
+        yield pool, zsession, links
+        for link in links:
+            link.close()
+
+
+def _step(link: ZenohLink, k0: int, n: int) -> list:
+    return [link.step(k, START, reference(k * 1e-3)) for k in range(k0, k0 + n)]
+
+
+def _step_past_checkpoint(link: ZenohLink, steps: int, after: int) -> list:
+    """``steps`` steps from k = 0, the last ``after`` of them once the checkpoint before them has come in.
+
+    A checkpoint record travels on its own key after its step's command; the link takes it at
+    its next send.
+    """
+    done = _step(link, 0, steps - after)
+    assert wait_until(lambda: link._ckpt_in is not None, timeout=5.0)
+    return done + _step(link, steps - after, after)
+
+
+def _resume(zsession, link: ZenohLink, instance: str, blob: bytes, proof: bytes) -> dict:
+    return link.request({"op": "resume", "version": PROTOCOL_VERSION, "checkpoint": base64.b64encode(blob).decode(),
+                         "proof": base64.b64encode(proof).decode()}, instance=instance)
+
+
+def _other(pool: Pool, link: ZenohLink) -> str:
+    return next(i.instance_id for i in pool.instances if i.instance_id != link.instance)
+
+
+def _open_sessions(link: ZenohLink, instance: str) -> int:
+    return link.request({"op": "health"}, instance=instance)["open_sessions"]
+
+
+@pytest.mark.parametrize("how", ["forged", "foreign", "stale", "used", "no_session_key"])
+def test_a_checkpoint_the_pool_did_not_issue_or_may_no_longer_accept_is_refused_and_changes_nothing(two_sessions,
+                                                                                                  how):
+    pool, zsession, (link, other_link) = two_sessions
+    assert link.instance == other_link.instance == "i0"
+    first_header, first_blob = link._journal.header, link._journal.blob
+    assert first_header.number == 1 and not first_header.stepped   # the open reply's
+    _step_past_checkpoint(link, 23, 3)
+    _step_past_checkpoint(other_link, 8, 3)
+    journal = link._journal
+    assert journal.header.number == 5 and journal.header.k == 19   # every 5 steps: after k = 4, 9, 14, 19
+    target = _other(pool, link)
+    replay = [entry[1] for entry in journal.entries]
+    assert len(replay) == 3
+    # the instances tell each other the checkpoints they issued every 0.1 s: a few batches
+    assert wait_until(lambda: link.request({"op": "health"}, instance=target)["notices"]["sessions_known"] >= 2,
+                      timeout=5.0)
+    time.sleep(0.5)
+    if how == "forged":
+        blob = bytearray(journal.blob)
+        blob[40] ^= 1
+        blob, proof, field = bytes(blob), None, "checkpoint"
+    elif how == "foreign":   # the other session's checkpoint, with this session's proof
+        blob, field = other_link._journal.blob, "proof"
+        proof = seal_proof(link.sid, link.service_keys.instance(target).control, blob, [])
+    elif how == "stale":   # the open's checkpoint: the pool has issued four more since
+        blob, proof, field, replay = first_blob, None, "checkpoint", []
+    elif how == "used":   # resumed once (on the other instance), then the same request again
+        blob, field = journal.blob, "checkpoint"
+        proof = seal_proof(link.sid, link.service_keys.instance(target).control, blob, replay)
+        assert _resume(zsession, link, target, blob, proof)["ok"] is True
+        target = link.instance   # ... and to the instance the session was on, which heard of the resume
+        proof = seal_proof(link.sid, link.service_keys.instance(target).control, blob, replay)
+        assert wait_until(lambda: _open_sessions(link, target) == 1, timeout=5.0)   # it let go of the session
+    else:   # a client without the session id
+        blob, field = journal.blob, "proof"
+        proof = seal_proof(os.urandom(16).hex(), link.service_keys.instance(target).control, blob, replay)
+    if proof is None:
+        proof = seal_proof(link.sid, link.service_keys.instance(target).control, blob, replay)
+    before = link.request({"op": "health"}, instance=target)
+    reply = _resume(zsession, link, target, blob, proof)
+    assert reply["ok"] is False, reply
+    assert reply["error"]["code"] == "bad_checkpoint" and reply["error"]["field"] == field, reply
+    assert link.sid not in json.dumps(reply)
+    after = link.request({"op": "health"}, instance=target)
+    assert after["open_sessions"] == before["open_sessions"]
+    assert set(after["sessions"]) == set(before["sessions"])
+    if how != "used":   # the session goes on where it was, as if nothing was sent
+        assert _open_sessions(link, link.instance) == 2
+        assert session_tag(other_link.sid) in link.request({"op": "health"})["sessions"]
+        _step(other_link, 8, 5)
+
+
+def test_a_checkpoint_and_its_proof_move_a_session_that_goes_on_bit_identically(two_sessions):
+    """The mechanism under the tests above: resume on the other instance, replay, and the same commands."""
+    pool, zsession, (link, reference_link) = two_sessions
+    ahead = _step_past_checkpoint(link, 23, 3)
+    assert _step(reference_link, 0, 23) == ahead
+    journal = link._journal
+    target = _other(pool, link)
+    replay = [entry[1] for entry in journal.entries]   # k = 20, 21, 22: after the checkpoint at k = 19
+    assert len(replay) == 3
+    reply = _resume(zsession, link, target, journal.blob,
+                    seal_proof(link.sid, link.service_keys.instance(target).control, journal.blob, replay))
+    assert reply["ok"] is True and reply["instance"] == target and reply["replayed"] == 3 and reply["k"] == 22
+    cipher = SessionCipher(link.sid, type(link.keys)(**reply["keys"]))
+    header, _ = decode_checkpoint_record(cipher.opener("ckpt")(base64.b64decode(reply["checkpoint"])))
+    assert header.number == journal.header.number + 1 and header.k == 22
+    moved = ZenohLink(zsession, pool.name)
+    moved.sid, moved.timing, moved._seq = link.sid, "lockstep", link._seq   # it goes on with its next seq
+    moved._attach(target, reply)
+    try:
+        assert _step(moved, 23, 30) == _step(reference_link, 23, 30)
+    finally:
+        moved.close()
+
+
+# -- what cannot move ------------------------------------------------------------------------------
+
+def test_a_user_law_without_state_is_served_says_once_it_cannot_move_and_is_lost_with_its_instance(make_pool,
+                                                                                                   tmp_path):
+    pool = make_pool(extra=("--allow-law", "wmr_example_laws.lookahead:LookAheadTracker", "--law-path",
+                            str(LOOKAHEAD.parent)))
+    proc = _run(tmp_path, pool, LOOKAHEAD, "--set", "simulation.duration=60", "--log-level", "warning")
+    _fault_at(tmp_path, proc, pool, 2000, signal.SIGKILL)
+    rc, stderr = _finish(proc)
+    assert rc == 3, stderr
+    metrics = _metrics(tmp_path)
+    assert metrics["status"] == "controller_lost" and metrics["failovers"] == []
+    assert "has no state() and restore()" in metrics["service"]["no_failover"]
+    assert stderr.count("cannot move to another instance") == 1, stderr
+
+
+# -- a pool of two serving eight sessions ----------------------------------------------------------
+
+def _eight_runs(options: ControllerOptions) -> tuple[list, list[str]]:
+    scenarios = [load_scenario(PAPER_C2, {"simulation.duration": 1.0, "simulation.seed": seed}) for seed in range(1, 9)]
+    with open_controller(options, step_timeout=5.0, lockstep=True, checkpoint_every=50) as controller:
+        runs = [Run(scenario, None, controller.factory(), link_name=controller.link, keep_series=True,
+                    service=controller.service) for scenario in scenarios]
+        results = run_lockstep_together(runs)
+        instances = [run.link.instance for run in runs]
+    return results, instances
+
+
+def test_eight_sessions_spread_over_two_instances_and_give_the_numbers_of_one(make_pool):
+    pool = make_pool()
+    results, instances = _eight_runs(ControllerOptions(connect=tuple(pool.endpoints), service_id=pool.name))
+    counts = sorted(instances.count(i.instance_id) for i in pool.instances)
+    assert counts in ([3, 5], [4, 4]), instances
+    single = make_pool(count=1)
+    alone, instances_alone = _eight_runs(ControllerOptions(connect=tuple(single.endpoints), service_id=single.name))
+    assert set(instances_alone) == {"i0"}
+    rtt = COLUMNS.index("rtt_us")
+    for pooled, solo in zip(results, alone):
+        assert pooled.status == solo.status == "ok"
+        assert _computed(pooled.metrics) == _computed(solo.metrics)
+        assert np.array_equal(np.delete(pooled.series, rtt, axis=1), np.delete(solo.series, rtt, axis=1),
+                              equal_nan=True)
+
+
+def test_wmr_health_shows_every_instance_of_the_pool_with_its_sessions(make_pool):
+    pool = make_pool()
+    with open_zenoh_session(make_config(mode="peer", connect=pool.endpoints)) as zsession:
+        with ZenohLink(zsession, pool.name, checkpoint_every=10) as link:
+            link.open(kind="fc", gains=None, geometry=RobotGeometry(), h=1e-3)
+            _step(link, 0, 3)
+            result = subprocess.run([sys.executable, "-m", "controller_service.health", "--service-id", pool.name,
+                                     *pool.connect_args(), "--control-timeout", "5"],
+                                    capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    assert document["service"] == pool.name and document["open_sessions"] == 1
+    assert sorted(document["instances"]) == ["i0", "i1"] and len(document["pool_keys"]) == 1
+    serving = document["instances"][link.instance]
+    assert serving["open_sessions"] == 1 and serving["sessions"][session_tag(link.sid)]["kind"] == "fc"
+    assert serving["sessions"][session_tag(link.sid)]["checkpoint_every"] == 10
