@@ -7,7 +7,7 @@
 * ``failover_lockstep_ms``: a lockstep session whose instance is SIGKILLed: the move's wall time,
   from the link noticing the loss to the answer of the step that was waiting;
 * ``failover_realtime_gap_steps``, ``failover_realtime_ms``: ``wmr-cosim run paper_c1 --mode
-  realtime`` (10 s, 1 kHz, SCHED_FIFO 50 on both sides when the process may have it, the
+  realtime`` (10 s, 1 kHz, SCHED_FIFO 90 on both sides when the process may have it, the
   instances without locked memory) whose instance is SIGKILLed at 5 s: the consecutive steps the
   plant went without a fresh command, and the move's wall time; ``--figure FILE`` draws it.
 
@@ -103,7 +103,7 @@ def lockstep_failover(instances: list[EmbeddedService]) -> dict:
 def realtime_failover(key: Path, figure: Path | None = None, seconds: float = 10.0) -> dict:
     """A real-time run of paper_c1 whose instance is SIGKILLed halfway: the gap and the move."""
     fifo = fifo_allowed()
-    priority = ("--rt-priority", "50") if fifo else ()
+    priority = ("--rt-priority", "90") if fifo else ()   # above what other real-time work on the machine uses
     with pool(2, key, (*priority, "--no-lock-memory") if fifo else ()) as instances, \
             tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"

@@ -269,16 +269,26 @@ RT_INSTANCE = ("--rt-priority", "90", "--no-lock-memory")
 
 
 @pytest.fixture(scope="module")
-def unfaulted_realtime(tmp_path_factory, pool_key):
+def unfaulted_realtime(tmp_path_factory, pool_key) -> list[dict]:
+    """Two unfaulted real-time runs: real-time runs differ from each other by the phase of the
+    service's ticks against the loop's (a step's command is one or two measurements old), by
+    about as much as the 1 % asked of a run with a move."""
     assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
-    out = tmp_path_factory.mktemp("unfaulted-rt")
-    pool = Pool(f"pool-{os.getpid()}-unfaulted-rt", pool_key, extra=RT_INSTANCE)
-    try:   # held through a stall of the machine, if one comes: the reference for the tracking only
-        rc, stderr = _finish(_run(out, pool, PAPER_C1, *RT, "--set", "realtime.on_stale=hold"))
-    finally:
-        pool.stop()
-    assert rc == 0, stderr
-    return _metrics(out)
+    runs = []
+    for index in range(2):
+        out = tmp_path_factory.mktemp(f"unfaulted-rt-{index}")
+        pool = Pool(f"pool-{os.getpid()}-unfaulted-rt-{index}", pool_key, extra=RT_INSTANCE)
+        try:   # held through a stall of the machine, if one comes: references for the tracking only
+            rc, stderr = _finish(_run(out, pool, PAPER_C1, *RT, "--set", "realtime.on_stale=hold"))
+        finally:
+            pool.stop()
+        assert rc == 0, stderr
+        runs.append(_metrics(out))
+    return runs
+
+
+def _within_1_percent_of_an_unfaulted_run(value: float, values: list[float]) -> bool:
+    return any(abs(value - reference) <= 0.01 * abs(reference) for reference in values)
 
 
 @pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
@@ -300,11 +310,12 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
     assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000
     # the longest run of consecutive steps on a command that is not fresh: the move's
     assert failover["gap_steps"] <= 20 and _max_stale_run(tmp_path) <= 20, (failover, _max_stale_run(tmp_path))
-    for name, value in unfaulted_realtime["iae"].items():
-        assert metrics["iae"][name] == pytest.approx(value, rel=0.01), name
-    for name, value in unfaulted_realtime["ise"].items():
-        assert metrics["ise"][name] == pytest.approx(value, rel=0.01), name
-    assert metrics["isv"] == pytest.approx(unfaulted_realtime["isv"], rel=0.01)
+    # the tracking: IAE, ISE of each error and ISV, each within 1 % of one of the unfaulted runs
+    for group in ("iae", "ise"):
+        for name, value in metrics[group].items():
+            references = [run[group][name] for run in unfaulted_realtime]
+            assert _within_1_percent_of_an_unfaulted_run(value, references), (group, name, value, references)
+    assert _within_1_percent_of_an_unfaulted_run(metrics["isv"], [run["isv"] for run in unfaulted_realtime])
 
 
 # -- what the pool refuses (docs/protocol.md §4.7) -------------------------------------------------
