@@ -45,7 +45,7 @@ def top_level_folders() -> list[str]:
 def path_pattern(folders: list[str]) -> re.Pattern:
     """A repository path: a top-level folder, ``/``, then path characters; not inside another path or URL."""
     alternatives = "|".join(re.escape(f) for f in sorted(folders, key=len, reverse=True))
-    return re.compile(rf"(?<![\w./~:<>-])(?:{alternatives})/[\w./*<>{{}}:-]*")
+    return re.compile(rf"(?<![\w./~:<>-])(?:{alternatives})/[\w./*<>{{}}:@-]*")   # @: systemd template units
 
 
 def without_code(text: str) -> str:

@@ -1,4 +1,5 @@
-"""deploy/wmr-controller.service: systemd accepts it, and its command line is one wmr-controller takes.
+"""deploy/wmr-controller.service and the pool's template unit: systemd accepts them, and their command lines are
+ones wmr-controller takes.
 
 ``systemd-analyze verify`` loads the unit offline (no running systemd needed) and reports every
 unknown key, bad value and missing executable; it exits 0 even for some of those, so any output
@@ -20,6 +21,7 @@ from _deployment import DEPLOY, installed_config
 from controller_service.cli import build_parser
 
 UNIT = DEPLOY / "wmr-controller.service"
+POOL_UNIT = DEPLOY / "wmr-controller@.service"   # one instance of the pool per instance name (docs/deployment.md §8)
 INSTALLED = "/opt/wmr-cosim/.venv/bin/wmr-controller"
 
 
@@ -86,3 +88,22 @@ def test_the_units_command_line_is_one_wmr_controller_accepts(tmp_path):
     config = installed_config("controller.json5", tmp_path / "controller.json5", etc=tmp_path)
     args = build_parser().parse_args([str(config) if a == "/etc/wmr/controller.json5" else a for a in argv[1:]])
     assert (args.service_id, args.zenoh_config) == ("lab", str(config))
+
+
+@needs_systemd
+def test_systemd_verifies_the_pools_template_unit(tmp_path):
+    text = POOL_UNIT.read_text(encoding="utf-8").replace(INSTALLED, str(Path(sys.executable).with_name("wmr-controller")))
+    path = tmp_path / "wmr-controller@a.service"   # an instance of the template, as systemctl names it
+    path.write_text(text, encoding="utf-8")
+    verify_unit(path)
+
+
+def test_the_pool_units_command_line_is_one_wmr_controller_accepts(tmp_path):
+    exec_start = next(line for line in POOL_UNIT.read_text(encoding="utf-8").splitlines()
+                      if line.startswith("ExecStart="))
+    argv = [a.replace("%i", "a") for a in shlex.split(exec_start.removeprefix("ExecStart="))]
+    assert argv[0] == INSTALLED
+    config = installed_config("controller.json5", tmp_path / "controller-a.json5", etc=tmp_path)
+    args = build_parser().parse_args([str(config) if a == "/etc/wmr/controller-a.json5" else a for a in argv[1:]])
+    assert (args.service_id, args.instance_id, args.zenoh_config) == ("lab", "a", str(config))
+    assert str(args.pool_key) == "/etc/wmr/pool.key"
