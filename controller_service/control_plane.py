@@ -291,12 +291,9 @@ class ControlPlane:
         checkpointer, _ = self._checkpointer(law, params, every, header.number)
 
         def make(session_id: str, slot: int, keys: SessionKeys) -> ControlSession:
-            if timing == "realtime":
+            if timing == "realtime":   # its ticks step nothing until the reply's checkpoint is taken (below)
                 made = RealtimeSession(self._zenoh, session_id, slot, keys, law, kind, period=float(params["period"]),
                                        checkpointer=checkpointer)
-                if measurement is not None:   # the ticks go on from the freshest measurement
-                    made._arrivals = 1
-                    made._latest = (measurement, 1)
             else:
                 made = LockstepSession(self._zenoh, session_id, slot, keys, law, kind, checkpointer=checkpointer)
             made._last_seq, made._next_k, made.steps = last_seq, next_k, len(commands)
@@ -320,6 +317,10 @@ class ControlPlane:
                  "checkpoint_every": every,
                  "checkpoint": b64encode(control_session.sealed_checkpoint(last_seq if stepped else None,
                                                                            next_k - 1 if stepped else None))}
+        if timing == "realtime" and measurement is not None:
+            # only now, the law's state taken: the ticks go on from the freshest measurement
+            control_session._arrivals = 1
+            control_session._latest = (measurement, 1)
         if commands:
             reply["replay_sha256"] = replay_digest(commands[:-1])
             reply["command"] = b64encode(control_session._seal_cmd(commands[-1]))
