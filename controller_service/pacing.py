@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 import time
 
-__all__ = ["FIFO_SPIN_MAX_NS", "spin_margin_ns", "thread_is_fifo", "sleep_until_ns", "Ticker"]
+__all__ = ["FIFO_SPIN_MAX_NS", "spin_margin_ns", "thread_is_fifo", "sleep_until_ns", "grid_ns", "Ticker"]
 
 #: The longest spin before a deadline under SCHED_FIFO (ns).
 FIFO_SPIN_MAX_NS = 200_000
@@ -53,6 +53,28 @@ def sleep_until_ns(deadline_ns: int, spin_ns: int) -> int:
     while now < deadline_ns:
         now = time.perf_counter_ns()
     return now
+
+
+def grid_ns(period_ns: int, *, phase: float = 0.0, after_ns: int | None = None) -> int:
+    """The first instant at or after ``after_ns`` on the grid ``phase·period (mod period)`` of the clock.
+
+    ``time.perf_counter_ns`` is CLOCK_MONOTONIC on Linux, the same clock in every process of a
+    host: loops that start on one grid keep one phase to each other, run after run. The
+    real-time loop steps on phase 0 and a service's real-time session ticks on phase 0.5
+    (docs/protocol.md §6.3).
+
+    Parameters
+    ----------
+    period_ns : int
+        The grid's period (ns), > 0.
+    phase : float, default 0.0
+        Where in the period, in [0, 1).
+    after_ns : int, optional
+        Not before this instant (``time.perf_counter_ns``); default one period from now.
+    """
+    after_ns = time.perf_counter_ns() + period_ns if after_ns is None else int(after_ns)
+    offset = int(phase * period_ns) % period_ns
+    return after_ns + (offset - after_ns) % period_ns
 
 
 class Ticker:

@@ -16,7 +16,7 @@ import math
 import time
 from typing import Callable
 
-from controller_service.pacing import sleep_until_ns, spin_margin_ns
+from controller_service.pacing import grid_ns, sleep_until_ns, spin_margin_ns
 
 from .recorders.recorder import LOCKSTEP_BLOCK_ROWS, Recorder
 
@@ -95,7 +95,7 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     nan_diag = (math.nan,) * 10
     progress_every = max(1, n_steps // 100)
     out = plant.outputs()
-    t_start = time.perf_counter_ns() + 2 * period_ns
+    t_start = grid_ns(period_ns, after_ns=time.perf_counter_ns() + 2 * period_ns)   # whole periods of the clock
     last_seq = None
     if spin_ns is None:
         spin_ns = spin_margin_ns(period_ns, fifo=True)

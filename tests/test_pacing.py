@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from controller_service.pacing import FIFO_SPIN_MAX_NS, Ticker, sleep_until_ns, spin_margin_ns, thread_is_fifo
+from controller_service.pacing import FIFO_SPIN_MAX_NS, Ticker, grid_ns, sleep_until_ns, spin_margin_ns, thread_is_fifo
 
 
 @pytest.mark.parametrize("period_us, fifo, spin_us", [
@@ -60,3 +60,12 @@ def test_a_ticker_built_on_a_fifo_thread_spins_the_fifo_margin():
     thread.join()
     assert seen == {"fifo": True, "spin": FIFO_SPIN_MAX_NS}
     assert not thread_is_fifo()   # the policy was the other thread's alone
+
+
+@pytest.mark.parametrize("after, phase, expected", [
+    (1_000_000, 0.0, 1_000_000), (1_000_001, 0.0, 2_000_000), (999_999, 0.0, 1_000_000),
+    (1_000_000, 0.5, 1_500_000), (1_600_000, 0.5, 2_500_000), (1_500_000, 0.5, 1_500_000),
+])
+def test_grid_ns_is_the_first_instant_on_the_grid_not_before_after(after, phase, expected):
+    # the loop's steps (phase 0) and a session's ticks (phase 0.5) keep one phase to each other
+    assert grid_ns(1_000_000, phase=phase, after_ns=after) == expected

@@ -10,7 +10,7 @@ import zenoh
 from ..laws import ControlLaw
 from ..laws.registry import check_diagnostics, law_step_error
 from ..open_request import DEFAULT_PERIOD
-from ..pacing import Ticker
+from ..pacing import Ticker, grid_ns
 from ..protocol import FLAG_RESET, Measurement, SessionKeys, encode_command
 from ..realtime import GC_HOLD, start_thread
 from ..robot import ReferenceSample
@@ -21,6 +21,8 @@ __all__ = ["RealtimeSession", "MEASUREMENT_RING"]
 
 #: Capacity of a real-time session's measurement ring, drained by its tick thread every tick.
 MEASUREMENT_RING = 64
+#: Where in each period of the host's monotonic clock a session ticks (the loop steps at 0).
+TICK_PHASE = 0.5
 
 
 class RealtimeSession(ControlSession):
@@ -106,7 +108,10 @@ class RealtimeSession(ControlSession):
         self._latest = (measurement, self._arrivals)
 
     def _run(self) -> None:
-        ticker = Ticker(self._period_ns, spin_ns=self._spin_ns)   # built here: the spin follows this thread's policy
+        # built here: the spin follows this thread's policy; on the half-period grid of the host's
+        # clock, so that a loop on the whole-period grid (the project's) sees the same phase
+        # from every run and every instance (docs/protocol.md §6.3)
+        ticker = Ticker(self._period_ns, spin_ns=self._spin_ns, start_ns=grid_ns(self._period_ns, phase=TICK_PHASE))
         law = self.law
         cmd = self._cmd
         seal = self._seal_cmd
