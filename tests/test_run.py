@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -172,8 +173,9 @@ def test_reproduce_on_shortened_runs_writes_table_claims_and_figures(tmp_path):
 
 
 def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says_why(tmp_path):
-    # a step timeout no round trip meets: every run ends controller_timeout at its first step,
-    # with sums of nothing (C2/C1 ratios 0/0, seen when a profiler paused the processes)
+    # a step timeout no round trip meets: every run ends controller_timeout within its first
+    # steps (an answer that came while the thread served the other runs still counts), with sums
+    # of next to nothing (C2/C1 ratios 0/0 when none came, seen when a profiler paused the processes)
     out = tmp_path / "rep"
     proc = subprocess.run([sys.executable, "-m", "wmr_cosim", "reproduce", "--out", str(out),
                            "--step-timeout", "1e-6", "--set", "simulation.duration=0.05", "--quiet"],
@@ -184,10 +186,10 @@ def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says
     for run in ("HC C1", "HC C2", "FTC C1", "FTC C2", "FC C1", "FC C2"):
         assert f"| {run} | controller_timeout |" in table
     claims = (out / "claims.md").read_text()
-    assert "**6 of 6 runs did not end ok:** hc_c1 (controller_timeout, 0 steps)" in claims
+    assert re.search(r"\*\*6 of 6 runs did not end ok:\*\* hc_c1 \(controller_timeout, \d+ steps\)", claims), claims
     assert claims.index("did not end ok") < claims.index("| claim | verdict |")
-    assert "| C2: HC stays close to C1 (C2/C1 IAE of e_y, e_theta, e_phi ≤ 2×) | does not hold | " \
-           "geometric mean n/a× (n/a×, n/a×, n/a×) |" in claims
+    assert re.search(r"\| C2: HC stays close to C1 \(C2/C1 IAE of e_y, e_theta, e_phi ≤ 2×\) \| does not hold \| "
+                     r"geometric mean n/a× \(\S+×, \S+×, \S+×\) \|", claims), claims
 
 
 def test_realtime_run_is_paced_and_records_its_timing(tmp_path):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -243,7 +244,8 @@ def test_service_with_id_and_config_file_serves(tmp_path):
                 link.open(kind="ftc", gains=None, geometry=GEOMETRY, h=H)
                 assert len(closed_loop(link, 10)) == 10
             assert wait_until(lambda: "session closed" in service.output())
-        assert "wmr-controller ready id=bench-a listen=" + service.endpoint in service.output()
+        assert re.search(rf"wmr-controller ready id=bench-a instance={service.instance_id} pool_key=none "
+                         rf"listen={re.escape(service.endpoint)}", service.output())
 
 
 def test_closing_a_link_while_another_thread_waits_in_step_ends_that_step():
