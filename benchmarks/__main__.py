@@ -31,6 +31,7 @@ from . import (
     bench_fmu,
     bench_laws,
     bench_peers,
+    bench_pool,
     bench_realtime,
     bench_sweep,
     bench_zenoh,
@@ -120,6 +121,12 @@ TABLE = [
     ("sweep_1w_runs_per_min_per_worker", "sweep_baseline_1w_runs_per_min_per_worker", "(vs stored baseline)", None),
     ("sweep_2w_runs_per_min_per_worker", "sweep_baseline_2w_runs_per_min_per_worker", "(vs stored baseline)", None),
     ("sweep_2w_steps_per_s", None, "(100 runs of 2 s)", None),
+    # bench_pool: eight lockstep sessions on a pool of two instances against the same on one
+    ("pool_8_sessions_1_instance_steps_per_s", None, "(8 sessions, 1 instance)", None),
+    ("pool_8_sessions_2_instances_steps_per_s", "pool_8_sessions_1_instance_steps_per_s", "(2 instances / 1)", None),
+    ("failover_lockstep_ms", None, "(SIGKILL, lockstep)", None),
+    ("failover_realtime_ms", None, "(SIGKILL, 1 kHz)", None),
+    ("failover_realtime_gap_steps", None, "<= 20 steps", at_most(20)),
 ]
 
 
@@ -135,7 +142,7 @@ RATIO_KEYS = {"fmu_step_us": "fmu_vs_bare", "lockstep_rtt_us": "lockstep_vs_ping
 
 #: the benchmarks in the order they run: (name, module with run(quick) -> dict)
 MODULES = (("fmu", bench_fmu), ("laws", bench_laws), ("zenoh", bench_zenoh), ("cosim", bench_cosim),
-           ("peers", bench_peers), ("sweep", bench_sweep), ("realtime", bench_realtime))
+           ("peers", bench_peers), ("sweep", bench_sweep), ("realtime", bench_realtime), ("pool", bench_pool))
 
 #: the lines between which ``--markdown`` writes its table
 MARK_BEGIN = "<!-- benchmarks:begin -->"

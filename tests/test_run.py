@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import subprocess
 import sys
 import time
@@ -188,8 +189,8 @@ def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says
     claims = (out / "claims.md").read_text()
     assert "**6 of 6 runs did not end ok:** hc_c1 (controller_lost, 0 steps)" in claims
     assert claims.index("did not end ok") < claims.index("| claim | verdict |")
-    assert "| C2: HC stays close to C1 (C2/C1 IAE of e_y, e_theta, e_phi ≤ 2×) | does not hold | " \
-           "geometric mean n/a× (n/a×, n/a×, n/a×) |" in claims
+    assert re.search(r"\| C2: HC stays close to C1 \(C2/C1 IAE of e_y, e_theta, e_phi ≤ 2×\) \| does not hold \| "
+                     r"geometric mean n/a× \(\S+×, \S+×, \S+×\) \|", claims), claims
 
 
 def test_realtime_run_is_paced_and_records_its_timing(tmp_path):

@@ -239,8 +239,11 @@ def run(scenario: ScenarioLike, *, overrides: Mapping[str, Any] | None = None, o
         if address is not None else None
     if log is not None and scenario.mode == "realtime":   # what the run asks for, before anything starts
         log(f"real time: {realtime_request_line(scenario.realtime_settings())}")
+    link_table = scenario.data["link"]
     try:
-        with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep") as controller:
+        with open_controller(options, step_timeout=step_timeout, lockstep=scenario.mode == "lockstep",
+                             checkpoint_every=link_table["checkpoint_every"],
+                             failover_after=link_table["failover_after"]) as controller:
             if log is not None:
                 log(controller.describe())
             raw = run_scenario(scenario, out, controller.factory(), link_name=controller.link, progress=progress,
@@ -309,10 +312,13 @@ def reproduce(out: str | os.PathLike = "results/reproduce", *, overrides: Mappin
     # the drawing processes first: their second of imports overlaps the checks and the service's start
     with paper.figure_pool() as drawing:
         scenarios = paper.paper_scenarios(overrides)   # all six validated before anything starts
+        link_table = scenarios[("hc", "c1")].data["link"]
         if step_timeout is None:
-            step_timeout = scenarios[("hc", "c1")].data["link"]["step_timeout"]
+            step_timeout = link_table["step_timeout"]
         lockstep = all(s.mode == "lockstep" for s in scenarios.values())
-        with open_controller(options, step_timeout=step_timeout, lockstep=lockstep) as controller:
+        with open_controller(options, step_timeout=step_timeout, lockstep=lockstep,
+                             checkpoint_every=link_table["checkpoint_every"],
+                             failover_after=link_table["failover_after"]) as controller:
             if log is not None:
                 log(controller.describe())
             raw = paper.reproduce(out, controller.factory, link_name=controller.link, overrides=overrides,

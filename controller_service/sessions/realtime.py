@@ -10,17 +10,19 @@ import zenoh
 from ..laws import ControlLaw
 from ..laws.registry import check_diagnostics, law_step_error
 from ..open_request import DEFAULT_PERIOD
-from ..pacing import Ticker
+from ..pacing import Ticker, grid_ns
 from ..protocol import FLAG_RESET, Measurement, SessionKeys, encode_command
-from ..realtime import GC_HOLD
+from ..realtime import GC_HOLD, start_thread
 from ..robot import ReferenceSample
 from ..stats import RunningStats
-from .base import ControlSession, finite_command
+from .base import Checkpointer, ControlSession, finite_command
 
 __all__ = ["RealtimeSession", "MEASUREMENT_RING"]
 
 #: Capacity of a real-time session's measurement ring, drained by its tick thread every tick.
 MEASUREMENT_RING = 64
+#: Where in each period of the host's monotonic clock a session ticks (the loop steps at 0).
+TICK_PHASE = 0.5
 
 
 class RealtimeSession(ControlSession):
@@ -47,8 +49,9 @@ class RealtimeSession(ControlSession):
     timing = "realtime"
 
     def __init__(self, session: zenoh.Session, sid: str, slot: int, keys: SessionKeys, law: ControlLaw, kind: str,
-                 *, period: float = DEFAULT_PERIOD, spin_ns: int | None = None) -> None:
-        super().__init__(session, sid, slot, keys, law, kind)
+                 *, period: float = DEFAULT_PERIOD, spin_ns: int | None = None,
+                 checkpointer: Checkpointer | None = None) -> None:
+        super().__init__(session, sid, slot, keys, law, kind, checkpointer=checkpointer)
         self.period = period
         self._period_ns = max(1, round(period * 1e9))
         self._spin_ns = spin_ns
@@ -66,7 +69,7 @@ class RealtimeSession(ControlSession):
         self._try_recv = None
         self._gc_held = False
         self._thread = threading.Thread(target=self._run, name=f"realtime-{sid[:8]}", daemon=True)
-        self._thread.start()
+        start_thread(self._thread)
 
     @property
     def tick_thread_id(self) -> int | None:
@@ -105,7 +108,10 @@ class RealtimeSession(ControlSession):
         self._latest = (measurement, self._arrivals)
 
     def _run(self) -> None:
-        ticker = Ticker(self._period_ns, spin_ns=self._spin_ns)   # built here: the spin follows this thread's policy
+        # built here: the spin follows this thread's policy; on the half-period grid of the host's
+        # clock, so that a loop on the whole-period grid (the project's) sees the same phase
+        # from every run and every instance (docs/protocol.md §6.3)
+        ticker = Ticker(self._period_ns, spin_ns=self._spin_ns, start_ns=grid_ns(self._period_ns, phase=TICK_PHASE))
         law = self.law
         cmd = self._cmd
         seal = self._seal_cmd
@@ -141,6 +147,10 @@ class RealtimeSession(ControlSession):
                         if not self.closed:
                             cmd.put(seal(command))
                     self.steps += 1
+                    if self.checkpointer is not None:
+                        self._count_step(measurement.seq, measurement.k)
+                        if self._checkpoint_due is not None:
+                            self._put_checkpoint()
             self.exec_us.add((time.perf_counter_ns() - woke) / 1000.0)
 
     def report(self) -> dict:
