@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import wmr_cosim
+from controller_service.realtime import DEFAULT_PRIORITY
 from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS, read_timeseries
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -104,7 +105,9 @@ def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(embe
     started = embedded_started
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", mode="realtime",
                            overrides={"simulation.duration": 0.2, "realtime.watchdog": 0.5, "realtime.cpu": [0]})
-    assert result.status == "ok" and started[-1].extra_args == ("--cpu", "0")
+    # as shipped, real time asks for SCHED_FIFO at the default priority; the service is told the same
+    assert result.status == "ok"
+    assert started[-1].extra_args == ("--rt-priority", str(DEFAULT_PRIORITY), "--cpu", "0")
     assert result.metrics["service"]["low_latency"] is False   # real time: the ordinary transport
     wmr_cosim.run(ROOT / "examples" / "laws" / "lookahead.toml", link="zenoh", overrides={"simulation.duration": 0.1})
     kind = wmr_cosim.load_scenario(ROOT / "examples" / "laws" / "lookahead.toml").controller_kind

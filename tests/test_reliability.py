@@ -17,9 +17,10 @@ from orchestration.recorders.timeseries import COLUMNS, read_timeseries
 ROOT = Path(__file__).resolve().parent.parent
 
 
+# long enough that even a fast in-process run is still going when the kill comes (up to 2.5 s in)
 def _start(out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(ROOT / "scenarios/paper_c2.toml"),
-                             "--out", str(out), "--set", "simulation.duration=200", "--no-figures", *extra],
+                             "--out", str(out), "--set", "simulation.duration=1000", "--no-figures", *extra],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
