@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from . import native
-from .robot import ReferenceSample, RobotGeometry, flat_state
+from .robot import ReferenceSample, RobotGeometry, flat_state, flat_state_block
 
 if TYPE_CHECKING:
     from scipy.interpolate import BSpline
@@ -89,6 +89,14 @@ def _format_phi(phi: float, phi_max: float) -> str:
         if abs(float(text)) != round(phi_max, digits):
             return text
     return repr(phi)
+
+
+def _steering_peak(times: np.ndarray, speeds: np.ndarray, phi: np.ndarray) -> str:
+    """Describe the largest |φ_d| on the grid (where the car moves), so the user sees how far
+    over the limit it goes."""
+    magnitude = np.where((speeds != 0.0) & ~np.isnan(phi), np.abs(phi), 0.0)
+    index = int(np.argmax(magnitude)) if magnitude.max() > 0.0 else 0
+    return f" (peak |phi_d| = {magnitude[index]:.3f} rad at t = {times[index]:.3f} s)"
 
 
 #: Analytic references :meth:`Reference.check_feasible` found feasible, by (type, parameters,
@@ -147,12 +155,7 @@ class Reference(ABC):
         h : float
             Step size in s (t_k = k·h: integer step counts, never a float sum).
         """
-        out = np.empty((n, 8))
-        done = native.library().wmr_reference_sample_steps(self.native, k0, n, h,
-                                                           out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
-        if done != n:
-            raise self._outside((k0 + done) * h)
-        return list(map(_new_reference_sample, out.tolist()))
+        return list(map(_new_reference_sample, self._sample_array(k0, n, h).tolist()))
 
     def __getstate__(self) -> dict:
         # the C struct holds pointers: built again where the reference is unpickled
@@ -197,19 +200,26 @@ class Reference(ABC):
                  if all(isinstance(v, (int, float)) for v in parameters.values()) else None)
         if known is not None and known in _FEASIBLE:
             return
-        # k*step rather than accumulating, so the grid is exactly the master's t_k.
+        # k*step rather than accumulating, so the grid is exactly the master's t_k; the whole
+        # grid is sampled and mapped in C at once (a 200 s case is 200,001 samples)
         count = int(math.floor(duration / step + 1e-9)) + 1
-        times = [k * step for k in range(count)]
+        times = np.arange(count) * step
+        samples = self._sample_array(0, count, step)
         if duration - times[-1] > 1e-9 * max(1.0, duration):
-            times.append(duration)
-
-        samples = [self.sample(t) for t in times]
-        speeds = [math.hypot(s.dx, s.dy) for s in samples]
-        typical_speed = max(speeds)
+            times = np.append(times, duration)
+            samples = np.vstack([samples, np.asarray(self.sample(duration), dtype=float)])
+        speeds = np.hypot(samples[:, 1], samples[:, 5])
+        # the largest speed as a running max over the grid would find it (a NaN first gives none)
+        typical_speed = 0.0 if math.isnan(speeds[0]) else float(np.nanmax(speeds))
         if not math.isfinite(typical_speed):
             typical_speed = 0.0
         speed_floor = SPEED_FLOOR_RELATIVE * typical_speed
-        for t, ref, speed in zip(times, samples, speeds):
+        with np.errstate(all="ignore"):
+            phi = flat_state_block(samples.T, geometry.l).phi
+            suspect = ~np.isfinite(samples).all(axis=1) | (speeds <= speed_floor) | ~(np.abs(phi) < geometry.phi_max)
+        # the first grid time that fails is reported by the one-sample checks, in their order
+        for index in np.flatnonzero(suspect):
+            t, ref, speed = float(times[index]), ReferenceSample(*samples[index].tolist()), float(speeds[index])
             if not all(math.isfinite(value) for value in ref):
                 raise TrajectoryError(f"reference {self.kind}: non-finite value in {ref} at t = {t:.3f} s")
             if speed <= speed_floor:
@@ -217,25 +227,22 @@ class Reference(ABC):
                     f"reference {self.kind}: speed sqrt(dx²+dy²) = {speed:.3g} m/s at t = {t:.3f} s is "
                     f"(near) zero (largest speed {typical_speed:.3g} m/s); heading and steering are "
                     "undefined where the car stops, and it must move forward throughout")
-            phi = flat_state(ref, geometry.l).phi
-            if abs(phi) >= geometry.phi_max:
+            phi_t = flat_state(ref, geometry.l).phi
+            if abs(phi_t) >= geometry.phi_max:
                 raise TrajectoryError(
-                    f"reference: steering phi_d = {_format_phi(phi, geometry.phi_max)} rad at t = {t:.3f} s "
-                    f"exceeds robot.phi_max = {geometry.phi_max:g}{self._steering_peak(times, samples, geometry)}")
+                    f"reference: steering phi_d = {_format_phi(phi_t, geometry.phi_max)} rad at t = {t:.3f} s "
+                    f"exceeds robot.phi_max = {geometry.phi_max:g}{_steering_peak(times, speeds, phi)}")
         if known is not None and len(_FEASIBLE) < _FEASIBLE_KEPT:
             _FEASIBLE.add(known)
 
-    def _steering_peak(self, times: list[float], samples: list[ReferenceSample], geometry: RobotGeometry) -> str:
-        """Describe the largest |φ_d| on the grid, so the user sees how far over the limit it goes."""
-        peak_phi, peak_t = 0.0, times[0]
-        for t, ref in zip(times, samples):
-            try:
-                phi = abs(flat_state(ref, geometry.l).phi)
-            except ValueError:  # a stop later on the grid; the first violation is reported anyway
-                continue
-            if phi > peak_phi:
-                peak_phi, peak_t = phi, t
-        return f" (peak |phi_d| = {peak_phi:.3f} rad at t = {peak_t:.3f} s)"
+    def _sample_array(self, k0: int, n: int, h: float) -> np.ndarray:
+        """The samples of steps ``k0 … k0+n-1`` (t_k = k·h) as an (n, 8) array, computed in C."""
+        out = np.empty((n, 8))
+        done = native.library().wmr_reference_sample_steps(self.native, k0, n, h,
+                                                           out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        if done != n:
+            raise self._outside((k0 + done) * h)
+        return out
 
 
 class Sinusoid(Reference):

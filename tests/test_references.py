@@ -292,9 +292,11 @@ def test_check_feasible_refuses_a_stop() -> None:
 
 
 def test_a_feasible_analytic_reference_is_checked_once_and_a_refused_one_every_time(monkeypatch) -> None:
-    sampled = []
-    sample = Sinusoid.sample
+    sampled = []   # the grid times sampled, however they are drawn
+    sample, sample_array = Sinusoid.sample, Sinusoid._sample_array
     monkeypatch.setattr(Sinusoid, "sample", lambda self, t: sampled.append(t) or sample(self, t))
+    monkeypatch.setattr(Sinusoid, "_sample_array",
+                        lambda self, k0, n, h: sampled.extend(range(k0, k0 + n)) or sample_array(self, k0, n, h))
     Sinusoid(amplitude=0.618034).check_feasible(3.0, GEOMETRY)
     assert len(sampled) == 3001
     Sinusoid(amplitude=0.618034).check_feasible(3.0, GEOMETRY)   # the same reference, duration, step, robot
