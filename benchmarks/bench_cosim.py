@@ -366,7 +366,7 @@ def memory(duration: float) -> dict:
 
 def run(quick: bool = False) -> dict:
     """Every whole-co-simulation figure (see the module docstring); rounds as ``benchmarks.rounds``."""
-    long_s = 60.0 if quick else 600.0
+    long_s = 30.0 if quick else 600.0
     rounds = rounds_for(quick)
     results: dict = {}
     # the first run in a process is cold (page cache, lazy imports): reported on its own, and
@@ -380,7 +380,7 @@ def run(quick: bool = False) -> dict:
     results.update(step_loop_vs_parts(rounds, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(rounds, 1.0 if quick else 3.0))
     results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 20.0))
-    results.update(zenoh_runs(5.0 if quick else 20.0, 5.0 if quick else 30.0))
+    results.update(zenoh_runs(2.0 if quick else 20.0, 2.0 if quick else 30.0))
     results.update(reproduce_vs_floor(rounds, 2.0 if quick else None))
     # the group against one record per session and step: informational, one measurement
     results["reproduce_messaging_no_group_s"] = reproduce_messaging_floor_s(results["reproduce_duration_s"],

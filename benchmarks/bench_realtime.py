@@ -188,9 +188,9 @@ def _as_shipped_priority() -> int:
 
 def run(quick: bool = False) -> dict:
     """Every condition; returns the figures (keys ``rt_<condition>_...``, see the module docstring)."""
-    floor_s = 2.0 if quick else 10.0
-    run_s = 2.0 if quick else 20.0
-    rate_s = 1.0 if quick else 10.0
+    floor_s = 1.0 if quick else 10.0
+    run_s = 1.5 if quick else 20.0
+    rate_s = 0.5 if quick else 10.0
     repeats = 2 if quick else RUNS_PER_CONDITION
     have_cyclictest = shutil.which("cyclictest") is not None
     if not have_cyclictest:
@@ -280,7 +280,7 @@ def live_against_bare(pairs: int, seconds: float) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short runs, two of each condition (about 2 min)")
+    parser.add_argument("--quick", action="store_true", help="short runs, two of each condition (about a minute)")
     parser.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
     args = parser.parse_args(argv)
     results = run(quick=args.quick)

@@ -15,7 +15,7 @@ Measured in one run, so the figures are comparable:
   and their ratio to the ping-pong, measured in interleaved rounds (:func:`round_trips`;
   every figure measured in rounds is their median, its rounds under ``KEY_rounds``);
 * ``realtime_miss_rate`` / ``realtime_p99_period_error_us``: a real-time session at 1 kHz
-  (30 s, 5 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
+  (30 s, 2 s with ``quick``) fed by a 1 kHz publisher, beside ``pacing_floor_p99_us``, a bare
   1 kHz absolute-deadline loop in this process (the machine's jitter floor);
 * ``sessions_scaling``: aggregate lockstep steps/s of 1, 2, 4 and 8 concurrent sessions
   (one thread each, one shared Zenoh session) on one service, in rounds, and
@@ -321,7 +321,7 @@ def run(quick: bool = False) -> dict:
         Fewer round trips and a 5 s real-time run instead of 30 s.
     """
     n = 3000 if quick else 20000
-    rt_seconds = 5.0 if quick else 30.0
+    rt_seconds = 2.0 if quick else 30.0
     sizes = [SEALED_MEASUREMENT_SIZE, SEALED_COMMAND_SIZE]   # on the wire, sealed
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": quick,
                      "cpus": os.cpu_count(), "payload_bytes": sizes}
