@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -13,7 +14,9 @@ import numpy as np
 import pytest
 
 from orchestration.links import InprocLink
+from orchestration.recorders import csv as csv_module
 from orchestration.recorders import recorder as recorder_module
+from orchestration.recorders.csv import TimeseriesCsv
 from orchestration.recorders.recorder import Recorder
 from orchestration.run import run_scenario
 from orchestration.recorders.timeseries import read_timeseries
@@ -146,3 +149,32 @@ def test_a_writer_that_dies_mid_run_ends_the_run_with_its_rows_on_disk(tmp_path,
     rows = read_timeseries(tmp_path / "timeseries.csv")["time"]
     assert 0 < len(rows) < scenario.n_steps
     assert np.array_equal(rows, np.arange(len(rows)) * scenario.step)   # whole rows, in order
+
+
+def test_a_stalled_writer_holds_up_at_most_queued_bytes_here_and_then_gets_every_row(tmp_path, monkeypatch):
+    """Past the bound the run waits for the writer instead of filling memory (a C loop outruns it)."""
+    monkeypatch.setattr(csv_module, "QUEUED_BYTES", 1 << 20)
+    columns = tuple(f"c{i}" for i in range(8))
+    writer = TimeseriesCsv(tmp_path / "rows.csv", columns)
+    os.kill(writer.writer_pid, signal.SIGSTOP)
+    sent: list[int] = []
+
+    def send() -> None:
+        for i in range(100):   # 64 kB blocks, 6.4 MB in all: more than the pipe and the queue hold
+            writer.write_block(np.arange(8000.0).reshape(1000, 8) + i)
+            sent.append(i)
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    try:
+        time.sleep(1.0)
+        assert sender.is_alive() and writer._queued <= 1 << 20
+        # what is held: the queue's 1 MB, the block being written, the pipe's PIPE_BYTES
+        assert len(sent) <= (2 * (1 << 20) + (1 << 20)) // 64_000 + 2
+    finally:
+        os.kill(writer.writer_pid, signal.SIGCONT)
+    sender.join(30)
+    writer.close()
+    rows = np.loadtxt(tmp_path / "rows.csv", delimiter=",", skiprows=1)
+    assert rows.shape == (100_000, 8)
+    assert np.array_equal(rows[::1000, 0], np.arange(100) * 1.0) and rows[-1, -1] == 7999.0 + 99

@@ -20,7 +20,7 @@ from ._csv_writer import END_MARKER, format_rows
 if TYPE_CHECKING:
     from orchestration.recorders.derive import DeriveParameters
 
-__all__ = ["TimeseriesCsv", "QUEUED_BLOCKS", "PIPE_BYTES"]
+__all__ = ["TimeseriesCsv", "QUEUED_BYTES", "PIPE_BYTES"]
 
 
 class TimeseriesCsv:
@@ -31,7 +31,7 @@ class TimeseriesCsv:
     doubles to a writer process (``orchestration.recorders._csv_writer``) that formats them on the other
     core; otherwise they are formatted here. Handing rows over never waits for that process: a
     thread of this process feeds the pipe, so a writer that starts slowly (its imports) or
-    stalls holds up at most ``QUEUED_BLOCKS`` blocks here, not the run's loop. Either way only
+    stalls holds up at most ``QUEUED_BYTES`` of blocks here, not the run's loop. Either way only
     whole lines reach the file; a run killed mid-way keeps every row that reached the writer.
     """
 
@@ -50,6 +50,8 @@ class TimeseriesCsv:
         self._proc: subprocess.Popen | None = None
         self._file = None
         self._queue: queue.Queue | None = None
+        self._room = threading.Condition()   # guards _queued, the bytes handed to the pump not yet written
+        self._queued = 0
         self._pump: threading.Thread | None = None
         self._pump_error: BaseException | None = None
         self.derive = derive
@@ -68,7 +70,7 @@ class TimeseriesCsv:
             self._proc = subprocess.Popen(command, stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE if derive is not None else None, env=env)
             _widen_pipe(self._proc.stdin.fileno())
-            self._queue = queue.Queue(maxsize=QUEUED_BLOCKS)
+            self._queue = queue.Queue()
             self._pump = threading.Thread(target=self._feed_writer, name=f"csv-pump-{self._proc.pid}", daemon=True)
             self._pump.start()
         else:
@@ -91,14 +93,25 @@ class TimeseriesCsv:
                 stdin.write(data)
                 stdin.flush()
             except (OSError, ValueError) as exc:   # the writer died; close() reports it
-                self._pump_error = exc
+                with self._room:
+                    self._pump_error = exc
+                    self._room.notify_all()
                 return
+            with self._room:
+                self._queued -= memoryview(data).nbytes
+                self._room.notify()
 
     def _send(self, data) -> None:
         """Hand a bytes-like block of whole rows on: to the pump thread, or format it here."""
         if self._queue is not None:
-            if self._pump_error is None:
-                self._queue.put(data)
+            size = memoryview(data).nbytes
+            with self._room:
+                while self._queued and self._queued + size > QUEUED_BYTES and self._pump_error is None:
+                    self._room.wait()
+                if self._pump_error is not None:
+                    return
+                self._queued += size
+            self._queue.put(data)
         else:
             self._file.write(format_rows(data, len(self.columns)))
             self._file.flush()
@@ -186,9 +199,11 @@ class TimeseriesCsv:
         self.close()
 
 
-#: Blocks a run may hand over before the writer took them (at most ~60 MB of 1,000-row blocks):
-#: past that, a writer that fell behind for good slows the run down instead of filling memory.
-QUEUED_BLOCKS = 200
+#: Bytes of blocks a run may hand over before the writer took them (seconds of a real-time run,
+#: a few dozen blocks of a lockstep one): past that, a writer that fell behind slows the run
+#: down instead of filling memory. A lockstep loop in C outruns the writer, and the whole run
+#: waits for the writer at its end anyway, so a longer queue would only hold more memory.
+QUEUED_BYTES = 8 << 20
 
 #: Bytes the pipe to the CSV writer holds: several blocks of rows (a 1000-row block is 300 kB),
 #: so handing one over never waits for the writer to catch up unless it really falls behind.
