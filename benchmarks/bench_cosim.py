@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -116,14 +117,17 @@ def live_client(url: str):
         client.wait(timeout=60)   # it ends when the server closes
 
 
-def live_lockstep_vs_bare(rounds: int, duration: float) -> dict:
+def live_lockstep_vs_bare(rounds: int, duration: float, repeats: int = 3) -> dict:
     """An in-process lockstep C2 run with ``--live``, with no client and with one subscribed client,
     against the same run without, interleaved in rounds (round 0 warms up).
 
-    Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`); the ratios
-    are the medians of the per-round ratios to the run without. ``live_lockstep_stream_s`` is
-    what the stream adds around the loop per run (starting the server process, its last
-    messages and its stop), the median of whole-run wall-time differences.
+    Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`). A loop in C
+    takes a fraction of a second, within which another process's wake-up (the CSV writer, the
+    server, the client) is a large share: each round runs the three ``repeats`` times, in turn,
+    and takes each one's median; the ratios are the medians of the per-round ratios to the run
+    without. ``live_lockstep_stream_s`` is what the stream adds around the loop per run
+    (starting the server process, its last messages and its stop), the median of whole-run
+    wall-time differences.
     """
     from orchestration.links import InprocLink
     from orchestration.live import LiveStream
@@ -133,25 +137,33 @@ def live_lockstep_vs_bare(rounds: int, duration: float) -> dict:
     speeds: dict[str, list[float]] = {"bare": [], "noclient": [], "client": []}
     extra: list[float] = []
 
-    def timed(name: str, index: int, tmp: str, client: bool = False) -> tuple[float, dict]:
+    def timed(name: str, tmp: Path, client: bool = False) -> tuple[float, float, dict]:
+        """(loop steps/s, the run's wall time with the stream's start, metrics) of one run."""
         t0 = time.perf_counter()
         stream = LiveStream("127.0.0.1", 0, scenario=scenario) if name != "bare" else None
         with live_client(stream.url) if client else contextlib.nullcontext():
             t1 = time.perf_counter()   # the client's start is not the stream's cost
-            m = run_scenario(scenario, Path(tmp) / f"{name}{index}", InprocLink(), live=stream).metrics
-        if index:
-            speeds[name].append(m["steps"] / m["timing"]["wall_s"])
-        return time.perf_counter() - t1 + (t1 - t0 if stream is not None else 0.0), m
+            m = run_scenario(scenario, tmp, InprocLink(), live=stream).metrics
+        wall = time.perf_counter() - t1 + (t1 - t0 if stream is not None else 0.0)
+        return m["steps"] / m["timing"]["wall_s"], wall, m
 
     with tempfile.TemporaryDirectory() as tmp:
         for index in range(rounds + 1):
-            bare_wall, _ = timed("bare", index, tmp)
-            timed("noclient", index, tmp)
-            live_wall, m = timed("client", index, tmp, client=True)
+            runs: dict[str, list[float]] = {"bare": [], "noclient": [], "client": []}
+            walls: dict[str, list[float]] = {"bare": [], "client": []}
+            for repeat in range(repeats):
+                for name in ("bare", "noclient", "client"):
+                    speed, wall, m = timed(name, Path(tmp) / f"{name}{index}-{repeat}", client=name == "client")
+                    runs[name].append(speed)
+                    if name in walls:
+                        walls[name].append(wall)
             if index:
-                extra.append(live_wall - bare_wall)
+                for name, values in runs.items():
+                    speeds[name].append(statistics.median(values))
+                extra.append(statistics.median(walls["client"]) - statistics.median(walls["bare"]))
     bare = speeds["bare"]
-    results: dict = {"live_lockstep_states_published": m["live"]["states_published"]}
+    results: dict = {"live_lockstep_states_published": m["live"]["states_published"],
+                     "live_lockstep_duration_s": duration}
     put(results, "live_lockstep_bare_steps_per_s", bare)
     put(results, "live_lockstep_stream_s", extra)
     for name, key in (("client", "live_lockstep"), ("noclient", "live_lockstep_noclient")):
@@ -379,7 +391,7 @@ def run(quick: bool = False) -> dict:
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
     results.update(step_loop_vs_parts(rounds, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(rounds, 1.0 if quick else 3.0))
-    results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 20.0))
+    results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 100.0, 1 if quick else 3))
     results.update(zenoh_runs(2.0 if quick else 20.0, 2.0 if quick else 30.0))
     results.update(reproduce_vs_floor(rounds, 2.0 if quick else None))
     # the group against one record per session and step: informational, one measurement
