@@ -104,7 +104,7 @@ def realtime_failover(key: Path, figure: Path | None = None, seconds: float = 10
     """A real-time run of paper_c1 whose instance is SIGKILLed halfway: the gap and the move."""
     fifo = fifo_allowed()
     priority = ("--rt-priority", "90") if fifo else ()   # above what other real-time work on the machine uses
-    with pool(2, key, (*priority, "--no-lock-memory") if fifo else ()) as instances, \
+    with pool(2, key, priority) as instances, \
             tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         command = [sys.executable, "-m", "wmr_cosim", "run", str(ROOT / "scenarios" / "paper_c1.toml"), "--out",

@@ -10,8 +10,9 @@ SIGSTOPped mid-run:
   wall-clock time) and metrics.json (all but the wall-clock ``timing``, the ``service`` block and
   the record of the move) are bit-identical to an unfaulted run of the same scenario;
 * real time: the plant goes at most 20 consecutive steps without a fresh command and the
-  tracking stays within 1 % of an unfaulted run (needs SCHED_FIFO: root or CAP_SYS_NICE; the
-  instances run ``--rt-priority 90 --no-lock-memory``, docs/deployment.md §8 says why);
+  tracking stays within 1 % of an unfaulted run that started alike (its first command at the same
+  step; needs SCHED_FIFO: root or CAP_SYS_NICE; the instances run ``--rt-priority 90``, with
+  their memory locked, as docs/deployment.md §8 advises);
 * the last instance dying ends the run ``controller_lost`` with its rows on disk; a checkpoint
   the pool did not issue, one of another session, a stale one, are refused ``bad_checkpoint``
   and change nothing; a user law without ``state()`` is served and says it cannot move; eight
@@ -265,26 +266,54 @@ def privileged():
 
 #: SCHED_FIFO 90 on both sides: above the priorities other real-time work on a shared machine uses (80 and below)
 RT = ("--mode", "realtime", "--rt-priority", "90", "--set", "simulation.duration=10")
-RT_INSTANCE = ("--rt-priority", "90", "--no-lock-memory")
+RT_INSTANCE = ("--rt-priority", "90")
 
 
-@pytest.fixture(scope="module")
-def unfaulted_realtime(tmp_path_factory, pool_key) -> list[dict]:
-    """Two unfaulted real-time runs: real-time runs differ from each other by the phase of the
-    service's ticks against the loop's (a step's command is one or two measurements old), by
-    about as much as the 1 % asked of a run with a move."""
-    assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
-    runs = []
-    for index in range(2):
-        out = tmp_path_factory.mktemp(f"unfaulted-rt-{index}")
-        pool = Pool(f"pool-{os.getpid()}-unfaulted-rt-{index}", pool_key, extra=RT_INSTANCE)
+def _first_commanded_step(out: Path) -> int:
+    """The first step that had a command: the plant holds v = 0 before it."""
+    return next(k for k, age in enumerate(_columns(out)["cmd_age_us"]) if float(age) > 0.0)
+
+
+class UnfaultedRealtime:
+    """Unfaulted real-time runs, by the step that had the first command.
+
+    A real-time run's first command comes at step 2 or 3 (the first measurement on a new key
+    sometimes misses the service's first tick), and the one extra step at v = 0 changes the
+    tracking by ~2 %, more than the 1 % asked of a run with a move: a faulted run is compared
+    with unfaulted runs that started as it did. Runs are made as they are needed.
+    """
+
+    MAX_RUNS = 8
+
+    def __init__(self, tmp_path_factory, pool_key) -> None:
+        self._tmp, self._key = tmp_path_factory, pool_key
+        self.by_start: dict[int, list[dict]] = {}
+        self.runs = 0
+
+    def _one(self) -> None:
+        out = self._tmp.mktemp(f"unfaulted-rt-{self.runs}")
+        pool = Pool(f"pool-{os.getpid()}-unfaulted-rt-{self.runs}", self._key, extra=RT_INSTANCE)
+        self.runs += 1
         try:   # held through a stall of the machine, if one comes: references for the tracking only
             rc, stderr = _finish(_run(out, pool, PAPER_C1, *RT, "--set", "realtime.on_stale=hold"))
         finally:
             pool.stop()
         assert rc == 0, stderr
-        runs.append(_metrics(out))
-    return runs
+        self.by_start.setdefault(_first_commanded_step(out), []).append(_metrics(out))
+
+    def started_at(self, start: int) -> list[dict]:
+        """Unfaulted runs whose first command came at ``start`` (at least one, or the test fails)."""
+        while start not in self.by_start and self.runs < self.MAX_RUNS:
+            self._one()
+        assert start in self.by_start, (f"no unfaulted run in {self.runs} had its first command at step {start} "
+                                        f"(they had it at {sorted(self.by_start)})")
+        return self.by_start[start]
+
+
+@pytest.fixture(scope="module")
+def unfaulted_realtime(tmp_path_factory, pool_key) -> UnfaultedRealtime:
+    assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
+    return UnfaultedRealtime(tmp_path_factory, pool_key)
 
 
 def _within_1_percent_of_an_unfaulted_run(value: float, values: list[float]) -> bool:
@@ -310,12 +339,13 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
     assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000
     # the longest run of consecutive steps on a command that is not fresh: the move's
     assert failover["gap_steps"] <= 20 and _max_stale_run(tmp_path) <= 20, (failover, _max_stale_run(tmp_path))
-    # the tracking: IAE, ISE of each error and ISV, each within 1 % of one of the unfaulted runs
+    # the tracking: IAE, ISE of each error and ISV, each within 1 % of an unfaulted run that started alike
+    unfaulted = unfaulted_realtime.started_at(_first_commanded_step(tmp_path))
     for group in ("iae", "ise"):
         for name, value in metrics[group].items():
-            references = [run[group][name] for run in unfaulted_realtime]
+            references = [run[group][name] for run in unfaulted]
             assert _within_1_percent_of_an_unfaulted_run(value, references), (group, name, value, references)
-    assert _within_1_percent_of_an_unfaulted_run(metrics["isv"], [run["isv"] for run in unfaulted_realtime])
+    assert _within_1_percent_of_an_unfaulted_run(metrics["isv"], [run["isv"] for run in unfaulted])
 
 
 # -- what the pool refuses (docs/protocol.md §4.7) -------------------------------------------------
