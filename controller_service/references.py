@@ -99,6 +99,9 @@ def _steering_peak(times: np.ndarray, speeds: np.ndarray, phi: np.ndarray) -> st
     return f" (peak |phi_d| = {magnitude[index]:.3f} rad at t = {times[index]:.3f} s)"
 
 
+#: Grid samples :meth:`Reference.check_feasible` draws at once (its memory: ~100 bytes a sample).
+_CHECK_CHUNK = 1 << 16
+
 #: Analytic references :meth:`Reference.check_feasible` found feasible, by (type, parameters,
 #: duration, step, geometry), at most ``_FEASIBLE_KEPT`` of them.
 _FEASIBLE: set[tuple] = set()
@@ -200,26 +203,34 @@ class Reference(ABC):
                  if all(isinstance(v, (int, float)) for v in parameters.values()) else None)
         if known is not None and known in _FEASIBLE:
             return
-        # k*step rather than accumulating, so the grid is exactly the master's t_k; the whole
-        # grid is sampled and mapped in C at once (a 200 s case is 200,001 samples)
+        # k*step rather than accumulating, so the grid is exactly the master's t_k; the grid is
+        # sampled and mapped in C a chunk at a time (an hour's grid is 3.6 million samples)
         count = int(math.floor(duration / step + 1e-9)) + 1
         times = np.arange(count) * step
-        samples = self._sample_array(0, count, step)
         if duration - times[-1] > 1e-9 * max(1.0, duration):
             times = np.append(times, duration)
-            samples = np.vstack([samples, np.asarray(self.sample(duration), dtype=float)])
-        speeds = np.hypot(samples[:, 1], samples[:, 5])
+        speeds, phi, finite = np.empty(len(times)), np.empty(len(times)), np.empty(len(times), dtype=bool)
+        for start in range(0, len(times), _CHECK_CHUNK):
+            stop = min(start + _CHECK_CHUNK, count)
+            chunk = self._sample_array(start, stop - start, step) if stop > start else np.empty((0, 8))
+            if stop < min(start + _CHECK_CHUNK, len(times)):   # the end of the run, off the grid
+                chunk = np.vstack([chunk, np.asarray(self.sample(duration), dtype=float)])
+            end = start + len(chunk)
+            speeds[start:end] = np.hypot(chunk[:, 1], chunk[:, 5])
+            finite[start:end] = np.isfinite(chunk).all(axis=1)
+            with np.errstate(all="ignore"):
+                phi[start:end] = flat_state_block(chunk.T, geometry.l).phi
         # the largest speed as a running max over the grid would find it (a NaN first gives none)
         typical_speed = 0.0 if math.isnan(speeds[0]) else float(np.nanmax(speeds))
         if not math.isfinite(typical_speed):
             typical_speed = 0.0
         speed_floor = SPEED_FLOOR_RELATIVE * typical_speed
-        with np.errstate(all="ignore"):
-            phi = flat_state_block(samples.T, geometry.l).phi
-            suspect = ~np.isfinite(samples).all(axis=1) | (speeds <= speed_floor) | ~(np.abs(phi) < geometry.phi_max)
+        with np.errstate(invalid="ignore"):
+            suspect = ~finite | (speeds <= speed_floor) | ~(np.abs(phi) < geometry.phi_max)
         # the first grid time that fails is reported by the one-sample checks, in their order
         for index in np.flatnonzero(suspect):
-            t, ref, speed = float(times[index]), ReferenceSample(*samples[index].tolist()), float(speeds[index])
+            t, speed = float(times[index]), float(speeds[index])
+            ref = self.sample(t)
             if not all(math.isfinite(value) for value in ref):
                 raise TrajectoryError(f"reference {self.kind}: non-finite value in {ref} at t = {t:.3f} s")
             if speed <= speed_floor:
