@@ -302,8 +302,10 @@ class UnfaultedRealtime:
         self.by_start.setdefault(_first_commanded_step(out), []).append(_metrics(out))
 
     def started_at(self, start: int) -> list[dict]:
-        """Unfaulted runs whose first command came at ``start`` (at least one, or the test fails)."""
-        while start not in self.by_start and self.runs < self.MAX_RUNS:
+        """Unfaulted runs whose first command came at ``start``: two where ``MAX_RUNS`` runs give
+        them (runs that started alike still differ by up to ~1.5 % on a loaded machine), at least
+        one, or the test fails."""
+        while len(self.by_start.get(start, ())) < 2 and self.runs < self.MAX_RUNS:
             self._one()
         assert start in self.by_start, (f"no unfaulted run in {self.runs} had its first command at step {start} "
                                         f"(they had it at {sorted(self.by_start)})")
