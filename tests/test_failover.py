@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 
 from controller_service.checkpoints import decode_checkpoint_record, seal_proof
-from controller_service.protocol import PROTOCOL_VERSION, SessionCipher, session_tag
+from controller_service.protocol import PROTOCOL_VERSION, Command, SessionCipher, session_tag
 from controller_service.realtime import fifo_allowed
 from controller_service.robot import RobotGeometry
 from controller_service.zenoh_config import make_config
@@ -325,6 +325,17 @@ def _near_an_unfaulted_run(value: float, values: list[float]) -> bool:
     return any(abs(value - reference) <= TRACKING_TOLERANCE * abs(reference) for reference in values)
 
 
+def _moves_seen(out: Path, metrics: dict) -> str:
+    """Each move and the loop's lateness and command ages over the 30 steps before it: what set it off."""
+    columns = _columns(out)
+    lines = []
+    for move in metrics["failovers"]:
+        k = move["k"]
+        window = slice(max(0, k - 30), k + 1)
+        lines.append(f"{move}: lateness_us {columns['lateness_us'][window]}, cmd_age_us {columns['cmd_age_us'][window]}")
+    return "\n".join(lines) or "no move"
+
+
 @pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
                          ids=["sigkill", "sigstop"])
 def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without_a_fresh_command(
@@ -339,9 +350,9 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
     assert rc == 0, stderr
     metrics = _metrics(tmp_path)
     assert metrics["status"] == "ok" and metrics["steps"] == 10000
-    assert metrics["timing"]["failovers"] == 1
+    assert metrics["timing"]["failovers"] == 1, _moves_seen(tmp_path, metrics)
     (failover,) = metrics["failovers"]
-    assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000
+    assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000, _moves_seen(tmp_path, metrics)
     # the longest run of consecutive steps on a command that is not fresh: the move's
     assert failover["gap_steps"] <= 20 and _max_stale_run(tmp_path) <= 20, (failover, _max_stale_run(tmp_path))
     # the tracking: IAE, ISE of each error and ISV, each near one of the unfaulted runs
@@ -351,6 +362,53 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
             references = [run[group][name] for run in unfaulted]
             assert _near_an_unfaulted_run(value, references), (group, name, value, references)
     assert _near_an_unfaulted_run(metrics["isv"], [run["isv"] for run in unfaulted])
+
+
+class _SilentInstance(ZenohLink):
+    """A real-time link whose instance sends nothing more, on a clock the test moves (no service)."""
+
+    can_fail_over = True
+
+    def __init__(self, clock: list[int]) -> None:
+        super().__init__(None, "silent")
+        self.moves: list[tuple[str, int]] = []
+        self._clock = clock
+        self._rt = type("Channels", (), {"commands": staticmethod(lambda: None)})()
+        self._poll_gap_ns = 2_000_000   # the open's two periods at h = 1 ms
+        self._latest = (Command(seq=7, k=0, v=(0.1, 0.0), diagnostics=(0.0,) * 10), clock[0])
+        self._steady_since = clock[0] - 5_000_000_000   # armed long ago
+        self._polled_ns = clock[0]   # it polled as the command came
+
+    def _standby(self) -> list[str]:
+        return ["i1"]
+
+    def _start_realtime_failover(self, reason: str) -> None:
+        self.moves.append((reason, self._clock[0]))
+        self._failing = True
+
+
+def _poll_every_ms(link: _SilentInstance, clock: list[int], ms: int) -> None:
+    for _ in range(ms):
+        clock[0] += 1_000_000
+        link.latest()
+
+
+@pytest.mark.parametrize("stall_ms", [0, 3, 30])
+def test_a_real_time_link_blames_its_instance_only_for_silence_while_it_was_polling(monkeypatch, stall_ms):
+    clock = [10**12]
+    monkeypatch.setattr(time, "perf_counter_ns", lambda: clock[0])
+    link = _SilentInstance(clock)
+    commanded = clock[0]
+    _poll_every_ms(link, clock, 1)
+    clock[0] += stall_ms * 1_000_000   # this process (the loop) stalled: nothing could come in meanwhile
+    resumed = clock[0]
+    _poll_every_ms(link, clock, 12)
+    (reason, at), = link.moves
+    assert reason == "stale"
+    # more than 10 ms of silence at the 1 ms polls, counted from the last command or, after a
+    # stall of the loop (a gap of more than two periods between polls), from the poll that ended it
+    since = resumed + 1_000_000 if stall_ms else commanded
+    assert at - since == 11_000_000, (at - since, stall_ms)
 
 
 # -- what the pool refuses (docs/protocol.md §4.7) -------------------------------------------------

@@ -127,7 +127,9 @@ class ZenohLink(ControllerLink):
     failover_after : float, default 0.01
         Real time: fail over when no fresh command came for this long (s) while measurements
         went out (a stopped instance; a vanished one is noticed by its token at once); not in
-        the first :data:`STALE_ARMING` s of commands from an instance.
+        the first :data:`STALE_ARMING` s of commands from an instance. Counted over time the
+        caller kept polling :meth:`latest`: after a gap of more than two periods between polls
+        (the caller stalled) the count starts again.
     instance : str, optional
         Open on this instance of the pool instead of the least loaded (docs/protocol.md §4.1).
 
@@ -210,6 +212,10 @@ class ZenohLink(ControllerLink):
         self._fresh_k = 0   # real time: the k last published when a new command came
         self._moved: Failover | None = None   # real time: a move done, whose gap latest() has yet to count
         self._steady_since = 0   # real time: perf_counter_ns() of the current instance's first command
+        # real time: the previous latest() and the last one after a gap in them (this process stalled)
+        self._polled_ns = 0
+        self._awake_since = 0
+        self._poll_gap_ns = 2_000_000
         self._left: set[str] = set()   # instances this session moved away from: never taken back
 
     # -- control plane ------------------------------------------------------------------------
@@ -257,6 +263,7 @@ class ZenohLink(ControllerLink):
         if timing == "realtime":
             # the service ticks at the plant's rate unless told otherwise
             request["period"] = h if period is None else period
+            self._poll_gap_ns = int(2 * h * 1e9)
         elif period is not None:
             request["period"] = period
         group = self._group
@@ -770,10 +777,16 @@ class ZenohLink(ControllerLink):
                 break
             else:
                 latest, now = self._latest, time.perf_counter_ns()
+                # The instance is judged over time this process was polling: after a gap of more
+                # than two periods (this process, or the machine, stalled, and nothing could be
+                # received meanwhile) its silence counts from the poll that ended the gap.
+                if now - self._polled_ns > self._poll_gap_ns:
+                    self._awake_since = now
                 if (latest is not None and not self._failing and self.can_fail_over
-                        and now - latest[1] > self.failover_after * 1e9
+                        and now - max(latest[1], self._awake_since) > self.failover_after * 1e9
                         and now - self._steady_since > STALE_ARMING * 1e9 and self._standby()):
                     self._start_realtime_failover("stale")
+            self._polled_ns = time.perf_counter_ns()
         return self._latest
 
     def served(self) -> dict:
