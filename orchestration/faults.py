@@ -145,6 +145,13 @@ class FaultyLink:
         self._maybe_crash(k)
         self.link.publish(k, q, ref)
 
+    @property
+    def warmup_periods(self) -> int:
+        return self.link.warmup_periods
+
+    def warm_up(self, q, ref, start_ns: int, period_ns: int, spin_ns: int) -> None:
+        self.link.warm_up(q, ref, start_ns, period_ns, spin_ns)   # before the run: no faults
+
     def latest(self):
         latest = self.link.latest()
         if latest is None:

@@ -111,7 +111,9 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     controller only over time this loop was running: after a wake-up more than a period late
     (this process, or the machine, stalled, and its link could receive nothing meanwhile) the
     controller's age counts from that wake-up (``loop_stalls`` counts the stalls longer than
-    the watchdog); the recorded ``cmd_age_us`` is the command's true age. Before the first
+    the watchdog); the recorded ``cmd_age_us`` is the command's true age. The clock starts
+    after the link's warm-up (``link.warm_up``: a networked link exchanges measurements for a
+    few periods first, then restarts the law at k = 0). Before the first
     command the plant holds v = 0 for at most ``startup_grace_s``. Each wait sleeps until
     ``spin_ns`` before the deadline and spins the rest (default:
     ``controller_service.pacing.spin_margin_ns`` at SCHED_FIFO).
@@ -124,12 +126,14 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     nan_diag = (math.nan,) * 10
     progress_every = max(1, n_steps // 100)
     out = plant.outputs()
-    t_start = grid_ns(period_ns, after_ns=time.perf_counter_ns() + 2 * period_ns)   # whole periods of the clock
+    if spin_ns is None:
+        spin_ns = spin_margin_ns(period_ns, fifo=True)
+    # whole periods of the clock, after the link's warm-up (it restarts the law at k = 0)
+    t_start = grid_ns(period_ns, after_ns=time.perf_counter_ns() + (link.warmup_periods + 2) * period_ns)
+    link.warm_up(out[:4], reference.sample(0.0), t_start, period_ns, spin_ns)
     last_seq = None
     resumed_ns = 0   # the last wake-up after a stall of this loop: the controller's age counts from there
     stalling = False
-    if spin_ns is None:
-        spin_ns = spin_margin_ns(period_ns, fifo=True)
     for k in range(n_steps):
         deadline = t_start + k * period_ns
         now = sleep_until_ns(deadline, spin_ns)

@@ -133,11 +133,21 @@ def _run(out: Path, pool: Pool, scenario: Path = PAPER_C2, *extra: str) -> subpr
                             cwd=ROOT)
 
 
+_ROWS_READ: dict[Path, tuple[int, int]] = {}   # timeseries.csv → (bytes read, newlines in them)
+
+
 def _rows(out: Path) -> int:
+    """Rows on disk, reading only what was appended since the last call (the test polls every 5 ms)."""
+    path = out / "timeseries.csv"
+    offset, lines = _ROWS_READ.get(path, (0, 0))
     try:
-        return max(0, (out / "timeseries.csv").read_bytes().count(b"\n") - 1)
+        with open(path, "rb") as f:
+            f.seek(offset)
+            new = f.read()
     except FileNotFoundError:
         return 0
+    _ROWS_READ[path] = (offset + len(new), lines + new.count(b"\n"))
+    return max(0, lines + new.count(b"\n") - 1)
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 120.0) -> tuple[int, str]:
@@ -277,10 +287,10 @@ def _first_commanded_step(out: Path) -> int:
 class UnfaultedRealtime:
     """Unfaulted real-time runs, by the step that had the first command.
 
-    A real-time run's first command comes at step 1, 2, 3 or later (the first measurement on a
-    new key sometimes misses the service's first ticks), and each extra step at v = 0 changes
-    the tracking by ~1-2 %; runs that started alike still differ by up to ~2 % on a loaded
-    machine. Runs are made as they are needed: two that started as the faulted run did, where
+    A real-time run's first command comes at step 1 after the link's warm-up, or at 2 or 3 when
+    the loop was late at its first steps, and each extra step at v = 0 changes the tracking by
+    ~1-3 %; runs that started alike differ by ~0.3 % on a quiet machine and by up to ~2 % on a
+    loaded one. Runs are made as they are needed: two that started as the faulted run did, where
     ``MAX_RUNS`` give them.
     """
 
@@ -336,27 +346,42 @@ def _moves_seen(out: Path, metrics: dict) -> str:
     return "\n".join(lines) or "no move"
 
 
-@pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
-                         ids=["sigkill", "sigstop"])
-def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without_a_fresh_command(
-        privileged, make_pool, unfaulted_realtime, tmp_path, sig, reasons):
+def _faulted_realtime_run(make_pool, out: Path, sig: int, reasons: set[str]) -> dict:
+    """paper_c1 in real time over a new pool, its serving instance signalled at 4.9 s; its metrics, the move checked."""
     pool = make_pool(extra=RT_INSTANCE)
-    proc = _run(tmp_path, pool, PAPER_C1, *RT)
+    proc = _run(out, pool, PAPER_C1, *RT)
     try:
-        _fault_at(tmp_path, proc, pool, 4900, sig)   # rows reach the file a block (0.1 s) behind the loop
+        _fault_at(out, proc, pool, 4900, sig)   # rows reach the file a block (0.1 s) behind the loop
         rc, stderr = _finish(proc)
     finally:
         pool.continue_all()
     assert rc == 0, stderr
-    metrics = _metrics(tmp_path)
+    metrics = _metrics(out)
     assert metrics["status"] == "ok" and metrics["steps"] == 10000
-    assert metrics["timing"]["failovers"] == 1, _moves_seen(tmp_path, metrics)
+    assert metrics["timing"]["failovers"] == 1, _moves_seen(out, metrics)
     (failover,) = metrics["failovers"]
-    assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000, _moves_seen(tmp_path, metrics)
+    assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000, _moves_seen(out, metrics)
     # the longest run of consecutive steps on a command that is not fresh: the move's
-    assert failover["gap_steps"] <= 20 and _max_stale_run(tmp_path) <= 20, (failover, _max_stale_run(tmp_path))
+    assert failover["gap_steps"] <= 20 and _max_stale_run(out) <= 20, (failover, _max_stale_run(out))
+    return metrics
+
+
+@pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
+                         ids=["sigkill", "sigstop"])
+def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without_a_fresh_command(
+        privileged, make_pool, unfaulted_realtime, tmp_path, sig, reasons):
+    out = tmp_path / "run"
+    metrics = _faulted_realtime_run(make_pool, out, sig, reasons)
+    start = _first_commanded_step(out)
+    unfaulted = unfaulted_realtime.for_start(start)
+    if start not in unfaulted_realtime.by_start:
+        # The run's first command came at a step no unfaulted run had it (its loop was late at
+        # its first steps, rare after the warm-up): the start, not the move, would decide the
+        # comparison. The move is judged on a run that starts as the others do, made once more.
+        out = tmp_path / "again"
+        metrics = _faulted_realtime_run(make_pool, out, sig, reasons)
+        unfaulted = unfaulted_realtime.for_start(_first_commanded_step(out))
     # the tracking: IAE, ISE of each error and ISV, each near one of the unfaulted runs
-    unfaulted = unfaulted_realtime.for_start(_first_commanded_step(tmp_path))
     for group in ("iae", "ise"):
         for name, value in metrics[group].items():
             references = [run[group][name] for run in unfaulted]

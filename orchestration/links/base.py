@@ -87,6 +87,20 @@ class ControllerLink(ABC):
     def latest(self) -> tuple[Command, int] | None:
         """Real time: the freshest command and its receive time (``time.perf_counter_ns()``), or None."""
 
+    #: Real time: how many periods before the clock's start :meth:`warm_up` wants (0: none).
+    warmup_periods = 0
+
+    def warm_up(self, q: tuple, ref: tuple, start_ns: int, period_ns: int, spin_ns: int) -> None:
+        """Real time, before the clock starts at ``start_ns``: exercise the path to the controller.
+
+        A link whose controller is elsewhere sends measurements at the period until the start,
+        so that the first steps of the run meet a data path that is already running (on a
+        machine whose idle CPUs halt, the first exchanges after idling come late); the first
+        :meth:`publish` after it restarts the law, and :meth:`latest` returns no command that
+        answered the warm-up. This default does nothing.
+        """
+        return None
+
     @abstractmethod
     def close(self) -> None:
         """Close the session; idempotent."""

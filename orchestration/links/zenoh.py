@@ -33,6 +33,7 @@ from controller_service.protocol import (FLAG_RESET, FRAME_MAX_ENTRIES, KEY_PREF
                                          SEALED_COMMAND_SIZE, Command, InstanceKeys, ProtocolError, SealError,
                                          ServiceKeys, SessionCipher, SessionKeys, decode_command, decode_frame,
                                          encode_frame, encode_measurement)
+from controller_service.pacing import sleep_until_ns
 from controller_service.realtime import start_thread
 from controller_service.robot import RobotGeometry
 
@@ -43,7 +44,7 @@ if TYPE_CHECKING:
     import zenoh
 
 __all__ = ["ZenohLink", "ZenohLockstepGroup", "open_zenoh_session", "REALTIME_RING", "DEFAULT_FAILOVER_AFTER",
-           "STALE_ARMING"]
+           "STALE_ARMING", "WARMUP_PERIODS", "WARMUP_K"]
 
 log = logging.getLogger("orchestration.links")
 
@@ -55,6 +56,11 @@ DEFAULT_FAILOVER_AFTER = 0.01
 #: move the session: a run's processes (its CSV writer among them) and a new session warm up
 #: then. A vanished instance's token still moves it at once, and the watchdog still watches.
 STALE_ARMING = 1.0
+#: Real time: measurements sent at the period before a run's clock starts (:meth:`ZenohLink.warm_up`).
+WARMUP_PERIODS = 20
+#: Real time: the k of the first warm-up measurement; beyond any run's steps, so that a command
+#: answering one is never taken for the answer to a step of the run (its k is ahead of every k sent).
+WARMUP_K = 1 << 62
 #: Python's thread switch interval (s) while a real-time session moves (sys.setswitchinterval).
 FAILOVER_SWITCH_INTERVAL = 1e-4
 #: Capacity of a real-time session's error-document ring (drained by every publish).
@@ -216,6 +222,7 @@ class ZenohLink(ControllerLink):
         self._polled_ns = 0
         self._awake_since = 0
         self._poll_gap_ns = 2_000_000
+        self._restart = False   # real time: the next publish() sets FLAG_RESET (after the warm-up)
         self._left: set[str] = set()   # instances this session moved away from: never taken back
 
     # -- control plane ------------------------------------------------------------------------
@@ -717,9 +724,14 @@ class ZenohLink(ControllerLink):
             raise self._failed
         seq = self._seq = (self._seq + 1) & 0xFFFFFFFF
         self._sent_k = k
-        plaintext = encode_measurement(seq, k, q, ref)
+        flags = 0
+        if self._restart:   # the run's first measurement after the warm-up: the law starts afresh
+            self._restart, flags = False, FLAG_RESET
+        plaintext = encode_measurement(seq, k, q, ref, flags)
         with self._rt_lock:   # a move swaps the channels under it, and then undeclares the old ones
             rt = self._rt
+            if flags:   # the warm-up's commands answer no step of the run
+                self._latest, self._steady_since, self._fresh_k = None, 0, k
             while (sample := rt.errors()) is not None:
                 self._error_document(sample.payload.to_bytes(), rt.open_err)
             journal = self._journal
@@ -740,6 +752,30 @@ class ZenohLink(ControllerLink):
                 return
             self._raise_pending(None)
             rt.put(rt.seal(plaintext))
+
+    @property
+    def warmup_periods(self) -> int:
+        return WARMUP_PERIODS if self.timing == "realtime" else 0
+
+    def warm_up(self, q: tuple, ref: tuple, start_ns: int, period_ns: int, spin_ns: int) -> None:
+        """Real time, before the run's clock starts at ``start_ns``: measurements at the period until then.
+
+        Up to :data:`WARMUP_PERIODS` measurements of ``q`` and ``ref``, with k from
+        :data:`WARMUP_K` on, on the run's grid before ``start_ns``; their commands are drained
+        and never returned. The next :meth:`publish` (the run's k = 0) sets ``FLAG_RESET``, so
+        the law starts from its initial state as if nothing came before, and its first command
+        comes at the run's first steps as every later one does (on a machine whose idle CPUs
+        halt, the first exchanges after idling otherwise come several periods late, at random).
+        """
+        self._check_open()
+        periods = min(WARMUP_PERIODS, max(0, (start_ns - time.perf_counter_ns()) // period_ns - 1))
+        for j in range(periods):
+            sleep_until_ns(start_ns - (periods - j) * period_ns, spin_ns)
+            self.publish(WARMUP_K + j, q, ref)
+            self.latest()
+        self._restart = periods > 0
+        with self._rt_lock:
+            self._latest = None
 
     def latest(self) -> tuple[Command, int] | None:
         """The freshest command and when this link first saw it (``time.perf_counter_ns()``).
@@ -767,6 +803,8 @@ class ZenohLink(ControllerLink):
                     command = decode_command(rt.open_cmd(sample.payload.to_bytes()))
                 except (SealError, ProtocolError):
                     continue   # not a command of this session's: nothing the service sent
+                if command.k > self._sent_k:
+                    continue   # ahead of every measurement sent: an answer to the warm-up's
                 if self._seq_offset:
                     command = command._replace(seq=(command.seq + self._seq_offset) & 0xFFFFFFFF)
                 now = time.perf_counter_ns()
