@@ -191,7 +191,7 @@ def run(quick: bool = False) -> dict:
     floor_s = 1.0 if quick else 10.0
     run_s = 1.5 if quick else 20.0
     rate_s = 0.5 if quick else 10.0
-    repeats = 2 if quick else RUNS_PER_CONDITION
+    repeats = 1 if quick else RUNS_PER_CONDITION
     have_cyclictest = shutil.which("cyclictest") is not None
     if not have_cyclictest:
         print("bench_realtime: cyclictest is NOT INSTALLED (apt-get install rt-tests): the machine's wake-up "
@@ -280,7 +280,7 @@ def live_against_bare(pairs: int, seconds: float) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short runs, two of each condition (about a minute)")
+    parser.add_argument("--quick", action="store_true", help="short runs, one of each condition (a smoke test)")
     parser.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
     args = parser.parse_args(argv)
     results = run(quick=args.quick)

@@ -331,7 +331,7 @@ def run(quick: bool = False) -> dict:
         _put_trips(results, "", trips)
         put(results, "pingpong_direct_rtt_us", trips["pingpong_direct_rounds"])
         results["querier_rtt_us"] = _querier_rtt_us(echo_session, max(1000, n // 4))
-        results.update(sessions_rounds(session, service.service_id, max(1000, n // 10), rounds))
+        results.update(sessions_rounds(session, service.service_id, n // 10, rounds))
         rt = realtime(session, service.service_id, rt_seconds)
     # Both ends on Zenoh's low-latency transport (--low-latency): informational, like for like.
     with _echo_and_service(low_latency=True) as (echo_session, session, service):

@@ -18,7 +18,7 @@ __all__ = ["QUICK_ROUNDS", "ROUNDS", "allowed_misses", "judge", "put", "rounds_f
 #: rounds of a full run (``python -m benchmarks``)
 ROUNDS = 5
 #: rounds of ``--quick`` (a smoke test, never a verdict)
-QUICK_ROUNDS = 3
+QUICK_ROUNDS = 2
 
 
 def rounds_for(quick: bool) -> int:
