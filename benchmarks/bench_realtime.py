@@ -65,8 +65,9 @@ def cpu_hogs(count: int) -> Iterator[list[int]]:
 
     Yields their pids; each is killed by its pid on exit.
     """
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
-             for _ in range(count)]
+    # at the normal scheduler whatever the caller's (a child inherits SCHED_FIFO from its thread)
+    hog = "import os\nos.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\nwhile True: pass"
+    procs = [subprocess.Popen([sys.executable, "-c", hog], stdin=subprocess.DEVNULL) for _ in range(count)]
     try:
         time.sleep(0.2 if count else 0.0)   # let them reach the busy loop
         yield [p.pid for p in procs]

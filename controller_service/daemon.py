@@ -90,7 +90,7 @@ class Lifetime:
         from .realtime import RealtimePrivileges
 
         start_zenoh_log()
-        self.privileges = RealtimePrivileges(settings, who=self.name, hold_gc=False, restore=False).apply()
+        self.privileges = RealtimePrivileges(settings, who=self.name, hold_gc=False).apply()
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
@@ -107,3 +107,6 @@ class Lifetime:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous.clear()
+        if self.privileges is not None:   # the command was called as a function: its caller's threads get theirs back
+            self.privileges.release()
+            self.privileges = None

@@ -306,6 +306,62 @@ def _warn_once(who: str, wanted: str, got: str, reasons: Sequence[str]) -> bool:
     return True
 
 
+class _SavedScheduling:
+    """Each thread's scheduling and affinity before the first holder changed them, process-wide.
+
+    Holders overlap (two real-time runs in threads of one process, a run beside an in-process
+    service): each one's "before" would be another's "during", and the last to give back would
+    leave the threads at SCHED_FIFO. So the first change of a thread is saved here, and the
+    threads get it back when the last holder gives back.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._holders = 0
+        self.policies: dict[int, tuple[int, int]] = {}
+        self.affinities: dict[int, set[int]] = {}
+        self.locked = False
+
+    def enter(self) -> None:
+        with self._lock:
+            self._holders += 1
+
+    def save_policy(self, tid: int) -> None:
+        with self._lock:
+            if tid not in self.policies:
+                self.policies[tid] = os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+    def save_affinity(self, tid: int) -> None:
+        with self._lock:
+            if tid not in self.affinities:
+                self.affinities[tid] = os.sched_getaffinity(tid)
+
+    def leave(self) -> None:
+        """One holder fewer; the last one puts every saved thread back and unlocks memory."""
+        with self._lock:
+            self._holders -= 1
+            if self._holders > 0:
+                return
+            for tid, (policy, priority) in self.policies.items():
+                try:
+                    os.sched_setscheduler(tid, policy, os.sched_param(priority))
+                except OSError:
+                    pass   # the thread ended
+            for tid, cpus in self.affinities.items():
+                try:
+                    os.sched_setaffinity(tid, cpus)
+                except OSError:
+                    pass
+            self.policies.clear()
+            self.affinities.clear()
+            if self.locked:
+                _c_library().munlockall()
+                self.locked = False
+
+
+_SAVED = _SavedScheduling()
+
+
 @dataclass
 class RealtimePrivileges:
     """Apply :class:`RealtimeSettings` to this process for the duration of a loop.
@@ -324,8 +380,8 @@ class RealtimePrivileges:
     hold_gc : bool, default True
         Keep the garbage collector out of the loop (:data:`GC_HOLD`).
     restore : bool, default True
-        Give the threads their old scheduling back on exit (a service that keeps its
-        privileges for its whole life passes False).
+        Give the threads their old scheduling back on exit, once no other holder in the
+        process holds its privileges (False: keep them until the process ends).
     helper_pids : sequence of int, default ()
         Processes the loop depends on (the CSV writer): SCHED_FIFO one level below the loop,
         so normal load cannot starve them and they never preempt the loop.
@@ -343,8 +399,9 @@ class RealtimePrivileges:
     helper_pids: Sequence[int] = ()
     problems: list[str] = field(default_factory=list)
     warned: bool = False
-    _previous: dict[int, tuple[int, int]] = field(default_factory=dict, repr=False)
-    _previous_affinity: dict[int, set[int]] = field(default_factory=dict, repr=False)
+    _previous: set[int] = field(default_factory=set, repr=False)            # threads given SCHED_FIFO here
+    _previous_affinity: set[int] = field(default_factory=set, repr=False)   # threads pinned here
+    _entered: bool = False
     _locked: bool = False
     _gc_held: bool = False
     _loop_thread: int = 0
@@ -360,6 +417,9 @@ class RealtimePrivileges:
         """Apply the settings to every thread of the process now (again: to the new ones)."""
         settings = self.settings
         self._loop_thread = self._loop_thread or threading.get_native_id()
+        if not self._entered:
+            _SAVED.enter()
+            self._entered = True
         if self.hold_gc and not self._gc_held:
             GC_HOLD.acquire()
             self._gc_held = True
@@ -394,7 +454,7 @@ class RealtimePrivileges:
             if tid in self._previous:
                 continue
             try:
-                before = os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+                _SAVED.save_policy(tid)
                 os.sched_setscheduler(tid, os.SCHED_FIFO, param)
             except PermissionError as exc:
                 limit = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
@@ -403,14 +463,14 @@ class RealtimePrivileges:
                 return   # the same answer for every other thread
             except ProcessLookupError:
                 continue   # the thread ended meanwhile
-            self._previous[tid] = before
+            self._previous.add(tid)
 
     def _set_affinity(self, tids: Sequence[int], cpus: tuple[int, ...]) -> None:
         for tid in tids:
             if tid in self._previous_affinity:
                 continue
             try:
-                before = os.sched_getaffinity(tid)
+                _SAVED.save_affinity(tid)
                 os.sched_setaffinity(tid, cpus)
             except ProcessLookupError:
                 continue
@@ -418,16 +478,16 @@ class RealtimePrivileges:
                 self._problem(f"CPUs {format_cpu_list(cpus)}: {exc.strerror} (this process may use "
                               f"{format_cpu_list(os.sched_getaffinity(0))})")
                 return
-            self._previous_affinity[tid] = before
+            self._previous_affinity.add(tid)
 
     def _lock_memory(self) -> None:
         libc = _c_library()
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
-            self._locked = True
+            self._locked = _SAVED.locked = True
             return
         errno = ctypes.get_errno()
         if errno == 22 and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:   # EINVAL: a kernel before 4.4
-            self._locked = True
+            self._locked = _SAVED.locked = True
             return
         errno = ctypes.get_errno()
         limit = resource.getrlimit(resource.RLIMIT_MEMLOCK)[0]
@@ -450,23 +510,17 @@ class RealtimePrivileges:
         return self._locked
 
     def release(self) -> None:
-        """Undo :meth:`apply`: old scheduling and affinity, memory unlocked, the collector back."""
-        if self.restore:
-            for tid, (policy, priority) in self._previous.items():
-                try:
-                    os.sched_setscheduler(tid, policy, os.sched_param(priority))
-                except OSError:
-                    pass   # the thread ended
-            for tid, cpus in self._previous_affinity.items():
-                try:
-                    os.sched_setaffinity(tid, cpus)
-                except OSError:
-                    pass
+        """Undo :meth:`apply`: old scheduling and affinity, memory unlocked, the collector back.
+
+        While another holder in this process still holds its privileges, the threads keep them
+        until that one gives back too (:class:`_SavedScheduling`).
+        """
+        if self.restore and self._entered:
+            self._entered = False
             self._previous.clear()
             self._previous_affinity.clear()
-            if self._locked:
-                _c_library().munlockall()
-                self._locked = False
+            self._locked = False
+            _SAVED.leave()
         if self._gc_held:
             GC_HOLD.release()
             self._gc_held = False

@@ -183,6 +183,26 @@ def test_privileges_reach_every_thread_and_are_given_back(privileged):
         stop.set()
 
 
+@pytest.mark.parametrize("order", ["first_out_first", "last_out_first"])
+def test_overlapping_holders_give_every_thread_back_its_scheduling_when_the_last_lets_go(privileged, order):
+    """Two real-time runs in threads of one process overlap: neither's "before" is the other's "during"."""
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    cpus = os.sched_getaffinity(0)
+    first = RealtimePrivileges(RealtimeSettings(priority=50, cpus=(0,), lock_memory=False)).apply()
+    second = RealtimePrivileges(RealtimeSettings(priority=60, lock_memory=False)).apply()
+    try:
+        assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == (os.SCHED_FIFO, 60)
+        (first if order == "first_out_first" else second).release()
+        assert os.sched_getscheduler(0) == os.SCHED_FIFO   # the other still holds
+    finally:
+        first.release()
+        second.release()
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == (os.SCHED_OTHER, 0)
+    assert os.sched_getaffinity(0) == cpus
+    first.release()   # again: changes nothing
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
 def test_a_run_with_rt_priority_reports_fifo_on_both_sides(tmp_path, privileged):
     out = tmp_path / "rt"
     proc = _run(out, "--rt-priority", "70", "--cpu", "0-1")
