@@ -232,7 +232,8 @@ class LiveServer:
 
     def stop(self) -> None:
         """Stop serving; a client that does not close its end in ``STOP_TIMEOUT_S`` is cut off at exit."""
-        time.sleep(LINGER_S)   # the last messages are in the clients' queues; let them leave
+        if self._clients:   # the last messages are in the clients' queues; let them leave
+            time.sleep(LINGER_S)
         # foxglove's stop waits for every client to close, and a stalled one never does
         stopper = threading.Thread(target=self.server.stop, name="live-stop", daemon=True)
         stopper.start()
