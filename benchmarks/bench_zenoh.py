@@ -124,7 +124,12 @@ def _echo_and_service(low_latency: bool = False) -> Iterator[tuple]:
             open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint], low_latency=low_latency)) as echo, \
             open_zenoh_session(make_config(mode="peer", connect=[service.endpoint],
                                            low_latency=low_latency)) as session:
-        yield echo, session, service
+        try:
+            yield echo, session, service
+        except Exception:   # what the service saw, for a failure that does not repeat
+            print("bench_zenoh: the embedded service's log, last 30 lines:\n"
+                  + "\n".join(service.output().splitlines()[-30:]), file=sys.stderr)
+            raise
 
 
 def _pingpong(session, ping_key: str, pong_key: str) -> Callable[[int], None]:
