@@ -376,8 +376,9 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
     out = tmp_path / "run"
     metrics = _faulted_realtime_run(make_pool, out, sig)
     start = _first_commanded_step(out)
-    unfaulted = unfaulted_realtime.for_start(start)
     early = [move for move in metrics["failovers"] if move["k"] < 4900]
+    if not early:
+        unfaulted = unfaulted_realtime.for_start(start)
     if early or start not in unfaulted_realtime.by_start:
         # Either the session moved before the fault (its instance went silent for 10 ms while the
         # loop ran: on a VM whose vCPUs stall, a stall of the instance's; the move was right, and
