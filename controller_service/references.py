@@ -210,16 +210,18 @@ class Reference(ABC):
         if duration - times[-1] > 1e-9 * max(1.0, duration):
             times = np.append(times, duration)
         speeds, phi, finite = np.empty(len(times)), np.empty(len(times)), np.empty(len(times), dtype=bool)
-        for start in range(0, len(times), _CHECK_CHUNK):
-            stop = min(start + _CHECK_CHUNK, count)
-            chunk = self._sample_array(start, stop - start, step) if stop > start else np.empty((0, 8))
-            if stop < min(start + _CHECK_CHUNK, len(times)):   # the end of the run, off the grid
-                chunk = np.vstack([chunk, np.asarray(self.sample(duration), dtype=float)])
+
+        def take(start: int, chunk: np.ndarray) -> None:
             end = start + len(chunk)
             speeds[start:end] = np.hypot(chunk[:, 1], chunk[:, 5])
             finite[start:end] = np.isfinite(chunk).all(axis=1)
             with np.errstate(all="ignore"):
                 phi[start:end] = flat_state_block(chunk.T, geometry.l).phi
+
+        for start in range(0, count, _CHECK_CHUNK):
+            take(start, self._sample_array(start, min(_CHECK_CHUNK, count - start), step))
+        if len(times) > count:   # the end of the run, off the grid
+            take(count, np.asarray(self.sample(duration), dtype=float)[np.newaxis, :])
         # the largest speed as a running max over the grid would find it (a NaN first gives none)
         typical_speed = 0.0 if math.isnan(speeds[0]) else float(np.nanmax(speeds))
         if not math.isfinite(typical_speed):

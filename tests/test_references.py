@@ -316,6 +316,36 @@ def test_check_feasible_grid_includes_duration() -> None:
         Circle().check_feasible(1.0, GEOMETRY, step=0.0)
 
 
+def _outcome(reference: Reference, duration: float, geometry: RobotGeometry, step: float) -> str:
+    try:
+        reference.check_feasible(duration, geometry, step=step)
+    except TrajectoryError as exc:
+        return str(exc)
+    return "feasible"
+
+
+@pytest.mark.parametrize("chunk", [7, 1000])
+def test_check_feasible_drawn_in_chunks_says_what_one_draw_of_the_grid_says(monkeypatch, chunk) -> None:
+    """Chunk edges and the off-grid end inside a chunk, the first failure in a later chunk."""
+    import controller_service.references as references
+
+    cases = [(Sinusoid(amplitude=2.0), 10.0, GEOMETRY, 1e-3),          # steering at sample 482
+             (Sinusoid(amplitude=2.0), 1.0, GEOMETRY, 1e-4),           # the same at sample 4,820
+             (Sinusoid(amplitude=2.0), 10.0, RobotGeometry(phi_max=1.5), 1e-3),
+             (Sinusoid(speed=0.0), 2.0, GEOMETRY, 1e-3),
+             (Circle(), 1.2345, GEOMETRY, 0.01),                       # off the grid: 124 + the end
+             (Circle(omega=0.0), 0.0695, GEOMETRY, 0.01),
+             (FigureEight(a=2.0, omega=0.3), 9.99, RobotGeometry(l=3.0), 0.003),
+             (Waypoints(s_curve_points(), source="s-curve"), 12.0, GEOMETRY, 0.007),
+             (Waypoints(s_curve_points(), source="s-curve"), 13.0, GEOMETRY, 0.01)]
+    references._FEASIBLE.clear()
+    whole = [_outcome(*case) for case in cases]
+    monkeypatch.setattr(references, "_CHECK_CHUNK", chunk)
+    references._FEASIBLE.clear()
+    assert [_outcome(*case) for case in cases] == whole
+    assert whole.count("feasible") not in (0, len(whole))
+
+
 def test_make_reference_builds_each_kind(tmp_path: Path) -> None:
     assert isinstance(make_reference("sinusoid", {}), Sinusoid)
     circle = make_reference("circle", {"radius": 3, "omega": -0.2})
