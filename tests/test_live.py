@@ -453,3 +453,48 @@ def test_only_loopback_hosts_go_without_the_unauthenticated_warning(host, loopba
     from orchestration.live.stream import is_loopback
 
     assert is_loopback(host) is loopback
+
+
+class _FakeChannel:
+    """A channel whose subscriber is in place (``has_sinks``) before its ``on_subscribe`` runs, as foxglove's are."""
+
+    def __init__(self) -> None:
+        self.sinks, self.logged = False, []
+
+    def has_sinks(self) -> bool:
+        return self.sinks
+
+    def log(self, payload: bytes, log_time: int) -> None:
+        if self.sinks:
+            self.logged.append(log_time)
+
+
+@pytest.mark.parametrize("published_between", [False, True], ids=["replayed", "reached-before-announced"])
+@pytest.mark.parametrize("topic", ["/wmr/odom/true", "/wmr/timing"])
+def test_a_subscriber_gets_the_newest_message_once_however_its_subscription_races_the_run(topic, published_between):
+    """The race CI met once: state 0 published after the client's subscription was in place but
+    before its on_subscribe ran, then replayed to it by on_subscribe: the client saw step 0 twice."""
+    from types import SimpleNamespace
+
+    from orchestration.live._server import LiveServer
+    from orchestration.live.stream import SAMPLE
+    from orchestration.recorders.derive import DeriveParameters
+
+    derive = DeriveParameters.for_scenario(load_scenario(C2), realtime=False)
+    server = LiveServer("run", {"name": "test", "derive": derive.to_json()})
+    server.channels = {name: _FakeChannel() for name in server.channels}
+    server.server = SimpleNamespace(broadcast_time=lambda t_ns: None)
+    period = round(derive.h * 1e9)
+
+    def state(k: int) -> None:
+        with server._turn:
+            server._state(SAMPLE.pack(k, 0, 0) + np.zeros(server.width).tobytes())
+
+    state(0)                              # before anyone subscribed: published to no one
+    channel = server.channels[topic]
+    channel.sinks = True                  # the subscription is in place ...
+    if published_between:
+        state(1)                          # ... a state goes out to it ...
+    server.on_subscribe(SimpleNamespace(id=1), SimpleNamespace(topic=topic))   # ... then it is announced
+    state(2)
+    assert channel.logged == ([period, 2 * period] if published_between else [0, 2 * period])

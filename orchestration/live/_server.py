@@ -97,6 +97,12 @@ class LiveServer:
         self.stats = {"states_received": 0, "states_published": 0, "dropped_oldest": 0, "clients": 0,
                       "subscriptions": 0, "clients_cut_off": False}
         self._clients: set[int] = set()
+        # A subscription's replay and a record's publication take turns, and a message that
+        # reached a subscriber whose on_subscribe had not yet run (foxglove puts the subscription
+        # in place first) is not replayed to it: a client gets each message once.
+        self._turn = threading.Lock()
+        self._announced: collections.Counter = collections.Counter()   # topic → subscribers announced
+        self._reached_unannounced: dict[str, tuple] = {}   # topic → the newest message such a subscriber got
         self.server = None
 
     # -- the server ------------------------------------------------------------------------
@@ -109,22 +115,39 @@ class LiveServer:
         return self.server.port
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
-        """A client subscribed: send it that channel's newest message now (a live stream has no history)."""
-        self._clients.add(client.id)
-        self.stats["clients"] = len(self._clients)
-        self.stats["subscriptions"] += 1
+        """A client subscribed: send it that channel's newest message now (a live stream has no history).
+
+        The replay goes to every subscriber of the channel (the SDK names no client's sink), so
+        one already subscribed sees the newest message again when another client subscribes.
+        """
         topic = channel.topic
-        latest = self._latest.get(topic)
-        if latest is not None:
-            self.channels[topic].log(latest[0], log_time=latest[1])
-        elif self._latest_state is not None and topic not in JSON_TOPICS:
-            t_ns, row = self._latest_state
-            for name, message in self.messages(t_ns, row):
-                if name == topic:
-                    self.channels[topic].log(serialize(message, RUN_TOPICS[topic]), log_time=t_ns)
+        with self._turn:
+            self._clients.add(client.id)
+            self.stats["clients"] = len(self._clients)
+            self.stats["subscriptions"] += 1
+            latest = self._latest.get(topic)
+            if latest is None and topic not in JSON_TOPICS:
+                latest = self._latest_state
+            if latest is not None and self._reached_unannounced.get(topic) is not latest:
+                if latest is not self._latest_state:
+                    self.channels[topic].log(latest[0], log_time=latest[1])
+                else:
+                    t_ns, row = latest
+                    for name, message in self.messages(t_ns, row):
+                        if name == topic:
+                            self.channels[topic].log(serialize(message, RUN_TOPICS[topic]), log_time=t_ns)
+            self._announced[topic] += 1
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
-        return None
+        with self._turn:
+            self._announced[channel.topic] = max(self._announced[channel.topic] - 1, 0)
+
+    def _log(self, topic: str, payload: bytes, log_time: int, newest: tuple) -> None:
+        """Log on a channel; ``newest`` is the message it is, for ``on_subscribe``'s replay."""
+        channel = self.channels[topic]
+        channel.log(payload, log_time=log_time)
+        if not self._announced[topic] and channel.has_sinks():
+            self._reached_unannounced[topic] = newest
 
     # -- records ---------------------------------------------------------------------------
 
@@ -170,30 +193,29 @@ class LiveServer:
             if kind == b"E":
                 return
             try:
-                if kind == b"S":
-                    self._state(payload)
-                else:
-                    self._control(json.loads(payload))
+                with self._turn:
+                    if kind == b"S":
+                        self._state(payload)
+                    else:
+                        self._control(json.loads(payload))
             except Exception:   # one bad record must not end the stream
                 log.exception("could not publish a record of kind %r", kind)
 
     def _publish_json(self, topic: str, document: dict, log_time: int) -> None:
-        payload = json_document(document)
-        self._latest[topic] = (payload, log_time)
-        self.channels[topic].log(payload, log_time=log_time)
+        newest = self._latest[topic] = (json_document(document), log_time)
+        self._log(topic, *newest, newest)
 
     def _state(self, payload: bytes) -> None:
         k, misses, stale = SAMPLE.unpack_from(payload)
         self.deriver.steps = k   # the row's time column is k·h
         row = self.deriver.derive(np.frombuffer(payload, offset=SAMPLE.size).reshape(1, self.width))[0].tolist()
         t_ns = k * self.period_ns   # simulated time from the step index, as in run.mcap
-        self._latest_state = (t_ns, row)
+        newest = self._latest_state = (t_ns, row)
         channels = self.channels
         published = False
         for topic, message in self.messages(t_ns, row):
-            channel = channels[topic]
-            if channel.has_sinks():
-                channel.log(serialize(message, RUN_TOPICS[topic]), log_time=t_ns)
+            if channels[topic].has_sinks():
+                self._log(topic, serialize(message, RUN_TOPICS[topic]), t_ns, newest)
                 published = True
         lateness, cmd_age, rtt = (row[i] if i is not None else float("nan") for i in self._timing_columns)
         dropped = self.stats["dropped_oldest"]
@@ -215,8 +237,8 @@ class LiveServer:
             self._publish_json(document["topic"], document["message"], time.time_ns())
         elif op == "metadata":
             message = json_text(document, sort_keys=True)
-            self._latest[METADATA_TOPIC] = (serialize(_string(message), RUN_TOPICS[METADATA_TOPIC]), t_ns)
-            self.channels[METADATA_TOPIC].log(self._latest[METADATA_TOPIC][0], log_time=t_ns)
+            newest = self._latest[METADATA_TOPIC] = (serialize(_string(message), RUN_TOPICS[METADATA_TOPIC]), t_ns)
+            self._log(METADATA_TOPIC, *newest, newest)
         elif op == "status":
             status = self._status
             done = document.pop("steps_done", None)
