@@ -469,11 +469,8 @@ class _FakeChannel:
             self.logged.append(log_time)
 
 
-@pytest.mark.parametrize("published_between", [False, True], ids=["replayed", "reached-before-announced"])
-@pytest.mark.parametrize("topic", ["/wmr/odom/true", "/wmr/timing"])
-def test_a_subscriber_gets_the_newest_message_once_however_its_subscription_races_the_run(topic, published_between):
-    """The race CI met once: state 0 published after the client's subscription was in place but
-    before its on_subscribe ran, then replayed to it by on_subscribe: the client saw step 0 twice."""
+def _live_server_on_fake_channels():
+    """A run's LiveServer (C2) whose channels are :class:`_FakeChannel`; ``(server, state(k), period_ns)``."""
     from types import SimpleNamespace
 
     from orchestration.live._server import LiveServer
@@ -484,12 +481,29 @@ def test_a_subscriber_gets_the_newest_message_once_however_its_subscription_race
     server = LiveServer("run", {"name": "test", "derive": derive.to_json()})
     server.channels = {name: _FakeChannel() for name in server.channels}
     server.server = SimpleNamespace(broadcast_time=lambda t_ns: None)
-    period = round(derive.h * 1e9)
 
     def state(k: int) -> None:
         with server._turn:
             server._state(SAMPLE.pack(k, 0, 0) + np.zeros(server.width).tobytes())
 
+    return server, state, round(derive.h * 1e9)
+
+
+def _subscribe(server, topic: str) -> None:
+    from types import SimpleNamespace
+
+    server.channels[topic].sinks = True   # the subscription is in place ...
+    server.on_subscribe(SimpleNamespace(id=1), SimpleNamespace(topic=topic))   # ... and announced
+
+
+@pytest.mark.parametrize("published_between", [False, True], ids=["replayed", "reached-before-announced"])
+@pytest.mark.parametrize("topic", ["/wmr/odom/true", "/wmr/timing"])
+def test_a_subscriber_gets_the_newest_message_once_however_its_subscription_races_the_run(topic, published_between):
+    """The race CI met once: state 0 published after the client's subscription was in place but
+    before its on_subscribe ran, then replayed to it by on_subscribe: the client saw step 0 twice."""
+    from types import SimpleNamespace
+
+    server, state, period = _live_server_on_fake_channels()
     state(0)                              # before anyone subscribed: published to no one
     channel = server.channels[topic]
     channel.sinks = True                  # the subscription is in place ...
@@ -498,3 +512,19 @@ def test_a_subscriber_gets_the_newest_message_once_however_its_subscription_race
     server.on_subscribe(SimpleNamespace(id=1), SimpleNamespace(topic=topic))   # ... then it is announced
     state(2)
     assert channel.logged == ([period, 2 * period] if published_between else [0, 2 * period])
+
+
+def test_a_state_nobody_watches_is_kept_underived_until_a_client_subscribes(monkeypatch):
+    server, state, period = _live_server_on_fake_channels()
+    derived = []
+    derive = server.deriver.derive
+    monkeypatch.setattr(server.deriver, "derive", lambda raw: derived.append(server.deriver.steps) or derive(raw))
+    for k in range(3):
+        state(k)
+    assert derived == []   # no client: nothing derived, encoded or sent
+    _subscribe(server, "/wmr/tracking_error")
+    assert derived == [2] and server.channels["/wmr/tracking_error"].logged == [2 * period]
+    _subscribe(server, "/wmr/timing")   # the newest state, derived once for both
+    assert derived == [2] and server.channels["/wmr/timing"].logged == [2 * period]
+    state(3)
+    assert derived == [2, 3] and server.channels["/wmr/timing"].logged == [2 * period, 3 * period]

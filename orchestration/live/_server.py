@@ -9,7 +9,8 @@ A reader thread moves each record from the pipe into a queue that keeps at most
 ``QUEUE_STATES`` states, dropping the oldest (so the run's pipe never stays full because this
 process is busy); the main thread publishes. A state is derived into its ``timeseries.csv`` row
 by the recorder's own code (``BlockDeriver``), so the streamed numbers are the CSV's, and is
-encoded only for channels that have a subscriber. A client that subscribes is sent the newest
+encoded only for channels that have a subscriber; while no client watches a state or the
+timing, the newest state is only kept, and derived if one subscribes. A client that subscribes is sent the newest
 message of that channel at once (the metadata, the status, the latest state), since a
 live stream has no history.
 """
@@ -88,7 +89,10 @@ class LiveServer:
                 serialize(message, RUN_TOPICS[topic])
             serialize(_string(""), RUN_TOPICS[METADATA_TOPIC])
         self._latest: dict[str, tuple[bytes, int]] = {}   # topic → (payload, log time) of a JSON channel
-        self._latest_state: tuple | None = None            # (t_ns, row) of the newest state
+        self._latest_state: tuple | None = None            # (t_ns, row) of the newest state derived
+        self._unseen: tuple | None = None   # (payload, dropped) of a newer state nobody watched, not derived
+        self._t_ns = 0                       # the newest state's time
+        self._state_topics = tuple(topic for topic in self.channels if topic not in (METADATA_TOPIC, STATUS_TOPIC))
         self._status: dict = {"status": "starting", "message": "", "step": 0, "steps": 0, "t": 0.0, "progress": 0.0}
         self._status_sent = 0.0
         self._queue: collections.deque = collections.deque()
@@ -125,6 +129,9 @@ class LiveServer:
             self._clients.add(client.id)
             self.stats["clients"] = len(self._clients)
             self.stats["subscriptions"] += 1
+            if self._unseen is not None and topic in self._state_topics:
+                self._derive(*self._unseen)
+                self._unseen = None
             latest = self._latest.get(topic)
             if latest is None and topic not in JSON_TOPICS:
                 latest = self._latest_state
@@ -206,21 +213,22 @@ class LiveServer:
         self._log(topic, *newest, newest)
 
     def _state(self, payload: bytes) -> None:
-        k, misses, stale = SAMPLE.unpack_from(payload)
-        self.deriver.steps = k   # the row's time column is k·h
-        row = self.deriver.derive(np.frombuffer(payload, offset=SAMPLE.size).reshape(1, self.width))[0].tolist()
-        t_ns = k * self.period_ns   # simulated time from the step index, as in run.mcap
-        newest = self._latest_state = (t_ns, row)
+        k = SAMPLE.unpack_from(payload)[0]
+        t_ns = self._t_ns = k * self.period_ns   # simulated time from the step index, as in run.mcap
         channels = self.channels
-        published = False
-        for topic, message in self.messages(t_ns, row):
-            if channels[topic].has_sinks():
-                self._log(topic, serialize(message, RUN_TOPICS[topic]), t_ns, newest)
-                published = True
-        lateness, cmd_age, rtt = (row[i] if i is not None else float("nan") for i in self._timing_columns)
-        dropped = self.stats["dropped_oldest"]
-        self._publish_json(TIMING_TOPIC, timing_document(k * self.h, misses, stale, lateness, cmd_age, rtt, dropped),
-                           t_ns)
+        if any(channels[topic].has_sinks() for topic in self._state_topics):
+            self._unseen = None
+            newest = self._derive(payload, self.stats["dropped_oldest"])
+            row = newest[1]
+            published = False
+            for topic, message in self.messages(t_ns, row):
+                if channels[topic].has_sinks():
+                    self._log(topic, serialize(message, RUN_TOPICS[topic]), t_ns, newest)
+                    published = True
+            self._log(TIMING_TOPIC, *self._latest[TIMING_TOPIC], self._latest[TIMING_TOPIC])
+            self.stats["states_published"] += published or channels[TIMING_TOPIC].has_sinks()
+        else:   # nobody watches the state: derived only if a client subscribes before the next one
+            self._unseen = (payload, self.stats["dropped_oldest"])
         status = self._status
         status.update(step=k, t=k * self.h, progress=(k + 1) / status["steps"] if status["steps"] else 0.0)
         now = time.monotonic()
@@ -228,11 +236,22 @@ class LiveServer:
             self._status_sent = now
             self._publish_json(STATUS_TOPIC, status, t_ns)
         self.server.broadcast_time(t_ns)
-        self.stats["states_published"] += published or channels[TIMING_TOPIC].has_sinks()
+
+    def _derive(self, payload: bytes, dropped: int) -> tuple:
+        """Make a state the newest: its row (the CSV's) and its timing document; the (t_ns, row) kept."""
+        k, misses, stale = SAMPLE.unpack_from(payload)
+        self.deriver.steps = k   # the row's time column is k·h
+        row = self.deriver.derive(np.frombuffer(payload, offset=SAMPLE.size).reshape(1, self.width))[0].tolist()
+        t_ns = k * self.period_ns
+        lateness, cmd_age, rtt = (row[i] if i is not None else float("nan") for i in self._timing_columns)
+        self._latest[TIMING_TOPIC] = (json_document(timing_document(k * self.h, misses, stale, lateness, cmd_age, rtt,
+                                                                    dropped)), t_ns)
+        self._latest_state = (t_ns, row)
+        return self._latest_state
 
     def _control(self, document: dict) -> None:
         op = document.pop("op")
-        t_ns = self._latest_state[0] if self._latest_state is not None else 0
+        t_ns = self._t_ns
         if op == "json":
             self._publish_json(document["topic"], document["message"], time.time_ns())
         elif op == "metadata":
