@@ -10,10 +10,10 @@ SIGSTOPped mid-run:
   wall-clock time) and metrics.json (all but the wall-clock ``timing``, the ``service`` block and
   the record of the move) are bit-identical to an unfaulted run of the same scenario;
 * real time: the plant goes at most 20 consecutive steps without a fresh command (over the
-  steps its loop made on time) and the tracking stays within ``TRACKING_TOLERANCE`` (3 %; 1 %
-  holds on a quiet machine only) of an unfaulted run that started alike; a run whose session
-  moved before the fault (its instance silent for 10 ms on a stalling VM) is set aside for a
-  second one, once (needs SCHED_FIFO: root or CAP_SYS_NICE; the instances run ``--rt-priority 90``,
+  steps its loop made on time) and the tracking stays within ``TRACKING_TOLERANCE`` (1 %) of
+  an unfaulted run that started alike; a run whose session moved before the fault (its instance
+  silent for 10 ms on a stalling VM), or that tracked off while its loop stalled away from the
+  move, is set aside for a second one, once (needs SCHED_FIFO: root or CAP_SYS_NICE; the instances run ``--rt-priority 90``,
   with their memory locked, as docs/deployment.md §8 advises);
 * the last instance dying ends the run ``controller_lost`` with its rows on disk; a checkpoint
   the pool did not issue, one of another session, a stale one, are refused ``bad_checkpoint``
@@ -297,8 +297,8 @@ class UnfaultedRealtime:
 
     A real-time run's first command comes at step 1 after the link's warm-up, or at 2 or 3 when
     the loop was late at its first steps, and each extra step at v = 0 changes the tracking by
-    ~1-3 %; runs that started alike differ by ~0.3 % on a quiet machine and by up to ~2 % on a
-    loaded one. Runs are made as they are needed: two that started as the faulted run did, where
+    ~1-3 %; runs that started alike differ by far less than ``TRACKING_TOLERANCE`` unless a stall
+    of the machine hits one in its transient. Runs are made as they are needed: two that started as the faulted run did, where
     ``MAX_RUNS`` give them.
     """
 
@@ -318,7 +318,9 @@ class UnfaultedRealtime:
         finally:
             pool.stop()
         assert rc == 0, stderr
-        self.by_start.setdefault(_first_commanded_step(out), []).append(_metrics(out))
+        metrics = _metrics(out)
+        metrics["stalls"] = len(_stalls(out, metrics))
+        self.by_start.setdefault(_first_commanded_step(out), []).append(metrics)
 
     def for_start(self, start: int) -> list[dict]:
         """Every unfaulted run made, after making runs until two started at ``start`` (or ``MAX_RUNS``)."""
@@ -333,10 +335,45 @@ def unfaulted_realtime(tmp_path_factory, pool_key) -> UnfaultedRealtime:
     return UnfaultedRealtime(tmp_path_factory, pool_key)
 
 
-#: How near a real-time run with a move must track an unfaulted run: 1 % holds on a quiet machine;
-#: on a loaded one a SIGSTOP's move has come out 1.6-2.0 % off the nearest of five unfaulted runs
-#: (docs/reliability.md), so the test asserts what holds there.
-TRACKING_TOLERANCE = 0.03
+#: How near a real-time run with a move must track an unfaulted run (the IAE, ISE and ISV of each
+#: error): the bound docs/reliability.md states; the move's own share and the spread of unfaulted runs that started
+#: alike are well within it when no stall of the machine hits a run (docs/reliability.md).
+TRACKING_TOLERANCE = 0.01
+#: A step woken this late (µs) outside the move is a stall of the loop or of the machine; a run with
+#: ``STALLED_STEPS`` of them was moved by the machine (by percents, on a VM that halted for
+#: milliseconds again and again in the transient), one or two late steps do not move it measurably.
+STALL_US, STALLED_STEPS = 1000.0, 5
+#: The steps after a move's detection in which a late step is the move's (a SIGSTOP's move can
+#: leave the loop milliseconds late for a dozen steps: docs/reliability.md).
+MOVE_STEPS = 40
+
+
+def _tracking_off(metrics: dict, unfaulted: list[dict], stalled: bool) -> tuple[str, list[tuple]]:
+    """``(criterion, figures off it)`` for the tracking figures of a faulted run.
+
+    Strict when neither the faulted run nor every unfaulted one stalled (``STALLED_STEPS`` of
+    :func:`_stalls`): each figure within ``TRACKING_TOLERANCE`` of an unfaulted run that did not. Otherwise a stall has
+    moved a run by itself, and the fault may move it no more than the machine does: each figure
+    within the unfaulted runs' own range widened by ``TRACKING_TOLERANCE``.
+    """
+    clean = [run for run in unfaulted if run["stalls"] < STALLED_STEPS]
+    strict = bool(clean) and not stalled
+    references = clean if strict else unfaulted
+    figures = [(group, name, value, [run[group][name] for run in references])
+               for group in ("iae", "ise") for name, value in metrics[group].items()]
+    figures.append(("isv", "", metrics["isv"], [run["isv"] for run in references]))
+    if strict:
+        return "strict", [figure for figure in figures if not _near_an_unfaulted_run(figure[2], figure[3])]
+    return "within the stalled runs' range", [
+        (group, name, value, values) for group, name, value, values in figures
+        if not min(values) * (1 - TRACKING_TOLERANCE) <= value <= max(values) * (1 + TRACKING_TOLERANCE)]
+
+
+def _stalls(out: Path, metrics: dict) -> list[int]:
+    """The steps woken more than ``STALL_US`` late that no move accounts for."""
+    moves = [move["k"] for move in metrics.get("failovers", ())]
+    return [k for k, lateness in enumerate(_columns(out)["lateness_us"])
+            if float(lateness) > STALL_US and not any(0 <= k - at < MOVE_STEPS for at in moves)]
 
 
 def _near_an_unfaulted_run(value: float, values: list[float]) -> bool:
@@ -377,16 +414,19 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
     metrics = _faulted_realtime_run(make_pool, out, sig)
     start = _first_commanded_step(out)
     early = [move for move in metrics["failovers"] if move["k"] < 4900]
-    if not early:
-        unfaulted = unfaulted_realtime.for_start(start)
-    if early or start not in unfaulted_realtime.by_start:
-        # Either the session moved before the fault (its instance went silent for 10 ms while the
-        # loop ran: on a VM whose vCPUs stall, a stall of the instance's; the move was right, and
-        # the fault then hit an instance no longer serving), or the run's first command came at a
-        # step no unfaulted run had it (the loop late at its first steps, rare after the warm-up),
-        # which would decide the tracking comparison. Neither is what is tested: the move a fault
-        # causes is judged on a second run, once.
-        print(f"first faulted run set aside: moves before the fault {early}, first command at step {start}")
+    unfaulted = [] if early else unfaulted_realtime.for_start(start)
+    stalls = _stalls(out, metrics) if unfaulted else []
+    stalled = len(stalls) >= STALLED_STEPS
+    if early or start not in unfaulted_realtime.by_start or (stalled and _tracking_off(metrics, unfaulted, False)[1]):
+        # The session moved before the fault (its instance went silent for 10 ms while the loop
+        # ran: on a VM whose vCPUs stall, a stall of the instance's; the move was right, and the
+        # fault then hit an instance no longer serving); or the run's first command came at a step
+        # no unfaulted run had it (the loop late at its first steps, rare after the warm-up),
+        # which would decide the tracking comparison; or the run tracked off the unfaulted runs
+        # and its loop stalled away from the move, which moves the trajectory by itself. None is
+        # what is tested: the move a fault causes is judged on a second run, once.
+        print(f"first faulted run set aside: moves before the fault {early}, first command at step {start}, "
+              f"stalls away from the move at steps {stalls[:10]}")
         out = tmp_path / "again"
         metrics = _faulted_realtime_run(make_pool, out, sig)
         unfaulted = unfaulted_realtime.for_start(_first_commanded_step(out))
@@ -396,11 +436,11 @@ def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without
     # the longest run of consecutive steps on a command that is not fresh: the move's
     assert failover["gap_steps"] <= 20 and _max_stale_run(out) <= 20, (failover, _max_stale_run(out))
     # the tracking: IAE, ISE of each error and ISV, each near one of the unfaulted runs
-    for group in ("iae", "ise"):
-        for name, value in metrics[group].items():
-            references = [run[group][name] for run in unfaulted]
-            assert _near_an_unfaulted_run(value, references), (group, name, value, references)
-    assert _near_an_unfaulted_run(metrics["isv"], [run["isv"] for run in unfaulted])
+    stalls = _stalls(out, metrics)
+    criterion, off = _tracking_off(metrics, unfaulted, len(stalls) >= STALLED_STEPS)
+    print(f"tracking compared {criterion}: stalls away from the move at {stalls[:10]}, "
+          f"unfaulted runs' stalls {[run['stalls'] for run in unfaulted]}")
+    assert not off, (criterion, off, stalls[:10])
 
 
 class _SilentInstance(ZenohLink):
