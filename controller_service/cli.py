@@ -21,7 +21,7 @@ from .laws import LawSpecError, allowed_laws
 from .logs import configure_logging
 from .pool import PoolKeyError, default_pool_key_path, load_pool_key
 from .protocol import ServiceKeys
-from .realtime import add_realtime_arguments, observe, settings_from_args
+from .realtime import DEFAULT_PRIORITY, add_realtime_arguments, observe, settings_from_args
 from .zenoh_config import add_zenoh_arguments, config_or_exit, configured_low_latency
 
 __all__ = ["build_parser", "main", "add_common_arguments"]
@@ -80,7 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     laws.add_argument("--law-path", action="append", default=[], type=existing_folder, metavar="DIR",
                       help="folder to import --allow-law modules from, before the Python path (repeatable)")
     add_zenoh_arguments(parser)
-    add_realtime_arguments(parser)
+    # Real time as shipped, as `wmr-cosim run` has it: a real-time session's tick and a pool's
+    # move must not wait behind a real-time run's threads on the same machine (docs/realtime.md).
+    add_realtime_arguments(parser, default_help=f"default {DEFAULT_PRIORITY}, the normal scheduler where the "
+                                                "process may not use SCHED_FIFO; 0 opts out")
     return parser
 
 
@@ -106,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     with Lifetime("wmr-controller", exit_on_stdin_eof=args.exit_on_stdin_eof) as lifetime:
         # the privileges for the service's whole life (docs/realtime.md)
-        zenoh_session = lifetime.open_session(conf, settings_from_args(args))
+        zenoh_session = lifetime.open_session(conf, settings_from_args(args, default_priority=DEFAULT_PRIORITY))
         if zenoh_session is None:
             return 1
         privileges = lifetime.privileges

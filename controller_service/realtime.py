@@ -555,20 +555,21 @@ def add_realtime_arguments(parser, *, lock_memory_option: bool = True,
                            help="do not mlockall with --rt-priority")
 
 
-def settings_from_args(args) -> RealtimeSettings:
-    """Settings from :func:`add_realtime_arguments` options (unset ones take the defaults)."""
+def settings_from_args(args, *, default_priority: int = 0) -> RealtimeSettings:
+    """Settings from :func:`add_realtime_arguments` options (unset ones take the defaults).
+
+    ``default_priority`` is the priority when ``--rt-priority`` is not given (0: the normal scheduler).
+    """
     lock = getattr(args, "lock_memory", None)
-    return RealtimeSettings(priority=args.rt_priority or 0, cpus=args.cpu or (),
-                            lock_memory=True if lock is None else lock)
+    priority = default_priority if args.rt_priority is None else args.rt_priority
+    return RealtimeSettings(priority=priority, cpus=args.cpu or (), lock_memory=True if lock is None else lock)
 
 
 def service_arguments(settings: RealtimeSettings) -> list[str]:
     """The ``wmr-controller`` options that give a service the same settings (for an embedded one)."""
-    argv: list[str] = []
-    if settings.priority:
-        argv += ["--rt-priority", str(settings.priority)]
-        if not settings.lock_memory:
-            argv.append("--no-lock-memory")
+    argv = ["--rt-priority", str(settings.priority)]   # 0 too: wmr-controller's own default is 50
+    if settings.priority and not settings.lock_memory:
+        argv.append("--no-lock-memory")
     if settings.cpus:
         argv += ["--cpu", format_cpu_list(settings.cpus)]
     return argv

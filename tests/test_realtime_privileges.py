@@ -71,7 +71,7 @@ def test_bad_settings_are_refused(kwargs, match):
 
 
 def test_the_embedded_service_gets_the_runs_settings():
-    assert service_arguments(RealtimeSettings()) == []
+    assert service_arguments(RealtimeSettings()) == ["--rt-priority", "0"]   # wmr-controller's default is 50
     assert service_arguments(RealtimeSettings(priority=80, cpus=(1, 0))) == ["--rt-priority", "80", "--cpu", "0,1"]
     assert service_arguments(RealtimeSettings(priority=50, lock_memory=False)) == ["--rt-priority", "50",
                                                                                    "--no-lock-memory"]
@@ -313,6 +313,32 @@ def test_under_two_cpu_hogs_rt_priority_80_keeps_the_run_ok_with_fifo(tmp_path, 
     assert m["status"] == "ok" and m["steps"] == 3000, m["message"]
     for got in (m["timing"]["realtime"], m["timing"]["service_realtime"]):
         assert (got["policy"], got["priority"]) == ("SCHED_FIFO", 80), got
+
+
+@pytest.mark.parametrize("options, policy", [((), ("SCHED_FIFO", 50)), (("--rt-priority", "0"), ("SCHED_OTHER", 0))],
+                         ids=["as-shipped", "opted-out"])
+def test_wmr_controller_as_shipped_asks_for_sched_fifo_50_and_locked_memory(privileged, options, policy):
+    """Like a real-time run: its sessions' ticks and a pool's moves then do not wait behind a
+    real-time run's threads on the same machine (docs/realtime.md)."""
+    from _zenoh_helpers import client_config
+    from orchestration.links import ZenohLink, free_loopback_port, open_zenoh_session
+
+    endpoint, sid = f"tcp/127.0.0.1:{free_loopback_port()}", f"shipped-{os.getpid()}"
+    service = subprocess.Popen([sys.executable, "-m", "controller_service", "--service-id", sid, "--listen", endpoint,
+                                "--no-pool-key", "--exit-on-stdin-eof", *options], cwd=ROOT, stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in service.stdout:
+            if "wmr-controller ready" in line:
+                break
+        with open_zenoh_session(client_config(endpoint)) as session:
+            got = ZenohLink(session, sid).request({"op": "health"})["realtime"]
+    finally:
+        service.stdin.close()
+        service.wait(30)
+    assert got["requested"]["priority"] == policy[1]
+    assert (got["policy"], got["priority"]) == policy and got["memory_locked"] is bool(policy[1])
+    assert got["problems"] == []
 
 
 def test_wmr_controller_takes_the_options_and_reports_them_in_health(privileged):

@@ -59,7 +59,8 @@ class EmbeddedService:
     python : str
         Interpreter to run the service with.
     extra_args : sequence of str
-        More command-line options for the service.
+        More command-line options for the service; without ``--rt-priority`` among them the
+        service runs at the normal scheduler (``--rt-priority 0``).
     ready_timeout : float, default 20.0
         Seconds to wait for the service to be ready.
     """
@@ -106,7 +107,9 @@ class EmbeddedService:
         command = [self.python, "-m", "controller_service", "--service-id", self.service_id, "--listen", self.endpoint,
                    "--exit-on-stdin-eof",
                    *(("--pool-key", os.fspath(self.pool_key)) if self.pool_key is not None else ("--no-pool-key",)),
-                   *(("--instance-id", self.instance_id) if self.instance_id is not None else ()), *self.extra_args]
+                   *(("--instance-id", self.instance_id) if self.instance_id is not None else ()),
+                   # the normal scheduler unless asked (a lockstep run's service needs no privilege)
+                   *(() if "--rt-priority" in self.extra_args else ("--rt-priority", "0")), *self.extra_args]
         self._ready.clear()
         self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         stderr=subprocess.STDOUT, text=True, bufsize=1,
