@@ -18,6 +18,7 @@ live stream has no history.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import os
@@ -76,7 +77,8 @@ class LiveServer:
             from ..recorders.derive import BlockDeriver, DeriveParameters
             from ..recorders.mcap import StepMessages
 
-            derive = DeriveParameters.from_json(parameters["derive"])
+            # no channel carries the L2-gain columns: the server derives without their running sums
+            derive = dataclasses.replace(DeriveParameters.from_json(parameters["derive"]), l2=False)
             self.deriver = BlockDeriver(derive)
             self.messages = StepMessages(derive.columns, derive.h)
             self.width, self.h = derive.raw_width, derive.h
