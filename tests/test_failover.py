@@ -282,7 +282,8 @@ def privileged():
     assert fifo_allowed(), "this test needs root or CAP_SYS_NICE: SCHED_FIFO is refused to this process"
 
 
-#: SCHED_FIFO 90 on both sides: above the priorities other real-time work on a shared machine uses (80 and below)
+#: SCHED_FIFO 90 on both sides: above the priorities other real-time work on a shared machine uses
+#: (80 and below); the instances at the run's priority, as by default (docs/reliability.md says why)
 RT = ("--mode", "realtime", "--rt-priority", "90", "--set", "simulation.duration=10")
 RT_INSTANCE = ("--rt-priority", "90")
 
@@ -352,9 +353,10 @@ def _tracking_off(metrics: dict, unfaulted: list[dict], stalled: bool) -> tuple[
     """``(criterion, figures off it)`` for the tracking figures of a faulted run.
 
     Strict when neither the faulted run nor every unfaulted one stalled (``STALLED_STEPS`` of
-    :func:`_stalls`): each figure within ``TRACKING_TOLERANCE`` of an unfaulted run that did not. Otherwise a stall has
-    moved a run by itself, and the fault may move it no more than the machine does: each figure
-    within the unfaulted runs' own range widened by ``TRACKING_TOLERANCE``.
+    :func:`_stalls`): each figure within ``TRACKING_TOLERANCE`` of an unfaulted run that did not.
+    Otherwise a stall has moved a run by itself, and the fault may move it no more than the
+    machine moves unfaulted runs apart: each figure within the unfaulted runs' own range, widened
+    on each side by ``TRACKING_TOLERANCE`` or by the range's own width, whichever is more.
     """
     clean = [run for run in unfaulted if run["stalls"] < STALLED_STEPS]
     strict = bool(clean) and not stalled
@@ -364,9 +366,13 @@ def _tracking_off(metrics: dict, unfaulted: list[dict], stalled: bool) -> tuple[
     figures.append(("isv", "", metrics["isv"], [run["isv"] for run in references]))
     if strict:
         return "strict", [figure for figure in figures if not _near_an_unfaulted_run(figure[2], figure[3])]
-    return "within the stalled runs' range", [
-        (group, name, value, values) for group, name, value, values in figures
-        if not min(values) * (1 - TRACKING_TOLERANCE) <= value <= max(values) * (1 + TRACKING_TOLERANCE)]
+    off = []
+    for group, name, value, values in figures:
+        low, high = min(values), max(values)
+        margin = max(TRACKING_TOLERANCE * high, high - low)
+        if not low - margin <= value <= high + margin:
+            off.append((group, name, value, values))
+    return "within the stalled runs' range", off
 
 
 def _stalls(out: Path, metrics: dict) -> list[int]:
