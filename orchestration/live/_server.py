@@ -10,9 +10,9 @@ A reader thread moves each record from the pipe into a queue that keeps at most
 process is busy); the main thread publishes. A state is derived into its ``timeseries.csv`` row
 by the recorder's own code (``BlockDeriver``), so the streamed numbers are the CSV's, and is
 encoded only for channels that have a subscriber; while no client watches a state or the
-timing, the newest state is only kept, and derived if one subscribes. A client that subscribes is sent the newest
-message of that channel at once (the metadata, the status, the latest state), since a
-live stream has no history.
+timing, the newest state is only kept, and derived if one subscribes. A client that subscribes
+is sent the newest message of that channel at once (the metadata, the status, the latest
+state), since a live stream has no history.
 """
 
 from __future__ import annotations
