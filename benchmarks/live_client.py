@@ -77,13 +77,15 @@ class FoxgloveClient:
         # entered as a context manager, as websockets 17 wants it
         self.ws = connect(url, sock=sock, subprotocols=list(subprotocols), proxy=None, max_size=None,
                           max_queue=max_queue, compression=None).__enter__()
-        self.server_info = json.loads(self.ws.recv(timeout=10))
+        self.server_info = json.loads(self.ws.recv(timeout=10))   # the protocol's first message
         self.channels: dict[int, dict] = {}
         self.statuses: list[dict] = []
         self._subscriptions: dict[int, dict] = {}
         self._decoders: dict[int, Any] = {}
         while not self.channels:   # the advertisement follows serverInfo (a status may come first)
-            self._handle_text(json.loads(self.ws.recv(timeout=10)))
+            frame = self.ws.recv(timeout=10)
+            if isinstance(frame, str):   # else a binary time message (nothing is subscribed yet)
+                self._handle_text(json.loads(frame))
 
     @property
     def topics(self) -> dict[str, dict]:
