@@ -108,10 +108,11 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     A command older than ``watchdog_s`` is stale: with ``on_stale == "stop"`` the plant gets
     v = 0 (safe stop, the step recorded) and the run ends with status ``controller_stale``;
     with ``"hold"`` the last command is held and the step is counted. The watchdog judges the
-    controller only over time this loop was running: after a wake-up more than a period late
-    (this process, or the machine, stalled, and its link could receive nothing meanwhile) the
-    controller's age counts from that wake-up (``loop_stalls`` counts the stalls longer than
-    the watchdog); the recorded ``cmd_age_us`` is the command's true age. The clock starts
+    controller only over time this loop was running: a wake-up counts for at most two periods
+    of the controller's age, however late it came (this process, or the machine, stalled, and
+    its link could receive nothing meanwhile), so a stall is forgiven and a dead controller is
+    still found on a machine that stalls again and again (``loop_stalls`` counts the stalls
+    longer than the watchdog); the recorded ``cmd_age_us`` is the command's true age. The clock starts
     after the link's warm-up (``link.warm_up``: a networked link exchanges measurements for a
     few periods first, then restarts the law at k = 0). Before the first
     command the plant holds v = 0 for at most ``startup_grace_s``. Each wait sleeps until
@@ -132,15 +133,19 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     t_start = grid_ns(period_ns, after_ns=time.perf_counter_ns() + (link.warmup_periods + 2) * period_ns)
     link.warm_up(out[:4], reference.sample(0.0), t_start, period_ns, spin_ns)
     last_seq = None
-    resumed_ns = 0   # the last wake-up after a stall of this loop: the controller's age counts from there
+    # The command's age over the time this loop ran: since the poll that took it fresh, each
+    # wake-up adds the time since the one before, at most two periods.
+    running_ns, woken_ns, credit_ns = 0, None, 2 * period_ns
     stalling = False
     for k in range(n_steps):
         deadline = t_start + k * period_ns
         now = sleep_until_ns(deadline, spin_ns)
         lateness = now - deadline
+        if woken_ns is not None:
+            running_ns += min(now - woken_ns, credit_ns)
+        woken_ns = now
         if lateness > period_ns:
             timing.deadline_misses += 1
-            resumed_ns = now
         if lateness > watchdog_ns:
             timing.loop_stalls += not stalling   # one stall, however many steps catch up after it
         stalling = lateness > watchdog_ns
@@ -161,12 +166,14 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             age_ns = time.perf_counter_ns() - received_ns
             if command.seq == last_seq:
                 stale = 1
+            else:
+                running_ns = 0
             last_seq = command.seq
             v1, v2 = command.v
             diag = command.diagnostics
             if (v1 - v1) != 0.0 or (v2 - v2) != 0.0:
                 raise RunStopped("diverged", f"the controller's command is not finite at step {k}: v = ({v1}, {v2})")
-            if age_ns > watchdog_ns and now - resumed_ns > watchdog_ns:
+            if age_ns > watchdog_ns and running_ns > watchdog_ns:
                 stale = 1
                 timing.stale_commands += 1
                 if on_stale == "stop":

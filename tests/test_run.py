@@ -332,6 +332,26 @@ def test_a_stall_of_the_loop_itself_is_not_a_stale_controller(tmp_path):
     assert ages.max() > 50_000   # the true age of the command held after the stall
 
 
+def test_a_dead_controller_is_found_on_a_loop_that_misses_deadlines_again_and_again(tmp_path):
+    """Seen on a stalling VM: a loop late by more than a period every few steps. Each late
+    wake-up used to restart the controller's age, so a controller that had died was never
+    stale; a wake-up now counts for at most two periods of the age, and the run stops."""
+    class FallsSilent(OneStepBehindLink):
+        def publish(self, k, q, ref):
+            if k < 300:
+                super().publish(k, q, ref)
+
+    scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0, "simulation.mode": "realtime",
+                                                           "realtime.priority": 0})
+    def stall(k):   # called every 10th step: the loop held 2.5 ms, its next wake-up more than a period late
+        time.sleep(0.0025)
+
+    result = run_scenario(scenario, tmp_path, FallsSilent(), progress=stall)
+    assert result.status == "controller_stale", result.metrics["message"]
+    assert result.metrics["timing"]["deadline_misses"] >= 25   # the loop missed deadlines as it went
+    assert 300 < result.metrics["steps"] < 400   # within the watchdog's 20 ms, at 1-2 ms a step
+
+
 def test_a_controller_silent_for_longer_than_the_watchdog_still_stops_the_run(tmp_path):
     class FallsSilent(OneStepBehindLink):
         def publish(self, k, q, ref):
