@@ -311,6 +311,14 @@ class OneStepBehindLink(InprocLink):
         return self._arrived
 
 
+class FallsSilent(OneStepBehindLink):
+    """A real-time link whose controller answers nothing from step 300 on."""
+
+    def publish(self, k, q, ref):
+        if k < 300:
+            super().publish(k, q, ref)
+
+
 def test_a_stall_of_the_loop_itself_is_not_a_stale_controller(tmp_path):
     """The loop sleeps 60 ms at step 500 (its process stalled): the command it then holds is
     60 ms old, but the controller was never given the time to answer; the run goes on, the
@@ -336,11 +344,6 @@ def test_a_dead_controller_is_found_on_a_loop_that_misses_deadlines_again_and_ag
     """Seen on a stalling VM: a loop late by more than a period every few steps. Each late
     wake-up used to restart the controller's age, so a controller that had died was never
     stale; a wake-up now counts for at most two periods of the age, and the run stops."""
-    class FallsSilent(OneStepBehindLink):
-        def publish(self, k, q, ref):
-            if k < 300:
-                super().publish(k, q, ref)
-
     scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0, "simulation.mode": "realtime",
                                                            "realtime.priority": 0})
     def stall(k):   # called every 10th step: the loop held 2.5 ms, its next wake-up more than a period late
@@ -353,11 +356,6 @@ def test_a_dead_controller_is_found_on_a_loop_that_misses_deadlines_again_and_ag
 
 
 def test_a_controller_silent_for_longer_than_the_watchdog_still_stops_the_run(tmp_path):
-    class FallsSilent(OneStepBehindLink):
-        def publish(self, k, q, ref):
-            if k < 300:
-                super().publish(k, q, ref)
-
     scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0, "simulation.mode": "realtime",
                                                            "realtime.priority": 0})
     result = run_scenario(scenario, tmp_path, FallsSilent())
