@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 import time
 
-__all__ = ["FIFO_SPIN_MAX_NS", "spin_margin_ns", "thread_is_fifo", "sleep_until_ns", "grid_ns", "Ticker"]
+__all__ = ["FIFO_SPIN_MAX_NS", "spin_margin_ns", "thread_is_fifo", "sleep_until_ns", "grid_ns", "Ticker", "AwakeTime"]
 
 #: The longest spin before a deadline under SCHED_FIFO (ns).
 FIFO_SPIN_MAX_NS = 200_000
@@ -121,3 +121,44 @@ class Ticker:
         n = self._n
         self._n += 1
         return n, woke, late
+
+
+class AwakeTime:
+    """How long a polling loop was running since :meth:`reset`, a stall of its own counted short.
+
+    Each :meth:`tick` adds the time since the tick before, at most ``credit_ns``. A watchdog
+    that judges a peer's silence by it forgives a stall of the loop itself (nothing could be
+    received while it did not run) and still finds a dead peer on a machine that stalls again
+    and again: a restart of the count at every late wake-up would never let it reach the
+    watchdog there.
+
+    Parameters
+    ----------
+    credit_ns : int
+        The most one tick adds (ns), > 0: two periods of the loop.
+
+    Attributes
+    ----------
+    ns : int
+        The running time counted since the last :meth:`reset` (ns).
+    """
+
+    __slots__ = ("credit_ns", "ns", "_ticked_ns")
+
+    def __init__(self, credit_ns: int) -> None:
+        if credit_ns <= 0:
+            raise ValueError(f"credit_ns: got {credit_ns!r}, expected an integer > 0")
+        self.credit_ns = int(credit_ns)
+        self.ns = 0
+        self._ticked_ns: int | None = None
+
+    def tick(self, now_ns: int) -> int:
+        """Count a wake-up at ``now_ns``; returns :attr:`ns`."""
+        if self._ticked_ns is not None:
+            self.ns += min(now_ns - self._ticked_ns, self.credit_ns)
+        self._ticked_ns = now_ns
+        return self.ns
+
+    def reset(self) -> None:
+        """Count from zero again (the peer was heard); the next tick still adds its time since this one's."""
+        self.ns = 0

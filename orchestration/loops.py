@@ -16,7 +16,7 @@ import math
 import time
 from typing import Callable
 
-from controller_service.pacing import grid_ns, sleep_until_ns, spin_margin_ns
+from controller_service.pacing import AwakeTime, grid_ns, sleep_until_ns, spin_margin_ns
 
 from .recorders.recorder import LOCKSTEP_BLOCK_ROWS, Recorder
 from .scenario.model import COUPLINGS
@@ -135,15 +135,13 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
     last_seq = None
     # The command's age over the time this loop ran: since the poll that took it fresh, each
     # wake-up adds the time since the one before, at most two periods.
-    running_ns, woken_ns, credit_ns = 0, None, 2 * period_ns
+    running = AwakeTime(2 * period_ns)
     stalling = False
     for k in range(n_steps):
         deadline = t_start + k * period_ns
         now = sleep_until_ns(deadline, spin_ns)
         lateness = now - deadline
-        if woken_ns is not None:
-            running_ns += min(now - woken_ns, credit_ns)
-        woken_ns = now
+        running_ns = running.tick(now)
         if lateness > period_ns:
             timing.deadline_misses += 1
         if lateness > watchdog_ns:
@@ -167,6 +165,7 @@ def realtime_loop(n_steps: int, h: float, plant, link, reference, noise, d_step,
             if command.seq == last_seq:
                 stale = 1
             else:
+                running.reset()
                 running_ns = 0
             last_seq = command.seq
             v1, v2 = command.v

@@ -40,6 +40,7 @@ import numpy as np
 import pytest
 
 from controller_service.checkpoints import decode_checkpoint_record, seal_proof
+from controller_service.pacing import AwakeTime
 from controller_service.protocol import PROTOCOL_VERSION, Command, SessionCipher, session_tag
 from controller_service.realtime import fifo_allowed
 from controller_service.robot import RobotGeometry
@@ -464,10 +465,10 @@ class _SilentInstance(ZenohLink):
         self.moves: list[tuple[str, int]] = []
         self._clock = clock
         self._rt = type("Channels", (), {"commands": staticmethod(lambda: None)})()
-        self._poll_gap_ns = 2_000_000   # the open's two periods at h = 1 ms
+        self._silence = AwakeTime(2_000_000)   # the open's: two periods at h = 1 ms
         self._latest = (Command(seq=7, k=0, v=(0.1, 0.0), diagnostics=(0.0,) * 10), clock[0])
         self._steady_since = clock[0] - 5_000_000_000   # armed long ago
-        self._polled_ns = clock[0]   # it polled as the command came
+        self._silence.tick(clock[0])   # it polled as the command came
 
     def _standby(self) -> list[str]:
         return ["i1"]
@@ -495,10 +496,25 @@ def test_a_real_time_link_blames_its_instance_only_for_silence_while_it_was_poll
     _poll_every_ms(link, clock, 12)
     (reason, at), = link.moves
     assert reason == "stale"
-    # more than 10 ms of silence at the 1 ms polls, counted from the last command or, after a
-    # stall of the loop (a gap of more than two periods between polls), from the poll that ended it
-    since = resumed + 1_000_000 if stall_ms else commanded
-    assert at - since == 11_000_000, (at - since, stall_ms)
+    # more than 10 ms of silence at the 1 ms polls; the poll that ended a stall counts two
+    # periods of it (1 ms before the stall, 2 ms for it, then 1 ms a poll: 11 ms at resumed + 9 ms)
+    assert at == (resumed + 9_000_000 if stall_ms else commanded + 11_000_000), (at - commanded, stall_ms)
+
+
+def test_a_silent_instance_is_left_however_often_the_polling_loop_stalls(monkeypatch):
+    """A loop held 3 ms before every third poll: the silence still adds up (a restart of the
+    count after each gap of more than two periods never let it reach failover_after's 10 ms)."""
+    clock = [10**12]
+    monkeypatch.setattr(time, "perf_counter_ns", lambda: clock[0])
+    link = _SilentInstance(clock)
+    for poll in range(1, 60):
+        clock[0] += 3_000_000 if poll % 3 == 0 else 1_000_000
+        link.latest()
+        if link.moves:
+            break
+    (reason, _), = link.moves
+    # 1 + 1 + 2 ms every three polls: past 10 ms at the 9th poll (1, 2, 4, 5, 6, 8, 9, 10, 12 ms)
+    assert (reason, poll) == ("stale", 9)
 
 
 # -- what the pool refuses (docs/protocol.md §4.7) -------------------------------------------------

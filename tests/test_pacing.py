@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from controller_service.pacing import FIFO_SPIN_MAX_NS, Ticker, grid_ns, sleep_until_ns, spin_margin_ns, thread_is_fifo
+from controller_service.pacing import FIFO_SPIN_MAX_NS, AwakeTime, Ticker, grid_ns, sleep_until_ns, spin_margin_ns, thread_is_fifo
 
 
 @pytest.mark.parametrize("period_us, fifo, spin_us", [
@@ -69,3 +69,18 @@ def test_a_ticker_built_on_a_fifo_thread_spins_the_fifo_margin():
 def test_grid_ns_is_the_first_instant_on_the_grid_not_before_after(after, phase, expected):
     # the loop's steps (phase 0) and a session's ticks (phase 0.5) keep one phase to each other
     assert grid_ns(1_000_000, phase=phase, after_ns=after) == expected
+
+
+def test_awake_time_counts_each_tick_at_most_its_credit_and_starts_again_at_reset():
+    awake = AwakeTime(2_000)
+    assert awake.tick(10_000) == 0   # the first tick has nothing before it
+    assert awake.tick(11_000) == 1_000
+    assert awake.tick(61_000) == 3_000   # a stall of 50 µs counts the credit of 2 µs
+    awake.reset()
+    assert awake.ns == 0 and awake.tick(61_500) == 500
+
+
+@pytest.mark.parametrize("credit", [0, -1])
+def test_awake_time_refuses_a_credit_that_is_not_positive(credit):
+    with pytest.raises(ValueError, match=r"credit_ns: got -?\d+, expected an integer > 0"):
+        AwakeTime(credit)

@@ -33,7 +33,7 @@ from controller_service.protocol import (FLAG_RESET, FRAME_MAX_ENTRIES, KEY_PREF
                                          SEALED_COMMAND_SIZE, Command, InstanceKeys, ProtocolError, SealError,
                                          ServiceKeys, SessionCipher, SessionKeys, decode_command, decode_frame,
                                          encode_frame, encode_measurement)
-from controller_service.pacing import sleep_until_ns
+from controller_service.pacing import AwakeTime, sleep_until_ns
 from controller_service.realtime import start_thread
 from controller_service.robot import RobotGeometry
 
@@ -218,10 +218,8 @@ class ZenohLink(ControllerLink):
         self._fresh_k = 0   # real time: the k last published when a new command came
         self._moved: Failover | None = None   # real time: a move done, whose gap latest() has yet to count
         self._steady_since = 0   # real time: perf_counter_ns() of the current instance's first command
-        # real time: the previous latest() and the last one after a gap in them (this process stalled)
-        self._polled_ns = 0
-        self._awake_since = 0
-        self._poll_gap_ns = 2_000_000
+        # real time: the instance's silence over the time latest() was polling (set by open)
+        self._silence: AwakeTime | None = None
         self._restart = False   # real time: the next publish() sets FLAG_RESET (after the warm-up)
         self._left: set[str] = set()   # instances this session moved away from: never taken back
 
@@ -270,7 +268,7 @@ class ZenohLink(ControllerLink):
         if timing == "realtime":
             # the service ticks at the plant's rate unless told otherwise
             request["period"] = h if period is None else period
-            self._poll_gap_ns = int(2 * h * 1e9)
+            self._silence = AwakeTime(int(2 * h * 1e9))   # a poll counts for at most two periods
         elif period is not None:
             request["period"] = period
         group = self._group
@@ -590,6 +588,7 @@ class ZenohLink(ControllerLink):
                 self._seq_offset = (last + 1) & 0xFFFFFFFF
                 if command is not None:   # fresh: the answer to the newest replayed measurement
                     self._latest = (command._replace(seq=self._seq_offset), time.perf_counter_ns())
+                    self._silence.reset()
                     self._seq_offset = (self._seq_offset + 1) & 0xFFFFFFFF
                     self._moved = moved
                 self.failovers.append(moved)
@@ -789,7 +788,7 @@ class ZenohLink(ControllerLink):
         if self._rt is None:
             return self._latest
         with self._rt_lock:
-            rt = self._rt
+            rt, silence = self._rt, self._silence
             moved = self._moved
             if moved is not None:   # the resume reply's command is the first fresh one
                 self._moved = None
@@ -812,19 +811,19 @@ class ZenohLink(ControllerLink):
                 self._fresh_k = self._sent_k
                 if not self._steady_since:
                     self._steady_since = now
+                silence.tick(now)
+                silence.reset()
                 break
             else:
-                latest, now = self._latest, time.perf_counter_ns()
-                # The instance is judged over time this process was polling: after a gap of more
-                # than two periods (this process, or the machine, stalled, and nothing could be
-                # received meanwhile) its silence counts from the poll that ended the gap.
-                if now - self._polled_ns > self._poll_gap_ns:
-                    self._awake_since = now
-                if (latest is not None and not self._failing and self.can_fail_over
-                        and now - max(latest[1], self._awake_since) > self.failover_after * 1e9
+                # The instance is judged over time this process was polling: each poll adds the
+                # time since the one before, at most two periods, so a stall of this process (or
+                # the machine), when nothing could be received, is not the instance's silence.
+                now = time.perf_counter_ns()
+                silent_ns = silence.tick(now)
+                if (self._latest is not None and not self._failing and self.can_fail_over
+                        and silent_ns > self.failover_after * 1e9
                         and now - self._steady_since > STALE_ARMING * 1e9 and self._standby()):
                     self._start_realtime_failover("stale")
-            self._polled_ns = time.perf_counter_ns()
         return self._latest
 
     def served(self) -> dict:
