@@ -75,8 +75,12 @@ TABLE = [
      ratio_at_least(0.75)),
     # the same in-process lockstep run with --live and one subscribed client, interleaved rounds
     ("live_lockstep_steps_per_s", "live_lockstep_bare_steps_per_s", "ratio >= 0.9", ratio_at_least(0.9)),
-    ("live_lockstep_noclient_steps_per_s", "live_lockstep_bare_steps_per_s", "ratio >= 0.95 (no client)",
-     ratio_at_least(0.95)),
+    # no client: the same 10 % in wall time; "costs nothing measurable" in CPU time, which the
+    # VM's noise (rounds ±5-10 % in wall time) does not hide
+    ("live_lockstep_noclient_steps_per_s", "live_lockstep_bare_steps_per_s", "ratio >= 0.9 (no client)",
+     ratio_at_least(0.9)),
+    ("live_lockstep_noclient_server_cpu_share", None, "<= 0.01 (server CPU / loop time, no client)",
+     at_most(0.01)),
     ("live_lockstep_stream_s", None, "(server start + stop, per run)", None),
     ("lockstep_steps_per_s", None, ">= 3500", at_least(3_500)),
     ("cosim_lockstep_steps_per_s", None, "(whole run)", None),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import shutil
 import statistics
 import subprocess
 import sys
@@ -117,31 +118,37 @@ def live_client(url: str):
         client.wait(timeout=60)   # it ends when the server closes
 
 
-def live_lockstep_vs_bare(rounds: int, duration: float, repeats: int = 3) -> dict:
+def live_lockstep_vs_bare(rounds: int, duration: float, repeats: int = 5) -> dict:
     """An in-process lockstep C2 run with ``--live``, with no client and with one subscribed client,
     against the same run without, interleaved in rounds (round 0 warms up).
 
     Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`). A loop in C
     takes a fraction of a second, within which another process's wake-up (the CSV writer, the
-    server, the client) is a large share: each round runs the three ``repeats`` times, in turn,
-    and takes each one's median; the ratios are the medians of the per-round ratios to the run
-    without. ``live_lockstep_stream_s`` is what the stream adds around the loop per run
-    (starting the server process, its last messages and its stop), the median of whole-run
-    wall-time differences.
+    server, the client) is a large share: each round runs the three ``repeats`` times, one
+    right after the other in an order that turns each time; a round's steps/s is the median
+    of its repeats (robust to the one run in five or so that such a wake-up slows by 20 %) and
+    its ratio the ratio of those medians. Each run's output is deleted as soon as it is timed,
+    before the kernel writes it back under the next runs. ``live_lockstep_stream_s`` is what
+    the stream adds around the loop per run (starting the server process, its last messages
+    and its stop), the median of whole-run wall-time differences;
+    ``live_lockstep_noclient_server_cpu_share`` the server process's CPU time while serving a
+    run with no client, over that run's loop time (the median of the runs).
     """
     from orchestration.links import InprocLink
     from orchestration.live import LiveStream
     from orchestration.run import run_scenario
 
     scenario = load_scenario_c2({"simulation.duration": duration})
-    speeds: dict[str, list[float]] = {"bare": [], "noclient": [], "client": []}
+    names = ("bare", "noclient", "client")
+    speeds: dict[str, list[float]] = {name: [] for name in names}
     extra: list[float] = []
+    server_cpu_share: list[float] = []   # no client: the server's CPU time / the loop's wall time
 
-    def timed(name: str, tmp: Path, client: bool = False) -> tuple[float, float, dict]:
+    def timed(name: str, tmp: Path) -> tuple[float, float, dict]:
         """(loop steps/s, the run's wall time with the stream's start, metrics) of one run."""
         t0 = time.perf_counter()
         stream = LiveStream("127.0.0.1", 0, scenario=scenario) if name != "bare" else None
-        with live_client(stream.url) if client else contextlib.nullcontext():
+        with live_client(stream.url) if name == "client" else contextlib.nullcontext():
             t1 = time.perf_counter()   # the client's start is not the stream's cost
             m = run_scenario(scenario, tmp, InprocLink(), live=stream).metrics
         wall = time.perf_counter() - t1 + (t1 - t0 if stream is not None else 0.0)
@@ -149,26 +156,33 @@ def live_lockstep_vs_bare(rounds: int, duration: float, repeats: int = 3) -> dic
 
     with tempfile.TemporaryDirectory() as tmp:
         for index in range(rounds + 1):
-            runs: dict[str, list[float]] = {"bare": [], "noclient": [], "client": []}
+            runs: dict[str, list[float]] = {name: [] for name in names}
             walls: dict[str, list[float]] = {"bare": [], "client": []}
             for repeat in range(repeats):
-                for name in ("bare", "noclient", "client"):
-                    speed, wall, m = timed(name, Path(tmp) / f"{name}{index}-{repeat}", client=name == "client")
+                turn = repeat % len(names)
+                for name in names[turn:] + names[:turn]:
+                    out = Path(tmp) / f"{name}{index}-{repeat}"
+                    speed, wall, m = timed(name, out)
+                    # gone before the kernel writes it back: no disk traffic under the next runs
+                    shutil.rmtree(out)
                     runs[name].append(speed)
+                    if name == "client":
+                        published = m["live"]["states_published"]
+                    elif name == "noclient":
+                        server_cpu_share.append(m["live"]["cpu_s"] / m["timing"]["wall_s"])
                     if name in walls:
                         walls[name].append(wall)
             if index:
                 for name, values in runs.items():
                     speeds[name].append(statistics.median(values))
                 extra.append(statistics.median(walls["client"]) - statistics.median(walls["bare"]))
-    bare = speeds["bare"]
-    results: dict = {"live_lockstep_states_published": m["live"]["states_published"],
-                     "live_lockstep_duration_s": duration}
-    put(results, "live_lockstep_bare_steps_per_s", bare)
+    results: dict = {"live_lockstep_states_published": published, "live_lockstep_duration_s": duration}
+    put(results, "live_lockstep_bare_steps_per_s", speeds["bare"])
     put(results, "live_lockstep_stream_s", extra)
+    results["live_lockstep_noclient_server_cpu_share"] = statistics.median(server_cpu_share)
     for name, key in (("client", "live_lockstep"), ("noclient", "live_lockstep_noclient")):
         put(results, f"{key}_steps_per_s", speeds[name])
-        put(results, f"{key}_vs_bare", [v / b for v, b in zip(speeds[name], bare)])
+        put(results, f"{key}_vs_bare", [v / b for v, b in zip(speeds[name], speeds["bare"])])
     return results
 
 
@@ -391,7 +405,7 @@ def run(quick: bool = False) -> dict:
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
     results.update(step_loop_vs_parts(rounds, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(rounds, 1.0 if quick else 3.0))
-    results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 100.0, 1 if quick else 3))
+    results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 100.0, 1 if quick else 5))
     results.update(zenoh_runs(2.0 if quick else 20.0, 2.0 if quick else 30.0))
     results.update(reproduce_vs_floor(rounds, 2.0 if quick else None))
     # the group against one record per session and step: informational, one measurement
