@@ -218,8 +218,9 @@ class ZenohLink(ControllerLink):
         self._fresh_k = 0   # real time: the k last published when a new command came
         self._moved: Failover | None = None   # real time: a move done, whose gap latest() has yet to count
         self._steady_since = 0   # real time: perf_counter_ns() of the current instance's first command
-        # real time: the instance's silence over the time latest() was polling (set by open)
-        self._silence: AwakeTime | None = None
+        # real time: the instance's silence over the time latest() was polling; open() sets its
+        # credit to two of the session's periods
+        self._silence = AwakeTime(2_000_000)
         self._restart = False   # real time: the next publish() sets FLAG_RESET (after the warm-up)
         self._left: set[str] = set()   # instances this session moved away from: never taken back
 
