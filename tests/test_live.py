@@ -423,6 +423,34 @@ def test_wmr_cosim_run_realtime_live_is_watched_as_it_goes_and_ends_ok(tmp_path)
     assert checked["/wmr/odom/true"] == len(seen["/wmr/odom/true"])
 
 
+def test_a_run_over_the_ros2_link_is_streamed_as_any_other(tmp_path):
+    """The stream is the recorder's, whatever the link: a real-time run over ``--link ros2``
+    (``wmr-controller --ros2`` on loopback, as tests/test_ros2_loop.py runs it), seen by a client."""
+    from test_ros2_loop import COMMON, SCENARIO, ControllerProcess
+
+    port = free_loopback_port()
+    controller = ControllerProcess("--watchdog", "0.5")
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", SCENARIO, "--link", "ros2", "--connect",
+                                controller.endpoint, "--live", f"127.0.0.1:{port}", "--out", str(tmp_path), *COMMON],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            client = FoxgloveClient(f"ws://127.0.0.1:{port}", connect_timeout=120)
+            client.subscribe(["/wmr/odom/true", "/wmr/tracking_error", "/wmr/command", "/wmr/status"])
+            messages = client.messages()
+            stdout, stderr = run.communicate(timeout=120)
+        finally:
+            run.kill()
+    finally:
+        controller.stop()
+    assert run.returncode == 0, stderr
+    metrics = _metrics(tmp_path)
+    assert metrics["status"] == "ok" and metrics["link"] == "ros2" and metrics["live"]["clients"] == 1
+    assert [m.message["status"] for m in messages if m.topic == "/wmr/status"][-1] == "ok"
+    checked = _check_against_csv(messages, read_timeseries(tmp_path / "timeseries.csv"), 1e-3)
+    assert all(checked.get(topic, 0) >= 20 for topic in ("/wmr/odom/true", "/wmr/tracking_error", "/wmr/command"))
+
+
 def test_a_sweep_streams_its_progress_and_each_finished_run(tmp_path):
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(f'base = "{C2}"\n[set]\n"simulation.duration" = 0.5\n'
