@@ -274,14 +274,15 @@ def test_ctrl_c_on_a_real_time_run_keeps_what_it_derived(tmp_path):
     out = tmp_path / "rt"
     proc = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(SCENARIOS / "paper_c1.toml"), "--out",
                              str(out), "--mode", "realtime", "--link", "inproc", "--rt-priority", "0", "--no-figures",
-                             "--set", "simulation.duration=120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                             "--set", "simulation.duration=30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True,
+                            # as a terminal's foreground job has it, however pytest was started: a
+                            # process started in the background of a script inherits SIGINT ignored
+                            # (POSIX), and Python then installs no KeyboardInterrupt for it
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        # Until the run is under way, or for a minute at most: a run far longer than that wait is
-        # still going when the signal comes, even when the machine stalls its writer for long (a
-        # CI run on a stalling VM saw a 30 s run end before the test saw 500 rows of its CSV).
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline:   # until the run is under way
             if (out / "timeseries.csv").exists() and len((out / "timeseries.csv").read_text().splitlines()) > 500:
                 break
             time.sleep(0.1)
@@ -293,7 +294,7 @@ def test_ctrl_c_on_a_real_time_run_keeps_what_it_derived(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "interrupted", stderr
     steps = metrics["steps"]
-    assert 0 < steps < 120000
+    assert 0 < steps < 30000
     assert len(read_timeseries(out / "timeseries.csv")["time"]) == steps
     assert all(value > 0 for value in metrics["iae_paper"].values()), metrics["iae_paper"]
 
