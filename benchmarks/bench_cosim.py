@@ -123,7 +123,8 @@ def live_lockstep_vs_bare(rounds: int, duration: float, repeats: int = 5) -> dic
     against the same run without, interleaved in rounds (round 0 warms up).
 
     Speed is the loop's (steps / ``timing.wall_s``, as :func:`step_loop_vs_parts`). A loop in C
-    takes a fraction of a second, within which another process's wake-up (the CSV writer, the
+    takes about a second for the benchmark's 300 s (a third of one for 100 s, whose rounds
+    spread twice as wide), within which another process's wake-up (the CSV writer, the
     server, the client) is a large share: each round runs the three ``repeats`` times, one
     right after the other in an order that turns each time; a round's steps/s is the median
     of its repeats (robust to the one run in five or so that such a wake-up slows by 20 %) and
@@ -405,7 +406,7 @@ def run(quick: bool = False) -> dict:
         str(d): inproc_steps_per_s(d) for d in ((2.0, 10.0) if quick else (5.0, 20.0, 80.0))}
     results.update(step_loop_vs_parts(rounds, 2.0 if quick else 20.0, 3000 if quick else 20000))
     results.update(cosim_vs_lockstep(rounds, 1.0 if quick else 3.0))
-    results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 100.0, 1 if quick else 5))
+    results.update(live_lockstep_vs_bare(rounds, 2.0 if quick else 300.0, 1 if quick else 5))
     results.update(zenoh_runs(2.0 if quick else 20.0, 2.0 if quick else 30.0))
     results.update(reproduce_vs_floor(rounds, 2.0 if quick else None))
     # the group against one record per session and step: informational, one measurement
