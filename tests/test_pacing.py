@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from controller_service.pacing import FIFO_SPIN_MAX_NS, AwakeTime, Ticker, grid_ns, sleep_until_ns, spin_margin_ns, thread_is_fifo
+from controller_service.pacing import (FIFO_SPIN_MAX_NS, AwakeTime, Ticker, grid_ns, sleep_until_ns, spin_margin_ns,
+                                       thread_is_fifo)
 
 
 @pytest.mark.parametrize("period_us, fifo, spin_us", [
