@@ -119,8 +119,12 @@ def _echo_and_service(low_latency: bool = False) -> Iterator[tuple]:
 
     Yields ``(echo_session, service_session, service)``.
     """
+    # The round trips' lockstep session waits while the ping-pongs of its round run: on a slow
+    # machine longer than the service's idle timeout (5 s), which then closed it under the
+    # benchmark (a slow day's run: ping-pongs of 2.7 ms, 4,000 a path and round): an hour here.
+    service_args = ["--idle-timeout", "3600", *(["--zenoh-low-latency"] if low_latency else ())]
     with _echo_process(low_latency=low_latency) as echo_endpoint, \
-            EmbeddedService(extra_args=["--zenoh-low-latency"] if low_latency else ()) as service, \
+            EmbeddedService(extra_args=service_args) as service, \
             open_zenoh_session(make_config(mode="peer", connect=[echo_endpoint], low_latency=low_latency)) as echo, \
             open_zenoh_session(make_config(mode="peer", connect=[service.endpoint],
                                            low_latency=low_latency)) as session:
