@@ -390,16 +390,10 @@ def test_the_command_line_refuses_a_bad_value_and_a_port_in_use_with_exit_2(tmp_
     assert "Traceback" not in busy.stderr and not (tmp_path / "b").exists()
 
 
-def test_wmr_cosim_run_realtime_live_is_watched_as_it_goes_and_ends_ok(tmp_path):
-    """The user's command, over the default link (an embedded controller service), seen by a client.
-
-    Stale commands are held (``realtime.on_stale=hold``), as in tests/test_ros2_loop.py: on a
-    loaded machine a stall can outlast the 20 ms watchdog, with or without the stream.
-    """
-    port = free_loopback_port()
-    run = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", str(C2), "--mode", "realtime", "--no-figures",
-                            "--live", f"127.0.0.1:{port}", "--set", "simulation.duration=3",
-                            "--set", "realtime.on_stale=hold", "--out", str(tmp_path)],
+def _watched_run(args: list[str], port: int) -> tuple[int, str, str, list]:
+    """``wmr-cosim run ARGS --live 127.0.0.1:PORT`` in a process, watched by a client subscribed to
+    the pose, error, command and status channels: ``(exit code, stdout, stderr, messages)``."""
+    run = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", *args, "--live", f"127.0.0.1:{port}"],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         client = FoxgloveClient(f"ws://127.0.0.1:{port}", connect_timeout=120)
@@ -408,7 +402,20 @@ def test_wmr_cosim_run_realtime_live_is_watched_as_it_goes_and_ends_ok(tmp_path)
         stdout, stderr = run.communicate(timeout=120)
     finally:
         run.kill()
-    assert run.returncode == 0, stderr
+    return run.returncode, stdout, stderr, messages
+
+
+def test_wmr_cosim_run_realtime_live_is_watched_as_it_goes_and_ends_ok(tmp_path):
+    """The user's command, over the default link (an embedded controller service), seen by a client.
+
+    Stale commands are held (``realtime.on_stale=hold``), as in tests/test_ros2_loop.py: on a
+    loaded machine a stall can outlast the 20 ms watchdog, with or without the stream.
+    """
+    port = free_loopback_port()
+    returncode, stdout, stderr, messages = _watched_run(
+        [str(C2), "--mode", "realtime", "--no-figures", "--set", "simulation.duration=3",
+         "--set", "realtime.on_stale=hold", "--out", str(tmp_path)], port)
+    assert returncode == 0, stderr
     assert f"live: ws://127.0.0.1:{port} (Foxglove WebSocket, {SUBPROTOCOL}" in stdout
     seen = {}
     for m in messages:
@@ -431,19 +438,11 @@ def test_a_run_over_the_ros2_link_is_streamed_as_any_other(tmp_path):
     port = free_loopback_port()
     controller = ControllerProcess("--watchdog", "0.5")
     try:
-        run = subprocess.Popen([sys.executable, "-m", "wmr_cosim", "run", SCENARIO, "--link", "ros2", "--connect",
-                                controller.endpoint, "--live", f"127.0.0.1:{port}", "--out", str(tmp_path), *COMMON],
-                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            client = FoxgloveClient(f"ws://127.0.0.1:{port}", connect_timeout=120)
-            client.subscribe(["/wmr/odom/true", "/wmr/tracking_error", "/wmr/command", "/wmr/status"])
-            messages = client.messages()
-            stdout, stderr = run.communicate(timeout=120)
-        finally:
-            run.kill()
+        returncode, _, stderr, messages = _watched_run(
+            [SCENARIO, "--link", "ros2", "--connect", controller.endpoint, "--out", str(tmp_path), *COMMON], port)
     finally:
         controller.stop()
-    assert run.returncode == 0, stderr
+    assert returncode == 0, stderr
     metrics = _metrics(tmp_path)
     assert metrics["status"] == "ok" and metrics["link"] == "ros2" and metrics["live"]["clients"] == 1
     assert [m.message["status"] for m in messages if m.topic == "/wmr/status"][-1] == "ok"
