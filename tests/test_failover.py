@@ -356,9 +356,11 @@ def _tracking_off(metrics: dict, unfaulted: list[dict], stalled: bool) -> tuple[
 
     Strict when neither the faulted run nor every unfaulted one stalled (``STALLED_STEPS`` of
     :func:`_stalls`): each figure within ``TRACKING_TOLERANCE`` of an unfaulted run that did not.
-    Otherwise a stall has moved a run by itself, and the fault may move it no more than the
-    machine moves unfaulted runs apart: each figure within the unfaulted runs' own range, widened
-    on each side by ``TRACKING_TOLERANCE`` or by the range's own width, whichever is more.
+    Otherwise a stall has moved a run by itself, and the fault may cost it no more than the
+    machine moves unfaulted runs apart: each figure at most the unfaulted runs' highest, widened
+    by ``TRACKING_TOLERANCE`` or by their range's own width, whichever is more. Only from above: a
+    stall holds a command past its step and so raises the errors, and a faulted run that stalled
+    less than the unfaulted ones tracks better than they did, which no move causes.
     """
     clean = [run for run in unfaulted if run["stalls"] < STALLED_STEPS]
     strict = bool(clean) and not stalled
@@ -372,9 +374,9 @@ def _tracking_off(metrics: dict, unfaulted: list[dict], stalled: bool) -> tuple[
     for group, name, value, values in figures:
         low, high = min(values), max(values)
         margin = max(TRACKING_TOLERANCE * high, high - low)
-        if not low - margin <= value <= high + margin:
+        if value > high + margin:
             off.append((group, name, value, values))
-    return "within the stalled runs' range", off
+    return "no worse than the stalled runs", off
 
 
 def _stalls(out: Path, metrics: dict) -> list[int]:
