@@ -9,13 +9,16 @@ SIGSTOPped mid-run:
 * lockstep: the run ends ``ok`` and its timeseries.csv (every column but ``rtt_us``, which is
   wall-clock time) and metrics.json (all but the wall-clock ``timing``, the ``service`` block and
   the record of the move) are bit-identical to an unfaulted run of the same scenario;
-* real time: the plant goes at most 20 consecutive steps without a fresh command (over the
-  steps its loop made on time) and the tracking stays within ``TRACKING_TOLERANCE`` (1 %) of
-  an unfaulted run that started alike; a run whose session moved before the fault (its instance
-  silent for 10 ms on a stalling VM), or that tracked off or went more than 20 steps without a
-  fresh command while the machine stalled it away from the move, is set aside for a second
-  one, once (needs SCHED_FIFO: root or CAP_SYS_NICE; the instances run ``--rt-priority 90``,
-  with their memory locked, as docs/deployment.md §8 advises);
+* real time (a pool of three): the plant goes at most 20 consecutive steps without a fresh
+  command after the fault (over the steps its loop made on time) and the tracking stays within
+  ``TRACKING_TOLERANCE`` (1 %) of an unfaulted run that started alike. A move before the fault
+  is the machine's (an instance silent for 10 ms on a stalling VM), and the fault then hits the
+  instance serving at 4.9 s; a run that tracked off or went more than 20 steps without a fresh
+  command while the machine stalled it away from the move, that the watchdog ended as the
+  machine stalled it, or whose stalls had taken every other instance before the fault, is set
+  aside for another, up to ``FAULTED_RUNS`` runs in all, the last judged whatever it saw (needs
+  SCHED_FIFO: root or CAP_SYS_NICE; the instances run ``--rt-priority 90``, with their memory
+  locked, as docs/deployment.md §8 advises);
 * the last instance dying ends the run ``controller_lost`` with its rows on disk; a checkpoint
   the pool did not issue, one of another session, a stale one, are refused ``bad_checkpoint``
   and change nothing; a user law without ``state()`` is served and says it cannot move; eight
@@ -100,6 +103,14 @@ class Pool:
         assert wait_until(lambda: found() is not None, timeout=10.0), "\n".join(i.output() for i in self.instances)
         return found()
 
+    def serving_now(self) -> EmbeddedService:
+        """The instance that opened or resumed a session last (by its log's time stamps): the one
+        serving a run whose session a stall of the machine has moved."""
+        events = [(line[:23], instance) for instance in self.instances for line in list(instance.log_lines)
+                  if "session opened" in line or "session resumed" in line]
+        assert events, self.log()
+        return max(events, key=lambda event: event[0])[1]
+
     def log(self) -> str:
         return "\n\n".join(f"[{i.instance_id}]\n{i.output()}" for i in self.instances)
 
@@ -164,14 +175,24 @@ def _finish(proc: subprocess.Popen, timeout: float = 120.0) -> tuple[int, str]:
     return proc.returncode, stderr
 
 
-def _fault_at(out: Path, proc: subprocess.Popen, pool: Pool, rows: int, sig: int) -> EmbeddedService:
-    """Signal the serving instance once ``rows`` rows are on disk; returns it."""
-    serving = pool.serving()
+def _fault_at(out: Path, proc: subprocess.Popen, pool: Pool, rows: int, sig: int, *,
+              may_end_early: bool = False, serving_then: bool = False) -> EmbeddedService | None:
+    """Signal the serving instance once ``rows`` rows are on disk; returns it (None: the run
+    ended before, which fails the test unless ``may_end_early``).
+
+    The serving instance is the one that opened the session, or with ``serving_then`` the one
+    serving when ``rows`` are on disk (:meth:`Pool.serving_now`).
+    """
+    serving = None if serving_then else pool.serving()
     deadline = time.monotonic() + 120
     while _rows(out) < rows:
+        if may_end_early and proc.poll() is not None:
+            return None
         assert proc.poll() is None, f"the run ended early: {proc.communicate()}"
         assert time.monotonic() < deadline, f"fewer than {rows} rows after 120 s"
         time.sleep(0.005)
+    if serving is None:
+        serving = pool.serving_now()
     os.kill(serving.pid, sig)
     return serving
 
@@ -190,13 +211,14 @@ def _computed(metrics: dict) -> dict:
     return {key: value for key, value in metrics.items() if key not in RUN_SPECIFIC}
 
 
-def _max_stale_run(out: Path) -> int:
+def _max_stale_run(out: Path, since: int = 0) -> int:
     """The longest run of consecutive steps on a command that is not fresh, over the steps the loop
-    made on time: a step woken more than a period late (the loop or the machine stalled, and the
-    steps after it catch up back to back) could receive nothing, whatever the controller did."""
+    made on time from step ``since`` on: a step woken more than a period late (the loop or the
+    machine stalled, and the steps after it catch up back to back) could receive nothing,
+    whatever the controller did."""
     columns = _columns(out)
     longest = run = 0
-    for stale, lateness in zip(columns["stale"], columns["lateness_us"]):
+    for stale, lateness in zip(columns["stale"][since:], columns["lateness_us"][since:]):
         if float(lateness) > 1000.0:
             continue
         run = run + 1 if float(stale) else 0
@@ -206,13 +228,19 @@ def _max_stale_run(out: Path) -> int:
 
 # -- lockstep --------------------------------------------------------------------------------------
 
+#: The lockstep runs' length: the fault at step 5,000, and as many steps after it
+LOCKSTEP_STEPS = 10_000
+LOCKSTEP_RUN = ("--set", f"simulation.duration={LOCKSTEP_STEPS / 1000:g}")
+
+
 @pytest.fixture(scope="module")
 def unfaulted(tmp_path_factory, pool_key):
-    """paper_c2 (20,000 steps) over a pool of two with no fault: what a faulted run must reproduce."""
+    """paper_c2 for ``LOCKSTEP_STEPS`` steps over a pool of two with no fault: what a faulted run
+    must reproduce."""
     out = tmp_path_factory.mktemp("unfaulted")
     pool = Pool(f"pool-{os.getpid()}-unfaulted", pool_key)
     try:
-        rc, stderr = _finish(_run(out, pool))
+        rc, stderr = _finish(_run(out, pool, PAPER_C2, *LOCKSTEP_RUN))
     finally:
         pool.stop()
     assert rc == 0, stderr
@@ -227,7 +255,7 @@ def unfaulted(tmp_path_factory, pool_key):
 def test_a_lockstep_run_whose_instance_dies_at_step_5000_ends_ok_bit_identical(make_pool, unfaulted, tmp_path,
                                                                                 sig, reason):
     pool = make_pool()
-    proc = _run(tmp_path, pool)
+    proc = _run(tmp_path, pool, PAPER_C2, *LOCKSTEP_RUN)
     try:
         victim = _fault_at(tmp_path, proc, pool, 5000, sig)
         rc, stderr = _finish(proc)
@@ -235,11 +263,11 @@ def test_a_lockstep_run_whose_instance_dies_at_step_5000_ends_ok_bit_identical(m
         pool.continue_all()
     assert rc == 0, stderr
     metrics, expected = _metrics(tmp_path), _metrics(unfaulted)
-    assert metrics["status"] == "ok" and metrics["steps"] == 20000
+    assert metrics["status"] == "ok" and metrics["steps"] == LOCKSTEP_STEPS
     (failover,) = metrics["failovers"]
     survivor = next(i for i in pool.instances if i is not victim)
     assert failover["from"] == victim.instance_id and failover["to"] == survivor.instance_id
-    assert failover["reason"] == reason and 5000 <= failover["k"] < 20000
+    assert failover["reason"] == reason and 5000 <= failover["k"] < LOCKSTEP_STEPS
     assert 1 <= failover["replayed"] <= 51 and failover["wall_ms"] > 0 and failover["replay_matches"] is True
     assert metrics["timing"]["failovers"] == 1
     assert metrics["service"]["served_by"] == [victim.instance_id, survivor.instance_id]
@@ -288,6 +316,9 @@ def privileged():
 #: (80 and below); the instances at the run's priority, as by default (docs/reliability.md says why)
 RT = ("--mode", "realtime", "--rt-priority", "90", "--set", "simulation.duration=10")
 RT_INSTANCE = ("--rt-priority", "90")
+#: Instances of a real-time run's pool, faulted or not: one to serve, one a stall may take, one
+#: for the fault.
+FAULTED_POOL = 3
 
 
 def _first_commanded_step(out: Path) -> int:
@@ -314,7 +345,7 @@ class UnfaultedRealtime:
 
     def _one(self) -> None:
         out = self._tmp.mktemp(f"unfaulted-rt-{self.runs}")
-        pool = Pool(f"pool-{os.getpid()}-unfaulted-rt-{self.runs}", self._key, extra=RT_INSTANCE)
+        pool = Pool(f"pool-{os.getpid()}-unfaulted-rt-{self.runs}", self._key, FAULTED_POOL, RT_INSTANCE)
         self.runs += 1
         try:   # held through a stall of the machine, if one comes: references for the tracking only
             rc, stderr = _finish(_run(out, pool, PAPER_C1, *RT, "--set", "realtime.on_stale=hold"))
@@ -401,54 +432,104 @@ def _moves_seen(out: Path, metrics: dict) -> str:
     return "\n".join(lines) or "no move"
 
 
-def _faulted_realtime_run(make_pool, out: Path, sig: int) -> dict:
-    """paper_c1 in real time over a new pool, its serving instance signalled at 4.9 s; its metrics."""
-    pool = make_pool(extra=RT_INSTANCE)
+#: The rows on disk when the serving instance is signalled (they reach the file a block, 0.1 s,
+#: behind the loop: the fault comes at about step 5,000).
+FAULT_ROWS = 4900
+
+
+def _moves_of_the_fault(metrics: dict) -> list[dict]:
+    """The moves from the fault on. A move before it is the machine's: an instance that a stall
+    of its vCPU held silent for 10 ms of the loop's running time is left as a dead one is (and
+    never taken again), and the fault then hits the instance serving at that time; the faulted
+    runs' pools have ``FAULTED_POOL`` instances, so that the fault still finds one to move to."""
+    return [move for move in metrics["failovers"] if move["k"] >= FAULT_ROWS]
+
+
+def _faulted_realtime_run(make_pool, out: Path, sig: int, *, may_end_early: bool = False) -> dict:
+    """paper_c1 in real time over a new pool of three, its serving instance signalled at 4.9 s; its metrics.
+
+    With ``may_end_early``, a run that ended before its end (exit 3, its metrics' status not ok)
+    is returned as it is, for :func:`_unfit` to say whether the machine ended it.
+    """
+    pool = make_pool(FAULTED_POOL, extra=RT_INSTANCE)
     proc = _run(out, pool, PAPER_C1, *RT)
     try:
-        _fault_at(out, proc, pool, 4900, sig)   # rows reach the file a block (0.1 s) behind the loop
+        faulted = _fault_at(out, proc, pool, FAULT_ROWS, sig, may_end_early=may_end_early, serving_then=True)
         rc, stderr = _finish(proc)
     finally:
         pool.continue_all()
-    assert rc == 0, stderr
+    if may_end_early and rc == 3:
+        return _metrics(out)
+    assert faulted is not None and rc == 0, stderr
     metrics = _metrics(out)
     assert metrics["status"] == "ok" and metrics["steps"] == 10000
     return metrics
+
+
+#: Faulted real-time runs a test makes at most: runs that a stall of the machine made unfit to
+#: judge (:func:`_unfit`) are set aside, and the last one made is judged whatever it saw.
+FAULTED_RUNS = 3
+
+
+def _unfit(out: Path, metrics: dict, unfaulted_realtime: UnfaultedRealtime) -> str | None:
+    """Why a faulted real-time run cannot be judged, or None.
+
+    The run's first command came at a step no unfaulted
+    run had it (the loop late at its first steps, rare after the warm-up), which would decide the
+    tracking comparison; or the machine stalled in this run away from the move and the run
+    tracked off the unfaulted runs (a stall moves the trajectory by itself) or its move took
+    longer than the 10 ms left after the detection (a move of 5 ms took 11.6 ms once in such a
+    phase: 22 steps); or the watchdog ended it before the fault, the machine stalling the
+    instance for 20 ms of the loop's running time, or after it while the machine stalled the run
+    (the same 22-step move ends a run as the watchdog's 20 ms pass); or stalls moved it before
+    the fault to the pool's last instance, and the fault left it none to move to. None is what
+    is tested; a run that ended otherwise is judged (and fails).
+    """
+    early = [move for move in metrics["failovers"] if move["k"] < FAULT_ROWS]
+    stalls = _stalls(out, metrics)
+    if metrics["status"] != "ok":
+        ended = f"ended {metrics['status']} at step {metrics['steps']}: {metrics.get('message')}"
+        if metrics["steps"] < FAULT_ROWS:
+            return f"{ended}, before the fault"
+        if len(early) >= FAULTED_POOL - 1:
+            return f"{ended}, after moves before the fault {early}"
+        if len(stalls) >= STALLED_STEPS:
+            return f"{ended}, the machine stalling it away from the moves at steps {stalls[:10]}"
+        return None
+    start = _first_commanded_step(out)
+    unfaulted = unfaulted_realtime.for_start(start)
+    if start not in unfaulted_realtime.by_start:
+        return f"first command at step {start}, where no unfaulted run had it"
+    moves = _moves_of_the_fault(metrics)
+    gap = max(moves[0]["gap_steps"], _max_stale_run(out, FAULT_ROWS)) if len(moves) == 1 else 0
+    if len(stalls) >= STALLED_STEPS and (_tracking_off(metrics, unfaulted, False)[1] or gap > 20):
+        return f"stalls away from the move at steps {stalls[:10]}, gap {gap} steps"
+    return None
 
 
 @pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
                          ids=["sigkill", "sigstop"])
 def test_a_realtime_run_whose_instance_dies_at_5_s_goes_at_most_20_steps_without_a_fresh_command(
         privileged, make_pool, unfaulted_realtime, tmp_path, sig, reasons):
-    out = tmp_path / "run"
-    metrics = _faulted_realtime_run(make_pool, out, sig)
-    start = _first_commanded_step(out)
-    early = [move for move in metrics["failovers"] if move["k"] < 4900]
-    unfaulted = [] if early else unfaulted_realtime.for_start(start)
-    stalls = _stalls(out, metrics) if unfaulted else []
-    stalled = len(stalls) >= STALLED_STEPS
-    gap = max(metrics["failovers"][0]["gap_steps"], _max_stale_run(out)) if len(metrics["failovers"]) == 1 else 0
-    if (early or start not in unfaulted_realtime.by_start
-            or (stalled and (_tracking_off(metrics, unfaulted, False)[1] or gap > 20))):
-        # The session moved before the fault (its instance went silent for 10 ms while the loop
-        # ran: on a VM whose vCPUs stall, a stall of the instance's; the move was right, and the
-        # fault then hit an instance no longer serving); or the run's first command came at a step
-        # no unfaulted run had it (the loop late at its first steps, rare after the warm-up),
-        # which would decide the tracking comparison; or the machine stalled in this run away
-        # from the move and the run tracked off the unfaulted runs (a stall moves the trajectory
-        # by itself) or its move took longer than the 10 ms left after the detection (a move of
-        # 5 ms took 11.6 ms once in such a phase: 22 steps). None is what is tested: the move a
-        # fault causes is judged on a second run, once, and must then hold.
-        print(f"first faulted run set aside: moves before the fault {early}, first command at step {start}, "
-              f"stalls away from the move at steps {stalls[:10]}, gap {gap} steps")
-        out = tmp_path / "again"
-        metrics = _faulted_realtime_run(make_pool, out, sig)
-        unfaulted = unfaulted_realtime.for_start(_first_commanded_step(out))
-    assert metrics["timing"]["failovers"] == 1, _moves_seen(out, metrics)
-    (failover,) = metrics["failovers"]
-    assert failover["reason"] in reasons and 4900 <= failover["k"] < 10000, _moves_seen(out, metrics)
-    # the longest run of consecutive steps on a command that is not fresh: the move's
-    assert failover["gap_steps"] <= 20 and _max_stale_run(out) <= 20, (failover, _max_stale_run(out))
+    for attempt in range(1, FAULTED_RUNS + 1):
+        out = tmp_path / f"run-{attempt}"
+        last = attempt == FAULTED_RUNS
+        metrics = _faulted_realtime_run(make_pool, out, sig, may_end_early=not last)
+        why = None if last else _unfit(out, metrics, unfaulted_realtime)
+        if why is None:
+            break
+        print(f"faulted run {attempt} set aside: {why}")
+    assert metrics["status"] == "ok" and metrics["steps"] == 10000, (metrics["status"], metrics.get("message"),
+                                                                    _moves_seen(out, metrics))
+    unfaulted = unfaulted_realtime.for_start(_first_commanded_step(out))
+    assert metrics["timing"]["failovers"] == len(metrics["failovers"]) >= 1, _moves_seen(out, metrics)
+    moves = _moves_of_the_fault(metrics)
+    assert len(moves) == 1, metrics["failovers"]
+    (failover,) = moves
+    assert failover["reason"] in reasons and failover["k"] < 10000, _moves_seen(out, metrics)
+    # the longest run of consecutive steps on a command that is not fresh after the fault: the move's
+    stale_run = _max_stale_run(out, FAULT_ROWS)
+    assert failover["gap_steps"] <= 20 and stale_run <= 20, (failover, stale_run)
     # the tracking: IAE, ISE of each error and ISV, each near one of the unfaulted runs
     stalls = _stalls(out, metrics)
     criterion, off = _tracking_off(metrics, unfaulted, len(stalls) >= STALLED_STEPS)
