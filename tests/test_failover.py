@@ -448,8 +448,8 @@ def _moves_of_the_fault(metrics: dict) -> list[dict]:
 def _faulted_realtime_run(make_pool, out: Path, sig: int, *, may_end_early: bool = False) -> dict:
     """paper_c1 in real time over a new pool of three, its serving instance signalled at 4.9 s; its metrics.
 
-    With ``may_end_early``, a run that ended before its end (exit 3, its metrics' status not ok)
-    is returned as it is, for :func:`_unfit` to say whether the machine ended it.
+    With ``may_end_early``, a run that stopped short (exit 3, its metrics' status not ok) is
+    returned as it is, for :func:`_unfit` to say whether the machine stopped it.
     """
     pool = make_pool(FAULTED_POOL, extra=RT_INSTANCE)
     proc = _run(out, pool, PAPER_C1, *RT)
@@ -474,16 +474,16 @@ FAULTED_RUNS = 3
 def _unfit(out: Path, metrics: dict, unfaulted_realtime: UnfaultedRealtime) -> str | None:
     """Why a faulted real-time run cannot be judged, or None.
 
-    The run's first command came at a step no unfaulted
-    run had it (the loop late at its first steps, rare after the warm-up), which would decide the
-    tracking comparison; or the machine stalled in this run away from the move and the run
-    tracked off the unfaulted runs (a stall moves the trajectory by itself) or its move took
-    longer than the 10 ms left after the detection (a move of 5 ms took 11.6 ms once in such a
-    phase: 22 steps); or the watchdog ended it before the fault, the machine stalling the
-    instance for 20 ms of the loop's running time, or after it while the machine stalled the run
-    (the same 22-step move ends a run as the watchdog's 20 ms pass); or stalls moved it before
-    the fault to the pool's last instance, and the fault left it none to move to. None is what
-    is tested; a run that ended otherwise is judged (and fails).
+    The run's first command came at a step no unfaulted run had it (the loop late at its first
+    steps, rare after the warm-up), which would decide the tracking comparison; or the machine
+    stalled in this run away from the move and the run tracked off the unfaulted runs (a stall
+    moves the trajectory by itself) or its move took longer than the 10 ms left after the
+    detection (a move of 5 ms took 11.6 ms once in such a phase: 22 steps); or the watchdog
+    ended it before the fault, the machine stalling the instance for 20 ms of the loop's running
+    time, or after it while the machine stalled the run (the same 22-step move ends a run as the
+    watchdog's 20 ms pass); or stalls moved it before the fault to the pool's last instance, and
+    the fault left it none to move to. None is what is tested; a run that ended otherwise is
+    judged (and fails).
     """
     early = [move for move in metrics["failovers"] if move["k"] < FAULT_ROWS]
     stalls = _stalls(out, metrics)

@@ -8,6 +8,7 @@ import time
 
 import pytest
 
+from controller_service import pacing
 from controller_service.pacing import (FIFO_SPIN_MAX_NS, AwakeTime, Ticker, grid_ns, sleep_until_ns, spin_margin_ns,
                                        thread_is_fifo)
 
@@ -27,15 +28,17 @@ def test_sleep_until_returns_at_or_after_the_deadline():
     assert woke >= deadline
 
 
-def test_a_ticker_woken_periods_late_skips_the_missed_ticks_instead_of_catching_up():
+def test_a_ticker_woken_periods_late_skips_the_missed_ticks_instead_of_catching_up(monkeypatch):
+    # the wake-ups given, not slept: a machine that stalls between two waits must not decide it
     period = 1_000_000
-    # the first deadline 3.5 periods ago: ticks 0, 1, 2 are missed, tick 3 is half a period late
-    ticker = Ticker(period, spin_ns=0, start_ns=time.perf_counter_ns() - 3 * period - period // 2)
-    n, _woke, late = ticker.wait()
-    assert n == 3 and ticker.overruns == 3
-    assert period // 2 <= late < period
-    n, _woke, _late = ticker.wait()
-    assert n == 4
+    asked, wakes = [], iter([3 * period + period // 2, 4 * period + 10])
+    monkeypatch.setattr(pacing, "sleep_until_ns", lambda deadline, spin: asked.append(deadline) or next(wakes))
+    ticker = Ticker(period, spin_ns=0, start_ns=0)
+    # woken 3.5 periods after the first deadline: ticks 0, 1, 2 are missed, tick 3 is half a period late
+    assert ticker.wait() == (3, 3 * period + period // 2, period // 2) and ticker.overruns == 3
+    # the next deadline is tick 4's, not tick 1's
+    assert ticker.wait() == (4, 4 * period + 10, 10) and ticker.overruns == 3
+    assert asked == [0, 4 * period]
 
 
 def test_a_ticker_refuses_a_period_that_is_not_positive():
