@@ -228,8 +228,8 @@ def _max_stale_run(out: Path, since: int = 0) -> int:
 
 # -- lockstep --------------------------------------------------------------------------------------
 
-#: The lockstep runs' length: the fault at step 5,000, and as many steps after it
-LOCKSTEP_STEPS = 10_000
+#: The lockstep runs' length: the fault at step 5,000 of 20,000 (what issue #25 asks)
+LOCKSTEP_STEPS = 20_000
 LOCKSTEP_RUN = ("--set", f"simulation.duration={LOCKSTEP_STEPS / 1000:g}")
 
 

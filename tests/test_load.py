@@ -1,7 +1,7 @@
 """Load: eight lockstep orchestrators on one controller service, each bit-identical to a solo run.
 
-Eight ``wmr-cosim run`` subprocesses of ``scenarios/paper_c2.toml`` (noise and disturbance on,
-both acting all along), 8 s of simulated time each, seeds 1–8 (so any cross-talk between
+Eight ``wmr-cosim run`` subprocesses of ``scenarios/paper_c2.toml`` (noise and disturbance on),
+20 s of simulated time each (what issue #7 asks), seeds 1–8 (so any cross-talk between
 sessions would show), all ``--connect`` to ONE service started by the test. Every run must
 end with exit 0 and metrics (IAE, ISV, final position error, L2 integrals) and timeseries
 columns exactly equal to the same scenario and seed run solo in process (``InprocLink``, what
@@ -26,7 +26,7 @@ from orchestration.scenario import apply_overrides, load_scenario
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_c2.toml"
 N_RUNS = 8
-DURATION = 8.0
+DURATION = 20.0
 TIMEOUT = 150.0
 COMPARED = ("iae_paper", "isv_paper", "final_position_error", "l2", "iae", "ise", "isv", "steps")
 COLUMNS_COMPARED = ("x", "y", "theta", "phi", "v1", "v2")
