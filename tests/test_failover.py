@@ -94,22 +94,25 @@ class Pool:
     def connect_args(self) -> list[str]:
         return [arg for endpoint in self.endpoints for arg in ("--connect", endpoint)]
 
-    def serving(self, opened: int = 1) -> EmbeddedService:
-        """The instance whose log says it opened (or resumed) a session, ``opened`` times in the pool."""
+    def _sessions_taken(self) -> list[tuple[str, EmbeddedService]]:
+        """``(time stamp, instance)`` of each session an instance's log says it opened or resumed."""
+        return [(line[:23], instance) for instance in self.instances for line in list(instance.log_lines)
+                if "session opened" in line or "session resumed" in line]
+
+    def serving(self) -> EmbeddedService:
+        """The one instance whose log says it opened (or resumed) a session, once one has."""
         def found():
-            hits = [i for i in self.instances if any(("session opened" in line or "session resumed" in line)
-                                                      for line in list(i.log_lines))]
-            return hits[0] if len(hits) == 1 else None
+            hits = {instance for _, instance in self._sessions_taken()}
+            return hits.pop() if len(hits) == 1 else None
         assert wait_until(lambda: found() is not None, timeout=10.0), "\n".join(i.output() for i in self.instances)
         return found()
 
     def serving_now(self) -> EmbeddedService:
         """The instance that opened or resumed a session last (by its log's time stamps): the one
         serving a run whose session a stall of the machine has moved."""
-        events = [(line[:23], instance) for instance in self.instances for line in list(instance.log_lines)
-                  if "session opened" in line or "session resumed" in line]
-        assert events, self.log()
-        return max(events, key=lambda event: event[0])[1]
+        taken = self._sessions_taken()
+        assert taken, self.log()
+        return max(taken, key=lambda event: event[0])[1]
 
     def log(self) -> str:
         return "\n\n".join(f"[{i.instance_id}]\n{i.output()}" for i in self.instances)
