@@ -130,7 +130,7 @@ TABLE = [
     ("pool_8_sessions_2_instances_steps_per_s", "pool_8_sessions_1_instance_steps_per_s", "(2 instances / 1)", None),
     ("failover_lockstep_ms", None, "(SIGKILL, lockstep)", None),
     ("failover_realtime_ms", None, "(SIGKILL, 1 kHz)", None),
-    ("failover_realtime_gap_steps", None, "<= 20 steps", at_most(20)),
+    ("failover_realtime_gap_steps", None, "<= 20 steps (five runs)", at_most(20)),
 ]
 
 

@@ -87,6 +87,9 @@ def test_quick_benchmarks_report_every_figure(tmp_path):
         assert len(rounds) == QUICK_ROUNDS and all(math.isfinite(v) for v in rounds), key
         assert results[key] == pytest.approx(statistics.median(rounds)), key
     assert results["peers_ecos_max_abs_diff"] <= 1e-9 and results["peers_libcosim_max_abs_diff"] <= 1e-9
+    # the real-time failover's rounds are its runs' gaps (one run in --quick), each run recorded
+    assert results["failover_realtime_gap_steps_rounds"] == [run["gap_steps"] for run in results["failover_realtime"]]
+    assert all(run["status"] and isinstance(run["moves"], list) for run in results["failover_realtime"])
     assert set(results["sessions_scaling"]) == {"1", "2", "4", "8"}
     assert all(math.isfinite(v) and v > 0 for v in results["sessions_scaling"].values())
     for when in ("day_start", "day_end"):

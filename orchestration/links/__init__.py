@@ -7,7 +7,8 @@ one control session:
   checks and the link of campaigns;
 - :class:`ZenohLink` (``zenoh``): one session of the controller service over Zenoh, following
   ``docs/protocol.md``; :class:`EmbeddedService` (``embedded``) starts that service as a
-  subprocess on a free loopback port, for tests, benchmarks and single-machine runs;
+  subprocess on a free loopback port, for tests, benchmarks and single-machine runs, and
+  :class:`EmbeddedPool` several instances of one pool;
 - :class:`Ros2RobotLink` (``ros2``): the plant as a ROS 2 robot for any ROS 2 controller
   (``docs/ros2.md``), real time only; imported from ``orchestration.links.ros2`` (it needs
   the ROS 2 message packages).
@@ -17,11 +18,11 @@ deployed service, ROS 2) and checks first that its controller answers.
 """
 
 from .base import ControllerLink, ControllerLost, ControllerTimeout, LinkError
-from .embedded import EmbeddedService, free_loopback_port, law_service_arguments
+from .embedded import EmbeddedPool, EmbeddedService, free_loopback_port, law_service_arguments
 from .inproc import InprocLink
 from .zenoh import ZenohLink, open_zenoh_session
 
 __all__ = [
     "LinkError", "ControllerTimeout", "ControllerLost", "ControllerLink", "InprocLink", "ZenohLink",
-    "EmbeddedService", "open_zenoh_session", "law_service_arguments", "free_loopback_port",
+    "EmbeddedService", "EmbeddedPool", "open_zenoh_session", "law_service_arguments", "free_loopback_port",
 ]

@@ -20,7 +20,7 @@ from controller_service.protocol import ServiceKeys
 
 from .base import ControllerTimeout, LinkError
 
-__all__ = ["EmbeddedService", "free_loopback_port", "law_service_arguments"]
+__all__ = ["EmbeddedPool", "EmbeddedService", "free_loopback_port", "law_service_arguments"]
 
 
 def law_service_arguments(kind: str, folder: str | os.PathLike) -> list[str]:
@@ -190,3 +190,83 @@ class EmbeddedService:
     def __exit__(self, *exc_info: Any) -> None:
         if self.process is not None:
             self.stop()
+
+
+class EmbeddedPool:
+    """``count`` instances of one pool as subprocesses on loopback (tests, benchmarks, trying failover).
+
+    The instances share ``pool_key`` and are ``i0``, ``i1``, …; each after the first connects
+    to the first, so that their notices reach each other (docs/reliability.md). A run reaches
+    the pool with ``--service-id``:attr:`service_id` and :meth:`connect_args`.
+
+    Parameters
+    ----------
+    service_id : str
+        The pool's id.
+    pool_key : path
+        The pool key file shared by the instances.
+    count : int, default 2
+        How many instances.
+    extra_args : sequence of str
+        More ``wmr-controller`` options for every instance (:class:`EmbeddedService`).
+    """
+
+    def __init__(self, service_id: str, pool_key: str | os.PathLike, count: int = 2,
+                 extra_args: Sequence[str] = ()) -> None:
+        if count < 1:
+            raise ValueError(f"a pool has at least one instance, not {count}")
+        self.service_id = service_id
+        self.instances: list[EmbeddedService] = []
+        try:
+            for index in range(count):
+                connect = ("--connect", self.instances[0].endpoint) if self.instances else ()
+                self.instances.append(EmbeddedService(service_id=service_id, pool_key=pool_key,
+                                                      instance_id=f"i{index}",
+                                                      extra_args=(*connect, *extra_args)).start())
+        except BaseException:
+            self.stop()
+            raise
+
+    @property
+    def endpoints(self) -> list[str]:
+        return [instance.endpoint for instance in self.instances]
+
+    def connect_args(self) -> list[str]:
+        """``--connect ENDPOINT`` for every instance: a run's options to reach each of them."""
+        return [arg for endpoint in self.endpoints for arg in ("--connect", endpoint)]
+
+    def sessions_taken(self) -> list[tuple[str, EmbeddedService]]:
+        """``(time stamp, instance)`` of each session an instance's log says it opened or resumed."""
+        return [(line[:23], instance) for instance in self.instances for line in list(instance.log_lines)
+                if "session opened" in line or "session resumed" in line]
+
+    def serving_now(self) -> EmbeddedService | None:
+        """The instance that opened or resumed a session last (by its log's time stamps), or None:
+        the one serving a single run, also after a move."""
+        taken = self.sessions_taken()
+        return max(taken, key=lambda event: event[0])[1] if taken else None
+
+    def log(self) -> str:
+        """Every instance's log so far, each under its id."""
+        return "\n\n".join(f"[{i.instance_id}]\n{i.output()}" for i in self.instances)
+
+    def continue_all(self) -> None:
+        """SIGCONT every instance (a SIGSTOP must not outlive its test)."""
+        for instance in self.instances:
+            if instance.process is not None and instance.process.poll() is None:
+                try:
+                    os.kill(instance.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+
+    def stop(self) -> None:
+        """Stop every instance still running."""
+        for instance in self.instances:
+            if instance.process is not None and instance.process.poll() is None:
+                instance.stop()
+
+    def __enter__(self) -> "EmbeddedPool":
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.stop()
