@@ -61,8 +61,15 @@ check-python:
 reproduce: $(STAMP)
 	$(VENV)/bin/wmr-cosim reproduce --out $(OUT) $(ARGS)
 
+# Two parts: the tests that neither run real time nor hold anything to a time, on two workers
+# (pytest-xdist), then the `serial` ones alone on the machine. A part that PYTEST_ARGS leaves
+# empty (pytest's exit 5) is not a failure; both parts always run.
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
+	@$(VENV)/bin/python -m pytest -q -n 2 -m "not serial" $(PYTEST_ARGS); parallel=$$?; \
+	$(VENV)/bin/python -m pytest -q -m serial $(PYTEST_ARGS); serial=$$?; \
+	echo "make test: the parallel part exited $$parallel, the serial part $$serial (5: no test selected)"; \
+	[ $$parallel -eq 0 -o $$parallel -eq 5 ] && [ $$serial -eq 0 -o $$serial -eq 5 ] && \
+	[ $$parallel -eq 0 -o $$serial -eq 0 ]
 
 clean-venv:
 	rm -rf $(VENV)

@@ -101,6 +101,7 @@ def test_a_user_law_runs_over_the_embedded_service_as_in_process():
     assert np.array_equal(inproc["v1"], zenoh["v1"]) and np.array_equal(inproc["e_y"], zenoh["e_y"])
 
 
+@pytest.mark.serial
 def test_the_embedded_service_gets_the_runs_real_time_settings_and_user_law(embedded_started):
     started = embedded_started
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", link="zenoh", mode="realtime",
@@ -132,6 +133,7 @@ def test_a_lockstep_embedded_service_is_on_the_low_latency_transport_unless_told
     assert ("--zenoh-low-latency" in embedded_started[-1].extra_args) is expected
 
 
+@pytest.mark.serial
 def test_a_realtime_run_has_its_timing_columns():
     result = wmr_cosim.run(SCENARIOS / "paper_c1.toml", mode="realtime",
                            overrides={"simulation.duration": 0.3, "realtime.watchdog": 0.5})

@@ -72,6 +72,7 @@ def block_of(text: str) -> str:
     return text[len(head):len(text) - len(tail)]
 
 
+@pytest.mark.serial
 def test_quick_benchmarks_report_every_figure(tmp_path):
     out = tmp_path / "bench.json"
     doc = tmp_path / "doc.md"

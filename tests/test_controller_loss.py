@@ -21,6 +21,9 @@ import pytest
 from orchestration.links import EmbeddedService
 from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS, read_timeseries
 
+#: run alone by make test (a lost controller is found within a time (1 s, the 20 ms watchdog))
+pytestmark = pytest.mark.serial
+
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_c2.toml"
 

@@ -473,6 +473,7 @@ def _unfit(out: Path, metrics: dict, unfaulted_realtime: UnfaultedRealtime) -> s
     return None
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("sig, reasons", [(signal.SIGKILL, {"lost", "stale"}), (signal.SIGSTOP, {"stale"})],
                          ids=["sigkill", "sigstop"])
 def test_a_realtime_run_whose_instance_dies_at_5_s_moves_once_and_ends_ok_tracking_as_an_unfaulted_run(

@@ -35,6 +35,9 @@ from orchestration.recorders.timeseries import read_timeseries
 from orchestration.run import run_scenario
 from orchestration.scenario import load_scenario
 
+#: run alone by make test (the stream's real-time runs, and a stalled client must not slow a run)
+pytestmark = pytest.mark.serial
+
 ROOT = Path(__file__).resolve().parents[1]
 C2 = ROOT / "scenarios" / "paper_c2.toml"
 #: the columns a wall clock writes: they differ between any two runs, streamed or not

@@ -176,6 +176,7 @@ def test_the_default_frame_is_half_the_group(inproc):
     assert sizes == [FRAME_HEADER_SIZE + 3 * entry, FRAME_HEADER_SIZE + 2 * entry] * 4
 
 
+@pytest.mark.serial
 def test_a_law_error_fails_its_own_step_and_not_the_others(inproc):
     service, _, client = inproc
     with ZenohLockstepGroup(client, service.service_id, step_timeout=5.0) as group:

@@ -27,6 +27,9 @@ from orchestration.recorders.timeseries import COLUMNS
 
 from _deployment import stop_process
 
+#: run alone by make test (the partition is found within a time; its namespaces are the machine's)
+pytestmark = pytest.mark.serial
+
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_c2.toml"
 

@@ -262,6 +262,7 @@ def test_the_foreign_fmu_gives_identical_numbers_over_zenoh(lab, tmp_path):
             assert np.array_equal(a[column], b[column], equal_nan=True), column
 
 
+@pytest.mark.serial
 def test_the_foreign_fmu_runs_in_real_time(lab, tmp_path):
     metrics = _run(lab / "c1_car.toml", tmp_path / "rt", "--mode", "realtime", "--set", "simulation.duration=0.5",
                    "--set", "realtime.watchdog=0.5")

@@ -22,6 +22,9 @@ from orchestration.recorders.timeseries import COLUMNS, REALTIME_COLUMNS
 from orchestration.recorders.csv import TimeseriesCsv
 from orchestration.scenario import ScenarioError, load_scenario
 
+#: run alone by make test (real-time runs and the scheduling of threads)
+pytestmark = pytest.mark.serial
+
 ROOT = Path(__file__).resolve().parent.parent
 C1 = ROOT / "scenarios" / "paper_c1.toml"
 #: what a process started under it cannot have: the real-time scheduler and unlimited mlock

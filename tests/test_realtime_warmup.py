@@ -14,6 +14,9 @@ import pytest
 from controller_service.protocol import FLAG_RESET, decode_measurement, encode_command
 from orchestration.links.zenoh import WARMUP_K, WARMUP_PERIODS, ZenohLink, _Channels
 
+#: run alone by make test (the warm-up is paced to the clock)
+pytestmark = pytest.mark.serial
+
 PERIOD_NS = 1_000_000
 Q = (0.0, 0.0, 0.0, 0.0)
 REF = (0.0,) * 8

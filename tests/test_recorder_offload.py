@@ -22,6 +22,9 @@ from orchestration.run import run_scenario
 from orchestration.recorders.timeseries import read_timeseries
 from orchestration.scenario import load_scenario
 
+#: run alone by make test (real-time runs and a stalled writer)
+pytestmark = pytest.mark.serial
+
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 #: the keys of metrics.json that describe when and how fast, not what

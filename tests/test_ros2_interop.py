@@ -206,6 +206,7 @@ def test_sdk_graph_query_lists_our_controller_topics(router, sdk_session, our_se
         node.close()
 
 
+@pytest.mark.serial
 def test_bench_plays_the_robot_for_an_sdk_controller(router, sdk_session, our_session, tmp_path):
     """An external ROS 2 controller written with the SDK drives the plant FMU through the router."""
     from orchestration.run import run_scenario

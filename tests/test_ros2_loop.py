@@ -22,6 +22,9 @@ import pytest
 from wmr_cosim.cli import main as cosim
 from orchestration.links import free_loopback_port
 
+#: run alone by make test (real-time runs)
+pytestmark = pytest.mark.serial
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = str(ROOT / "scenarios" / "paper_c1.toml")
 DURATION = "2.0"

@@ -28,6 +28,9 @@ from orchestration.links import ControllerTimeout, LinkError, free_loopback_port
 from controller_service.references import make_reference
 from orchestration.links.ros2 import Ros2RobotLink
 
+#: run alone by make test (the robot link runs in real time)
+pytestmark = pytest.mark.serial
+
 GEOMETRY = RobotGeometry()
 PERIOD = 5e-3      # 200 Hz keeps the shared test machine's CPU free
 REFERENCE = make_reference("sinusoid", {"amplitude": 1.0, "omega": math.pi})

@@ -193,6 +193,7 @@ def test_a_reproduction_whose_runs_all_fail_writes_its_table_and_claims_and_says
                      r"geometric mean n/a× \(\S+×, \S+×, \S+×\) \|", claims), claims
 
 
+@pytest.mark.serial
 def test_realtime_run_is_paced_and_records_its_timing(tmp_path):
     out = tmp_path / "rt"
     # a generous watchdog: this test checks the pacing and the records, not the machine's jitter
@@ -265,6 +266,7 @@ def test_jacobi_coupling_gives_the_controller_the_last_measurement_and_the_plant
     assert (jac["v1"][1], jac["v2"][1]) == (feed["v1"][0], feed["v2"][0])
 
 
+@pytest.mark.serial
 def test_ctrl_c_on_a_real_time_run_keeps_what_it_derived(tmp_path):
     """Ctrl-C reaches the whole process group, the CSV writer too (which derives a real-time
     run's rows): the writer lives on to write them and hand the sums back."""
@@ -323,6 +325,7 @@ class FallsSilent(OneStepBehindLink):
             super().publish(k, q, ref)
 
 
+@pytest.mark.serial
 def test_a_stall_of_the_loop_itself_is_not_a_stale_controller(tmp_path):
     """The loop sleeps 60 ms at step 500 (its process stalled): the command it then holds is
     60 ms old, but the controller was never given the time to answer; the run goes on, the
@@ -344,6 +347,7 @@ def test_a_stall_of_the_loop_itself_is_not_a_stale_controller(tmp_path):
     assert ages.max() > 50_000   # the true age of the command held after the stall
 
 
+@pytest.mark.serial
 def test_a_dead_controller_is_found_on_a_loop_that_misses_deadlines_again_and_again(tmp_path):
     """Seen on a stalling VM: a loop late by more than a period every few steps. Each late
     wake-up used to restart the controller's age, so a controller that had died was never
@@ -359,6 +363,7 @@ def test_a_dead_controller_is_found_on_a_loop_that_misses_deadlines_again_and_ag
     assert 300 < result.metrics["steps"] < 400   # within the watchdog's 20 ms, at 1-2 ms a step
 
 
+@pytest.mark.serial
 def test_a_controller_silent_for_longer_than_the_watchdog_still_stops_the_run(tmp_path):
     scenario = load_scenario(SCENARIOS / "paper_c1.toml", {"simulation.duration": 1.0, "simulation.mode": "realtime",
                                                            "realtime.priority": 0})

@@ -206,11 +206,16 @@ def test_dispatch_hands_a_sample_to_its_session_or_answers_it_by_the_rules(inpro
         assert link.request({"op": "health"})["sessions"][link.sid[:8]]["steps"] == 1
         slot = link.slot
     finally:
-        link.close()
         realtime.close()
-    # closed by its client: within the grace not answered, then answered
+        link.close()
+    # closed by its client: within the grace not answered, then answered. The grace is judged on
+    # the time its close was recorded, moved here rather than slept (a loaded machine took
+    # longer than the grace between the close and the dispatch)
+    closed_at = service._slot_freed[slot]
+    assert closed_at <= time.monotonic()
+    service._slot_freed[slot] = time.monotonic()
     assert service.dispatch(FakeSample(f"{base}/{slot}/meas", record)) is False
-    time.sleep(CLOSED_GRACE + 0.05)
+    service._slot_freed[slot] = time.monotonic() - CLOSED_GRACE - 0.01
     assert service.dispatch(FakeSample(f"{base}/{slot}/meas", record)) is True
 
 

@@ -173,6 +173,7 @@ def test_an_open_sessions_measurements_get_no_unknown_session_answer(zsession, s
             collector.close()
 
 
+@pytest.mark.serial   # within the 0.5 s grace and after it, on Zenoh's own delivery
 def test_a_closed_session_is_unknown_once_its_grace_period_has_passed(zsession, service):
     link = ZenohLink(zsession, service.service_id)
     link.open(kind="fc", gains=None, geometry=GEOMETRY, h=H)

@@ -21,6 +21,9 @@ from orchestration.links import (ControllerLost, ControllerTimeout, LinkError, Z
 
 from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
 
+#: run alone by make test (a 1 kHz session for 5 s, and timeouts within a time)
+pytestmark = pytest.mark.serial
+
 
 def test_realtime_session_sustains_1_khz_for_5_s():
     with running_service() as service, open_zenoh_session(client_config(service.endpoint)) as session:

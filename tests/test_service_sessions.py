@@ -30,6 +30,9 @@ from orchestration.links import ZenohLink, open_zenoh_session
 
 from _zenoh_helpers import GEOMETRY, H, START, client_config, closed_loop, reference, running_service, wait_until
 
+#: run alone by make test (a session is freed within a time)
+pytestmark = pytest.mark.serial
+
 ADMIN_SPACE = '{ adminspace: { enabled: true, permissions: { read: true, write: false } } }'
 #: Zenoh 1.10.2 keeps ~3 KB of native memory per subscriber or token declared (and undeclared) on
 #: a *fresh* key, forever (eclipse-zenoh/zenoh #1518): protocol v2's per-session keys cost

@@ -399,6 +399,7 @@ def test_an_exception_in_a_user_law_is_a_law_error_on_both_links(allowed_service
     assert documents["inproc"]["message"] == documents["zenoh"]["message"]
 
 
+@pytest.mark.serial
 def test_an_exception_in_a_user_law_is_a_law_error_in_real_time_too(allowed_service, law_dir):
     service, session = allowed_service
     with ZenohLink(session, service.service_id) as link:
