@@ -328,6 +328,7 @@ def test_the_server_process_queue_drops_its_oldest_states_and_keeps_the_control_
     from orchestration.live.stream import RECORD
 
     server = LiveServer("sweep", {})
+    server._main_busy = True   # the main thread publishing a record: every record after it queues
     states = [RECORD.pack(b"S", 2) + bytes([i // 256, i % 256]) for i in range(QUEUE_STATES + 44)]
     control = RECORD.pack(b"J", 2) + b"{}"
     server.read(io.BytesIO(b"".join(states[:10]) + control + b"".join(states[10:]) + RECORD.pack(b"E", 0)))
@@ -336,6 +337,59 @@ def test_the_server_process_queue_drops_its_oldest_states_and_keeps_the_control_
     kept = [payload for kind, payload in server._queue if kind == b"S"]
     assert kept[0] == bytes([0, 44]) and kept[-1] == bytes([(QUEUE_STATES + 43) // 256, (QUEUE_STATES + 43) % 256])
     assert server.stats["dropped_oldest"] == 44 and server.stats["states_received"] == QUEUE_STATES + 44
+
+
+def test_lockstep_decimation_keeps_its_rate_when_a_block_of_rows_is_offered_at_once(monkeypatch):
+    """The loop in C hands the recorder 200 rows at once, offered within a µs or so: two offers
+    that close tell nothing of the run's speed (they once made a stride of a whole run, four
+    states in 1.1 s where 55 were due); the stride then doubles until the offers are far enough
+    apart to measure the speed. Here on a clock the test moves: 200,000 steps/s for 1 s."""
+    from types import SimpleNamespace
+
+    from orchestration.live import stream as stream_module
+
+    clock = [0]
+    monkeypatch.setattr(stream_module, "time", SimpleNamespace(perf_counter_ns=lambda: clock[0],
+                                                               monotonic=stream_module.time.monotonic))
+    timing = SimpleNamespace(deadline_misses=0, stale_commands=0)
+    offered: list[tuple[int, int]] = []
+    with LiveStream("127.0.0.1", 0, scenario=load_scenario(C2)) as stream:
+        raw = bytes(stream._sample_size - stream_module.SAMPLE.size)
+        for k0 in range(0, 200_000, 200):   # a block of 200 rows every 1 ms
+            clock[0] = k0 * 5_000
+            k = max(k0, stream.next_k)
+            while k < k0 + 200:   # as Recorder.filled offers them
+                offered.append((k, clock[0]))
+                stream.offer(k, raw, timing)
+                clock[0] += 200   # 0.2 µs an offer
+                k = max(k + 1, stream.next_k)
+    gaps_ms = [(b[1] - a[1]) / 1e6 for a, b in zip(offered, offered[1:])]
+    assert 45 <= len(offered) <= 80, len(offered)   # 50 Hz over 1 s, and the first ones while it learns
+    assert max(gaps_ms) <= 40.0, max(gaps_ms)       # never more than two intervals without a state
+
+
+def test_an_unwatched_state_is_kept_by_the_reader_at_once_and_a_watched_one_queues_for_the_main_thread():
+    """Nothing watching and nothing queued: the reader keeps a state itself (no wake-up of the
+    main thread per state, what an unwatched stream cost); a control record, or any state after
+    one still queued, waits in order; so does every state while the main thread is busy."""
+    from orchestration.live._server import LiveServer
+    from orchestration.live.stream import RECORD, SAMPLE
+    from orchestration.recorders.derive import DeriveParameters
+
+    derive = DeriveParameters.for_scenario(load_scenario(C2), realtime=False)
+    server = LiveServer("run", {"derive": derive.to_json()})
+
+    def state(k: int) -> bytes:
+        body = SAMPLE.pack(k, 0, 0) + bytes(8 * derive.raw_width)
+        return RECORD.pack(b"S", len(body)) + body
+
+    control = RECORD.pack(b"J", 2) + b"{}"
+    server.read(io.BytesIO(state(1) + state(2) + control + state(3) + RECORD.pack(b"E", 0)))
+    # states 1 and 2 kept at once (the newest unwatched), then the control record and, behind it, state 3
+    assert [kind for kind, _ in server._queue] == [b"J", b"S", b"E"]
+    assert SAMPLE.unpack_from(server._queue[1][1])[0] == 3
+    assert SAMPLE.unpack_from(server._unseen[0])[0] == 2 and server._status["step"] == 2
+    assert server.stats["states_received"] == 3
 
 
 def test_a_client_offering_only_the_old_subprotocol_name_is_refused():

@@ -7,12 +7,14 @@ EOF (the run's process died), and prints its counters as a last JSON line.
 
 A reader thread moves each record from the pipe into a queue that keeps at most
 ``QUEUE_STATES`` states, dropping the oldest (so the run's pipe never stays full because this
-process is busy); the main thread publishes. A state is derived into its ``timeseries.csv`` row
-by the recorder's own code (``BlockDeriver``), so the streamed numbers are the CSV's, and is
-encoded only for channels that have a subscriber; while no client watches a state or the
-timing, the newest state is only kept, and derived if one subscribes. A client that subscribes
-is sent the newest message of that channel at once (the metadata, the status, the latest
-state), since a live stream has no history.
+process is busy); the main thread publishes. While no client watches a state and nothing waits
+in the queue, the reader takes the state itself (it only keeps it: a few µs), which spares the
+main thread's wake-up per state, most of what an unwatched stream cost. A state is derived
+into its ``timeseries.csv`` row by the recorder's own code (``BlockDeriver``), so the streamed
+numbers are the CSV's, and is encoded only for channels that have a subscriber; while no
+client watches a state or the timing, the newest state is only kept, and derived if one
+subscribes. A client that subscribes is sent the newest message of that channel at once (the
+metadata, the status, the latest state), since a live stream has no history.
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ class LiveServer:
         self._queue: collections.deque = collections.deque()
         self._queued_states = 0
         self._ready = threading.Condition()
+        self._main_busy = False   # the main thread is publishing a record it took from the queue
         self.stats = {"states_received": 0, "states_published": 0, "dropped_oldest": 0, "clients": 0,
                       "subscriptions": 0, "clients_cut_off": False}
         self._clients: set[int] = set()
@@ -172,7 +175,11 @@ class LiveServer:
             if len(payload) < size:
                 break
             with self._ready:
-                if kind == b"S":
+                # an unwatched state, with nothing before it still to publish: kept here, at once
+                inline = kind == b"S" and not self._queue and not self._main_busy and not self._watched()
+                if inline:
+                    self.stats["states_received"] += 1
+                elif kind == b"S":
                     if self._queued_states >= QUEUE_STATES:   # drop the oldest state, keep the control records
                         for index, (queued_kind, _payload) in enumerate(self._queue):
                             if queued_kind == b"S":
@@ -182,9 +189,12 @@ class LiveServer:
                     else:
                         self._queued_states += 1
                     self.stats["states_received"] += 1
-                self._queue.append((kind, payload))
-                self._ready.notify()
-            if kind == b"E":
+                if not inline:
+                    self._queue.append((kind, payload))
+                    self._ready.notify()
+            if inline:
+                self._publish(kind, payload)
+            elif kind == b"E":
                 return
         with self._ready:
             self._queue.append((b"E", b""))
@@ -194,21 +204,31 @@ class LiveServer:
         """The main thread: publish every queued record in order, until the end record."""
         while True:
             with self._ready:
+                self._main_busy = False
                 while not self._queue:
                     self._ready.wait()
                 kind, payload = self._queue.popleft()
+                self._main_busy = True
                 if kind == b"S":
                     self._queued_states -= 1
             if kind == b"E":
                 return
-            try:
-                with self._turn:
-                    if kind == b"S":
-                        self._state(payload)
-                    else:
-                        self._control(json.loads(payload))
-            except Exception:   # one bad record must not end the stream
-                log.exception("could not publish a record of kind %r", kind)
+            self._publish(kind, payload)
+
+    def _watched(self) -> bool:
+        """Whether a client subscribes to a channel a state is published on."""
+        return any(self.channels[topic].has_sinks() for topic in self._state_topics)
+
+    def _publish(self, kind: bytes, payload: bytes) -> None:
+        """Publish one record (a state or a control record), taking turns with a subscription's replay."""
+        try:
+            with self._turn:
+                if kind == b"S":
+                    self._state(payload)
+                else:
+                    self._control(json.loads(payload))
+        except Exception:   # one bad record must not end the stream
+            log.exception("could not publish a record of kind %r", kind)
 
     def _publish_json(self, topic: str, document: dict, log_time: int) -> None:
         newest = self._latest[topic] = (json_document(document), log_time)
@@ -218,7 +238,7 @@ class LiveServer:
         k = SAMPLE.unpack_from(payload)[0]
         t_ns = self._t_ns = k * self.period_ns   # simulated time from the step index, as in run.mcap
         channels = self.channels
-        if any(channels[topic].has_sinks() for topic in self._state_topics):
+        if self._watched():
             self._unseen = None
             newest = self._derive(payload, self.stats["dropped_oldest"])
             row = newest[1]

@@ -179,8 +179,12 @@ class LiveStream:
             return
         now = time.perf_counter_ns()
         last, self._last = self._last, (k, now)
-        if last is not None and now > last[1]:   # lockstep: the steps that take one interval at this speed
-            stride = (k - last[0]) * self._interval_ns // (now - last[1])
+        if last is not None:
+            elapsed = now - last[1]
+            if elapsed >= self._interval_ns // 2:   # lockstep: the steps that take one interval at this speed
+                stride = (k - last[0]) * self._interval_ns // elapsed
+            else:   # too soon to tell the speed (a block's rows are offered within µs): twice as far
+                stride = 2 * (k - last[0])
         self.next_k = k + max(1, stride)
 
     def _lose(self, why: str) -> None:
