@@ -9,8 +9,8 @@ never a verdict). ``--markdown FILE`` also writes the table as Markdown between 
 ``<!-- benchmarks:begin -->`` and ``<!-- benchmarks:end -->`` (in place of what is between
 them if FILE has them, as the whole file if FILE does not exist): a header per run (date,
 commit, machine and the day's speed, ``benchmarks.day``), one table with this run's figures
-beside the previous run's (read back from what the markers held) and each run's data as a
-comment line, so that the next run can put it beside its own.
+beside the previous run's and the slowest day's on record (read back from what the markers
+held) and each run's data as a comment line, so that the next run can put it beside its own.
 """
 
 from __future__ import annotations
@@ -422,8 +422,8 @@ def day_text(record: dict, label: str) -> str:
             f"{'—' if steal is None else f'{100 * steal:.1f} %'} over the run.")
 
 
-def markdown(record: dict, previous: dict | None = None) -> str:
-    """This run's table beside the previous run's, as a Markdown block, markers included.
+def markdown(record: dict, previous: dict | None = None, slowest: dict | None = None) -> str:
+    """This run's table beside the previous run's (and the slowest day's), as a Markdown block, markers included.
 
     Parameters
     ----------
@@ -432,6 +432,10 @@ def markdown(record: dict, previous: dict | None = None) -> str:
     previous : dict, optional
         The previous run (:func:`previous_record` of what the markers held), judged again
         here by today's ``TABLE``; None leaves its columns empty.
+    slowest : dict, optional
+        The full run of the slowest day the markers held (:func:`slowest_day`), when it is
+        neither this run nor the previous one: three more columns, judged again the same way,
+        so that the table shows a slow day's figures beside a fast day's.
 
     Returns
     -------
@@ -445,31 +449,73 @@ def markdown(record: dict, previous: dict | None = None) -> str:
     """
     rows = rows_of(record["figures"])
     before = {row["figure"]: row for row in rows_of(previous["figures"])} if previous else {}
+    slow = {row["figure"]: row for row in rows_of(slowest["figures"])} if slowest else {}
     lines = [MARK_BEGIN, day_text(record, "This run"), ""]
     if previous:
         lines += [day_text(previous, "Previous run"), ""]
-    lines += ["| figure | target | baseline (this · previous run) | value | ratio | met "
-              "| previous value | previous ratio | previous met |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    if slowest:
+        lines += [day_text(slowest, "Slowest day on record"), ""]
+    if slowest:
+        lines += ["| figure | target | baseline (this · previous · slowest day) | value | ratio | met "
+                  "| previous value | previous ratio | previous met | slowest-day value | slowest-day ratio "
+                  "| slowest-day met |", "|---" * 12 + "|"]
+    else:
+        lines += ["| figure | target | baseline (this · previous run) | value | ratio | met "
+                  "| previous value | previous ratio | previous met |",
+                  "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
-        old = before.get(row["figure"])
+        others = [(before.get(row["figure"]), previous)] + ([(slow.get(row["figure"]), slowest)] if slowest else [])
         baseline = "—"
         if row["baseline"]:
-            shown = [_md_value(r["base"]) if r and r["base"] is not None else "missing" for r in (row, old)]
-            baseline = f"`{row['baseline']}` {shown[0]}" + (f" · {shown[1]}" if previous else "")
+            shown = [_md_value(r["base"]) if r and r["base"] is not None else "missing"
+                     for r in (row, *(other for other, _ in others))]
+            baseline = f"`{row['baseline']}` {shown[0]}" + "".join(
+                f" · {value}" for value, (_, run_) in zip(shown[1:], others) if run_)
         target = row["target"].replace("<=", "≤").replace(">=", "≥").replace("|", "\\|")
         cells = [f"`{row['figure']}`", target, baseline, _md_cell(row["value"], row["value_range"]),
                  _md_cell(row["ratio"], row["ratio_range"]), _md_met(row)]
-        cells += ([_md_cell(old["value"], old["value_range"]), _md_cell(old["ratio"], old["ratio_range"]), _md_met(old)]
-                  if old else ["—", "—", "—"])
+        for other, _ in others:
+            cells += ([_md_cell(other["value"], other["value_range"]), _md_cell(other["ratio"], other["ratio_range"]),
+                       _md_met(other)] if other else ["—", "—", "—"])
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
-    for label, each in (("This run", record), ("Previous run", previous)):
+    for label, each in (("This run", record), ("Previous run", previous), ("Slowest day", slowest)):
         for note in (each or {}).get("notes", []):
             lines.append(f"- {label}: {note}")
     lines += ["", *(MARK_RUN + json.dumps(each, ensure_ascii=False, separators=(",", ":")).replace(">", "\\u003e")
-                    + " -->" for each in (record, previous) if each), MARK_END]
+                    + " -->" for each in (record, previous, slowest) if each), MARK_END]
     return "\n".join(lines) + "\n"
+
+
+def slowness(record: dict) -> float:
+    """How slow a run's day was: its reference loop's longer time (start or end), ms; -inf unknown."""
+    day_ = record.get("day") or {}
+    times = [(day_.get(when) or {}).get("reference_loop_ms") for when in ("start", "end")]
+    times = [t for t in times if isinstance(t, (int, float))]
+    return max(times) if times else -math.inf
+
+
+def held_records(block: str) -> list[dict]:
+    """Every run a Markdown block holds (its ``MARK_RUN`` lines, the one shown as this run first).
+
+    A block written before runs kept their data is read back from its table (:func:`previous_record`).
+    """
+    held = [json.loads(line[len(MARK_RUN):-3]) for line in block.splitlines()
+            if line.startswith(MARK_RUN) and line.endswith("-->")]
+    if held:
+        return held
+    old = _table_record(block)
+    return [old] if old else []
+
+
+def slowest_day(record: dict, held: list[dict]) -> dict | None:
+    """The full run of the slowest day among ``record`` and ``held``, unless it is ``record`` or
+    ``held[0]`` (the previous run), which the table shows anyway; None then."""
+    full = [each for each in (record, *held) if not each.get("quick") and slowness(each) > -math.inf]
+    if not full:
+        return None
+    slowest = max(full, key=slowness)
+    return None if slowest is record or (held and slowest is held[0]) else slowest
 
 
 def previous_record(block: str) -> dict | None:
@@ -594,7 +640,8 @@ def main(argv=None) -> int:
 
 
 def update_markdown(path: Path, record: dict) -> None:
-    """Write a run's block into ``path`` beside the run the block held (the older one dropped).
+    """Write a run's block into ``path`` beside the run the block showed as this run, and the
+    slowest day's full run of those it held (:func:`slowest_day`); any other is dropped.
 
     Parameters
     ----------
@@ -604,12 +651,12 @@ def update_markdown(path: Path, record: dict) -> None:
         This run (:func:`run_record`); the previous one is :func:`previous_record` of what is
         between the markers of ``path``, if it exists.
     """
-    previous = None
+    held: list[dict] = []
     if path.exists():
         text = path.read_text(encoding="utf-8")
         head, tail = split_markers(text, path)
-        previous = previous_record(text[len(head):len(text) - len(tail)])
-    write_markdown(path, markdown(record, previous))
+        held = held_records(text[len(head):len(text) - len(tail)])
+    write_markdown(path, markdown(record, held[0] if held else None, slowest_day(record, held)))
 
 
 def print_table(rows: list[dict]) -> None:

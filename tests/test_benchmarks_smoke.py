@@ -42,20 +42,25 @@ COLUMNS = ["figure", "target", "baseline (this · previous run)", "value", "rati
            "previous ratio", "previous met"]
 
 
-def parse_markdown_table(block: str) -> dict[str, dict[str, str]]:
-    """The rows of a ``--markdown`` table by figure, each a dict of its nine cells; a figure
-    seen twice fails the calling test."""
+#: the columns a table with the slowest day on record beside this run and the previous one has
+SLOW_COLUMNS = [*COLUMNS[:2], "baseline (this · previous · slowest day)", *COLUMNS[3:], "slowest-day value",
+                "slowest-day ratio", "slowest-day met"]
+
+
+def parse_markdown_table(block: str, columns_expected: list[str] = COLUMNS) -> dict[str, dict[str, str]]:
+    """The rows of a ``--markdown`` table by figure, each a dict of its cells (``columns_expected``,
+    nine or twelve); a figure seen twice fails the calling test."""
     lines = block.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("| figure |"))
     columns = [c.strip() for c in lines[header].strip("|").split("|")]
-    assert columns == COLUMNS
-    assert re.fullmatch(r"\|(---\|){9}", lines[header + 1])
+    assert columns == columns_expected
+    assert re.fullmatch(r"\|(---\|){%d}" % len(columns_expected), lines[header + 1])
     rows: dict[str, dict[str, str]] = {}
     for line in lines[header + 2:]:
         if not line.startswith("|"):
             break
         cells = [c.strip() for c in line.strip("|").split("|")]
-        assert len(cells) == len(COLUMNS), line
+        assert len(cells) == len(columns_expected), line
         figure = cells[0].strip("`")
         assert figure not in rows, f"{figure} twice"
         rows[figure] = dict(zip(columns, cells))
@@ -203,6 +208,41 @@ def test_markdown_shows_this_run_beside_the_previous_one(tmp_path):
     assert rows["fmu_step_us"]["baseline (this · previous run)"] == "`fmu_bare_step_us` 2 · 2"
     assert "- This run: Aggregate lockstep steps/s by concurrent sessions: 1: 3000." in block
     assert "- Previous run: Aggregate lockstep steps/s by concurrent sessions: 1: 2000." in block
+
+
+def test_the_slowest_day_on_record_stays_beside_this_run_and_the_previous_one(tmp_path):
+    """A slow day (reference loop 300 ms) then two fast ones (100 ms): the third table shows the
+    slow day beside them, and keeps it; a quick run is never that day; a slower one takes its place."""
+    doc = tmp_path / "perf.md"
+    doc.write_text(f"{MARK_BEGIN}\n{MARK_END}\n", encoding="utf-8")
+
+    def add(scale: float, date: str, commit: str, quick: bool = False) -> str:
+        results = synthetic_results(scale, date)
+        results["quick"] = quick
+        update_markdown(doc, run_record(results, commit, "Some CPU, 2 cores"))
+        return block_of(doc.read_text(encoding="utf-8"))
+
+    add(3.0, "2027-01-04 08:00 UTC", "slowday")
+    block = add(1.0, "2027-01-05 08:00 UTC", "fast111")
+    assert "Slowest day on record" not in block        # the slow day is the previous run: shown as such
+    parse_markdown_table(block)
+    block = add(1.0, "2027-01-06 08:00 UTC", "fast222")
+    rows = parse_markdown_table(block, SLOW_COLUMNS)
+    assert "**Slowest day on record**: full run of 2027-01-04 08:00 UTC, commit `slowday`" in block
+    assert "reference loop 300 → 303 ms" in block
+    assert sum(line.startswith(MARK_RUN) for line in block.splitlines()) == 3
+    assert rows["step_loop_us"]["slowest-day value"] == "9 (3–15)" and rows["step_loop_us"]["value"] == "3 (1–5)"
+    assert rows["fmu_step_us"]["baseline (this · previous · slowest day)"] == "`fmu_bare_step_us` 2 · 2 · 2"
+    assert "- Slowest day: Aggregate lockstep steps/s by concurrent sessions: 1: 3000." in block
+    block = add(5.0, "2027-01-07 08:00 UTC", "quick55", quick=True)   # slower, but a quick run
+    assert "commit `slowday`" in block and "commit `fast222`" in block and "commit `fast111`" not in block
+    add(1.0, "2027-01-08 08:00 UTC", "fast333")
+    block = add(4.0, "2027-01-09 08:00 UTC", "slower4")                # the new slowest: shown as this run
+    assert "Slowest day on record" not in block and "slowday" not in block
+    block = add(1.0, "2027-01-10 08:00 UTC", "fast444")
+    assert "Slowest day on record" not in block                        # it is the previous run now
+    block = add(1.0, "2027-01-11 08:00 UTC", "fast555")
+    assert "**Slowest day on record**: full run of 2027-01-09 08:00 UTC, commit `slower4`" in block
 
 
 def test_a_table_from_before_runs_kept_their_data_is_shown_as_the_previous_run(tmp_path):
