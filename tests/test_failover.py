@@ -20,9 +20,9 @@ SIGSTOPped mid-run:
   (an instance silent for 10 ms on a stalling VM), and the fault then hits the instance
   serving at 4.9 s; a run that tracked off while the machine stalled it away from the move,
   that ended before the fault, or whose stalls had taken every other instance before the
-  fault, is set aside for another, up to ``FAULTED_RUNS`` runs in all, the last judged whatever it saw (needs SCHED_FIFO: root or
-  CAP_SYS_NICE; the instances run ``--rt-priority 90``, with their memory locked, as
-  docs/deployment.md §8 advises);
+  fault, is set aside for another, up to ``FAULTED_RUNS`` runs in all, the last judged
+  whatever it saw (needs SCHED_FIFO: root or CAP_SYS_NICE; the instances run
+  ``--rt-priority 90``, with their memory locked, as docs/deployment.md §8 advises);
 * the last instance dying ends the run ``controller_lost`` with its rows on disk; a checkpoint
   the pool did not issue, one of another session, a stale one, are refused ``bad_checkpoint``
   and change nothing; a user law without ``state()`` is served and says it cannot move; eight
