@@ -31,8 +31,10 @@ dependencies; without them the figures are reported missing (``peers_missing``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -53,7 +55,7 @@ STATE = ("x", "y", "theta", "phi")
 AGREE = 1e-9
 MASTERS = ("ecos", "libcosim")
 
-__all__ = ["AGREE", "MASTERS", "run", "scenario_overrides"]
+__all__ = ["AGREE", "MASTERS", "ecos_scratch", "run", "scenario_overrides"]
 
 
 def scenario_overrides(duration: float) -> dict:
@@ -77,24 +79,43 @@ def _bench_child(out: Path, duration: float) -> dict:
     return {"step_s": result.metrics["timing"]["wall_s"], "run_s": run_s, "poses": poses}
 
 
+@contextlib.contextmanager
+def ecos_scratch():
+    """A private TMPDIR while Ecos runs, removed after: Ecos unpacks each SSP it loads into
+    ``$TMPDIR/ecos_ssp_<uuid>`` and never removes it (737 of them in this machine's /tmp after
+    a day of test runs and benchmarks)."""
+    before = os.environ.get("TMPDIR")
+    with tempfile.TemporaryDirectory(prefix="wmr-ecos-") as scratch:
+        os.environ["TMPDIR"] = scratch
+        try:
+            yield Path(scratch)
+        finally:
+            if before is None:
+                del os.environ["TMPDIR"]
+            else:
+                os.environ["TMPDIR"] = before
+
+
 def _ecos_child(ssp: Path, n: int, h: float, every_step: bool) -> dict:
     from ecospy import EcosSimulation
 
-    t0 = time.perf_counter()
-    with EcosSimulation(ssp_path=str(ssp), step_size=h) as sim:
-        t1 = time.perf_counter()
-        sim.init(start_time=0.0, parameter_set="scenario")
-        if every_step:
-            rows = [[sim.get_real(f"plant::{v}") for v in STATE]]
-            for _ in range(n):
-                sim.step()
-                rows.append([sim.get_real(f"plant::{v}") for v in STATE])
-        else:
-            sim.step(n)
-            rows = [[sim.get_real(f"plant::{v}") for v in STATE]]
-        step_s = time.perf_counter() - t1
-        sim.terminate()
-    return {"step_s": step_s, "run_s": time.perf_counter() - t0, "poses": np.array(rows)}   # t_0 … t_n or t_n
+    with ecos_scratch():
+        t0 = time.perf_counter()
+        with EcosSimulation(ssp_path=str(ssp), step_size=h) as sim:
+            t1 = time.perf_counter()
+            sim.init(start_time=0.0, parameter_set="scenario")
+            if every_step:
+                rows = [[sim.get_real(f"plant::{v}") for v in STATE]]
+                for _ in range(n):
+                    sim.step()
+                    rows.append([sim.get_real(f"plant::{v}") for v in STATE])
+            else:
+                sim.step(n)
+                rows = [[sim.get_real(f"plant::{v}") for v in STATE]]
+            step_s = time.perf_counter() - t1
+            sim.terminate()
+        run_s = time.perf_counter() - t0
+    return {"step_s": step_s, "run_s": run_s, "poses": np.array(rows)}   # t_0 … t_n or t_n
 
 
 def _libcosim_child(ssp: Path, n: int, h: float, every_step: bool) -> dict:

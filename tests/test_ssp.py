@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import wmr_cosim
+from benchmarks.bench_peers import ecos_scratch
 from orchestration.export import ExportError, export_ssp
 from orchestration.injectors import make_noise
 from orchestration.scenario import load_scenario
@@ -35,7 +36,8 @@ def ecos_trajectory(ssp: Path, n: int, h: float) -> np.ndarray:
     from ecospy import EcosSimulation
 
     rows = []
-    with EcosSimulation(ssp_path=str(ssp), step_size=h) as sim:
+    with ecos_scratch() as scratch, EcosSimulation(ssp_path=str(ssp), step_size=h) as sim:
+        assert any(scratch.glob("ecos_ssp_*"))   # where Ecos unpacked the SSP: removed after
         sim.init(start_time=0.0, parameter_set="scenario")
         rows.append([sim.get_real(f"plant::{v}") for v in STATE])
         for _ in range(n):
