@@ -455,7 +455,6 @@ def markdown(record: dict, previous: dict | None = None, slowest: dict | None = 
         lines += [day_text(previous, "Previous run"), ""]
     if slowest:
         lines += [day_text(slowest, "Slowest day on record"), ""]
-    if slowest:
         lines += ["| figure | target | baseline (this · previous · slowest day) | value | ratio | met "
                   "| previous value | previous ratio | previous met | slowest-day value | slowest-day ratio "
                   "| slowest-day met |", "|---" * 12 + "|"]
